@@ -18,7 +18,9 @@ pub trait ModelInspector {
 pub struct ModelSignature {
     pub inputs: Vec<ModelTensor>,
     pub outputs: Vec<ModelTensor>,
-    pub parameter_count: u64,
+    /// Trainable parameters, where the inspector can count them (ONNX file: yes; a loaded
+    /// ONNX Runtime session: no).
+    pub parameter_count: Option<u64>,
 }
 
 /// A stack with every file it names, all checked.
@@ -64,13 +66,15 @@ pub fn check_profile_model(
                     cx.error(format!("model.{side}s"), format!("{p} (model `{}`)", path.display()));
                 }
             }
-            if profile.value.model_profile.parameter_count != sig.parameter_count {
+            if let Some(count) = sig.parameter_count
+                && profile.value.model_profile.parameter_count != count
+            {
                 cx.error(
                     "model_profile.parameter_count",
                     format!(
                         "parameter_count {} disagrees with the {} parameters in `{}`",
                         profile.value.model_profile.parameter_count,
-                        sig.parameter_count,
+                        count,
                         path.display()
                     ),
                 );

@@ -1,0 +1,23 @@
+//! The model toolchain: a small typed graph definition that writes ONNX files, and an ONNX
+//! reader that tells what a model file declares (inputs, outputs, parameter count).
+//!
+//! One definition serves deployment (ONNX export, here) and training (candle, to come with the
+//! reference stack), so a trained model and its exported file cannot drift apart. This crate
+//! never runs models: ONNX Runtime lives in the runtime crate.
+
+mod export;
+mod inspect;
+
+pub use export::{ModelDef, NodeDef, Op, Weights};
+pub use inspect::{OnnxInspector, inspect_bytes, inspect_file};
+
+/// What can go wrong building or reading a model file.
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    #[error("model `{model}`: {message}")]
+    Definition { model: String, message: String },
+    #[error("cannot read ONNX file `{path}`: {message}")]
+    Read { path: String, message: String },
+    #[error("cannot write ONNX file `{path}`: {source}")]
+    Write { path: String, source: std::io::Error },
+}

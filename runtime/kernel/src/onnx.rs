@@ -1,0 +1,213 @@
+//! Finding and loading ONNX Runtime, and running a model in-process.
+//!
+//! ONNX Runtime is loaded at run time (`ort`'s `load-dynamic`) from the shared library that
+//! `runtime/provision-ort.sh` unpacks from the pinned PyPI wheel. Without the library, `ort`
+//! would panic on first use; here the lookup comes first and fails with the command that fixes it.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use drivingagent_schemas::{DType, Dim, ModelInspector, ModelSignature, ModelTensor, Shape};
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::value::{TensorElementType, TensorRef, ValueType};
+
+/// The ONNX Runtime version the provisioning script installs by default.
+pub const ORT_VERSION: &str = "1.32.0";
+/// The command that provisions it.
+pub const PROVISION_COMMAND: &str = "runtime/provision-ort.sh";
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum OrtError {
+    #[error(
+        "ONNX Runtime shared library not found (looked at: {looked}); run `{PROVISION_COMMAND}` from the repository root, or set ORT_DYLIB_PATH to a libonnxruntime.so"
+    )]
+    NotProvisioned { looked: String },
+    #[error("ORT_DYLIB_PATH is set to `{0}`, but no file is there; unset it or point it at a libonnxruntime.so (or run `{PROVISION_COMMAND}`)")]
+    BadEnvPath(String),
+    #[error("cannot load ONNX Runtime from `{path}`: {message}")]
+    Load { path: String, message: String },
+    #[error("model `{path}`: {message}")]
+    Model { path: String, message: String },
+    #[error("running model `{model}`: {message}")]
+    Run { model: String, message: String },
+}
+
+fn relative_library() -> PathBuf {
+    Path::new(".cache/onnxruntime").join(ORT_VERSION).join("libonnxruntime.so")
+}
+
+/// Where the library is looked for, in order: `ORT_DYLIB_PATH`; `.cache/onnxruntime/<version>/`
+/// under `DRIVINGAGENT_ROOT`, under each ancestor of the running executable (a `target/`
+/// build inside a checkout) and of the current directory; then the checkout this crate was
+/// built from.
+pub fn find_library() -> Result<PathBuf, OrtError> {
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Some(r) = std::env::var_os("DRIVINGAGENT_ROOT") {
+        roots.push(r.into());
+    }
+    for start in [std::env::current_exe().ok(), std::env::current_dir().ok()].into_iter().flatten() {
+        roots.extend(start.ancestors().map(Path::to_path_buf));
+    }
+    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../.."));
+    find_library_in(std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from), &roots)
+}
+
+/// The lookup itself: an explicit path wins (and must exist), else the first root holding
+/// `.cache/onnxruntime/<version>/libonnxruntime.so`.
+pub fn find_library_in(explicit: Option<PathBuf>, roots: &[PathBuf]) -> Result<PathBuf, OrtError> {
+    if let Some(p) = explicit {
+        return if p.is_file() { Ok(p) } else { Err(OrtError::BadEnvPath(p.display().to_string())) };
+    }
+    let mut looked = Vec::new();
+    for root in roots {
+        let candidate = root.join(relative_library());
+        if candidate.is_file() {
+            return Ok(candidate);
+        }
+        if looked.len() < 3 {
+            looked.push(candidate.display().to_string());
+        }
+    }
+    if roots.len() > looked.len() {
+        looked.push("…".into());
+    }
+    Err(OrtError::NotProvisioned { looked: looked.join(", ") })
+}
+
+static ENVIRONMENT: OnceLock<Result<Environment, OrtError>> = OnceLock::new();
+
+/// The process-wide ONNX Runtime environment, loading the library on first use.
+pub fn environment() -> Result<&'static Environment, OrtError> {
+    ENVIRONMENT
+        .get_or_init(|| {
+            let path = find_library()?;
+            let load = |message: String| OrtError::Load { path: path.display().to_string(), message };
+            ort::init_from(&path)
+                .map_err(|e| load(e.to_string()))?
+                .with_name("drivingagent")
+                .build()
+                .map_err(|e| load(e.to_string()))
+        })
+        .as_ref()
+        .map_err(Clone::clone)
+}
+
+/// The version of the loaded library, from its file name (`libonnxruntime.so.1.32.0`, after
+/// following links), or its build-info string where the name carries no version.
+pub fn loaded_version() -> Result<String, OrtError> {
+    environment()?;
+    let path = find_library()?;
+    let real = std::fs::canonicalize(&path).unwrap_or(path);
+    let name = real.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(match name.strip_prefix("libonnxruntime.so.") {
+        Some(v) if v.starts_with(char::is_numeric) => v.to_string(),
+        _ => ort::info().to_string(),
+    })
+}
+
+fn dtype_of(t: TensorElementType) -> Option<DType> {
+    Some(match t {
+        TensorElementType::Float32 => DType::F32,
+        TensorElementType::Float64 => DType::F64,
+        TensorElementType::Float16 => DType::F16,
+        TensorElementType::Int64 => DType::I64,
+        TensorElementType::Int32 => DType::I32,
+        TensorElementType::Int8 => DType::I8,
+        TensorElementType::Uint8 => DType::U8,
+        TensorElementType::Bool => DType::Bool,
+        _ => return None,
+    })
+}
+
+fn model_tensor(name: &str, t: &ValueType) -> ModelTensor {
+    match t {
+        ValueType::Tensor { ty, shape, dimension_symbols } => ModelTensor {
+            name: name.to_string(),
+            dtype: dtype_of(*ty),
+            shape: Shape(
+                shape
+                    .iter()
+                    .zip(dimension_symbols.iter())
+                    .map(|(&d, sym)| {
+                        if d > 0 {
+                            Dim::Fixed(d as u64)
+                        } else if sym.is_empty() {
+                            Dim::Symbol("?".into())
+                        } else {
+                            Dim::Symbol(sym.clone())
+                        }
+                    })
+                    .collect(),
+            ),
+        },
+        _ => ModelTensor { name: name.to_string(), dtype: None, shape: Shape::default() },
+    }
+}
+
+/// A loaded ONNX model with its session.
+pub struct OrtModel {
+    pub path: PathBuf,
+    pub session: Session,
+}
+
+impl OrtModel {
+    /// Load a model with `intra_threads` intra-op threads and full graph optimisation.
+    pub fn load(path: &Path, intra_threads: usize) -> Result<OrtModel, OrtError> {
+        let env = environment()?;
+        let merr = |message: String| OrtError::Model { path: path.display().to_string(), message };
+        if !path.is_file() {
+            return Err(merr("no such file".into()));
+        }
+        let session = Session::builder(env)
+            .map_err(|e| merr(e.to_string()))?
+            .with_optimization_level(GraphOptimizationLevel::All)
+            .map_err(|e| merr(e.to_string()))?
+            .with_intra_threads(intra_threads.max(1))
+            .map_err(|e| merr(e.to_string()))?
+            .commit_from_file(path)
+            .map_err(|e| merr(e.to_string()))?;
+        Ok(OrtModel { path: path.to_path_buf(), session })
+    }
+
+    /// What the loaded session says the model's inputs and outputs are.
+    pub fn signature(&self) -> ModelSignature {
+        ModelSignature {
+            inputs: self.session.inputs().iter().map(|o| model_tensor(o.name(), o.dtype())).collect(),
+            outputs: self.session.outputs().iter().map(|o| model_tensor(o.name(), o.dtype())).collect(),
+            parameter_count: None,
+        }
+    }
+
+    /// Run on f32 inputs given as (name, dims, data); returns every output as (name, dims,
+    /// data). Inputs are passed to ONNX Runtime as views (no copy); outputs are copied out.
+    /// For tests and in-process baselines; workers use the shared-memory path.
+    pub fn run_f32(&mut self, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<(String, Vec<u64>, Vec<f32>)>, OrtError> {
+        let model = self.path.display().to_string();
+        let rerr = |message: String| OrtError::Run { model: model.clone(), message };
+        let mut values = Vec::with_capacity(inputs.len());
+        for (name, dims, data) in inputs {
+            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            let t = TensorRef::from_array_view((shape, *data)).map_err(|e| rerr(format!("input `{name}`: {e}")))?;
+            values.push((name.to_string(), t));
+        }
+        let outputs = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
+        let mut result = Vec::new();
+        for (name, value) in outputs.iter() {
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| rerr(format!("output `{name}`: {e}")))?;
+            result.push((name.to_string(), shape.iter().map(|&d| d as u64).collect(), data.to_vec()));
+        }
+        Ok(result)
+    }
+}
+
+/// [`ModelInspector`] backed by a real ONNX Runtime session: what the worker checks a profile
+/// against before it serves.
+pub struct OrtInspector;
+
+impl ModelInspector for OrtInspector {
+    fn signature(&self, model: &Path) -> Result<ModelSignature, String> {
+        OrtModel::load(model, 1).map(|m| m.signature()).map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,326 @@
+//! A typed model definition and its ONNX export.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use drivingagent_schemas::{DType, Dim, Shape};
+use onnx_rs::ast::{
+    Attribute, AttributeType, DataType, Dimension, Graph, Model, Node, OpType, OperatorSetId,
+    TensorProto, TensorShape, TensorShapeDimension, TensorTypeProto, TypeProto, TypeValue,
+    ValueInfo,
+};
+
+use crate::NnError;
+
+/// ONNX opset the exporter writes (ONNX Runtime 1.32 runs it).
+pub const OPSET: i64 = 17;
+
+/// Named weights of a model, each a flat f32 buffer in row-major order.
+pub type Weights = BTreeMap<String, Vec<f32>>;
+
+/// A layer or operator. Parameterised ops own weights named `<node>.weight`, `<node>.bias`.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    /// `y = x · W + b` over the last axis; W is `[in_features, out_features]`.
+    Linear { in_features: usize, out_features: usize },
+    Relu,
+    Tanh,
+    Sigmoid,
+    /// Flatten to 2-D at `axis`.
+    Flatten { axis: i64 },
+    Add,
+    Mul,
+    ReduceSum { axes: Vec<i64>, keepdims: bool },
+    Concat { axis: i64 },
+    Identity,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct NodeDef {
+    pub name: String,
+    pub op: Op,
+    pub inputs: Vec<String>,
+    pub output: String,
+}
+
+/// A model: graph inputs, nodes in topological order, graph outputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelDef {
+    pub name: String,
+    pub inputs: Vec<(String, DType, Shape)>,
+    pub nodes: Vec<NodeDef>,
+    pub outputs: Vec<(String, DType, Shape)>,
+}
+
+fn onnx_dtype(d: DType) -> DataType {
+    match d {
+        DType::F32 => DataType::Float,
+        DType::F64 => DataType::Double,
+        DType::F16 => DataType::Float16,
+        DType::I64 => DataType::Int64,
+        DType::I32 => DataType::Int32,
+        DType::I8 => DataType::Int8,
+        DType::U8 => DataType::Uint8,
+        DType::Bool => DataType::Bool,
+    }
+}
+
+fn value_info<'a>(name: &'a str, dtype: DType, shape: &'a Shape) -> ValueInfo<'a> {
+    let dim = shape
+        .0
+        .iter()
+        .map(|d| TensorShapeDimension {
+            value: match d {
+                Dim::Fixed(n) => Dimension::Value(*n as i64),
+                Dim::Symbol(s) => Dimension::Param(s.as_str()),
+            },
+            ..Default::default()
+        })
+        .collect();
+    ValueInfo {
+        name,
+        r#type: Some(TypeProto {
+            value: Some(TypeValue::Tensor(TensorTypeProto {
+                elem_type: onnx_dtype(dtype),
+                shape: Some(TensorShape { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+/// Names a node needs, owned, so the borrowed ONNX AST can point at them.
+struct NodeNames {
+    weight: String,
+    bias: String,
+    axes: String,
+    mm_out: String,
+    mm_name: String,
+    add_name: String,
+}
+
+impl ModelDef {
+    /// Every weight the model owns, with its shape.
+    pub fn parameters(&self) -> Vec<(String, Vec<usize>)> {
+        let mut p = Vec::new();
+        for n in &self.nodes {
+            if let Op::Linear { in_features, out_features } = n.op {
+                p.push((format!("{}.weight", n.name), vec![in_features, out_features]));
+                p.push((format!("{}.bias", n.name), vec![out_features]));
+            }
+        }
+        p
+    }
+
+    pub fn parameter_count(&self) -> u64 {
+        self.parameters().iter().map(|(_, s)| s.iter().product::<usize>() as u64).sum()
+    }
+
+    /// Deterministic initial weights: uniform in ±1/√fan_in from a seeded generator.
+    pub fn init_weights(&self, seed: u64) -> Weights {
+        let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
+        let mut next = move || {
+            // splitmix64
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 53) as f64
+        };
+        self.parameters()
+            .into_iter()
+            .map(|(name, shape)| {
+                let bound = 1.0 / (shape[0] as f64).sqrt();
+                let n: usize = shape.iter().product();
+                let v = (0..n).map(|_| ((next() * 2.0 - 1.0) * bound) as f32).collect();
+                (name, v)
+            })
+            .collect()
+    }
+
+    fn err(&self, message: String) -> NnError {
+        NnError::Definition { model: self.name.clone(), message }
+    }
+
+    fn check(&self, weights: &Weights) -> Result<(), NnError> {
+        let mut known: Vec<&str> = self.inputs.iter().map(|(n, _, _)| n.as_str()).collect();
+        for n in &self.nodes {
+            for i in &n.inputs {
+                if !known.contains(&i.as_str()) {
+                    return Err(self.err(format!("node `{}` reads `{i}`, which nothing before it produces", n.name)));
+                }
+            }
+            let arity = match n.op {
+                Op::Add | Op::Mul => Some(2),
+                Op::Concat { .. } => None,
+                _ => Some(1),
+            };
+            if let Some(a) = arity
+                && n.inputs.len() != a
+            {
+                return Err(self.err(format!("node `{}` takes {a} input(s), got {}", n.name, n.inputs.len())));
+            }
+            known.push(&n.output);
+        }
+        for (o, _, _) in &self.outputs {
+            if !known.contains(&o.as_str()) {
+                return Err(self.err(format!("output `{o}` is produced by no node")));
+            }
+        }
+        for (name, shape) in self.parameters() {
+            let want: usize = shape.iter().product();
+            match weights.get(&name) {
+                None => return Err(self.err(format!("missing weight `{name}`"))),
+                Some(w) if w.len() != want => {
+                    return Err(self.err(format!("weight `{name}` has {} values, shape {shape:?} needs {want}", w.len())));
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Encode the model with these weights as ONNX protobuf bytes.
+    pub fn to_onnx(&self, weights: &Weights) -> Result<Vec<u8>, NnError> {
+        self.check(weights)?;
+        let names: Vec<NodeNames> = self
+            .nodes
+            .iter()
+            .map(|n| NodeNames {
+                weight: format!("{}.weight", n.name),
+                bias: format!("{}.bias", n.name),
+                axes: format!("{}.axes", n.name),
+                mm_out: format!("{}/matmul_out", n.name),
+                mm_name: format!("{}/matmul", n.name),
+                add_name: format!("{}/bias_add", n.name),
+            })
+            .collect();
+        let mut nodes = Vec::new();
+        let mut initializer = Vec::new();
+        for (n, nm) in self.nodes.iter().zip(&names) {
+            let inputs: Vec<&str> = n.inputs.iter().map(String::as_str).collect();
+            let simple = |op: OpType<'static>, attribute: Vec<Attribute<'static>>| Node {
+                name: n.name.as_str(),
+                op_type: op,
+                input: inputs.clone(),
+                output: vec![n.output.as_str()],
+                attribute,
+                ..Default::default()
+            };
+            let int_attr = |name: &'static str, i: i64| Attribute { name, r#type: AttributeType::Int, i, ..Default::default() };
+            match &n.op {
+                Op::Linear { in_features, out_features } => {
+                    initializer.push(TensorProto::from_f32(
+                        nm.weight.as_str(),
+                        vec![*in_features as i64, *out_features as i64],
+                        weights[&nm.weight].clone(),
+                    ));
+                    initializer.push(TensorProto::from_f32(nm.bias.as_str(), vec![*out_features as i64], weights[&nm.bias].clone()));
+                    nodes.push(Node {
+                        name: nm.mm_name.as_str(),
+                        op_type: OpType::MatMul,
+                        input: vec![inputs[0], nm.weight.as_str()],
+                        output: vec![nm.mm_out.as_str()],
+                        ..Default::default()
+                    });
+                    nodes.push(Node {
+                        name: nm.add_name.as_str(),
+                        op_type: OpType::Add,
+                        input: vec![nm.mm_out.as_str(), nm.bias.as_str()],
+                        output: vec![n.output.as_str()],
+                        ..Default::default()
+                    });
+                }
+                Op::Relu => nodes.push(simple(OpType::Relu, vec![])),
+                Op::Tanh => nodes.push(simple(OpType::Tanh, vec![])),
+                Op::Sigmoid => nodes.push(simple(OpType::Sigmoid, vec![])),
+                Op::Identity => nodes.push(simple(OpType::Identity, vec![])),
+                Op::Add => nodes.push(simple(OpType::Add, vec![])),
+                Op::Mul => nodes.push(simple(OpType::Mul, vec![])),
+                Op::Flatten { axis } => nodes.push(simple(OpType::Flatten, vec![int_attr("axis", *axis)])),
+                Op::Concat { axis } => nodes.push(simple(OpType::Concat, vec![int_attr("axis", *axis)])),
+                Op::ReduceSum { axes, keepdims } => {
+                    initializer.push(TensorProto::from_i64(nm.axes.as_str(), vec![axes.len() as i64], axes.clone()));
+                    let mut node = simple(OpType::ReduceSum, vec![int_attr("keepdims", *keepdims as i64)]);
+                    node.input.push(nm.axes.as_str());
+                    nodes.push(node);
+                }
+            }
+        }
+        let model = Model {
+            ir_version: 8,
+            producer_name: "drivingagent-nn",
+            opset_import: vec![OperatorSetId { domain: "", version: OPSET }],
+            graph: Some(Graph {
+                name: self.name.as_str(),
+                node: nodes,
+                initializer,
+                input: self.inputs.iter().map(|(n, d, s)| value_info(n, *d, s)).collect(),
+                output: self.outputs.iter().map(|(n, d, s)| value_info(n, *d, s)).collect(),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        Ok(onnx_rs::encode(&model))
+    }
+
+    /// Write the ONNX file (atomically: a reader never sees half a model).
+    pub fn write_onnx(&self, weights: &Weights, path: &Path) -> Result<(), NnError> {
+        let bytes = self.to_onnx(weights)?;
+        let werr = |source| NnError::Write { path: path.display().to_string(), source };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(werr)?;
+        }
+        let tmp = path.with_extension("onnx.tmp");
+        std::fs::write(&tmp, &bytes).map_err(werr)?;
+        std::fs::rename(&tmp, path).map_err(werr)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inspect_bytes;
+
+    fn mlp() -> ModelDef {
+        ModelDef {
+            name: "mlp".into(),
+            inputs: vec![("x".into(), DType::F32, Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(3)]))],
+            nodes: vec![
+                NodeDef { name: "fc1".into(), op: Op::Linear { in_features: 3, out_features: 4 }, inputs: vec!["x".into()], output: "h".into() },
+                NodeDef { name: "act".into(), op: Op::Relu, inputs: vec!["h".into()], output: "y".into() },
+            ],
+            outputs: vec![("y".into(), DType::F32, Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(4)]))],
+        }
+    }
+
+    #[test]
+    fn export_declares_what_the_definition_says() {
+        let m = mlp();
+        let w = m.init_weights(1);
+        assert_eq!(m.parameter_count(), 16);
+        let sig = inspect_bytes(&m.to_onnx(&w).unwrap()).unwrap();
+        assert_eq!(sig.parameter_count, Some(16));
+        assert_eq!(sig.inputs.len(), 1);
+        assert_eq!(sig.inputs[0].name, "x");
+        assert_eq!(sig.inputs[0].shape.to_string(), "(B, 3)");
+        assert_eq!(sig.outputs[0].shape.to_string(), "(B, 4)");
+        assert_eq!(m.init_weights(1), w, "weights are deterministic in the seed");
+        assert_ne!(m.init_weights(2), w);
+    }
+
+    #[test]
+    fn bad_definitions_are_refused_with_the_reason() {
+        let mut m = mlp();
+        m.nodes[1].inputs = vec!["nope".into()];
+        let e = m.to_onnx(&m.init_weights(0)).unwrap_err();
+        assert_eq!(e.to_string(), "model `mlp`: node `act` reads `nope`, which nothing before it produces");
+        let m = mlp();
+        let mut w = m.init_weights(0);
+        w.get_mut("fc1.bias").unwrap().pop();
+        let e = m.to_onnx(&w).unwrap_err();
+        assert!(e.to_string().contains("weight `fc1.bias` has 3 values"), "{e}");
+    }
+}
