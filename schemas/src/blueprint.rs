@@ -92,13 +92,19 @@ impl Blueprint {
         );
         for (i, f) in self.stream_fields.iter().enumerate() {
             if !self.declares(f) {
-                cx.error(format!("stream_fields[{i}]"), format!("stream field `{f}` is not a declared cache or meta field"));
+                cx.error(
+                    format!("stream_fields[{i}]"),
+                    format!("stream field `{f}` is not a declared cache or meta field"),
+                );
             }
         }
         for (mi, m) in self.modules.iter().enumerate() {
             for (k, f) in m.produces.iter().enumerate() {
                 if !self.declares(f) {
-                    cx.error(format!("modules[{mi}].produces[{k}]"), format!("module `{}` produces undeclared field `{f}`", m.name));
+                    cx.error(
+                        format!("modules[{mi}].produces[{k}]"),
+                        format!("module `{}` produces undeclared field `{f}`", m.name),
+                    );
                 }
                 if let Some(first) = self.modules[..mi].iter().find(|o| o.produces.contains(f)) {
                     cx.error(
@@ -109,7 +115,10 @@ impl Blueprint {
             }
             for (k, f) in m.consumes.iter().enumerate() {
                 if !self.declares(f) {
-                    cx.error(format!("modules[{mi}].consumes[{k}]"), format!("module `{}` consumes undeclared field `{f}`", m.name));
+                    cx.error(
+                        format!("modules[{mi}].consumes[{k}]"),
+                        format!("module `{}` consumes undeclared field `{f}`", m.name),
+                    );
                 } else if !self.stream_fields.contains(f) && self.producer_of(f).is_none() {
                     cx.error(
                         format!("modules[{mi}].consumes[{k}]"),

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::diag::Diagnostics;
-use crate::load::{Loaded, load};
+use crate::load::{Loaded, load_lenient};
 use crate::profile::list;
 use crate::tensor::{ModelTensor, Shape, compare_signature};
 use crate::{AgentToolProfile, Blueprint, LatencyTable, Stack};
@@ -61,7 +61,9 @@ pub fn check_profile_model(
     match inspector.signature(&path) {
         Err(e) => cx.error("model.path", format!("model `{}`: {e}", path.display())),
         Ok(sig) => {
-            for (side, declared, actual) in [("input", &model.inputs, &sig.inputs), ("output", &model.outputs, &sig.outputs)] {
+            for (side, declared, actual) in
+                [("input", &model.inputs, &sig.inputs), ("output", &model.outputs, &sig.outputs)]
+            {
                 for p in compare_signature(side, declared, actual) {
                     cx.error(format!("model.{side}s"), format!("{p} (model `{}`)", path.display()));
                 }
@@ -86,29 +88,25 @@ pub fn check_profile_model(
 /// Load a stack file and everything it names, checking each file and the stack as a whole.
 /// With an inspector, every profile is also checked against its ONNX model.
 pub fn load_stack(path: &Path, inspector: Option<&dyn ModelInspector>) -> Result<LoadedStack, Diagnostics> {
-    let stack = load::<Stack>(path)?;
-    let mut found = Diagnostics::default();
-    let blueprint = load::<Blueprint>(&resolve(path, &stack.value.blueprint));
-    let latency = load::<LatencyTable>(&resolve(path, &stack.value.latency_table));
+    let (stack, mut found) = load_lenient::<Stack>(path);
+    let Some(stack) = stack else { return Err(found) };
+    let (blueprint, d) = load_lenient::<Blueprint>(&resolve(path, &stack.value.blueprint));
+    found.extend(d);
+    let (latency, d) = load_lenient::<LatencyTable>(&resolve(path, &stack.value.latency_table));
+    found.extend(d);
     let mut profiles = Vec::new();
+    let mut all_parsed = true;
     for t in &stack.value.tools {
-        match load::<AgentToolProfile>(&resolve(path, &t.profile)) {
-            Ok(p) => profiles.push(p),
-            Err(d) => found.extend(d),
+        let (p, d) = load_lenient::<AgentToolProfile>(&resolve(path, &t.profile));
+        found.extend(d);
+        match p {
+            Some(p) => profiles.push(p),
+            None => all_parsed = false,
         }
     }
-    let (blueprint, latency) = match (blueprint, latency) {
-        (Ok(b), Ok(l)) => (b, l),
-        (b, l) => {
-            for r in [b.err(), l.err()].into_iter().flatten() {
-                found.extend(r);
-            }
-            return Err(found);
-        }
-    };
-    if !found.is_empty() {
+    let (Some(blueprint), Some(latency), true) = (blueprint, latency, all_parsed) else {
         return Err(found);
-    }
+    };
     let loaded = LoadedStack { stack, blueprint, latency, profiles };
     cross_check(&loaded, &mut found);
     if let Some(inspector) = inspector {
@@ -132,11 +130,7 @@ fn cross_check(s: &LoadedStack, found: &mut Diagnostics) {
         if s.latency.value.latency_ms(&p.value.name).is_none() {
             s.stack.checker(found).error(
                 "latency_table",
-                format!(
-                    "latency table `{}` has no entry for tool `{}`",
-                    s.latency.path.display(),
-                    p.value.name
-                ),
+                format!("latency table `{}` has no entry for tool `{}`", s.latency.path.display(), p.value.name),
             );
         }
     }
@@ -144,7 +138,10 @@ fn cross_check(s: &LoadedStack, found: &mut Diagnostics) {
         let prof = &p.value;
         let mut cx = p.checker(found);
         if prof.model.is_none() {
-            cx.error("model", format!("tool `{}` is in stack `{}` but its profile names no model", prof.name, s.stack.value.name));
+            cx.error(
+                "model",
+                format!("tool `{}` is in stack `{}` but its profile names no model", prof.name, s.stack.value.name),
+            );
         }
         if bp.attachment_point(&prof.hook_point).is_none() {
             cx.error(
@@ -160,11 +157,14 @@ fn cross_check(s: &LoadedStack, found: &mut Diagnostics) {
         for (k, f) in prof.inputs.required_cache_fields.iter().enumerate() {
             let from_stream = bp.stream_fields.contains(f);
             let from_module = bp.producer_of(f).is_some();
-            let from_tool = s.profiles.iter().any(|q| q.value.name != prof.name && q.value.output_fields().any(|o| o == f));
+            let from_tool =
+                s.profiles.iter().any(|q| q.value.name != prof.name && q.value.output_fields().any(|o| o == f));
             if !(from_stream || from_module || from_tool) {
                 cx.error(
                     format!("inputs.required_cache_fields[{k}]"),
-                    format!("input field `{f}` is produced by no module or tool of the stack and is not a stream field"),
+                    format!(
+                        "input field `{f}` is produced by no module or tool of the stack and is not a stream field"
+                    ),
                 );
             }
         }

@@ -80,12 +80,7 @@ impl Checker<'_> {
     }
 
     /// Report each name that occurs more than once in `names` (at `list[i]`).
-    pub fn no_duplicates<'n>(
-        &mut self,
-        list: &str,
-        what: &str,
-        names: impl IntoIterator<Item = &'n str>,
-    ) {
+    pub fn no_duplicates<'n>(&mut self, list: &str, what: &str, names: impl IntoIterator<Item = &'n str>) {
         let mut seen: Vec<&str> = Vec::new();
         for (i, n) in names.into_iter().enumerate() {
             if seen.contains(&n) {
@@ -100,23 +95,14 @@ impl Checker<'_> {
     pub fn identifier(&mut self, field: &str, what: &str, value: &str) {
         if value.is_empty() {
             self.error(field, format!("{what} must not be empty"));
-        } else if !value
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
-        {
-            self.error(
-                field,
-                format!("{what} `{value}` may hold only letters, digits, `_` and `-`"),
-            );
+        } else if !value.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            self.error(field, format!("{what} `{value}` may hold only letters, digits, `_` and `-`"));
         }
     }
 
     pub fn finite_non_negative(&mut self, field: &str, what: &str, value: f64) {
         if !value.is_finite() || value < 0.0 {
-            self.error(
-                field,
-                format!("{what} must be a finite number ≥ 0, got {value}"),
-            );
+            self.error(field, format!("{what} must be a finite number ≥ 0, got {value}"));
         }
     }
 }

@@ -24,11 +24,11 @@ pub use blueprint::{AttachmentPoint, Blueprint, CacheField, MetaField, Module};
 pub use check::{LoadedStack, ModelInspector, ModelSignature, load_stack, resolve};
 pub use diag::{Diagnostic, Diagnostics};
 pub use latency::{LatencyEntry, LatencyTable};
-pub use load::{Contract, FileKind, Loaded, detect_kind, load, parse_str, to_ron};
+pub use load::{Contract, FileKind, Loaded, detect_kind, load, load_lenient, parse_str, to_ron};
 pub use plan::{Action, SchedulePlan, ToolMode, ToolPlan};
 pub use profile::{
-    ActivationPolicy, AgentToolProfile, ExecutionClass, ModelBinding, ModelProfile, OutputValidity,
-    ProfileInputs, ProfileKind, ProfileOutputs, ProfileStatus, RuntimeContract, Validity,
+    ActivationPolicy, AgentToolProfile, ExecutionClass, ModelBinding, ModelProfile, OutputValidity, ProfileInputs,
+    ProfileKind, ProfileOutputs, ProfileStatus, RuntimeContract, Validity,
 };
 pub use stack::{SchedulerSettings, Stack, StackTool, WorkerSettings};
 pub use tensor::{DType, Dim, ModelTensor, Shape, TensorSpec};

@@ -68,19 +68,41 @@ pub fn parse_str<T: Contract>(path: &Path, text: &str) -> Result<Loaded<T>, Diag
         Ok(value) => Ok(Loaded { path: path.to_path_buf(), value, map }),
         Err(e) => {
             let pos = Pos { line: e.span.start.line, col: e.span.start.col };
-            Err(whole_file(path, pos, format!("cannot read {}: {}", T::KIND, e.code)))
+            let field = map.field_at(pos).unwrap_or_default().to_string();
+            Err(Diagnostics(vec![Diagnostic {
+                file: path.to_path_buf(),
+                pos,
+                field,
+                message: format!("cannot read {}: {}", T::KIND, e.code),
+            }]))
         }
     }
 }
 
 /// Read, parse and check one file of kind `T`. Returns every problem found.
 pub fn load<T: Contract>(path: &Path) -> Result<Loaded<T>, Diagnostics> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| whole_file(path, Pos { line: 1, col: 1 }, format!("cannot read file: {e}")))?;
-    let loaded = parse_str::<T>(path, &text)?;
-    let mut found = Diagnostics::default();
-    loaded.value.check(&mut loaded.checker(&mut found));
-    found.into_result(loaded)
+    let (loaded, found) = load_lenient::<T>(path);
+    match loaded {
+        Some(l) => found.into_result(l),
+        None => Err(found),
+    }
+}
+
+/// Read, parse and check one file, keeping the value when it parsed even if its checks found
+/// problems, so that checks across files can still run and report theirs too.
+pub fn load_lenient<T: Contract>(path: &Path) -> (Option<Loaded<T>>, Diagnostics) {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) => return (None, whole_file(path, Pos { line: 1, col: 1 }, format!("cannot read file: {e}"))),
+    };
+    match parse_str::<T>(path, &text) {
+        Err(d) => (None, d),
+        Ok(loaded) => {
+            let mut found = Diagnostics::default();
+            loaded.value.check(&mut loaded.checker(&mut found));
+            (Some(loaded), found)
+        }
+    }
 }
 
 /// The kinds of contract file, told apart by the struct name the file starts with.

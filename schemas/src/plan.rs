@@ -20,7 +20,9 @@ pub enum ToolMode {
 pub enum Action {
     Reuse,
     /// Recompute every `period_frames` frames (1 = every frame), reusing in between.
-    Refresh { period_frames: u32 },
+    Refresh {
+        period_frames: u32,
+    },
     Skip,
 }
 

@@ -168,27 +168,16 @@ pub enum Validity {
 impl AgentToolProfile {
     /// Every output field the tool declares (main outputs and diagnostics).
     pub fn output_fields(&self) -> impl Iterator<Item = &str> {
-        self.outputs
-            .main_planner_outputs
-            .iter()
-            .chain(&self.outputs.semantic_diagnostics)
-            .map(String::as_str)
+        self.outputs.main_planner_outputs.iter().chain(&self.outputs.semantic_diagnostics).map(String::as_str)
     }
 
     pub fn input_fields(&self) -> impl Iterator<Item = &str> {
-        self.inputs
-            .required_cache_fields
-            .iter()
-            .chain(&self.inputs.optional_cache_fields)
-            .map(String::as_str)
+        self.inputs.required_cache_fields.iter().chain(&self.inputs.optional_cache_fields).map(String::as_str)
     }
 
     /// The validity rule for an output field (default: current frame only).
     pub fn validity_of(&self, field: &str) -> Validity {
-        self.validity
-            .iter()
-            .find(|v| v.field == field)
-            .map_or(Validity::CurrentFrame, |v| v.rule.clone())
+        self.validity.iter().find(|v| v.field == field).map_or(Validity::CurrentFrame, |v| v.rule.clone())
     }
 
     /// Checks that need only this file.
@@ -215,13 +204,18 @@ impl AgentToolProfile {
             );
         }
         if !self.activation_policy.default_threshold.is_finite() {
-            cx.error(
-                "activation_policy.default_threshold",
-                "default_threshold must be a finite number",
-            );
+            cx.error("activation_policy.default_threshold", "default_threshold must be a finite number");
         }
-        cx.no_duplicates("outputs.main_planner_outputs", "output", self.outputs.main_planner_outputs.iter().map(String::as_str));
-        cx.no_duplicates("inputs.required_cache_fields", "input", self.inputs.required_cache_fields.iter().map(String::as_str));
+        cx.no_duplicates(
+            "outputs.main_planner_outputs",
+            "output",
+            self.outputs.main_planner_outputs.iter().map(String::as_str),
+        );
+        cx.no_duplicates(
+            "inputs.required_cache_fields",
+            "input",
+            self.inputs.required_cache_fields.iter().map(String::as_str),
+        );
         if let Some(lat) = self.model_profile.latency_ms {
             cx.finite_non_negative("model_profile.latency_ms", "latency_ms", lat);
         }

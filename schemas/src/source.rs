@@ -10,10 +10,17 @@
 use std::collections::HashMap;
 
 /// A 1-based line and column in a text file.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Pos {
     pub line: usize,
     pub col: usize,
+}
+
+/// The start of a file.
+impl Default for Pos {
+    fn default() -> Pos {
+        Pos { line: 1, col: 1 }
+    }
 }
 
 impl std::fmt::Display for Pos {
@@ -36,11 +43,7 @@ enum Frame {
 }
 
 fn join_key(base: &str, key: &str) -> String {
-    if base.is_empty() {
-        key.to_string()
-    } else {
-        format!("{base}.{key}")
-    }
+    if base.is_empty() { key.to_string() } else { format!("{base}.{key}") }
 }
 
 impl SourceMap {
@@ -182,11 +185,7 @@ impl SourceMap {
                 }
                 '[' => {
                     let base = current_path(&stack);
-                    stack.push(Frame::Seq {
-                        base,
-                        index: 0,
-                        started: false,
-                    });
+                    stack.push(Frame::Seq { base, index: 0, started: false });
                     bump!();
                 }
                 ')' | '}' | ']' => {
@@ -248,6 +247,16 @@ impl SourceMap {
         }
     }
 
+    /// The field whose key (or element) comes last at or before `pos`: the field a parser was
+    /// reading when it stopped there.
+    pub fn field_at(&self, pos: Pos) -> Option<&str> {
+        self.positions
+            .iter()
+            .filter(|(_, p)| (p.line, p.col) <= (pos.line, pos.col))
+            .max_by_key(|(path, p)| (p.line, p.col, path.len()))
+            .map(|(path, _)| path.as_str())
+    }
+
     /// Whether the exact path was seen in the text.
     pub fn has(&self, path: &str) -> bool {
         self.positions.contains_key(path)
@@ -279,6 +288,8 @@ mod tests {
         assert_eq!(map.pos("m.k.v"), Pos { line: 8, col: 13 });
         // Unknown deeper paths fall back to the closest ancestor.
         assert_eq!(map.pos("tools[1].worker.cpu_pin"), map.pos("tools[1].worker"));
+        assert_eq!(map.field_at(Pos { line: 6, col: 48 }), Some("tools[1].worker.intra_threads"));
+        assert_eq!(map.field_at(Pos { line: 3, col: 10 }), Some("name"));
     }
 
     #[test]

@@ -20,16 +20,8 @@ pub enum DType {
 }
 
 impl DType {
-    pub const ALL: [DType; 8] = [
-        DType::F32,
-        DType::F64,
-        DType::F16,
-        DType::I64,
-        DType::I32,
-        DType::I8,
-        DType::U8,
-        DType::Bool,
-    ];
+    pub const ALL: [DType; 8] =
+        [DType::F32, DType::F64, DType::F16, DType::I64, DType::I32, DType::I8, DType::U8, DType::Bool];
 
     /// Bytes per element.
     pub fn size(self) -> usize {
@@ -120,9 +112,7 @@ impl<'de> Deserialize<'de> for Dim {
             }
             fn visit_i64<E: de::Error>(self, v: i64) -> Result<Dim, E> {
                 if v < 1 {
-                    return Err(E::custom(format!(
-                        "a dimension must be ≥ 1 or a symbolic name (got {v})"
-                    )));
+                    return Err(E::custom(format!("a dimension must be ≥ 1 or a symbolic name (got {v})")));
                 }
                 Ok(Dim::Fixed(v as u64))
             }
@@ -130,9 +120,7 @@ impl<'de> Deserialize<'de> for Dim {
                 let ok = v.chars().next().is_some_and(|c| c.is_alphabetic() || c == '_')
                     && v.chars().all(|c| c.is_alphanumeric() || c == '_');
                 if !ok {
-                    return Err(E::custom(format!(
-                        "symbolic dimension `{v}` must be an identifier such as \"B\""
-                    )));
+                    return Err(E::custom(format!("symbolic dimension `{v}` must be an identifier such as \"B\"")));
                 }
                 Ok(Dim::Symbol(v.to_string()))
             }
@@ -182,12 +170,7 @@ impl Shape {
     /// shape. Returns a human sentence on mismatch.
     pub fn accepts(&self, dims: &[u64]) -> Result<(), String> {
         if dims.len() != self.rank() {
-            return Err(format!(
-                "rank {} given, rank {} expected {}",
-                dims.len(),
-                self.rank(),
-                self
-            ));
+            return Err(format!("rank {} given, rank {} expected {}", dims.len(), self.rank(), self));
         }
         let mut bound: Vec<(&str, u64)> = Vec::new();
         for (i, (d, &n)) in self.0.iter().zip(dims).enumerate() {
@@ -197,9 +180,7 @@ impl Shape {
                 }
                 Dim::Symbol(s) => match bound.iter().find(|(name, _)| name == s) {
                     Some((_, prev)) if *prev != n => {
-                        return Err(format!(
-                            "dimension {i} is {n} but `{s}` was already bound to {prev}"
-                        ));
+                        return Err(format!("dimension {i} is {n} but `{s}` was already bound to {prev}"));
                     }
                     Some(_) => {}
                     None => bound.push((s, n)),
@@ -276,10 +257,7 @@ pub fn compare_signature(side: &str, declared: &[TensorSpec], model: &[ModelTens
     }
     for m in model {
         if !declared.iter().any(|s| s.name == m.name) {
-            problems.push(format!(
-                "the model has {side} `{}` {} that the profile does not declare",
-                m.name, m.shape
-            ));
+            problems.push(format!("the model has {side} `{}` {} that the profile does not declare", m.name, m.shape));
         }
     }
     problems

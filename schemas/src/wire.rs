@@ -58,7 +58,7 @@ pub struct WireHeader {
 
 pub const HEADER_SIZE: usize = std::mem::size_of::<WireHeader>();
 // The header keeps every u64 field aligned when the sample is.
-const _: () = assert!(HEADER_SIZE % 8 == 0);
+const _: () = assert!(HEADER_SIZE.is_multiple_of(8));
 
 /// Why a sample's header cannot be trusted.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -182,10 +182,7 @@ impl WireHeader {
             return Err(WireError::BadRank { index, rank: d.rank });
         }
         let dims = d.dims();
-        let expected = dims
-            .iter()
-            .try_fold(dtype.size() as u64, |acc, &n| acc.checked_mul(n))
-            .unwrap_or(u64::MAX);
+        let expected = dims.iter().try_fold(dtype.size() as u64, |acc, &n| acc.checked_mul(n)).unwrap_or(u64::MAX);
         if expected != d.byte_len {
             return Err(WireError::BadLength {
                 index,
@@ -195,11 +192,11 @@ impl WireHeader {
                 expected,
             });
         }
-        let end = d.byte_offset.checked_add(d.byte_len).unwrap_or(u64::MAX);
+        let end = d.byte_offset.saturating_add(d.byte_len);
         if d.byte_offset < HEADER_SIZE as u64 || end > sample_len as u64 {
             return Err(WireError::OutOfBounds { index, start: d.byte_offset, end, len: sample_len });
         }
-        if d.byte_offset % dtype.size() as u64 != 0 {
+        if !d.byte_offset.is_multiple_of(dtype.size() as u64) {
             return Err(WireError::Misaligned { index, offset: d.byte_offset, align: dtype.size() });
         }
         Ok(TensorView { dtype, dims, byte_offset: d.byte_offset as usize, byte_len: d.byte_len as usize })

@@ -24,7 +24,9 @@ pub enum OrtError {
         "ONNX Runtime shared library not found (looked at: {looked}); run `{PROVISION_COMMAND}` from the repository root, or set ORT_DYLIB_PATH to a libonnxruntime.so"
     )]
     NotProvisioned { looked: String },
-    #[error("ORT_DYLIB_PATH is set to `{0}`, but no file is there; unset it or point it at a libonnxruntime.so (or run `{PROVISION_COMMAND}`)")]
+    #[error(
+        "ORT_DYLIB_PATH is set to `{0}`, but no file is there; unset it or point it at a libonnxruntime.so (or run `{PROVISION_COMMAND}`)"
+    )]
     BadEnvPath(String),
     #[error("cannot load ONNX Runtime from `{path}`: {message}")]
     Load { path: String, message: String },
@@ -146,6 +148,9 @@ fn model_tensor(name: &str, t: &ValueType) -> ModelTensor {
     }
 }
 
+/// An output tensor copied out of ONNX Runtime: (name, dims, data).
+pub type NamedTensor = (String, Vec<u64>, Vec<f32>);
+
 /// A loaded ONNX model with its session.
 pub struct OrtModel {
     pub path: PathBuf,
@@ -183,7 +188,7 @@ impl OrtModel {
     /// Run on f32 inputs given as (name, dims, data); returns every output as (name, dims,
     /// data). Inputs are passed to ONNX Runtime as views (no copy); outputs are copied out.
     /// For tests and in-process baselines; workers use the shared-memory path.
-    pub fn run_f32(&mut self, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<(String, Vec<u64>, Vec<f32>)>, OrtError> {
+    pub fn run_f32(&mut self, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<NamedTensor>, OrtError> {
         let model = self.path.display().to_string();
         let rerr = |message: String| OrtError::Run { model: model.clone(), message };
         let mut values = Vec::with_capacity(inputs.len());

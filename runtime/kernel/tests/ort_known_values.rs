@@ -13,7 +13,12 @@ fn linear_relu() -> (ModelDef, Weights) {
         name: "linear_relu".into(),
         inputs: vec![("x".into(), DType::F32, Shape(vec![b(), Dim::Fixed(2)]))],
         nodes: vec![
-            NodeDef { name: "fc".into(), op: Op::Linear { in_features: 2, out_features: 3 }, inputs: vec!["x".into()], output: "h".into() },
+            NodeDef {
+                name: "fc".into(),
+                op: Op::Linear { in_features: 2, out_features: 3 },
+                inputs: vec!["x".into()],
+                output: "h".into(),
+            },
             NodeDef { name: "relu".into(), op: Op::Relu, inputs: vec!["h".into()], output: "y".into() },
             NodeDef {
                 name: "sum".into(),

@@ -5,9 +5,8 @@ use std::path::Path;
 
 use drivingagent_schemas::{DType, Dim, Shape};
 use onnx_rs::ast::{
-    Attribute, AttributeType, DataType, Dimension, Graph, Model, Node, OpType, OperatorSetId,
-    TensorProto, TensorShape, TensorShapeDimension, TensorTypeProto, TypeProto, TypeValue,
-    ValueInfo,
+    Attribute, AttributeType, DataType, Dimension, Graph, Model, Node, OpType, OperatorSetId, TensorProto, TensorShape,
+    TensorShapeDimension, TensorTypeProto, TypeProto, TypeValue, ValueInfo,
 };
 
 use crate::NnError;
@@ -22,16 +21,26 @@ pub type Weights = BTreeMap<String, Vec<f32>>;
 #[derive(Clone, Debug, PartialEq)]
 pub enum Op {
     /// `y = x · W + b` over the last axis; W is `[in_features, out_features]`.
-    Linear { in_features: usize, out_features: usize },
+    Linear {
+        in_features: usize,
+        out_features: usize,
+    },
     Relu,
     Tanh,
     Sigmoid,
     /// Flatten to 2-D at `axis`.
-    Flatten { axis: i64 },
+    Flatten {
+        axis: i64,
+    },
     Add,
     Mul,
-    ReduceSum { axes: Vec<i64>, keepdims: bool },
-    Concat { axis: i64 },
+    ReduceSum {
+        axes: Vec<i64>,
+        keepdims: bool,
+    },
+    Concat {
+        axis: i64,
+    },
     Identity,
 }
 
@@ -174,7 +183,9 @@ impl ModelDef {
             match weights.get(&name) {
                 None => return Err(self.err(format!("missing weight `{name}`"))),
                 Some(w) if w.len() != want => {
-                    return Err(self.err(format!("weight `{name}` has {} values, shape {shape:?} needs {want}", w.len())));
+                    return Err(
+                        self.err(format!("weight `{name}` has {} values, shape {shape:?} needs {want}", w.len()))
+                    );
                 }
                 Some(_) => {}
             }
@@ -209,7 +220,8 @@ impl ModelDef {
                 attribute,
                 ..Default::default()
             };
-            let int_attr = |name: &'static str, i: i64| Attribute { name, r#type: AttributeType::Int, i, ..Default::default() };
+            let int_attr =
+                |name: &'static str, i: i64| Attribute { name, r#type: AttributeType::Int, i, ..Default::default() };
             match &n.op {
                 Op::Linear { in_features, out_features } => {
                     initializer.push(TensorProto::from_f32(
@@ -217,7 +229,11 @@ impl ModelDef {
                         vec![*in_features as i64, *out_features as i64],
                         weights[&nm.weight].clone(),
                     ));
-                    initializer.push(TensorProto::from_f32(nm.bias.as_str(), vec![*out_features as i64], weights[&nm.bias].clone()));
+                    initializer.push(TensorProto::from_f32(
+                        nm.bias.as_str(),
+                        vec![*out_features as i64],
+                        weights[&nm.bias].clone(),
+                    ));
                     nodes.push(Node {
                         name: nm.mm_name.as_str(),
                         op_type: OpType::MatMul,
@@ -289,7 +305,12 @@ mod tests {
             name: "mlp".into(),
             inputs: vec![("x".into(), DType::F32, Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(3)]))],
             nodes: vec![
-                NodeDef { name: "fc1".into(), op: Op::Linear { in_features: 3, out_features: 4 }, inputs: vec!["x".into()], output: "h".into() },
+                NodeDef {
+                    name: "fc1".into(),
+                    op: Op::Linear { in_features: 3, out_features: 4 },
+                    inputs: vec!["x".into()],
+                    output: "h".into(),
+                },
                 NodeDef { name: "act".into(), op: Op::Relu, inputs: vec!["h".into()], output: "y".into() },
             ],
             outputs: vec![("y".into(), DType::F32, Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(4)]))],

@@ -48,7 +48,9 @@ pub fn inspect_bytes(bytes: &[u8]) -> Result<ModelSignature, String> {
     let parameter_count: u64 = graph
         .initializer
         .iter()
-        .filter(|t| matches!(t.data_type(), DataType::Float | DataType::Float16 | DataType::Double | DataType::Bfloat16))
+        .filter(|t| {
+            matches!(t.data_type(), DataType::Float | DataType::Float16 | DataType::Double | DataType::Bfloat16)
+        })
         .map(|t| t.dims().iter().product::<i64>().max(0) as u64)
         .sum();
     Ok(ModelSignature {

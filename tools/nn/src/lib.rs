@@ -5,6 +5,7 @@
 //! reference stack), so a trained model and its exported file cannot drift apart. This crate
 //! never runs models: ONNX Runtime lives in the runtime crate.
 
+pub mod demo;
 mod export;
 mod inspect;
 
