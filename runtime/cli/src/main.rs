@@ -20,6 +20,27 @@ enum Command {
         #[arg(required = true)]
         paths: Vec<PathBuf>,
     },
+    /// Start a stack: validate it, spawn one ONNX Runtime worker per tool, keep them alive
+    /// (restart on crash or hang) until SIGINT/SIGTERM, then stop everything.
+    Up {
+        stack: PathBuf,
+        /// Seconds to wait for every worker to report ready.
+        #[arg(long, default_value_t = 60)]
+        ready_timeout: u64,
+    },
+    /// Serve one tool of a stack (spawned by `up`; runs until SIGTERM or a Stop command).
+    Worker {
+        #[arg(long)]
+        stack: PathBuf,
+        #[arg(long)]
+        tool: String,
+    },
+    /// Show where ONNX Runtime is loaded from and its version.
+    Info {
+        /// Print only the ONNX Runtime version.
+        #[arg(long)]
+        ort_version: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -35,6 +56,24 @@ fn main() -> ExitCode {
             }
             println!("{} file(s) ok, {} problem(s)", report.ok.len(), report.problems.len());
             if report.problems.is_empty() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
+        }
+        Command::Up { stack, ready_timeout } => drivingagent_cli::up::up(&stack, ready_timeout),
+        Command::Worker { stack, tool } => drivingagent_cli::up::worker(&stack, &tool),
+        Command::Info { ort_version } => {
+            let found = drivingagent_runtime::onnx::find_library()
+                .and_then(|path| drivingagent_runtime::onnx::loaded_version().map(|v| (path, v)));
+            match found {
+                Ok((_, version)) if ort_version => println!("{version}"),
+                Ok((path, version)) => {
+                    println!("drivingagent {}", env!("CARGO_PKG_VERSION"));
+                    println!("ONNX Runtime {version} from {}", path.display());
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
+            ExitCode::SUCCESS
         }
     }
 }

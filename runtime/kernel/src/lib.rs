@@ -1,10 +1,19 @@
-//! The DrivingAgent microkernel: ONNX Runtime loading and in-process model runs today; the
-//! shared-memory tensor transport, the ORT worker process and the supervisor build on it.
+//! The DrivingAgent microkernel: ONNX Runtime loading, the shared-memory tensor transport over
+//! iceoryx2, the ORT worker process, the supervisor, and the client handles the scheduler
+//! calls tools through.
 //!
 //! It must never block the scheduler's control path on a tool and never copy a tensor payload
-//! where a view will do; where a library forces a copy, the code says so and a benchmark
-//! measures it.
+//! where a view will do; where a library forces a copy (ORT's outputs, see `worker`), the code
+//! says so and the transport benchmark measures it.
 
+pub mod client;
+pub mod ipc;
 pub mod onnx;
+pub mod protocol;
+pub mod supervisor;
+pub mod worker;
 
+pub use client::{CallError, CallOutput, Client, ClientSettings, Input, Ticket};
 pub use onnx::{OrtError, OrtInspector, OrtModel, environment, find_library};
+pub use supervisor::Supervisor;
+pub use worker::{WorkerSpec, serve};

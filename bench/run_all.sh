@@ -1,0 +1,164 @@
+#!/usr/bin/env bash
+# The benchmark suite: one command, one report.
+#
+#   bench/run_all.sh              # everything, full size
+#   bench/run_all.sh --quick      # smaller runs (CI runs this)
+#   bench/run_all.sh --only transport[,contracts]
+#   bench/run_all.sh --list
+#
+# Builds (release), provisions ONNX Runtime, runs each benchmark and writes bench/report/:
+# README.md (tables, plots, the command behind each figure) and the raw data behind them.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+# name|what it measures|expected seconds quick|expected seconds full
+BENCHES=(
+  "contracts|validate every shipped contract file|5|5"
+  "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket|60|240"
+)
+
+quick=0
+only=""
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --quick) quick=1 ;;
+    --only) only="${2:?--only needs a name}"; shift ;;
+    --only=*) only="${1#--only=}" ;;
+    --list) for b in "${BENCHES[@]}"; do IFS='|' read -r n d _ _ <<<"$b"; printf '%-12s %s\n' "$n" "$d"; done; exit 0 ;;
+    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    *) echo "error: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+  esac
+  shift
+done
+
+known=()
+for b in "${BENCHES[@]}"; do known+=("${b%%|*}"); done
+selected=()
+if [[ -n "$only" ]]; then
+  IFS=',' read -ra want <<<"$only"
+  for w in "${want[@]}"; do
+    found=0
+    for k in "${known[@]}"; do [[ "$k" == "$w" ]] && found=1; done
+    if [[ $found -eq 0 ]]; then
+      echo "error: unknown benchmark '$w' (known: ${known[*]})" >&2
+      exit 2
+    fi
+    selected+=("$w")
+  done
+else
+  selected=("${known[@]}")
+fi
+
+mode=$([[ $quick -eq 1 ]] && echo quick || echo full)
+total=0
+for b in "${BENCHES[@]}"; do
+  IFS='|' read -r n _ q f <<<"$b"
+  for s in "${selected[@]}"; do [[ "$s" == "$n" ]] && total=$(( total + (quick ? q : f) )); done
+done
+echo "DrivingAgent benchmark suite ($mode): ${#selected[@]} benchmark(s), expected about $(( (total + 59) / 60 )) min after the build"
+
+echo "== build (release)"
+cargo build --release --locked --workspace --bins --quiet
+echo "== provision ONNX Runtime"
+runtime/provision-ort.sh
+bin="$root/target/release"
+
+report="$root/bench/report"
+rm -rf "$report"
+mkdir -p "$report/data"
+
+cores=$(nproc)
+load_start=$(cut -d' ' -f1 /proc/loadavg)
+failed=()
+sections=()
+
+run_bench() { # name
+  local name="$1" frag="$report/$1.md" log="$report/data/$1.log"
+  local t0=$SECONDS
+  if "bench_$name" >"$log" 2>&1; then
+    echo "   done in $(( SECONDS - t0 )) s"
+  else
+    echo "   FAILED after $(( SECONDS - t0 )) s; last lines of $log:" >&2
+    tail -n 5 "$log" | sed 's/^/     /' >&2
+    failed+=("$name")
+    {
+      echo "## $name"
+      echo
+      echo "**MISSING**: the benchmark failed, so its figures are missing (not empty). Last lines of \`bench/report/data/$name.log\`:"
+      echo
+      echo '```'
+      tail -n 15 "$log"
+      echo '```'
+    } >"$frag"
+  fi
+  sections+=("$frag")
+}
+
+bench_contracts() {
+  local frag="$report/contracts.md"
+  local out
+  out=$("$bin/drivingagent" validate schemas/examples 2>&1)
+  {
+    echo "## Contracts"
+    echo
+    echo "Every shipped contract file, validated. Command: \`drivingagent validate schemas/examples\`"
+    echo
+    echo '```'
+    echo "$out"
+    echo '```'
+  } >"$frag"
+  echo "$out"
+}
+
+bench_transport() {
+  local args=(--out "$report" --data "$report/data")
+  [[ $quick -eq 1 ]] && args+=(--quick)
+  "$bin/drivingagent-bench" transport "${args[@]}"
+}
+
+i=0
+for name in "${selected[@]}"; do
+  i=$(( i + 1 ))
+  echo "== [$i/${#selected[@]}] $name"
+  run_bench "$name"
+done
+
+load_end=$(cut -d' ' -f1 /proc/loadavg)
+cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//' || true)
+governor=$(cat /sys/devices/system/cpu/cpu0/cpufreq/scaling_governor 2>/dev/null || echo "not readable")
+ort=$("$bin/drivingagent" info --ort-version 2>/dev/null || echo "unknown")
+commit=$(git rev-parse --short HEAD 2>/dev/null || echo "unknown")
+dirty=$([[ -n "$(git status --porcelain 2>/dev/null)" ]] && echo " (with uncommitted changes)" || true)
+busy=$(awk -v a="$load_start" -v b="$load_end" -v c="$cores" 'BEGIN { m = (a > b ? a : b); print (m > 0.5 * c ? "yes" : "no") }')
+
+{
+  echo "# DrivingAgent benchmark report"
+  echo
+  echo "| | |"
+  echo "|---|---|"
+  echo "| date | $(date -u +%Y-%m-%dT%H:%M:%SZ) |"
+  echo "| mode | $mode (\`bench/run_all.sh$([[ $quick -eq 1 ]] && echo ' --quick')\`) |"
+  echo "| CPU | ${cpu:-unknown} |"
+  echo "| cores | $cores |"
+  echo "| governor | $governor |"
+  echo "| ONNX Runtime | $ort |"
+  echo "| commit | $commit$dirty |"
+  echo "| load average (1 min) at start / end | $load_start / $load_end |"
+  echo
+  if [[ "$busy" == yes ]]; then
+    echo "> **This machine was busy during the run** (load average above half the cores): expect wide spreads; each table shows min–max."
+    echo
+  fi
+  if [[ ${#failed[@]} -gt 0 ]]; then
+    echo "> **Missing figures**: ${failed[*]} failed; see their sections."
+    echo
+  fi
+  for f in "${sections[@]}"; do cat "$f"; echo; done
+} >"$report/README.md"
+
+echo "report: bench/report/README.md"
+if [[ ${#failed[@]} -gt 0 ]]; then
+  echo "error: benchmark(s) failed: ${failed[*]} (their figures are marked missing in the report)" >&2
+  exit 1
+fi

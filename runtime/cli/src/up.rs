@@ -1,0 +1,72 @@
+//! `drivingagent up` (the supervisor) and `drivingagent worker` (one tool's process).
+
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use drivingagent_nn::OnnxInspector;
+use drivingagent_runtime::supervisor::{self, Supervisor};
+use drivingagent_runtime::{WorkerSpec, serve};
+use drivingagent_schemas::load_stack;
+
+pub fn up(stack_path: &Path, ready_timeout: u64) -> ExitCode {
+    supervisor::install_stop_handler();
+    let stack = match load_stack(stack_path, Some(&OnnxInspector)) {
+        Ok(s) => s,
+        Err(d) => {
+            eprintln!("{d}");
+            eprintln!("error: stack `{}` is not valid; nothing was started", stack_path.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => {
+            eprintln!("error: cannot find the drivingagent executable: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let report: supervisor::Report = Box::new(|line: &str| println!("{line}"));
+    let mut sup = match Supervisor::new(&stack, stack_path, exe, report) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let started = sup.start(Duration::from_secs(ready_timeout));
+    let ready = sup.states().iter().filter(|(_, s, _)| matches!(s, supervisor::ToolState::Ready { .. })).count();
+    match &started {
+        Ok(()) => println!("stack {} up: {ready}/{} worker(s) ready", sup.stack_name(), stack.profiles.len()),
+        Err(e) => {
+            println!("error: {e}; stack {} up with {ready}/{} worker(s) ready", sup.stack_name(), stack.profiles.len())
+        }
+    }
+    sup.run(|| false);
+    if started.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
+}
+
+pub fn worker(stack_path: &Path, tool: &str) -> ExitCode {
+    supervisor::install_stop_handler();
+    let stack = match load_stack(stack_path, None) {
+        Ok(s) => s,
+        Err(d) => {
+            eprintln!("worker {tool}: {d}");
+            return ExitCode::from(2);
+        }
+    };
+    let spec = match WorkerSpec::from_stack(&stack, tool) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("worker {tool}: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match serve(&spec, supervisor::stop_flag()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("worker {tool}: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,464 @@
+//! Client handles: how the scheduler calls tools.
+//!
+//! `submit` never blocks: it writes the call's own tensors once into a loaned sample of the
+//! tool's input service (or names tensors already in shared memory, such as another tool's
+//! held output), publishes a small command and wakes the worker. `poll`/`try_take` collect
+//! completions; `wait` spins briefly, then blocks. Every call has a deadline and a request id,
+//! so a late or duplicate reply is recognised and dropped, and every failure is a typed
+//! [`CallError`].
+
+use std::time::{Duration, Instant};
+
+use bytemuck::Zeroable;
+use drivingagent_schemas::wire::WireKind;
+use drivingagent_schemas::{DType, LoadedStack, TensorSpec};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+
+use crate::ipc::{self, HeldSample, MsgPublisher, MsgSubscriber, SampleMeta, TensorPublisher, TensorSubscriber};
+use crate::protocol::*;
+use crate::worker::{input_sizing, stack_sizing};
+
+/// Why a call did not produce outputs.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CallError {
+    #[error("tool `{tool}`: worker is gone (process {pid} exited); the call was lost")]
+    WorkerGone { tool: String, pid: u32 },
+    #[error("tool `{tool}`: worker is not ready ({state})")]
+    NotReady { tool: String, state: String },
+    #[error("tool `{tool}`: no reply within {after:?}")]
+    Timeout { tool: String, after: Duration },
+    #[error("tool `{tool}` rejected the inputs: {message}")]
+    ShapeRejected { tool: String, message: String },
+    #[error("tool `{tool}`: {message}")]
+    InputMissing { tool: String, message: String },
+    #[error("tool `{tool}`: model error: {message}")]
+    ModelError { tool: String, message: String },
+    #[error("tool `{tool}`: output memory exhausted: {message}")]
+    OutputExhausted { tool: String, message: String },
+    #[error("tool `{tool}`: bad command: {message}")]
+    BadCommand { tool: String, message: String },
+    #[error("no tool `{0}` in this stack")]
+    UnknownTool(String),
+    #[error("too many calls in flight for tool `{0}`")]
+    Busy(String),
+    #[error("transport: {0}")]
+    Transport(String),
+}
+
+/// One input of a call.
+#[derive(Clone, Copy, Debug)]
+pub enum Input<'a> {
+    /// Bytes to write into this call's input sample (the one write of the payload).
+    Tensor { dtype: DType, dims: &'a [u64], data: &'a [u8] },
+    /// Tensor `tensor` of another tool's output sample `sequence`, already in shared memory
+    /// (chaining without a copy: the worker reads it in place).
+    Output { tool: usize, sequence: u64, tensor: u32 },
+    /// Tensor `tensor` of an input sample this client already published for this tool.
+    Published { sequence: u64, tensor: u32 },
+}
+
+impl<'a> Input<'a> {
+    pub fn f32(dims: &'a [u64], data: &'a [f32]) -> Input<'a> {
+        Input::Tensor { dtype: DType::F32, dims, data: bytemuck::cast_slice(data) }
+    }
+}
+
+/// A submitted call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ticket {
+    pub request_id: u64,
+    pub tool: usize,
+}
+
+/// A finished call: its outputs are sample `out_sequence` of the tool's output service.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CallOutput {
+    pub tool: usize,
+    pub out_sequence: u64,
+    pub compute_ns: u64,
+    pub copy_ns: u64,
+    pub service_ns: u64,
+    pub padded: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct ClientSettings {
+    /// Spin this long waiting before blocking.
+    pub spin: Duration,
+    /// Most calls in flight per tool.
+    pub max_in_flight: usize,
+}
+
+impl Default for ClientSettings {
+    fn default() -> Self {
+        ClientSettings { spin: Duration::from_micros(50), max_in_flight: 8 }
+    }
+}
+
+struct Pending {
+    ticket: Ticket,
+    deadline: Instant,
+    timeout: Duration,
+    result: Option<Result<CallOutput, CallError>>,
+}
+
+struct ToolHandle {
+    name: String,
+    inputs: Vec<TensorSpec>,
+    input_pub: TensorPublisher,
+    input_seq: u64,
+    out: TensorSubscriber,
+    cmd: MsgPublisher<Command>,
+    done: MsgSubscriber<Completion>,
+    wake: Notifier<ipc::Svc>,
+    health_sub: MsgSubscriber<Health>,
+    health: Option<Health>,
+}
+
+/// Counters a benchmark or the scheduler's log reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ClientStats {
+    pub submitted: u64,
+    pub completed: u64,
+    pub failed: u64,
+    pub timed_out: u64,
+    /// Replies for calls that had already timed out or been answered.
+    pub dropped_replies: u64,
+}
+
+/// The scheduler's connection to the workers of one stack. Not `Send`: it lives on the thread
+/// that owns the control path.
+pub struct Client {
+    _node: iceoryx2::node::Node<ipc::Svc>,
+    tools: Vec<ToolHandle>,
+    listener: Listener<ipc::Svc>,
+    pending: Vec<Pending>,
+    next_request: u64,
+    settings: ClientSettings,
+    pub stats: ClientStats,
+}
+
+fn process_alive(pid: u32) -> bool {
+    // SAFETY: kill with signal 0 only checks that the process exists.
+    pid != 0 && unsafe { libc::kill(pid as i32, 0) } == 0
+}
+
+impl Client {
+    pub fn connect(stack: &LoadedStack, settings: ClientSettings) -> Result<Client, CallError> {
+        let terr = |e: ipc::TransportError| CallError::Transport(e.to_string());
+        let names = Names::new(&stack.stack.value.name);
+        let node = ipc::node(&format!("da-{}-client-{}", stack.stack.value.name, std::process::id())).map_err(terr)?;
+        let sizing = stack_sizing(stack);
+        let mut tools = Vec::new();
+        for p in &stack.profiles {
+            let prof = &p.value;
+            let inputs = prof.model.as_ref().map(|m| m.inputs.clone()).unwrap_or_default();
+            let initial: usize = inputs.iter().map(|t| t.shape.elements_with(1) as usize * t.dtype.size()).sum();
+            tools.push(ToolHandle {
+                name: prof.name.clone(),
+                input_pub: TensorPublisher::open(&node, &names.input(&prof.name), input_sizing(sizing), initial + 4096)
+                    .map_err(terr)?,
+                input_seq: 0,
+                inputs,
+                out: TensorSubscriber::open(&node, &names.output(&prof.name), sizing).map_err(terr)?,
+                cmd: MsgPublisher::open(&node, &names.command(&prof.name), 16, 0).map_err(terr)?,
+                done: MsgSubscriber::open(&node, &names.completion(&prof.name), 16, 0).map_err(terr)?,
+                wake: ipc::notifier(&node, &names.worker_wake(&prof.name)).map_err(terr)?,
+                health_sub: MsgSubscriber::open(&node, &names.health(&prof.name), 4, 1).map_err(terr)?,
+                health: None,
+            });
+        }
+        let listener = ipc::listener(&node, &names.client_wake()).map_err(terr)?;
+        Ok(Client {
+            _node: node,
+            tools,
+            listener,
+            pending: Vec::new(),
+            next_request: 1,
+            settings,
+            stats: ClientStats::default(),
+        })
+    }
+
+    pub fn tool_index(&self, name: &str) -> Option<usize> {
+        self.tools.iter().position(|t| t.name == name)
+    }
+
+    pub fn tool_name(&self, index: usize) -> &str {
+        &self.tools[index].name
+    }
+
+    /// The latest health report of a tool's worker.
+    pub fn health(&mut self, tool: usize) -> Option<Health> {
+        self.refresh_health(tool);
+        self.tools[tool].health
+    }
+
+    fn refresh_health(&mut self, tool: usize) {
+        let t = &mut self.tools[tool];
+        while let Ok(Some(h)) = t.health_sub.try_recv() {
+            t.health = Some(h);
+        }
+    }
+
+    /// Whether the tool's worker reports Ready and its process is alive.
+    pub fn is_ready(&mut self, tool: usize) -> bool {
+        self.refresh_health(tool);
+        self.tools[tool].health.is_some_and(|h| h.state == WorkerState::Ready as u32 && process_alive(h.pid))
+    }
+
+    /// Wait until every worker is ready, or fail after `timeout` naming those that are not.
+    pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), CallError> {
+        let t0 = Instant::now();
+        loop {
+            let not_ready: Vec<usize> = (0..self.tools.len()).filter(|&i| !self.is_ready(i)).collect();
+            if not_ready.is_empty() {
+                return Ok(());
+            }
+            if t0.elapsed() > timeout {
+                let i = not_ready[0];
+                let state = match self.tools[i].health {
+                    None => "no health report".to_string(),
+                    Some(h) if h.state == WorkerState::Failed as u32 => format!("failed: {}", h.message()),
+                    Some(h) => format!("state {:?}", WorkerState::from_code(h.state)),
+                };
+                return Err(CallError::NotReady { tool: self.tools[i].name.clone(), state });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Submit a call; never blocks. Inputs are in the model's input order.
+    pub fn submit(
+        &mut self,
+        tool: usize,
+        frame_id: u64,
+        event_time_ns: u64,
+        inputs: &[Input<'_>],
+        timeout: Duration,
+    ) -> Result<Ticket, CallError> {
+        let Some(t) = self.tools.get(tool) else { return Err(CallError::UnknownTool(format!("#{tool}"))) };
+        let tool_name = t.name.clone();
+        if self.pending.iter().filter(|p| p.ticket.tool == tool).count() >= self.settings.max_in_flight {
+            return Err(CallError::Busy(tool_name));
+        }
+        if inputs.len() > MAX_INPUTS {
+            return Err(CallError::BadCommand {
+                tool: tool_name,
+                message: format!("{} inputs > {MAX_INPUTS}", inputs.len()),
+            });
+        }
+        let request_id = self.next_request;
+        self.next_request += 1;
+        let mut cmd = Command::zeroed();
+        cmd.request_id = request_id;
+        cmd.frame_id = frame_id;
+        cmd.event_time_ns = event_time_ns;
+        cmd.kind = CommandKind::Run as u32;
+        cmd.input_count = inputs.len() as u32;
+
+        // The call's own tensors go into one input sample, written once.
+        let own: Vec<(usize, DType, &[u64], &[u8])> = inputs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, inp)| match inp {
+                Input::Tensor { dtype, dims, data } => Some((i, *dtype, *dims, *data)),
+                _ => None,
+            })
+            .collect();
+        let mut own_seq = 0;
+        if !own.is_empty() {
+            for (i, dtype, dims, data) in &own {
+                let want: usize = dims.iter().product::<u64>() as usize * dtype.size();
+                if want != data.len() {
+                    return Err(CallError::BadCommand {
+                        tool: tool_name,
+                        message: format!("input {i}: {} bytes given for {dtype} {dims:?} ({want} bytes)", data.len()),
+                    });
+                }
+            }
+            let shapes: Vec<(DType, &[u64])> = own.iter().map(|(_, d, dims, _)| (*d, *dims)).collect();
+            let meta = SampleMeta { kind: WireKind::Request, request_id, frame_id, event_time_ns };
+            own_seq = self.tools[tool]
+                .input_pub
+                .publish(meta, &shapes, |k, dst| dst.copy_from_slice(own[k].3))
+                .map_err(|e| CallError::Transport(e.to_string()))?;
+            self.tools[tool].input_seq = own_seq;
+        }
+        let mut k = 0u32;
+        for (i, inp) in inputs.iter().enumerate() {
+            cmd.inputs[i] = match *inp {
+                Input::Tensor { .. } => {
+                    let r = InputRef { source: SOURCE_CLIENT, tensor: k, sequence: own_seq };
+                    k += 1;
+                    r
+                }
+                Input::Output { tool: src, sequence, tensor } => {
+                    InputRef { source: source_of_tool(src), tensor, sequence }
+                }
+                Input::Published { sequence, tensor } => InputRef { source: SOURCE_CLIENT, tensor, sequence },
+            };
+        }
+        let t = &self.tools[tool];
+        t.cmd.send(&cmd).map_err(|e| CallError::Transport(e.to_string()))?;
+        let _ = t.wake.notify();
+        self.stats.submitted += 1;
+        let ticket = Ticket { request_id, tool };
+        self.pending.push(Pending { ticket, deadline: Instant::now() + timeout, timeout, result: None });
+        Ok(ticket)
+    }
+
+    /// Collect completions, expire deadlines, notice dead workers. Never blocks.
+    pub fn poll(&mut self) {
+        for ti in 0..self.tools.len() {
+            while let Ok(Some(done)) = self.tools[ti].done.try_recv() {
+                let name = &self.tools[ti].name;
+                match self.pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
+                    Some(p) if p.result.is_none() => {
+                        p.result = Some(completion_result(name, ti, &done));
+                    }
+                    _ => self.stats.dropped_replies += 1,
+                }
+            }
+            if let Err(e) = self.tools[ti].out.drain() {
+                eprintln!("client: {e}");
+            }
+        }
+        let now = Instant::now();
+        for ti in 0..self.tools.len() {
+            if !self.pending.iter().any(|p| p.ticket.tool == ti && p.result.is_none()) {
+                continue;
+            }
+            self.refresh_health(ti);
+            let gone = match self.tools[ti].health {
+                Some(h) if !process_alive(h.pid) => Some(h.pid),
+                _ => None,
+            };
+            for p in self.pending.iter_mut().filter(|p| p.ticket.tool == ti && p.result.is_none()) {
+                if let Some(pid) = gone {
+                    p.result = Some(Err(CallError::WorkerGone { tool: self.tools[ti].name.clone(), pid }));
+                } else if now >= p.deadline {
+                    p.result = Some(Err(CallError::Timeout { tool: self.tools[ti].name.clone(), after: p.timeout }));
+                }
+            }
+        }
+    }
+
+    /// The result of a call if it is finished (the ticket is then spent).
+    pub fn try_take(&mut self, ticket: &Ticket) -> Option<Result<CallOutput, CallError>> {
+        let i = self.pending.iter().position(|p| p.ticket == *ticket && p.result.is_some())?;
+        let p = self.pending.swap_remove(i);
+        let r = p.result.expect("checked above");
+        match &r {
+            Ok(_) => self.stats.completed += 1,
+            Err(CallError::Timeout { .. }) => self.stats.timed_out += 1,
+            Err(_) => self.stats.failed += 1,
+        }
+        Some(r)
+    }
+
+    /// Wait for a call: spin for the configured time, then block on the wake-up event.
+    pub fn wait(&mut self, ticket: &Ticket) -> Result<CallOutput, CallError> {
+        if !self.pending.iter().any(|p| p.ticket == *ticket) {
+            return Err(CallError::BadCommand {
+                tool: self.tools[ticket.tool].name.clone(),
+                message: "unknown ticket".into(),
+            });
+        }
+        loop {
+            self.poll();
+            if let Some(r) = self.try_take(ticket) {
+                return r;
+            }
+            let spin = self.settings.spin;
+            let tool = ticket.tool;
+            let rid = ticket.request_id;
+            let tools = &self.tools;
+            // Block at most 5 ms at a time so deadlines and dead workers are noticed.
+            let mut early: Option<Completion> = None;
+            ipc::wait_for(&self.listener, spin, Duration::from_millis(5), || {
+                if early.is_some() {
+                    return true;
+                }
+                match tools[tool].done.try_recv() {
+                    Ok(Some(c)) => {
+                        early = Some(c);
+                        true
+                    }
+                    _ => false,
+                }
+            });
+            if let Some(done) = early {
+                let name = self.tools[tool].name.clone();
+                match self.pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == tool)
+                {
+                    Some(p) if p.result.is_none() => p.result = Some(completion_result(&name, tool, &done)),
+                    _ => self.stats.dropped_replies += 1,
+                }
+                if done.request_id == rid && done.status == Status::Ok as u32 {
+                    // Make sure the output sample is received before returning.
+                    let _ = self.tools[tool].out.drain();
+                }
+            }
+        }
+    }
+
+    /// Submit and wait.
+    pub fn call(
+        &mut self,
+        tool: usize,
+        frame_id: u64,
+        event_time_ns: u64,
+        inputs: &[Input<'_>],
+        timeout: Duration,
+    ) -> Result<CallOutput, CallError> {
+        let t = self.submit(tool, frame_id, event_time_ns, inputs, timeout)?;
+        self.wait(&t)
+    }
+
+    /// A held output sample of a tool (read in place; valid while held).
+    pub fn output(&self, tool: usize, sequence: u64) -> Option<&HeldSample> {
+        self.tools.get(tool)?.out.find(sequence)
+    }
+
+    /// Calls not yet taken.
+    pub fn in_flight(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// The model inputs a tool expects (profile order).
+    pub fn inputs_of(&self, tool: usize) -> &[TensorSpec] {
+        &self.tools[tool].inputs
+    }
+
+    /// Ask every worker to stop (the supervisor normally does this with a signal).
+    pub fn stop_workers(&mut self) {
+        for t in &self.tools {
+            let mut cmd = Command::zeroed();
+            cmd.kind = CommandKind::Stop as u32;
+            let _ = t.cmd.send(&cmd);
+            let _ = t.wake.notify();
+        }
+    }
+}
+
+fn completion_result(tool: &str, index: usize, done: &Completion) -> Result<CallOutput, CallError> {
+    let tool = tool.to_string();
+    let message = done.message().to_string();
+    match Status::from_code(done.status) {
+        Status::Ok => Ok(CallOutput {
+            tool: index,
+            out_sequence: done.out_sequence,
+            compute_ns: done.compute_ns,
+            copy_ns: done.copy_ns,
+            service_ns: done.service_ns,
+            padded: done.flags & FLAG_PADDED != 0,
+        }),
+        Status::ShapeRejected => Err(CallError::ShapeRejected { tool, message }),
+        Status::InputMissing => Err(CallError::InputMissing { tool, message }),
+        Status::ModelError => Err(CallError::ModelError { tool, message }),
+        Status::OutputExhausted => Err(CallError::OutputExhausted { tool, message }),
+        Status::BadCommand => Err(CallError::BadCommand { tool, message }),
+    }
+}

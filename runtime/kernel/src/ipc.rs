@@ -1,0 +1,427 @@
+//! Thin wrappers over iceoryx2: tensor publishers/subscribers that hold samples for reuse,
+//! fixed-size message channels, wake-up events, and dead-node cleanup.
+//!
+//! Every service carries `[u64]` payloads: 8-byte alignment for any element type, one code
+//! path for tensors and messages. A tensor sample is written once by its producer and read in
+//! place by every consumer; a consumer *holds* samples (up to its hold window) so the memory
+//! bank can reuse an output for later frames without a copy. iceoryx2 sizes each publisher's
+//! pool from the service settings (subscribers × (buffer + held) + history + loans), so a
+//! consumer that holds its full window never starves the publisher; the window is enforced
+//! here by releasing the oldest held sample before receiving a new one.
+
+use std::collections::VecDeque;
+use std::mem::MaybeUninit;
+use std::time::Duration;
+
+use bytemuck::Pod;
+use drivingagent_schemas::DType;
+use drivingagent_schemas::wire::{HEADER_SIZE, TensorView, WireError, WireHeader, WireKind, layout};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+pub type Svc = ipc::Service;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error("iceoryx2 {what} `{name}`: {message}")]
+    Service { what: &'static str, name: String, message: String },
+    #[error("no shared memory left for a {bytes}-byte sample on `{name}`: {message}")]
+    Exhausted { name: String, bytes: usize, message: String },
+    #[error("malformed sample on `{name}`: {source}")]
+    Wire { name: String, source: WireError },
+}
+
+fn svc_err(what: &'static str, name: &str, e: impl std::fmt::Debug) -> TransportError {
+    TransportError::Service { what, name: name.to_string(), message: format!("{e:?}") }
+}
+
+/// Quiet iceoryx2's start-up chatter ("No config file was loaded") unless IOX2_LOG_LEVEL asks.
+pub fn init_logging() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+pub fn node(name: &str) -> Result<Node<Svc>, TransportError> {
+    init_logging();
+    let node_name: NodeName = name.try_into().map_err(|e| svc_err("node name", name, e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| svc_err("node", name, e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    name.try_into().map_err(|e| svc_err("service name", name, e))
+}
+
+/// Remove what dead processes left behind (their nodes, ports and shared memory). Returns how
+/// many dead nodes were cleaned.
+pub fn clean_dead_nodes() -> usize {
+    init_logging();
+    let mut cleaned = 0;
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Names of the services that currently exist under `prefix`.
+pub fn services_under(prefix: &str) -> Vec<String> {
+    init_logging();
+    let mut found = Vec::new();
+    let _ = <Svc as iceoryx2::service::Service>::list(Config::global_config(), |s| {
+        let name = s.static_details.name().to_string();
+        if name.starts_with(prefix) {
+            found.push(name);
+        }
+        CallbackProgression::Continue
+    });
+    found
+}
+
+/// How a tensor service is sized. All sides of a service must use the same sizing.
+#[derive(Clone, Copy, Debug)]
+pub struct Sizing {
+    pub max_subscribers: usize,
+    /// Samples a subscriber may hold (the reuse window).
+    pub hold: usize,
+    /// Samples delivered but not yet received, per subscriber.
+    pub buffer: usize,
+    /// Samples replayed to a late subscriber (a restarted worker).
+    pub history: usize,
+}
+
+impl Default for Sizing {
+    fn default() -> Self {
+        Sizing { max_subscribers: 4, hold: 4, buffer: 2, history: 0 }
+    }
+}
+
+fn open_pubsub(
+    node: &Node<Svc>,
+    name: &str,
+    sizing: Sizing,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u64], ()>, TransportError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u64]>()
+        .max_publishers(2)
+        .max_subscribers(sizing.max_subscribers)
+        .subscriber_max_buffer_size(sizing.buffer.max(1))
+        .subscriber_max_borrowed_samples(sizing.hold.max(1) + 1)
+        .history_size(sizing.history)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| svc_err("publish-subscribe service", name, e))
+}
+
+/// Writes tensor samples: header + tensors, each tensor written in place by the caller.
+pub struct TensorPublisher {
+    name: String,
+    publisher: Publisher<Svc, [u64], ()>,
+    sequence: u64,
+}
+
+/// The header fields of a sample to publish.
+#[derive(Clone, Copy, Debug)]
+pub struct SampleMeta {
+    pub kind: WireKind,
+    pub request_id: u64,
+    pub frame_id: u64,
+    pub event_time_ns: u64,
+}
+
+impl TensorPublisher {
+    pub fn open(node: &Node<Svc>, name: &str, sizing: Sizing, initial_bytes: usize) -> Result<Self, TransportError> {
+        let service = open_pubsub(node, name, sizing)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(initial_bytes.div_ceil(8).max(HEADER_SIZE / 8 + 8))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| svc_err("publisher", name, e))?;
+        Ok(TensorPublisher { name: name.to_string(), publisher, sequence: 0 })
+    }
+
+    /// Loan one sample sized for `tensors` (dtype, dims), let `fill(i, bytes)` write tensor `i`
+    /// in place, and send it. Returns the sample's sequence number.
+    pub fn publish(
+        &mut self,
+        meta: SampleMeta,
+        tensors: &[(DType, &[u64])],
+        mut fill: impl FnMut(usize, &mut [u8]),
+    ) -> Result<u64, TransportError> {
+        let (descs, total) = layout(tensors);
+        let words = total.div_ceil(8);
+        let mut sample = self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
+            name: self.name.clone(),
+            bytes: total,
+            message: format!("{e:?}"),
+        })?;
+        self.sequence += 1;
+        let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
+        header.sequence = self.sequence;
+        header.set_tensors(&descs);
+        {
+            let payload: &mut [MaybeUninit<u64>] = sample.payload_mut();
+            // SAFETY: the payload is `words` u64s of shared memory we hold exclusively until
+            // `send`; viewing it as bytes is sound (u8 has no alignment or validity invariant),
+            // and every byte a reader may look at (header, tensors) is written below.
+            let bytes: &mut [u8] =
+                unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), words * 8) };
+            bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
+            for (i, d) in descs.iter().enumerate() {
+                let start = d.byte_offset as usize;
+                fill(i, &mut bytes[start..start + d.byte_len as usize]);
+            }
+        }
+        // SAFETY: header and tensors were written above; padding bytes between tensors are
+        // never read as values (readers go through the header's offsets).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(|e| svc_err("send", &self.name, e))?;
+        Ok(self.sequence)
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+/// A received tensor sample, read in place. Holding it keeps it loaned from its publisher.
+pub struct HeldSample {
+    sample: Sample<Svc, [u64], ()>,
+    pub header: WireHeader,
+}
+
+impl HeldSample {
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::cast_slice(self.sample.payload())
+    }
+
+    pub fn sequence(&self) -> u64 {
+        self.header.sequence
+    }
+
+    /// Tensor `i`: its validated descriptor and its bytes, in shared memory.
+    pub fn tensor(&self, i: usize) -> Result<(TensorView<'_>, &[u8]), WireError> {
+        let bytes = self.bytes();
+        if i >= self.header.tensor_count as usize {
+            return Err(WireError::TooManyTensors(i as u32));
+        }
+        let view = self.header.tensor(i, bytes.len())?;
+        let start = view.byte_offset;
+        Ok((view, &bytes[start..start + view.byte_len]))
+    }
+
+    /// Tensor `i` as f32 values, in place.
+    pub fn f32s(&self, i: usize) -> Result<&[f32], WireError> {
+        let (_, bytes) = self.tensor(i)?;
+        Ok(bytemuck::cast_slice(bytes))
+    }
+}
+
+/// Receives tensor samples and holds the most recent ones (the hold window).
+pub struct TensorSubscriber {
+    name: String,
+    subscriber: Subscriber<Svc, [u64], ()>,
+    held: VecDeque<HeldSample>,
+    hold: usize,
+}
+
+impl TensorSubscriber {
+    pub fn open(node: &Node<Svc>, name: &str, sizing: Sizing) -> Result<Self, TransportError> {
+        let service = open_pubsub(node, name, sizing)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(sizing.buffer.max(1))
+            .create()
+            .map_err(|e| svc_err("subscriber", name, e))?;
+        Ok(TensorSubscriber { name: name.to_string(), subscriber, held: VecDeque::new(), hold: sizing.hold.max(1) })
+    }
+
+    /// Receive everything pending, keeping the newest `hold` samples. Returns how many arrived.
+    /// A malformed sample is dropped and reported after the others were received.
+    pub fn drain(&mut self) -> Result<usize, TransportError> {
+        let mut n = 0;
+        let mut bad = None;
+        loop {
+            if self.held.len() >= self.hold {
+                self.held.pop_front();
+            }
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    n += 1;
+                    let bytes: &[u8] = bytemuck::cast_slice(sample.payload());
+                    match WireHeader::read(bytes) {
+                        Ok(header) => self.held.push_back(HeldSample { sample, header }),
+                        Err(source) => bad = Some(source),
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => return Err(svc_err("receive", &self.name, e)),
+            }
+        }
+        match bad {
+            Some(source) => Err(TransportError::Wire { name: self.name.clone(), source }),
+            None => Ok(n),
+        }
+    }
+
+    pub fn find(&self, sequence: u64) -> Option<&HeldSample> {
+        self.held.iter().rev().find(|s| s.sequence() == sequence)
+    }
+
+    pub fn latest(&self) -> Option<&HeldSample> {
+        self.held.back()
+    }
+
+    pub fn held_sequences(&self) -> impl Iterator<Item = u64> + '_ {
+        self.held.iter().map(HeldSample::sequence)
+    }
+
+    pub fn hold(&self) -> usize {
+        self.hold
+    }
+
+    /// Release every held sample.
+    pub fn release_all(&mut self) {
+        self.held.clear();
+    }
+}
+
+/// Publishes fixed-size `Pod` messages.
+pub struct MsgPublisher<T: Pod> {
+    name: String,
+    publisher: Publisher<Svc, [u64], ()>,
+    _t: std::marker::PhantomData<T>,
+}
+
+fn open_msg_service(
+    node: &Node<Svc>,
+    name: &str,
+    buffer: usize,
+    history: usize,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u64], ()>, TransportError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u64]>()
+        .max_publishers(4)
+        .max_subscribers(8)
+        .subscriber_max_buffer_size(buffer)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(history)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| svc_err("message service", name, e))
+}
+
+impl<T: Pod> MsgPublisher<T> {
+    pub fn open(node: &Node<Svc>, name: &str, buffer: usize, history: usize) -> Result<Self, TransportError> {
+        let service = open_msg_service(node, name, buffer, history)?;
+        let words = std::mem::size_of::<T>() / 8;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(words)
+            .create()
+            .map_err(|e| svc_err("publisher", name, e))?;
+        Ok(MsgPublisher { name: name.to_string(), publisher, _t: Default::default() })
+    }
+
+    pub fn send(&self, msg: &T) -> Result<(), TransportError> {
+        let words: &[u64] = bytemuck::cast_slice(bytemuck::bytes_of(msg));
+        let sample = self.publisher.loan_slice_uninit(words.len()).map_err(|e| svc_err("loan", &self.name, e))?;
+        let sample = sample.write_from_slice(words);
+        sample.send().map_err(|e| svc_err("send", &self.name, e))?;
+        Ok(())
+    }
+}
+
+/// Receives fixed-size `Pod` messages (copied out: they are a few hundred bytes).
+pub struct MsgSubscriber<T: Pod> {
+    name: String,
+    subscriber: Subscriber<Svc, [u64], ()>,
+    _t: std::marker::PhantomData<T>,
+}
+
+impl<T: Pod> MsgSubscriber<T> {
+    pub fn open(node: &Node<Svc>, name: &str, buffer: usize, history: usize) -> Result<Self, TransportError> {
+        let service = open_msg_service(node, name, buffer, history)?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(buffer).create().map_err(|e| svc_err("subscriber", name, e))?;
+        Ok(MsgSubscriber { name: name.to_string(), subscriber, _t: Default::default() })
+    }
+
+    pub fn try_recv(&self) -> Result<Option<T>, TransportError> {
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    let bytes: &[u8] = bytemuck::cast_slice(sample.payload());
+                    if bytes.len() == std::mem::size_of::<T>() {
+                        return Ok(Some(bytemuck::pod_read_unaligned(bytes)));
+                    }
+                    // A message of the wrong size is not ours to interpret; skip it.
+                }
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(svc_err("receive", &self.name, e)),
+            }
+        }
+    }
+}
+
+/// Wake-up events: a notifier and a listener on one event service.
+pub fn notifier(node: &Node<Svc>, name: &str) -> Result<Notifier<Svc>, TransportError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(4)
+        .open_or_create()
+        .map_err(|e| svc_err("event service", name, e))?
+        .notifier_builder()
+        .create()
+        .map_err(|e| svc_err("notifier", name, e))
+}
+
+pub fn listener(node: &Node<Svc>, name: &str) -> Result<Listener<Svc>, TransportError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(4)
+        .open_or_create()
+        .map_err(|e| svc_err("event service", name, e))?
+        .listener_builder()
+        .create()
+        .map_err(|e| svc_err("listener", name, e))
+}
+
+/// Wait for work: spin on `ready()` for `spin`, then block on the listener for at most
+/// `block`. Returns true if `ready()` became true.
+pub fn wait_for(listener: &Listener<Svc>, spin: Duration, block: Duration, mut ready: impl FnMut() -> bool) -> bool {
+    if ready() {
+        return true;
+    }
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < spin {
+        if ready() {
+            return true;
+        }
+        std::hint::spin_loop();
+    }
+    // Consume stale wake-ups first, re-check, then block: a notification sent between the
+    // check and the wait is not lost (it stays pending in the listener).
+    let _ = listener.try_wait(|_| {});
+    if ready() {
+        return true;
+    }
+    if !block.is_zero() {
+        let _ = listener.timed_wait(|_| {}, block);
+    }
+    ready()
+}

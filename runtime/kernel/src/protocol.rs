@@ -1,0 +1,240 @@
+//! The control messages between a client (the scheduler) and a worker, and the service names.
+//!
+//! Tensors never travel in these messages: they sit in shared-memory samples behind the wire
+//! header (`drivingagent_schemas::wire`) on tensor services, and a [`Command`] only names them
+//! by (source, sequence, tensor index). Every message is `#[repr(C)]` + `Pod` and a whole number
+//! of `u64` words, so it crosses iceoryx2 as a `[u64]` payload and any language can read it.
+
+use bytemuck::{Pod, Zeroable};
+
+pub const MAX_INPUTS: usize = 8;
+pub const MESSAGE_BYTES: usize = 240;
+
+/// Which tensor service an input comes from.
+pub const SOURCE_CLIENT: u32 = 0;
+/// Source `1 + i` is the output service of the stack's tool `i`.
+pub fn source_of_tool(index: usize) -> u32 {
+    index as u32 + 1
+}
+
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CommandKind {
+    Run = 1,
+    /// Ask the worker to exit cleanly.
+    Stop = 2,
+}
+
+/// A tensor to read: sample `sequence` on `source`, tensor `tensor` within it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct InputRef {
+    pub source: u32,
+    pub tensor: u32,
+    pub sequence: u64,
+}
+
+/// Client → worker: run the model once. Input `i` feeds the model's input `i` (profile order).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct Command {
+    pub request_id: u64,
+    pub frame_id: u64,
+    pub event_time_ns: u64,
+    pub kind: u32,
+    pub input_count: u32,
+    pub inputs: [InputRef; MAX_INPUTS],
+}
+
+/// Why a call failed, as carried in a [`Completion`].
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Status {
+    Ok = 0,
+    /// An input's dtype or shape does not match the profile.
+    ShapeRejected = 1,
+    /// An input sample is not (or no longer) held by the worker.
+    InputMissing = 2,
+    /// ONNX Runtime failed.
+    ModelError = 3,
+    /// No shared memory left for the output sample.
+    OutputExhausted = 4,
+    /// The command itself is malformed.
+    BadCommand = 5,
+}
+
+impl Status {
+    pub fn from_code(c: u32) -> Status {
+        match c {
+            0 => Status::Ok,
+            1 => Status::ShapeRejected,
+            2 => Status::InputMissing,
+            3 => Status::ModelError,
+            4 => Status::OutputExhausted,
+            _ => Status::BadCommand,
+        }
+    }
+}
+
+/// Flag: the call was padded to its latency-table value.
+pub const FLAG_PADDED: u32 = 1;
+
+/// Worker → client: a call finished. On success the outputs are sample `out_sequence` on the
+/// worker's output service.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct Completion {
+    pub request_id: u64,
+    pub out_sequence: u64,
+    /// ONNX Runtime's run, input views to outputs.
+    pub compute_ns: u64,
+    /// Copying ORT's outputs into the loaned output sample (the one copy rc.15 forces).
+    pub copy_ns: u64,
+    /// Command received to completion published.
+    pub service_ns: u64,
+    pub status: u32,
+    pub flags: u32,
+    pub message_len: u32,
+    pub _pad: u32,
+    pub message: [u8; MESSAGE_BYTES],
+}
+
+impl Completion {
+    pub fn message(&self) -> &str {
+        let n = (self.message_len as usize).min(MESSAGE_BYTES);
+        std::str::from_utf8(&self.message[..n]).unwrap_or("(invalid UTF-8)")
+    }
+    pub fn set_message(&mut self, text: &str) {
+        let bytes = truncate_utf8(text, MESSAGE_BYTES);
+        self.message[..bytes.len()].copy_from_slice(bytes);
+        self.message_len = bytes.len() as u32;
+    }
+}
+
+fn truncate_utf8(s: &str, max: usize) -> &[u8] {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    &s.as_bytes()[..end]
+}
+
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WorkerState {
+    Starting = 1,
+    Ready = 2,
+    Failed = 3,
+    Stopped = 4,
+}
+
+impl WorkerState {
+    pub fn from_code(c: u32) -> Option<WorkerState> {
+        Some(match c {
+            1 => WorkerState::Starting,
+            2 => WorkerState::Ready,
+            3 => WorkerState::Failed,
+            4 => WorkerState::Stopped,
+            _ => return None,
+        })
+    }
+}
+
+/// Worker → supervisor and client, every heartbeat period and on each state change.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct Health {
+    pub pid: u32,
+    pub state: u32,
+    pub beats: u64,
+    pub calls: u64,
+    /// Model load time (ms), measured by the worker.
+    pub load_ms: f64,
+    pub message_len: u32,
+    pub _pad: u32,
+    pub message: [u8; MESSAGE_BYTES],
+}
+
+impl Health {
+    pub fn new(pid: u32, state: WorkerState) -> Health {
+        Health { pid, state: state as u32, ..Zeroable::zeroed() }
+    }
+    pub fn message(&self) -> &str {
+        let n = (self.message_len as usize).min(MESSAGE_BYTES);
+        std::str::from_utf8(&self.message[..n]).unwrap_or("(invalid UTF-8)")
+    }
+    pub fn set_message(&mut self, text: &str) {
+        let bytes = truncate_utf8(text, MESSAGE_BYTES);
+        self.message[..bytes.len()].copy_from_slice(bytes);
+        self.message_len = bytes.len() as u32;
+    }
+}
+
+const _: () = assert!(std::mem::size_of::<Command>().is_multiple_of(8));
+const _: () = assert!(std::mem::size_of::<Completion>().is_multiple_of(8));
+const _: () = assert!(std::mem::size_of::<Health>().is_multiple_of(8));
+
+/// The iceoryx2 service names of one stack. Everything is under `da/<stack>/`, so two stacks
+/// on one machine never share a service.
+#[derive(Clone, Debug)]
+pub struct Names {
+    prefix: String,
+}
+
+impl Names {
+    pub fn new(stack: &str) -> Names {
+        Names { prefix: format!("da/{stack}") }
+    }
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+    /// Tensors the client writes for a tool's inputs.
+    pub fn input(&self, tool: &str) -> String {
+        format!("{}/{tool}/in", self.prefix)
+    }
+    /// Tensors a tool's worker writes.
+    pub fn output(&self, tool: &str) -> String {
+        format!("{}/{tool}/out", self.prefix)
+    }
+    pub fn command(&self, tool: &str) -> String {
+        format!("{}/{tool}/cmd", self.prefix)
+    }
+    pub fn completion(&self, tool: &str) -> String {
+        format!("{}/{tool}/done", self.prefix)
+    }
+    /// Event: wakes the worker.
+    pub fn worker_wake(&self, tool: &str) -> String {
+        format!("{}/{tool}/wake", self.prefix)
+    }
+    pub fn health(&self, tool: &str) -> String {
+        format!("{}/{tool}/health", self.prefix)
+    }
+    /// Event: wakes the client (any tool completed).
+    pub fn client_wake(&self) -> String {
+        format!("{}/client/wake", self.prefix)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_carry_text_truncated_on_a_char_boundary() {
+        let mut c = Completion::zeroed();
+        c.set_message("input `x`: expected (B, 16)");
+        assert_eq!(c.message(), "input `x`: expected (B, 16)");
+        let long = "é".repeat(200); // 400 bytes
+        c.set_message(&long);
+        assert_eq!(c.message().len(), 240);
+        assert!(c.message().chars().all(|ch| ch == 'é'));
+    }
+
+    #[test]
+    fn names_are_scoped_by_stack() {
+        let a = Names::new("a");
+        let b = Names::new("b");
+        assert_ne!(a.output("t"), b.output("t"));
+        assert_eq!(a.command("planner"), "da/a/planner/cmd");
+    }
+}

@@ -1,0 +1,290 @@
+//! The supervisor: spawns one worker process per tool, waits until each is ready, restarts a
+//! crashed or hung worker with backoff after cleaning its stale shared memory, and on SIGINT /
+//! SIGTERM stops everything, leaving no worker process and none of the stack's services.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use drivingagent_schemas::LoadedStack;
+
+use crate::ipc::{self, MsgSubscriber};
+use crate::protocol::{Health, Names, WorkerState};
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Route SIGINT and SIGTERM to a flag the caller polls (`stop_requested`).
+pub fn install_stop_handler() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+pub fn stop_flag() -> &'static AtomicBool {
+    &STOP
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum ToolState {
+    Starting,
+    Ready {
+        pid: u32,
+        load_ms: f64,
+    },
+    /// It could not start (bad model, profile mismatch); not restarted.
+    FailedStart(String),
+    /// Exited or hung; will be restarted at the given time.
+    Restarting {
+        at: Instant,
+        reason: String,
+    },
+}
+
+struct Worker {
+    tool: String,
+    child: Option<Child>,
+    health: MsgSubscriber<Health>,
+    state: ToolState,
+    beats: u64,
+    last_beat: Instant,
+    backoff: Duration,
+    started: Instant,
+    restarts: u32,
+    heartbeat: Duration,
+}
+
+/// What the supervisor reports, line by line (also printed to stdout by `drivingagent up`).
+pub type Report = Box<dyn FnMut(&str)>;
+
+pub struct Supervisor {
+    stack_path: PathBuf,
+    stack_name: String,
+    exe: PathBuf,
+    workers: Vec<Worker>,
+    _node: iceoryx2::node::Node<ipc::Svc>,
+    report: Report,
+}
+
+const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
+
+impl Supervisor {
+    /// `exe` is the `drivingagent` binary; workers run as `exe worker --stack S --tool T`.
+    pub fn new(stack: &LoadedStack, stack_path: &Path, exe: PathBuf, report: Report) -> Result<Supervisor, String> {
+        let cleaned = ipc::clean_dead_nodes();
+        let name = stack.stack.value.name.clone();
+        let names = Names::new(&name);
+        let node = ipc::node(&format!("da-{name}-supervisor")).map_err(|e| e.to_string())?;
+        let mut workers = Vec::new();
+        for (i, p) in stack.profiles.iter().enumerate() {
+            let tool = p.value.name.clone();
+            let health = MsgSubscriber::open(&node, &names.health(&tool), 4, 1).map_err(|e| e.to_string())?;
+            workers.push(Worker {
+                tool,
+                child: None,
+                health,
+                state: ToolState::Starting,
+                beats: 0,
+                last_beat: Instant::now(),
+                backoff: FIRST_BACKOFF,
+                started: Instant::now(),
+                restarts: 0,
+                heartbeat: Duration::from_millis(stack.stack.value.tools[i].worker.heartbeat_ms.max(1) as u64),
+            });
+        }
+        let mut s =
+            Supervisor { stack_path: stack_path.to_path_buf(), stack_name: name, exe, workers, _node: node, report };
+        if cleaned > 0 {
+            (s.report)(&format!("cleaned {cleaned} dead iceoryx2 node(s) left by earlier runs"));
+        }
+        Ok(s)
+    }
+
+    fn spawn(&mut self, i: usize) {
+        let w = &mut self.workers[i];
+        let mut cmd = Command::new(&self.exe);
+        cmd.args(["worker", "--stack"]).arg(&self.stack_path).args(["--tool", &w.tool]);
+        // SAFETY: prctl is async-signal-safe; a worker gets SIGTERM if the supervisor dies, so
+        // no worker outlives it.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        match cmd.spawn() {
+            Ok(child) => {
+                w.child = Some(child);
+                w.state = ToolState::Starting;
+                w.started = Instant::now();
+                w.last_beat = Instant::now();
+            }
+            Err(e) => {
+                w.state = ToolState::FailedStart(format!("cannot spawn `{}`: {e}", self.exe.display()));
+            }
+        }
+    }
+
+    pub fn states(&self) -> Vec<(String, ToolState, u32)> {
+        self.workers.iter().map(|w| (w.tool.clone(), w.state.clone(), w.restarts)).collect()
+    }
+
+    /// Spawn every worker and wait until each is ready or failed (at most `timeout`).
+    pub fn start(&mut self, timeout: Duration) -> Result<(), String> {
+        for i in 0..self.workers.len() {
+            self.spawn(i);
+        }
+        let t0 = Instant::now();
+        while self.workers.iter().any(|w| w.state == ToolState::Starting) {
+            if STOP.load(Ordering::SeqCst) {
+                return Err("stopped while starting".into());
+            }
+            if t0.elapsed() > timeout {
+                let slow: Vec<&str> =
+                    self.workers.iter().filter(|w| w.state == ToolState::Starting).map(|w| w.tool.as_str()).collect();
+                return Err(format!("worker(s) not ready after {timeout:?}: {}", slow.join(", ")));
+            }
+            self.tick();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let failed: Vec<String> = self
+            .workers
+            .iter()
+            .filter_map(|w| match &w.state {
+                ToolState::FailedStart(m) => Some(format!("{}: {m}", w.tool)),
+                _ => None,
+            })
+            .collect();
+        if failed.is_empty() { Ok(()) } else { Err(format!("worker(s) failed to start: {}", failed.join("; "))) }
+    }
+
+    /// One round of watching: health reports, exits, hangs, due restarts.
+    pub fn tick(&mut self) {
+        let now = Instant::now();
+        for i in 0..self.workers.len() {
+            let mut lines = Vec::new();
+            let mut respawn = false;
+            {
+                let w = &mut self.workers[i];
+                while let Ok(Some(h)) = w.health.try_recv() {
+                    let alive_pid = w.child.as_ref().map(|c| c.id());
+                    if Some(h.pid) != alive_pid {
+                        continue; // a report from an earlier incarnation
+                    }
+                    if h.beats != w.beats {
+                        w.beats = h.beats;
+                        w.last_beat = now;
+                    }
+                    match WorkerState::from_code(h.state) {
+                        Some(WorkerState::Ready) if w.state == ToolState::Starting => {
+                            w.state = ToolState::Ready { pid: h.pid, load_ms: h.load_ms };
+                            w.last_beat = now;
+                            lines
+                                .push(format!("ready {} (pid {}, model loaded in {:.1} ms)", w.tool, h.pid, h.load_ms));
+                        }
+                        Some(WorkerState::Failed) => {
+                            w.state = ToolState::FailedStart(h.message().to_string());
+                            lines.push(format!("error: worker {} failed to start: {}", w.tool, h.message()));
+                        }
+                        _ => {}
+                    }
+                }
+                // Exit?
+                if let Some(child) = w.child.as_mut()
+                    && let Ok(Some(status)) = child.try_wait()
+                {
+                    w.child = None;
+                    match &w.state {
+                        ToolState::FailedStart(_) => {}
+                        _ => {
+                            let reason = format!("exited ({status})");
+                            lines.push(format!("worker {} {reason}; restarting in {:?}", w.tool, w.backoff));
+                            w.state = ToolState::Restarting { at: now + w.backoff, reason };
+                        }
+                    }
+                }
+                // Hung? Ready but silent for 3 heartbeats (plus slack for a long call).
+                if let ToolState::Ready { pid, .. } = w.state
+                    && now.duration_since(w.last_beat) > w.heartbeat * 3 + Duration::from_millis(500)
+                {
+                    lines.push(format!("worker {} (pid {pid}) missed its heartbeats; killing it", w.tool));
+                    if let Some(mut child) = w.child.take() {
+                        let _ = child.kill();
+                        let _ = child.wait();
+                    }
+                    w.state = ToolState::Restarting { at: now + w.backoff, reason: "hung".into() };
+                }
+                // Healthy for a while: forget the backoff.
+                if matches!(w.state, ToolState::Ready { .. }) && now.duration_since(w.started) > Duration::from_secs(10)
+                {
+                    w.backoff = FIRST_BACKOFF;
+                }
+                if let ToolState::Restarting { at, .. } = w.state
+                    && now >= at
+                {
+                    respawn = true;
+                    w.restarts += 1;
+                    w.backoff = (w.backoff * 2).min(MAX_BACKOFF);
+                }
+            }
+            for l in lines {
+                (self.report)(&l);
+            }
+            if respawn {
+                let cleaned = ipc::clean_dead_nodes();
+                let tool = self.workers[i].tool.clone();
+                (self.report)(&format!("restarting {tool} (cleaned {cleaned} dead node(s))"));
+                self.spawn(i);
+            }
+        }
+    }
+
+    /// Watch until SIGINT/SIGTERM (or `until` returns true), then stop everything.
+    pub fn run(&mut self, mut until: impl FnMut() -> bool) {
+        while !STOP.load(Ordering::SeqCst) && !until() {
+            self.tick();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        self.shutdown();
+    }
+
+    /// SIGTERM every worker, wait up to 3 s, SIGKILL the rest, clean up their resources.
+    pub fn shutdown(&mut self) {
+        for w in &mut self.workers {
+            if let Some(child) = &w.child {
+                // SAFETY: sending a signal to our own child process.
+                unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            }
+        }
+        let t0 = Instant::now();
+        for w in &mut self.workers {
+            if let Some(mut child) = w.child.take() {
+                loop {
+                    match child.try_wait() {
+                        Ok(Some(_)) => break,
+                        _ if t0.elapsed() > Duration::from_secs(3) => {
+                            let _ = child.kill();
+                            let _ = child.wait();
+                            break;
+                        }
+                        _ => std::thread::sleep(Duration::from_millis(5)),
+                    }
+                }
+            }
+        }
+        let cleaned = ipc::clean_dead_nodes();
+        (self.report)(&format!("stopped {} worker(s); cleaned {cleaned} dead node(s)", self.workers.len()));
+    }
+
+    pub fn stack_name(&self) -> &str {
+        &self.stack_name
+    }
+}

@@ -1,0 +1,431 @@
+//! The ONNX Runtime worker: one process per agent tool.
+//!
+//! It loads the model its profile names, refuses to start if the model's real inputs and
+//! outputs disagree with the profile, then serves commands. ONNX Runtime reads each input in
+//! place from the shared-memory sample that holds it (`TensorRef::from_array_view`; no copy).
+//! Outputs are allocated by ONNX Runtime and copied once into the loaned output sample:
+//! ort 2.0.0-rc.15 cannot bind a borrowed output buffer without also binding inputs through
+//! `IoBinding`, and binding a borrowed input deadlocks in rc.15. That copy is timed per call
+//! (`Completion::copy_ns`) and reported by the transport benchmark.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use bytemuck::Zeroable;
+use drivingagent_schemas::tensor::compare_signature;
+use drivingagent_schemas::wire::WireKind;
+use drivingagent_schemas::{DType, Dim, LoadedStack, TensorSpec, WorkerSettings};
+use ort::session::SessionInputValue;
+use ort::value::TensorRef;
+
+use crate::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, Sizing, TensorPublisher, TensorSubscriber};
+use crate::onnx::OrtModel;
+use crate::protocol::*;
+
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error("tool `{0}` is not in the stack")]
+    UnknownTool(String),
+    #[error("tool `{tool}`: {message}")]
+    Start { tool: String, message: String },
+    #[error(transparent)]
+    Transport(#[from] ipc::TransportError),
+}
+
+/// Everything a worker needs, resolved from the stack.
+#[derive(Clone, Debug)]
+pub struct WorkerSpec {
+    pub stack: String,
+    pub tool: String,
+    pub model_path: PathBuf,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+    pub settings: WorkerSettings,
+    /// The latency-table value, for padding.
+    pub latency_ms: Option<f64>,
+    /// (source id, service name) of every tensor service an input may come from.
+    pub sources: Vec<(u32, String)>,
+    pub sizing: Sizing,
+}
+
+/// How the tensor services of a stack are sized; every side of a service must agree, so this is
+/// the one place that decides. The client and every tool may subscribe to a tool's outputs;
+/// outputs keep a history so a restarted consumer gets recent samples back; a tool's input
+/// service (written by the client) keeps none.
+pub fn stack_sizing(stack: &LoadedStack) -> Sizing {
+    Sizing { max_subscribers: stack.profiles.len() + 2, hold: 4, buffer: 2, history: 4 }
+}
+
+/// Sizing of a tool's input service (see [`stack_sizing`]).
+pub fn input_sizing(stack_sizing: Sizing) -> Sizing {
+    Sizing { history: 0, ..stack_sizing }
+}
+
+/// The sources a tool's inputs may come from: its own input service (written by the client)
+/// and the output service of every other tool producing a field it reads.
+pub fn input_sources(stack: &LoadedStack, tool_index: usize) -> Vec<(u32, String)> {
+    let names = Names::new(&stack.stack.value.name);
+    let me = &stack.profiles[tool_index].value;
+    let mut sources = vec![(SOURCE_CLIENT, names.input(&me.name))];
+    let Some(model) = &me.model else { return sources };
+    for (j, other) in stack.profiles.iter().enumerate() {
+        if j == tool_index {
+            continue;
+        }
+        let produces = other
+            .value
+            .model
+            .as_ref()
+            .is_some_and(|m| m.outputs.iter().any(|o| model.inputs.iter().any(|i| i.field == o.field)));
+        if produces {
+            sources.push((source_of_tool(j), names.output(&other.value.name)));
+        }
+    }
+    sources
+}
+
+impl WorkerSpec {
+    pub fn from_stack(stack: &LoadedStack, tool: &str) -> Result<WorkerSpec, WorkerError> {
+        let index = stack
+            .profiles
+            .iter()
+            .position(|p| p.value.name == tool)
+            .ok_or_else(|| WorkerError::UnknownTool(tool.to_string()))?;
+        let profile = &stack.profiles[index].value;
+        let model = profile.model.as_ref().ok_or_else(|| WorkerError::Start {
+            tool: tool.to_string(),
+            message: "its profile names no model".into(),
+        })?;
+        Ok(WorkerSpec {
+            stack: stack.stack.value.name.clone(),
+            tool: tool.to_string(),
+            model_path: stack.model_path(index).expect("model checked above"),
+            inputs: model.inputs.clone(),
+            outputs: model.outputs.clone(),
+            settings: stack.stack.value.tools[index].worker.clone(),
+            latency_ms: stack.latency.value.latency_ms(tool),
+            sources: input_sources(stack, index),
+            sizing: stack_sizing(stack),
+        })
+    }
+}
+
+/// Pin the calling process to `cores` (no-op when empty).
+pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
+    if cores.is_empty() {
+        return Ok(());
+    }
+    // SAFETY: cpu_set_t is plain data; CPU_SET only writes inside it; sched_setaffinity reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cores {
+            libc::CPU_SET(c, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!("cannot pin to cores {cores:?}: {}", std::io::Error::last_os_error()));
+        }
+    }
+    Ok(())
+}
+
+fn describe(dtype: DType, dims: &[u64]) -> String {
+    format!("{dtype} {}", drivingagent_schemas::Shape::fixed(dims))
+}
+
+/// A worker's serving state, after start-up succeeded.
+struct Serving<'s> {
+    spec: &'s WorkerSpec,
+    model: OrtModel,
+    out: TensorPublisher,
+    subs: Vec<(u32, TensorSubscriber)>,
+    bindings: Vec<(String, u64)>,
+}
+
+struct Failure {
+    status: Status,
+    message: String,
+}
+
+fn fail(status: Status, message: String) -> Failure {
+    Failure { status, message }
+}
+
+impl Serving<'_> {
+    /// Run one command; on success returns (out_sequence, compute_ns, copy_ns).
+    fn run(&mut self, cmd: &Command) -> Result<(u64, u64, u64), Failure> {
+        for (_, sub) in &mut self.subs {
+            if let Err(e) = sub.drain() {
+                eprintln!("worker {}: {e}", self.spec.tool);
+            }
+        }
+        let n = cmd.input_count as usize;
+        if n != self.spec.inputs.len() || n > MAX_INPUTS {
+            return Err(fail(
+                Status::BadCommand,
+                format!("the model takes {} input(s), the command gives {n}", self.spec.inputs.len()),
+            ));
+        }
+        self.bindings.clear();
+        let mut values: Vec<(String, SessionInputValue<'_>)> = Vec::with_capacity(n);
+        for (i, spec) in self.spec.inputs.iter().enumerate() {
+            let r = cmd.inputs[i];
+            let Some((_, sub)) = self.subs.iter().find(|(s, _)| *s == r.source) else {
+                return Err(fail(
+                    Status::BadCommand,
+                    format!("input `{}`: source {} is not an input of this tool", spec.name, r.source),
+                ));
+            };
+            let Some(sample) = sub.find(r.sequence) else {
+                let held: Vec<u64> = sub.held_sequences().collect();
+                return Err(fail(
+                    Status::InputMissing,
+                    format!(
+                        "input `{}`: sample {} is not held (held: {held:?}, hold window {})",
+                        spec.name,
+                        r.sequence,
+                        sub.hold()
+                    ),
+                ));
+            };
+            let (view, bytes) = sample
+                .tensor(r.tensor as usize)
+                .map_err(|e| fail(Status::BadCommand, format!("input `{}`: {e}", spec.name)))?;
+            if view.dtype != spec.dtype {
+                return Err(fail(
+                    Status::ShapeRejected,
+                    format!(
+                        "input `{}`: expected {} {}, given {}",
+                        spec.name,
+                        spec.dtype,
+                        spec.shape,
+                        describe(view.dtype, view.dims)
+                    ),
+                ));
+            }
+            if let Err(why) = accepts_with(&spec.shape.0, view.dims, &mut self.bindings) {
+                return Err(fail(
+                    Status::ShapeRejected,
+                    format!(
+                        "input `{}`: expected {} {}, given {}: {why}",
+                        spec.name,
+                        spec.dtype,
+                        spec.shape,
+                        describe(view.dtype, view.dims)
+                    ),
+                ));
+            }
+            let shape: Vec<i64> = view.dims.iter().map(|&d| d as i64).collect();
+            let value = tensor_view(view.dtype, shape, bytes)
+                .map_err(|e| fail(Status::ModelError, format!("input `{}`: {e}", spec.name)))?;
+            values.push((spec.name.clone(), value));
+        }
+        let t0 = Instant::now();
+        let outputs = self.model.session.run(values).map_err(|e| fail(Status::ModelError, e.to_string()))?;
+        let compute_ns = t0.elapsed().as_nanos() as u64;
+
+        let mut results: Vec<(DType, Vec<u64>, &[u8])> = Vec::with_capacity(self.spec.outputs.len());
+        for spec in &self.spec.outputs {
+            let value = outputs
+                .get(spec.name.as_str())
+                .ok_or_else(|| fail(Status::ModelError, format!("the model produced no output `{}`", spec.name)))?;
+            let (dims, bytes) = tensor_bytes(spec.dtype, value)
+                .map_err(|e| fail(Status::ModelError, format!("output `{}`: {e}", spec.name)))?;
+            if let Err(why) = spec.shape.accepts(&dims) {
+                return Err(fail(
+                    Status::ModelError,
+                    format!(
+                        "output `{}` is {} but the profile says {} {}: {why}",
+                        spec.name,
+                        describe(spec.dtype, &dims),
+                        spec.dtype,
+                        spec.shape
+                    ),
+                ));
+            }
+            results.push((spec.dtype, dims, bytes));
+        }
+        let t1 = Instant::now();
+        let shapes: Vec<(DType, &[u64])> = results.iter().map(|(d, dims, _)| (*d, dims.as_slice())).collect();
+        let meta = SampleMeta {
+            kind: WireKind::Response,
+            request_id: cmd.request_id,
+            frame_id: cmd.frame_id,
+            event_time_ns: cmd.event_time_ns,
+        };
+        // The output-side copy (see the module doc): ORT's buffer -> the loaned sample.
+        let seq = self
+            .out
+            .publish(meta, &shapes, |i, dst| dst.copy_from_slice(results[i].2))
+            .map_err(|e| fail(Status::OutputExhausted, e.to_string()))?;
+        Ok((seq, compute_ns, t1.elapsed().as_nanos() as u64))
+    }
+}
+
+/// Check dims against a shape, binding symbols consistently across all inputs of one call.
+fn accepts_with(shape: &[Dim], dims: &[u64], bound: &mut Vec<(String, u64)>) -> Result<(), String> {
+    if shape.len() != dims.len() {
+        return Err(format!("rank {} given, rank {} expected", dims.len(), shape.len()));
+    }
+    for (i, (d, &n)) in shape.iter().zip(dims).enumerate() {
+        match d {
+            Dim::Fixed(m) if *m != n => return Err(format!("dimension {i} is {n}, expected {m}")),
+            Dim::Symbol(s) => match bound.iter().find(|(name, _)| name == s) {
+                Some((_, prev)) if *prev != n => {
+                    return Err(format!("dimension {i} is {n} but `{s}` is {prev} in another input"));
+                }
+                Some(_) => {}
+                None => bound.push((s.clone(), n)),
+            },
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+fn tensor_view<'a>(dtype: DType, shape: Vec<i64>, bytes: &'a [u8]) -> Result<SessionInputValue<'a>, String> {
+    fn view<'a, T: ort::value::PrimitiveTensorElementType + bytemuck::Pod + std::fmt::Debug>(
+        shape: Vec<i64>,
+        bytes: &'a [u8],
+    ) -> Result<SessionInputValue<'a>, String> {
+        let data: &[T] = bytemuck::try_cast_slice(bytes).map_err(|e| format!("{e:?}"))?;
+        TensorRef::from_array_view((shape, data)).map(Into::into).map_err(|e| e.to_string())
+    }
+    match dtype {
+        DType::F32 => view::<f32>(shape, bytes),
+        DType::F64 => view::<f64>(shape, bytes),
+        DType::I64 => view::<i64>(shape, bytes),
+        DType::I32 => view::<i32>(shape, bytes),
+        DType::I8 => view::<i8>(shape, bytes),
+        DType::U8 => view::<u8>(shape, bytes),
+        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
+    }
+}
+
+fn tensor_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<(Vec<u64>, &[u8]), String> {
+    fn get<T: ort::value::PrimitiveTensorElementType + bytemuck::Pod>(
+        value: &ort::value::DynValue,
+    ) -> Result<(Vec<u64>, &[u8]), String> {
+        let (shape, data) = value.try_extract_tensor::<T>().map_err(|e| e.to_string())?;
+        Ok((shape.iter().map(|&d| d as u64).collect(), bytemuck::cast_slice(data)))
+    }
+    match dtype {
+        DType::F32 => get::<f32>(value),
+        DType::F64 => get::<f64>(value),
+        DType::I64 => get::<i64>(value),
+        DType::I32 => get::<i32>(value),
+        DType::I8 => get::<i8>(value),
+        DType::U8 => get::<u8>(value),
+        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
+    }
+}
+
+/// Serve until `stop` is set or a Stop command arrives. Publishes its health (Starting, Ready
+/// with the measured model load time, or Failed with the reason) on the tool's health service.
+pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
+    let names = Names::new(&spec.stack);
+    let node = ipc::node(&format!("da-{}-{}", spec.stack, spec.tool))?;
+    let health_pub = MsgPublisher::<Health>::open(&node, &names.health(&spec.tool), 4, 1)?;
+    let pid = std::process::id();
+    let mut health = Health::new(pid, WorkerState::Starting);
+    health_pub.send(&health)?;
+    let start_failed = |health: &mut Health, message: String| -> WorkerError {
+        health.state = WorkerState::Failed as u32;
+        health.set_message(&message);
+        let _ = health_pub.send(health);
+        WorkerError::Start { tool: spec.tool.clone(), message }
+    };
+
+    if let Err(e) = pin_to_cores(&spec.settings.cpu_pin) {
+        return Err(start_failed(&mut health, e));
+    }
+    let t0 = Instant::now();
+    let model = match OrtModel::load(&spec.model_path, spec.settings.intra_threads as usize) {
+        Ok(m) => m,
+        Err(e) => return Err(start_failed(&mut health, e.to_string())),
+    };
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let sig = model.signature();
+    let mut problems = compare_signature("input", &spec.inputs, &sig.inputs);
+    problems.extend(compare_signature("output", &spec.outputs, &sig.outputs));
+    if !problems.is_empty() {
+        return Err(start_failed(
+            &mut health,
+            format!("the profile does not match `{}`: {}", spec.model_path.display(), problems.join("; ")),
+        ));
+    }
+
+    let initial: usize = spec.outputs.iter().map(|o| o.shape.elements_with(1) as usize * o.dtype.size()).sum();
+    let out = TensorPublisher::open(&node, &names.output(&spec.tool), spec.sizing, initial + 4096)?;
+    let mut subs = Vec::new();
+    for (source, name) in &spec.sources {
+        let sizing = if *source == SOURCE_CLIENT { input_sizing(spec.sizing) } else { spec.sizing };
+        subs.push((*source, TensorSubscriber::open(&node, name, sizing)?));
+    }
+    let cmd_sub = MsgSubscriber::<Command>::open(&node, &names.command(&spec.tool), 16, 0)?;
+    let done_pub = MsgPublisher::<Completion>::open(&node, &names.completion(&spec.tool), 16, 0)?;
+    let wake = ipc::listener(&node, &names.worker_wake(&spec.tool))?;
+    let client_wake = ipc::notifier(&node, &names.client_wake())?;
+
+    let mut serving = Serving { spec, model, out, subs, bindings: Vec::new() };
+    health.state = WorkerState::Ready as u32;
+    health.load_ms = load_ms;
+    health_pub.send(&health)?;
+
+    let spin = Duration::from_micros(spec.settings.spin_us as u64);
+    let beat = Duration::from_millis(spec.settings.heartbeat_ms.max(1) as u64);
+    let mut last_beat = Instant::now();
+    let mut queue: std::collections::VecDeque<Command> = std::collections::VecDeque::new();
+    // Commands published before our listener existed woke nobody: the first wait drains them.
+    while !stop.load(Ordering::Relaxed) {
+        let timeout = beat.saturating_sub(last_beat.elapsed());
+        ipc::wait_for(&wake, spin, timeout, || {
+            while let Ok(Some(c)) = cmd_sub.try_recv() {
+                queue.push_back(c);
+            }
+            !queue.is_empty()
+        });
+        if last_beat.elapsed() >= beat {
+            health.beats += 1;
+            health_pub.send(&health)?;
+            last_beat = Instant::now();
+        }
+        while let Some(cmd) = queue.pop_front() {
+            if cmd.kind == CommandKind::Stop as u32 {
+                health.state = WorkerState::Stopped as u32;
+                health_pub.send(&health)?;
+                return Ok(());
+            }
+            let started = Instant::now();
+            let mut done = Completion::zeroed();
+            done.request_id = cmd.request_id;
+            match serving.run(&cmd) {
+                Ok((seq, compute_ns, copy_ns)) => {
+                    done.out_sequence = seq;
+                    done.compute_ns = compute_ns;
+                    done.copy_ns = copy_ns;
+                }
+                Err(f) => {
+                    done.status = f.status as u32;
+                    done.set_message(&f.message);
+                }
+            }
+            if spec.settings.pad_to_latency_table
+                && let Some(ms) = spec.latency_ms
+            {
+                let target = Duration::from_secs_f64(ms / 1e3);
+                if let Some(rest) = target.checked_sub(started.elapsed()) {
+                    std::thread::sleep(rest);
+                }
+                done.flags |= FLAG_PADDED;
+            }
+            done.service_ns = started.elapsed().as_nanos() as u64;
+            health.calls += 1;
+            done_pub.send(&done)?;
+            let _ = client_wake.notify();
+        }
+    }
+    health.state = WorkerState::Stopped as u32;
+    let _ = health_pub.send(&health);
+    Ok(())
+}

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The whole test suite on a fresh machine: provisions ONNX Runtime (idempotent), then runs every
+# test of the workspace. Extra arguments go to `cargo test` (e.g. `tests/run.sh -p drivingagent-schemas`).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+runtime/provision-ort.sh
+if [[ $# -eq 0 ]]; then set -- --workspace; fi
+exec cargo test --locked "$@"

@@ -1,0 +1,245 @@
+//! The microkernel across processes: supervisor, workers, client.
+
+use std::time::{Duration, Instant};
+
+use drivingagent_runtime::ipc::services_under;
+use drivingagent_runtime::{CallError, Client, ClientSettings, Input, OrtModel};
+use drivingagent_tests::{TestStack, alive};
+
+const T: Duration = Duration::from_secs(5);
+
+fn bev(frame: u64) -> Vec<f32> {
+    (0..256).map(|i| ((i as u64 * 7 + frame * 13) % 17) as f32 / 17.0 - 0.5).collect()
+}
+
+fn command(frame: u64) -> [f32; 3] {
+    let mut c = [0.0; 3];
+    c[(frame % 3) as usize] = 1.0;
+    c
+}
+
+#[test]
+fn three_workers_1000_chained_calls_match_in_process_ort() {
+    let stack = TestStack::new("chain");
+    let up = stack.up();
+    let loaded = stack.load();
+    let mut client = Client::connect(&loaded, ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let (enc, plan, score) = (0, 1, 2);
+
+    let mut ref_enc = OrtModel::load(&stack.path("models/encoder.onnx"), 1).unwrap();
+    let mut ref_plan = OrtModel::load(&stack.path("models/planner.onnx"), 1).unwrap();
+    let mut ref_score = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
+
+    let mut calls = 0;
+    let mut frame = 0u64;
+    while calls < 1000 {
+        let (x, c) = (bev(frame), command(frame));
+        let t = frame * 500_000_000;
+        let e = client.call(enc, frame, t, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
+        // The planner reads the encoder's output in place (no copy) plus its own command.
+        let p = client
+            .call(
+                plan,
+                frame,
+                t,
+                &[Input::Output { tool: enc, sequence: e.out_sequence, tensor: 0 }, Input::f32(&[1, 3], &c)],
+                T,
+            )
+            .unwrap();
+        let s = client
+            .call(score, frame, t, &[Input::Output { tool: plan, sequence: p.out_sequence, tensor: 0 }], T)
+            .unwrap();
+        calls += 3;
+
+        let want_feat = ref_enc.run_f32(&[("bev", &[1, 4, 8, 8], &x)]).unwrap().remove(0).2;
+        let want_traj = ref_plan.run_f32(&[("feat", &[1, 16], &want_feat), ("cmd", &[1, 3], &c)]).unwrap().remove(0).2;
+        let want_score = ref_score.run_f32(&[("traj", &[1, 12], &want_traj)]).unwrap().remove(0).2;
+        assert_eq!(client.output(enc, e.out_sequence).unwrap().f32s(0).unwrap(), &want_feat[..], "frame {frame}");
+        assert_eq!(client.output(plan, p.out_sequence).unwrap().f32s(0).unwrap(), &want_traj[..], "frame {frame}");
+        let got = client.output(score, s.out_sequence).unwrap();
+        assert_eq!(got.f32s(0).unwrap(), &want_score[..], "frame {frame}");
+        assert_eq!(got.header.frame_id, frame);
+        frame += 1;
+    }
+    assert_eq!(client.stats.completed, calls as u64);
+    assert_eq!(client.stats.failed + client.stats.timed_out, 0);
+}
+
+#[test]
+fn a_wrong_shape_gets_an_error_reply_and_the_next_call_succeeds() {
+    let stack = TestStack::new("shape");
+    let up = stack.up();
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let bad = vec![0.0f32; 4 * 8 * 7];
+    let e = client.call(0, 0, 0, &[Input::f32(&[1, 4, 8, 7], &bad)], T).unwrap_err();
+    match &e {
+        CallError::ShapeRejected { tool, message } => {
+            assert_eq!(tool, "demo-encoder");
+            assert!(message.starts_with("input `bev`: expected f32 (B, 4, 8, 8), given f32 (1, 4, 8, 7)"), "{message}");
+        }
+        other => panic!("expected ShapeRejected, got {other}"),
+    }
+    let wrong_dtype = vec![0i64; 256];
+    let e = client
+        .call(
+            0,
+            0,
+            0,
+            &[Input::Tensor {
+                dtype: drivingagent_schemas::DType::I64,
+                dims: &[1, 4, 8, 8],
+                data: bytemuck_bytes(&wrong_dtype),
+            }],
+            T,
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("expected f32 (B, 4, 8, 8), given i64 (1, 4, 8, 8)"), "{e}");
+    // A reference to a sample the worker does not hold.
+    let e = client
+        .call(1, 0, 0, &[Input::Output { tool: 0, sequence: 999, tensor: 0 }, Input::f32(&[1, 3], &[1.0, 0.0, 0.0])], T)
+        .unwrap_err();
+    assert!(matches!(e, CallError::InputMissing { .. }) && e.to_string().contains("sample 999 is not held"), "{e}");
+    // Batch symbols must agree across inputs.
+    let feat = vec![0.0f32; 32];
+    let e = client.call(1, 0, 0, &[Input::f32(&[2, 16], &feat), Input::f32(&[1, 3], &[1.0, 0.0, 0.0])], T).unwrap_err();
+    assert!(e.to_string().contains("`B` is 2 in another input"), "{e}");
+    // The worker kept serving.
+    let ok = client.call(0, 1, 1, &[Input::f32(&[1, 4, 8, 8], &bev(1))], T).unwrap();
+    assert_eq!(client.output(0, ok.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+    // A batch of 3 works too (symbolic B).
+    let x3: Vec<f32> = (0..3).flat_map(bev).collect();
+    let ok = client.call(0, 2, 2, &[Input::f32(&[3, 4, 8, 8], &x3)], T).unwrap();
+    assert_eq!(client.output(0, ok.out_sequence).unwrap().tensor(0).unwrap().0.dims, &[3, 16]);
+}
+
+fn bytemuck_bytes(v: &[i64]) -> &[u8] {
+    // SAFETY: i64 has no padding; any byte view of it is valid.
+    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
+}
+
+#[test]
+fn a_killed_worker_is_restarted_and_in_flight_calls_fail_with_a_typed_error() {
+    let stack = TestStack::new("kill");
+    let up = stack.up();
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let x = bev(0);
+    client.call(0, 0, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
+    let old_pid = client.health(0).unwrap().pid;
+
+    // Calls in flight when the worker dies.
+    let tickets: Vec<_> =
+        (0..4).map(|i| client.submit(0, i, i, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap()).collect();
+    // SAFETY: killing the worker process under test.
+    unsafe { libc::kill(old_pid as i32, libc::SIGKILL) };
+    let t0 = Instant::now();
+    let mut lost = 0;
+    for t in &tickets {
+        match client.wait(t) {
+            Ok(_) => {} // finished before the kill landed
+            Err(CallError::WorkerGone { pid, .. }) => {
+                assert_eq!(pid, old_pid);
+                lost += 1;
+            }
+            Err(CallError::Timeout { .. }) => lost += 1,
+            Err(e) => panic!("unexpected error {e}"),
+        }
+    }
+    assert!(t0.elapsed() < Duration::from_secs(6), "waiting on a dead worker must not hang");
+    up.wait_for_log("restarting demo-encoder", Duration::from_secs(10));
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let new_pid = client.health(0).unwrap().pid;
+    assert_ne!(new_pid, old_pid);
+    for i in 0..20 {
+        let r = client.call(0, 100 + i, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
+        assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+    }
+    eprintln!("{lost} call(s) lost to the kill");
+    assert!(up.log().contains("worker demo-encoder exited"), "{}", up.log());
+}
+
+#[test]
+fn shutdown_leaves_no_worker_and_no_shared_memory_of_the_stack() {
+    let stack = TestStack::new("down");
+    let mut up = stack.up();
+    let pids = {
+        let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+        client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+        client.call(0, 0, 0, &[Input::f32(&[1, 4, 8, 8], &bev(0))], T).unwrap();
+        (0..3).map(|i| client.health(i).unwrap().pid).collect::<Vec<_>>()
+        // the client's node is dropped here
+    };
+    let prefix = format!("da/{}/", stack.name);
+    assert!(!services_under(&prefix).is_empty(), "the stack's services exist while it runs");
+    let status = up.stop();
+    assert!(status.success() || status.code().is_some(), "{status}");
+    for pid in pids {
+        assert!(!alive(pid), "worker {pid} outlived the supervisor");
+    }
+    let left = services_under(&prefix);
+    assert!(left.is_empty(), "services left behind: {left:?}\n{}", up.log());
+}
+
+#[test]
+fn a_corrupt_model_fails_that_workers_start_and_the_supervisor_reports_it() {
+    use drivingagent_runtime::supervisor::{Supervisor, ToolState};
+    let stack = TestStack::new("corrupt");
+    std::fs::write(stack.path("models/scorer.onnx"), b"not an onnx file").unwrap();
+    let loaded = stack.load(); // structurally valid; only the model is broken
+    let lines = std::rc::Rc::new(std::cell::RefCell::new(Vec::<String>::new()));
+    let sink = lines.clone();
+    let mut sup = Supervisor::new(
+        &loaded,
+        &stack.path("stack.ron"),
+        drivingagent_tests::drivingagent_bin(),
+        Box::new(move |l: &str| sink.borrow_mut().push(l.to_string())),
+    )
+    .unwrap();
+    let e = sup.start(Duration::from_secs(30)).unwrap_err();
+    assert!(e.contains("scorer") && e.contains("scorer.onnx"), "{e}");
+    let states = sup.states();
+    assert!(matches!(states[0].1, ToolState::Ready { .. }), "{states:?}");
+    assert!(matches!(&states[2].1, ToolState::FailedStart(m) if m.contains("scorer.onnx")), "{states:?}");
+    assert!(
+        lines.borrow().iter().any(|l| l.starts_with("error: worker scorer failed to start")),
+        "{:?}",
+        lines.borrow()
+    );
+    sup.shutdown();
+}
+
+#[test]
+fn a_profile_that_does_not_match_the_model_stops_the_worker_naming_both_sides() {
+    use drivingagent_runtime::supervisor::Supervisor;
+    let stack = TestStack::new("mismatch");
+    // The profile (and blueprint) say 32 features; the ONNX file has 16.
+    stack.edit(
+        "profiles/encoder.ron",
+        "outputs: [(name: \"feat\", field: \"bev_feat\", dtype: f32, shape: [\"B\", 16])]",
+        "outputs: [(name: \"feat\", field: \"bev_feat\", dtype: f32, shape: [\"B\", 32])]",
+    );
+    stack.edit("profiles/encoder.ron", "output_shape: [\"B\", 16]", "output_shape: [\"B\", 32]");
+    stack.edit(
+        "blueprint.ron",
+        "(name: \"bev_feat\", dtype: f32, shape: [\"B\", 16]",
+        "(name: \"bev_feat\", dtype: f32, shape: [\"B\", 32]",
+    );
+    stack.edit(
+        "profiles/planner.ron",
+        "(name: \"feat\", field: \"bev_feat\", dtype: f32, shape: [\"B\", 16])",
+        "(name: \"feat\", field: \"bev_feat\", dtype: f32, shape: [\"B\", 32])",
+    );
+    let loaded = stack.load();
+    let mut sup = Supervisor::new(
+        &loaded,
+        &stack.path("stack.ron"),
+        drivingagent_tests::drivingagent_bin(),
+        Box::new(|_: &str| {}),
+    )
+    .unwrap();
+    let e = sup.start(Duration::from_secs(30)).unwrap_err();
+    assert!(e.contains("output `feat`: profile says shape (B, 32) but the model says (B, 16)"), "{e}");
+    sup.shutdown();
+}
