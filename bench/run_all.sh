@@ -15,7 +15,8 @@ cd "$root"
 # name|what it measures|expected seconds quick|expected seconds full
 BENCHES=(
   "contracts|validate every shipped contract file|5|5"
-  "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket|60|240"
+  "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket|30|120"
+  "idle|CPU of a supervisor and 4 idle workers|8|15"
 )
 
 quick=0
@@ -115,6 +116,10 @@ bench_transport() {
   local args=(--out "$report" --data "$report/data")
   [[ $quick -eq 1 ]] && args+=(--quick)
   "$bin/drivingagent-bench" transport "${args[@]}"
+}
+
+bench_idle() {
+  "$bin/drivingagent-bench" idle --out "$report" --data "$report/data" --seconds "$([[ $quick -eq 1 ]] && echo 3 || echo 10)"
 }
 
 i=0

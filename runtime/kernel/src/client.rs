@@ -107,7 +107,6 @@ struct ToolHandle {
     name: String,
     inputs: Vec<TensorSpec>,
     input_pub: TensorPublisher,
-    input_seq: u64,
     out: TensorSubscriber,
     cmd: MsgPublisher<Command>,
     done: MsgSubscriber<Completion>,
@@ -159,7 +158,6 @@ impl Client {
                 name: prof.name.clone(),
                 input_pub: TensorPublisher::open(&node, &names.input(&prof.name), input_sizing(sizing), initial + 4096)
                     .map_err(terr)?,
-                input_seq: 0,
                 inputs,
                 out: TensorSubscriber::open(&node, &names.output(&prof.name), sizing).map_err(terr)?,
                 cmd: MsgPublisher::open(&node, &names.command(&prof.name), 16, 0).map_err(terr)?,
@@ -269,22 +267,8 @@ impl Client {
             .collect();
         let mut own_seq = 0;
         if !own.is_empty() {
-            for (i, dtype, dims, data) in &own {
-                let want: usize = dims.iter().product::<u64>() as usize * dtype.size();
-                if want != data.len() {
-                    return Err(CallError::BadCommand {
-                        tool: tool_name,
-                        message: format!("input {i}: {} bytes given for {dtype} {dims:?} ({want} bytes)", data.len()),
-                    });
-                }
-            }
-            let shapes: Vec<(DType, &[u64])> = own.iter().map(|(_, d, dims, _)| (*d, *dims)).collect();
-            let meta = SampleMeta { kind: WireKind::Request, request_id, frame_id, event_time_ns };
-            own_seq = self.tools[tool]
-                .input_pub
-                .publish(meta, &shapes, |k, dst| dst.copy_from_slice(own[k].3))
-                .map_err(|e| CallError::Transport(e.to_string()))?;
-            self.tools[tool].input_seq = own_seq;
+            let tensors: Vec<(DType, &[u64], &[u8])> = own.iter().map(|(_, d, dims, data)| (*d, *dims, *data)).collect();
+            own_seq = self.publish_for(tool, request_id, frame_id, event_time_ns, &tensors)?;
         }
         let mut k = 0u32;
         for (i, inp) in inputs.iter().enumerate() {
@@ -307,6 +291,46 @@ impl Client {
         let ticket = Ticket { request_id, tool };
         self.pending.push(Pending { ticket, deadline: Instant::now() + timeout, timeout, result: None });
         Ok(ticket)
+    }
+
+    /// Write tensors into one sample of a tool's input service without calling the tool; later
+    /// calls name them with [`Input::Published`] (e.g. a frame's sensor tensors, written once
+    /// and read by several calls). Returns the sample's sequence number.
+    pub fn publish(
+        &mut self,
+        tool: usize,
+        frame_id: u64,
+        event_time_ns: u64,
+        tensors: &[(DType, &[u64], &[u8])],
+    ) -> Result<u64, CallError> {
+        self.publish_for(tool, 0, frame_id, event_time_ns, tensors)
+    }
+
+    fn publish_for(
+        &mut self,
+        tool: usize,
+        request_id: u64,
+        frame_id: u64,
+        event_time_ns: u64,
+        tensors: &[(DType, &[u64], &[u8])],
+    ) -> Result<u64, CallError> {
+        let Some(t) = self.tools.get_mut(tool) else { return Err(CallError::UnknownTool(format!("#{tool}"))) };
+        for (i, (dtype, dims, data)) in tensors.iter().enumerate() {
+            let want = dims.iter().product::<u64>() as usize * dtype.size();
+            if want != data.len() {
+                return Err(CallError::BadCommand {
+                    tool: t.name.clone(),
+                    message: format!("tensor {i}: {} bytes given for {dtype} {dims:?} ({want} bytes)", data.len()),
+                });
+            }
+        }
+        let shapes: Vec<(DType, &[u64])> = tensors.iter().map(|(d, dims, _)| (*d, *dims)).collect();
+        let meta = SampleMeta { kind: WireKind::Request, request_id, frame_id, event_time_ns };
+        let seq = t
+            .input_pub
+            .publish(meta, &shapes, |k, dst| dst.copy_from_slice(tensors[k].2))
+            .map_err(|e| CallError::Transport(e.to_string()))?;
+        Ok(seq)
     }
 
     /// Collect completions, expire deadlines, notice dead workers. Never blocks.

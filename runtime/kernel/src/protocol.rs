@@ -86,7 +86,7 @@ pub const FLAG_PADDED: u32 = 1;
 pub struct Completion {
     pub request_id: u64,
     pub out_sequence: u64,
-    /// ONNX Runtime's run, input views to outputs.
+    /// ONNX Runtime's share: creating the input views, the run, extracting the outputs.
     pub compute_ns: u64,
     /// Copying ORT's outputs into the loaned output sample (the one copy rc.15 forces).
     pub copy_ns: u64,

@@ -167,6 +167,8 @@ impl Serving<'_> {
             ));
         }
         self.bindings.clear();
+        // ORT's share of the call: input views, the run, output extraction.
+        let t0 = Instant::now();
         let mut values: Vec<(String, SessionInputValue<'_>)> = Vec::with_capacity(n);
         for (i, spec) in self.spec.inputs.iter().enumerate() {
             let r = cmd.inputs[i];
@@ -220,9 +222,7 @@ impl Serving<'_> {
                 .map_err(|e| fail(Status::ModelError, format!("input `{}`: {e}", spec.name)))?;
             values.push((spec.name.clone(), value));
         }
-        let t0 = Instant::now();
         let outputs = self.model.session.run(values).map_err(|e| fail(Status::ModelError, e.to_string()))?;
-        let compute_ns = t0.elapsed().as_nanos() as u64;
 
         let mut results: Vec<(DType, Vec<u64>, &[u8])> = Vec::with_capacity(self.spec.outputs.len());
         for spec in &self.spec.outputs {
@@ -245,6 +245,7 @@ impl Serving<'_> {
             }
             results.push((spec.dtype, dims, bytes));
         }
+        let compute_ns = t0.elapsed().as_nanos() as u64;
         let t1 = Instant::now();
         let shapes: Vec<(DType, &[u64])> = results.iter().map(|(d, dims, _)| (*d, dims.as_slice())).collect();
         let meta = SampleMeta {

@@ -1,0 +1,67 @@
+//! `drivingagent-bench`: the benchmark programs behind `bench/run_all.sh`. Each subcommand
+//! writes its report section (Markdown + SVG) into `--out` and its raw data into `--data`.
+
+mod benchstack;
+mod idle;
+mod peers;
+mod stats;
+mod svg;
+mod transport;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "drivingagent-bench", about = "DrivingAgent benchmarks")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Call round trip through an ORT worker vs in-process ORT, bare iceoryx2 and a Unix socket.
+    Transport {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
+    /// CPU used by a supervisor and 4 idle workers.
+    Idle {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+    /// (internal) the bare iceoryx2 echo peer.
+    Echo {
+        #[arg(long)]
+        id: String,
+        #[arg(long)]
+        mode: String,
+        #[arg(long)]
+        full_reply: bool,
+    },
+    /// (internal) the Unix-socket model server.
+    UdsServer {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        socket: PathBuf,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
+        Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
+        Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),
+        Cmd::UdsServer { model, socket } => peers::uds_server(&model, &socket),
+    }
+}

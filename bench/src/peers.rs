@@ -1,0 +1,218 @@
+//! The comparison peers of the transport benchmark, each a separate process:
+//! a bare iceoryx2 ping-pong (no header checks, no commands, no model) and the same model call
+//! over a Unix domain socket that copies the payload both ways.
+
+use std::io::{Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use drivingagent_runtime::OrtModel;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use ort::value::TensorRef;
+
+type Svc = ipc::Service;
+
+struct Ends {
+    _node: Node<Svc>,
+    tx: Publisher<Svc, [u64], ()>,
+    rx: Subscriber<Svc, [u64], ()>,
+    notify: Notifier<Svc>,
+    listen: Listener<Svc>,
+}
+
+fn ends(id: &str, me: &str, peer: &str, max_words: usize) -> Result<Ends> {
+    drivingagent_runtime::ipc::init_logging();
+    let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<Svc>()?;
+    let svc = |dir: &str| -> Result<_> {
+        let name: ServiceName = format!("dabench/{id}/{dir}").as_str().try_into()?;
+        Ok(node
+            .service_builder(&name)
+            .publish_subscribe::<[u64]>()
+            .subscriber_max_buffer_size(2)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()?)
+    };
+    let ev = |dir: &str| -> Result<_> {
+        let name: ServiceName = format!("dabench/{id}/{dir}-ev").as_str().try_into()?;
+        Ok(node.service_builder(&name).event().open_or_create()?)
+    };
+    let tx = svc(me)?
+        .publisher_builder()
+        .initial_max_slice_len(max_words.max(8))
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()?;
+    let rx = svc(peer)?.subscriber_builder().buffer_size(2).create()?;
+    let notify = ev(me)?.notifier_builder().create()?;
+    let listen = ev(peer)?.listener_builder().create()?;
+    Ok(Ends { _node: node, tx, rx, notify, listen })
+}
+
+impl Ends {
+    /// Send a sample of `words`, writing `write_words` of it (the rest is not rewritten).
+    fn send(&self, words: usize, write_words: usize, tag: u64, blocking: bool) -> Result<()> {
+        let mut s = self.tx.loan_slice_uninit(words).map_err(|e| anyhow!("loan: {e:?}"))?;
+        let p = s.payload_mut();
+        for w in p.iter_mut().take(write_words.max(1)) {
+            w.write(tag);
+        }
+        // SAFETY: the first `write_words` words are written; the peer reads only word 0 and
+        // the last word, which is treated as an opaque value (any bit pattern is a valid u64,
+        // and the shared memory was zeroed by the OS when it was first mapped).
+        let s = unsafe { s.assume_init() };
+        s.send().map_err(|e| anyhow!("send: {e:?}"))?;
+        if blocking {
+            self.notify.notify().map_err(|e| anyhow!("notify: {e:?}"))?;
+        }
+        Ok(())
+    }
+
+    fn recv(&self, blocking: bool, timeout: Duration) -> Result<iceoryx2::sample::Sample<Svc, [u64], ()>> {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.rx.receive().map_err(|e| anyhow!("receive: {e:?}"))? {
+                return Ok(s);
+            }
+            if t0.elapsed() > timeout {
+                return Err(anyhow!("no reply within {timeout:?}"));
+            }
+            if blocking {
+                let _ = self.listen.timed_wait(|_| {}, Duration::from_millis(10));
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+    }
+}
+
+/// The echo peer (run as `drivingagent-bench echo`): answers each ping with a 1-word pong, or
+/// with a pong as large as the ping, written once (`full_reply`).
+pub fn echo_server(id: &str, blocking: bool, full_reply: bool) -> Result<()> {
+    let e = ends(id, "pong", "ping", 1 << 20)?;
+    loop {
+        let s = e.recv(blocking, Duration::from_secs(3600))?;
+        let words = s.payload();
+        let tag = words[0];
+        let last = words[words.len() - 1];
+        std::hint::black_box(last);
+        let n = words.len();
+        drop(s);
+        if tag == u64::MAX {
+            return Ok(());
+        }
+        let (reply, write) = if full_reply { (n, n) } else { (1, 1) };
+        e.send(reply, write, tag, blocking)?;
+    }
+}
+
+/// The caller side of the bare ping-pong.
+pub struct BareClient {
+    ends: Ends,
+    blocking: bool,
+    tag: u64,
+}
+
+impl BareClient {
+    pub fn connect(id: &str, blocking: bool) -> Result<BareClient> {
+        let ends = ends(id, "ping", "pong", 1 << 20)?;
+        let mut c = BareClient { ends, blocking, tag: 0 };
+        // The peer may not be listening yet: ping until it answers.
+        let t0 = Instant::now();
+        loop {
+            c.tag += 1;
+            c.ends.send(1, 1, c.tag, true)?;
+            if c.ends.recv(true, Duration::from_millis(100)).is_ok() {
+                break;
+            }
+            if t0.elapsed() > Duration::from_secs(10) {
+                return Err(anyhow!("the echo peer did not answer within 10 s"));
+            }
+        }
+        // Drain stragglers of the handshake.
+        std::thread::sleep(Duration::from_millis(20));
+        while c.ends.rx.receive().ok().flatten().is_some() {}
+        Ok(c)
+    }
+
+    /// One round trip with a `bytes` ping; `rewrite` writes every byte of it, else only its
+    /// first word (the payload is "not rewritten").
+    pub fn round_trip(&mut self, bytes: usize, rewrite: bool) -> Result<Duration> {
+        let words = bytes.div_ceil(8).max(1);
+        self.tag += 1;
+        let t0 = Instant::now();
+        self.ends.send(words, if rewrite { words } else { 1 }, self.tag, self.blocking)?;
+        let s = self.ends.recv(self.blocking, Duration::from_secs(10))?;
+        let dt = t0.elapsed();
+        if s.payload()[0] != self.tag {
+            return Err(anyhow!("pong {} for ping {}", s.payload()[0], self.tag));
+        }
+        Ok(dt)
+    }
+
+    pub fn stop(&mut self) {
+        let _ = self.ends.send(1, 1, u64::MAX, true);
+    }
+}
+
+/// The Unix-socket peer (run as `drivingagent-bench uds-server`): reads
+/// `[u64 byte length][f32 payload]`, runs the model on a `[1, N]` view of it, writes back
+/// `[u64 byte length][f32 outputs]`. Each direction copies the payload through the kernel.
+pub fn uds_server(model: &Path, socket: &Path) -> Result<()> {
+    let mut m = OrtModel::load(model, 1)?;
+    let _ = std::fs::remove_file(socket);
+    let listener = UnixListener::bind(socket).with_context(|| format!("bind {}", socket.display()))?;
+    let (mut stream, _) = listener.accept()?;
+    let mut buf: Vec<f32> = Vec::new();
+    loop {
+        let mut len = [0u8; 8];
+        if stream.read_exact(&mut len).is_err() {
+            return Ok(()); // client closed
+        }
+        let n = u64::from_le_bytes(len) as usize / 4;
+        buf.resize(n, 0.0);
+        stream.read_exact(bytemuck::cast_slice_mut(&mut buf))?;
+        let input = TensorRef::from_array_view(([1usize, n], &buf[..]))?;
+        let outputs = m.session.run(ort::inputs!["x" => input])?;
+        let (_, y) = outputs["y"].try_extract_tensor::<f32>()?;
+        let bytes: &[u8] = bytemuck::cast_slice(y);
+        stream.write_all(&(bytes.len() as u64).to_le_bytes())?;
+        stream.write_all(bytes)?;
+    }
+}
+
+pub struct UdsClient {
+    stream: UnixStream,
+    reply: Vec<u8>,
+}
+
+impl UdsClient {
+    pub fn connect(socket: &Path) -> Result<UdsClient> {
+        let t0 = Instant::now();
+        loop {
+            match UnixStream::connect(socket) {
+                Ok(stream) => return Ok(UdsClient { stream, reply: Vec::new() }),
+                Err(_) if t0.elapsed() < Duration::from_secs(20) => std::thread::sleep(Duration::from_millis(10)),
+                Err(e) => return Err(anyhow!("cannot connect to {}: {e}", socket.display())),
+            }
+        }
+    }
+
+    /// One call: send the payload (copied into the socket), read the outputs (copied out).
+    pub fn round_trip(&mut self, payload: &[f32]) -> Result<Duration> {
+        let bytes: &[u8] = bytemuck::cast_slice(payload);
+        let t0 = Instant::now();
+        self.stream.write_all(&(bytes.len() as u64).to_le_bytes())?;
+        self.stream.write_all(bytes)?;
+        let mut len = [0u8; 8];
+        self.stream.read_exact(&mut len)?;
+        self.reply.resize(u64::from_le_bytes(len) as usize, 0);
+        self.stream.read_exact(&mut self.reply)?;
+        Ok(t0.elapsed())
+    }
+}

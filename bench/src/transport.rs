@@ -1,0 +1,538 @@
+//! The transport benchmark: call round trip through an ORT worker, against the same model run
+//! in-process, a bare iceoryx2 ping-pong and a Unix-socket call that copies; plus a 3-tool chain.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use drivingagent_runtime::supervisor::Supervisor;
+use drivingagent_runtime::{Client, ClientSettings, Input, OrtModel};
+use drivingagent_schemas::{DType, load_stack};
+use ort::value::TensorRef;
+
+use crate::benchstack::{Kind, ToolDef, write_stack};
+use crate::peers::{BareClient, UdsClient};
+use crate::stats::{Recorder, Summary, human_bytes, us};
+use crate::svg::{Series, loglog};
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    pub quick: bool,
+}
+
+const SIZES: [usize; 5] = [8, 4 << 10, 256 << 10, 4 << 20, 16 << 20];
+const T: Duration = Duration::from_secs(10);
+
+/// Warm-up calls before timing: enough to cycle through every sample of a publisher's pool
+/// once, so first-touch page faults of fresh shared memory are not timed.
+fn warmup(iters: usize) -> usize {
+    (iters / 10).max(48)
+}
+
+fn iterations(bytes: usize, quick: bool) -> usize {
+    let n = match bytes {
+        b if b <= 256 << 10 => 2000,
+        b if b <= 4 << 20 => 300,
+        _ => 100,
+    };
+    if quick { (n / 10).max(20) } else { n }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Mode {
+    Spin,
+    Block,
+}
+
+impl Mode {
+    fn name(self) -> &'static str {
+        match self {
+            Mode::Spin => "spin",
+            Mode::Block => "blocking",
+        }
+    }
+}
+
+struct Row {
+    mode: Mode,
+    kind: Kind,
+    bytes: usize,
+    ours: Summary,
+    ours_written: Summary,
+    inproc: Summary,
+    copy_us: f64,
+    /// Per call: round trip − the worker's own ORT time for that call.
+    per_call_overhead: Summary,
+    bare: Summary,
+    bare_written: Summary,
+    uds: Option<Summary>,
+}
+
+impl Row {
+    /// Round trip p50 − in-process run p50 (the issue's definition; noisy where compute dominates).
+    fn overhead(&self) -> f64 {
+        self.ours.p50 - self.inproc.p50
+    }
+    /// Per-call overhead p50: each call's round trip − that call's ORT time in the worker.
+    fn call_overhead(&self) -> f64 {
+        self.per_call_overhead.p50
+    }
+    fn uds_overhead(&self) -> Option<f64> {
+        self.uds.map(|u| u.p50 - self.inproc.p50)
+    }
+}
+
+fn pin_self(core: usize) {
+    let _ = drivingagent_runtime::worker::pin_to_cores(&[core]);
+}
+
+/// Cores for (client, worker): apart when the machine has two or more.
+fn cores() -> (Vec<usize>, Vec<usize>) {
+    // Online CPUs, not `available_parallelism` (which shrinks once this process is pinned).
+    // SAFETY: sysconf has no preconditions.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    if n >= 2 { (vec![0], vec![1]) } else { (vec![], vec![]) }
+}
+
+fn spawn_peer(args: &[&str], pin: &[usize]) -> Result<Child> {
+    let exe = std::env::current_exe()?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args);
+    if let Some(&core) = pin.first() {
+        // SAFETY: sched_setaffinity in the child before exec only touches the child.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(move || {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(core, &mut set);
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+                Ok(())
+            });
+        }
+    }
+    Ok(cmd.spawn()?)
+}
+
+fn drivingagent_exe() -> Result<PathBuf> {
+    let exe = std::env::current_exe()?.with_file_name("drivingagent");
+    if exe.is_file() { Ok(exe) } else { Err(anyhow!("`{}` not found: build the workspace binaries first", exe.display())) }
+}
+
+fn pattern(n: usize) -> Vec<f32> {
+    (0..n).map(|i| ((i % 19) as f32) - 9.0).collect()
+}
+
+/// A running single-stack setup: supervisor (in this process), client.
+struct Running {
+    sup: Supervisor,
+    client: Client,
+    dir: PathBuf,
+}
+
+fn start(dir: &Path, name: &str, tools: &[ToolDef], mode: Mode, log: &mut String) -> Result<Running> {
+    let (_, worker_cores) = cores();
+    let spin_us = if mode == Mode::Spin { 2_000_000 } else { 0 };
+    let path = write_stack(dir, name, tools, spin_us, &worker_cores)?;
+    let stack = load_stack(&path, None).map_err(|d| anyhow!("{d}"))?;
+    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
+    let sink = lines.clone();
+    let mut sup = Supervisor::new(&stack, &path, drivingagent_exe()?, Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))))
+        .map_err(|e| anyhow!(e))?;
+    sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
+    let spin = if mode == Mode::Spin { Duration::from_secs(2) } else { Duration::ZERO };
+    let mut client = Client::connect(&stack, ClientSettings { spin, max_in_flight: 8 })?;
+    client.wait_ready(Duration::from_secs(30))?;
+    log.push_str(&lines.borrow());
+    Ok(Running { sup, client, dir: dir.to_path_buf() })
+}
+
+fn inproc(model: &mut OrtModel, data: &[f32], iters: usize) -> Result<Summary> {
+    let mut r = Recorder::default();
+    // The same ORT work the worker times: input view, run, output extraction.
+    for i in 0..iters + warmup(iters) {
+        let t0 = Instant::now();
+        let input = TensorRef::from_array_view(([1usize, data.len()], data))?;
+        let out = model.session.run(ort::inputs!["x" => input])?;
+        let (_, y) = out["y"].try_extract_tensor::<f32>()?;
+        std::hint::black_box(y);
+        let dt = t0.elapsed();
+        drop(out);
+        if i >= warmup(iters) {
+            r.record_ns(dt.as_nanos() as u64);
+        }
+    }
+    Ok(r.summary())
+}
+
+/// Our call at one payload size, with the in-process baseline (the stack is up, no peer runs).
+fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: bool) -> Result<Row> {
+    let n = (bytes / 4).max(2);
+    let data = pattern(n);
+    let dims = [1u64, n as u64];
+    let iters = iterations(bytes, quick);
+    let warm = warmup(iters);
+    let c = &mut run.client;
+
+    // Payload written once: every call names the same input sample.
+    let seq = c.publish(0, 0, 0, &[(DType::F32, &dims, bytemuck::cast_slice(&data))])?;
+    let (mut ours, mut copies, mut per_call) = (Recorder::default(), Recorder::default(), Recorder::default());
+    for i in 0..iters + warm {
+        let t0 = Instant::now();
+        let out = c.call(0, i as u64, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
+        let dt = t0.elapsed().as_nanos() as u64;
+        if i >= warm {
+            ours.record_ns(dt);
+            copies.record_ns(out.copy_ns);
+            per_call.record_ns(dt.saturating_sub(out.compute_ns));
+        }
+    }
+    // Check the answer: the transport must not change what the model computes.
+    let out = c.call(0, 0, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
+    let got = c.output(0, out.out_sequence).ok_or_else(|| anyhow!("output sample not held"))?.f32s(0)?.to_vec();
+    let want: Vec<f32> = match kind {
+        Kind::ReduceSum => vec![data.iter().sum()],
+        Kind::Relu => data.iter().map(|v| v.max(0.0)).collect(),
+    };
+    let close = got.len() == want.len() && got.iter().zip(&want).all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs().max(1.0));
+    if !close {
+        return Err(anyhow!("{} at {}: worker output differs from the expected values", kind.name(), human_bytes(bytes)));
+    }
+    // Payload written into the loaned input sample on every call.
+    let mut written = Recorder::default();
+    for i in 0..iters + warm {
+        let t0 = Instant::now();
+        c.call(0, i as u64, 0, &[Input::f32(&dims, &data)], T)?;
+        if i >= warm {
+            written.record_ns(t0.elapsed().as_nanos() as u64);
+        }
+    }
+    let mut model = OrtModel::load(&run.dir.join(format!("models/{}.onnx", kind.name())), 1)?;
+    let inproc = inproc(&mut model, &data, iters)?;
+    Ok(Row {
+        mode,
+        kind,
+        bytes,
+        ours: ours.summary(),
+        ours_written: written.summary(),
+        inproc,
+        copy_us: copies.summary().p50,
+        per_call_overhead: per_call.summary(),
+        bare: Summary::default(),
+        bare_written: Summary::default(),
+        uds: None,
+    })
+}
+
+/// The bare iceoryx2 ping-pong at one size (no stack runs).
+fn measure_bare(bare: &mut BareClient, bytes: usize, quick: bool) -> Result<(Summary, Summary)> {
+    let iters = iterations(bytes, quick);
+    let (mut b, mut bw) = (Recorder::default(), Recorder::default());
+    for i in 0..iters + warmup(iters) {
+        let d = bare.round_trip(bytes, false)?;
+        let dw = bare.round_trip(bytes, true)?;
+        if i >= warmup(iters) {
+            b.record_ns(d.as_nanos() as u64);
+            bw.record_ns(dw.as_nanos() as u64);
+        }
+    }
+    Ok((b.summary(), bw.summary()))
+}
+
+/// The Unix-socket call at one size (no stack or echo peer runs).
+fn measure_uds(uds: &mut UdsClient, bytes: usize, quick: bool) -> Result<Summary> {
+    let data = pattern((bytes / 4).max(2));
+    let iters = iterations(bytes, quick);
+    let mut r = Recorder::default();
+    for i in 0..iters + warmup(iters) {
+        let d = uds.round_trip(&data)?;
+        if i >= warmup(iters) {
+            r.record_ns(d.as_nanos() as u64);
+        }
+    }
+    Ok(r.summary())
+}
+
+struct ChainRow {
+    bytes: usize,
+    chain: Summary,
+    inproc_us: f64,
+    copy_us: f64,
+}
+
+fn measure_chain(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<ChainRow>> {
+    let tools = [
+        ToolDef { name: "chain-a".into(), kind: Kind::Relu, input_field: "x".into(), output_field: "a".into() },
+        ToolDef { name: "chain-b".into(), kind: Kind::Relu, input_field: "a".into(), output_field: "b".into() },
+        ToolDef { name: "chain-c".into(), kind: Kind::ReduceSum, input_field: "b".into(), output_field: "c".into() },
+    ];
+    let mut run = start(dir, &format!("bench{}chain", std::process::id()), &tools, Mode::Block, log)?;
+    let mut rows = Vec::new();
+    for bytes in [8usize, 4 << 20] {
+        let n = (bytes / 4).max(2);
+        let data = pattern(n);
+        let dims = [1u64, n as u64];
+        let iters = iterations(bytes, quick);
+        let c = &mut run.client;
+        let seq = c.publish(0, 0, 0, &[(DType::F32, &dims, bytemuck::cast_slice(&data))])?;
+        let (mut r, mut copies) = (Recorder::default(), Recorder::default());
+        for i in 0..iters + warmup(iters) {
+            let t0 = Instant::now();
+            let a = c.call(0, i as u64, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
+            let b = c.call(1, i as u64, 0, &[Input::Output { tool: 0, sequence: a.out_sequence, tensor: 0 }], T)?;
+            let _ = c.call(2, i as u64, 0, &[Input::Output { tool: 1, sequence: b.out_sequence, tensor: 0 }], T)?;
+            let dt = t0.elapsed();
+            if i >= warmup(iters) {
+                r.record_ns(dt.as_nanos() as u64);
+                copies.record_ns(a.copy_ns + b.copy_ns);
+            }
+        }
+        let mut inproc_us = 0.0;
+        let relu_out: Vec<f32> = data.iter().map(|v| v.max(0.0)).collect();
+        for (name, input) in [("chain-a", &data), ("chain-b", &relu_out), ("chain-c", &relu_out)] {
+            let mut m = OrtModel::load(&run.dir.join(format!("models/{name}.onnx")), 1)?;
+            inproc_us += inproc(&mut m, input, iters)?.p50;
+        }
+        rows.push(ChainRow { bytes, chain: r.summary(), inproc_us, copy_us: copies.summary().p50 });
+    }
+    run.sup.shutdown();
+    Ok(rows)
+}
+
+pub fn run(opts: &Opts) -> Result<()> {
+    std::fs::create_dir_all(&opts.data)?;
+    let tmp = tempfile::tempdir()?;
+    let (client_cores, worker_cores) = cores();
+    if let Some(&c) = client_cores.first() {
+        pin_self(c);
+    }
+    let mut log = String::new();
+    let mut rows = Vec::new();
+    // Each phase runs alone, so that no spinning peer steals the core of the one measured.
+    for mode in [Mode::Spin, Mode::Block] {
+        for kind in [Kind::ReduceSum, Kind::Relu] {
+            eprintln!("transport: {} {}", mode.name(), kind.name());
+            let dir = tmp.path().join(format!("{}-{}", mode.name(), kind.name()));
+            let tools = [ToolDef { name: kind.name().into(), kind, input_field: "x".into(), output_field: "y".into() }];
+            let mut run = start(&dir, &format!("bench{}{}{}", std::process::id(), mode.name(), kind.name()), &tools, mode, &mut log)?;
+            let first = rows.len();
+            for bytes in SIZES {
+                let row = measure_ours(&mut run, kind, mode, bytes, opts.quick)
+                    .with_context(|| format!("{} {} {}", mode.name(), kind.name(), human_bytes(bytes)))?;
+                rows.push(row);
+            }
+            run.sup.shutdown();
+            drop(run);
+
+            let id = format!("{}-{}-{}", std::process::id(), mode.name(), kind.name());
+            let mut echo_args = vec!["echo", "--id", &id, "--mode", mode.name()];
+            if kind == Kind::Relu {
+                echo_args.push("--full-reply");
+            }
+            let mut echo = spawn_peer(&echo_args, &worker_cores)?;
+            let mut bare = BareClient::connect(&id, mode == Mode::Block)?;
+            for (k, bytes) in SIZES.into_iter().enumerate() {
+                let (b, bw) = measure_bare(&mut bare, bytes, opts.quick)?;
+                rows[first + k].bare = b;
+                rows[first + k].bare_written = bw;
+            }
+            bare.stop();
+            let _ = echo.wait();
+
+            if mode == Mode::Block {
+                let socket = dir.join("uds.sock");
+                let model = dir.join(format!("models/{}.onnx", kind.name()));
+                let mut peer = spawn_peer(&["uds-server", "--model", model.to_str().unwrap(), "--socket", socket.to_str().unwrap()], &worker_cores)?;
+                let mut uds = UdsClient::connect(&socket)?;
+                for (k, bytes) in SIZES.into_iter().enumerate() {
+                    rows[first + k].uds = Some(measure_uds(&mut uds, bytes, opts.quick)?);
+                }
+                drop(uds);
+                let _ = peer.wait();
+            }
+            for r in &rows[first..] {
+                eprintln!(
+                    "  {:>8}: ours p50 {} us, in-process {} us, per-call overhead {} us, bare {} us{}",
+                    human_bytes(r.bytes),
+                    us(r.ours.p50),
+                    us(r.inproc.p50),
+                    us(r.per_call_overhead.p50),
+                    us(r.bare.p50),
+                    r.uds.map_or(String::new(), |u| format!(", socket {} us", us(u.p50)))
+                );
+            }
+        }
+    }
+    eprintln!("transport: chain");
+    let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
+    write_report(opts, &rows, &chain)?;
+    std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
+    Ok(())
+}
+
+fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
+    let mut csv = String::from("mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n");
+    for r in rows {
+        writeln!(
+            csv,
+            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
+            r.mode.name(),
+            r.kind.name(),
+            r.bytes,
+            r.ours.p50,
+            r.ours.p99,
+            r.ours.p999,
+            r.ours.min,
+            r.ours.max,
+            r.ours_written.p50,
+            r.inproc.p50,
+            r.overhead(),
+            r.copy_us,
+            r.bare.p50,
+            r.bare.p99,
+            r.bare_written.p50,
+            r.uds.map_or(String::new(), |u| format!("{:.3}", u.p50)),
+            r.uds.map_or(String::new(), |u| format!("{:.3}", u.p99)),
+            r.uds_overhead().map_or(String::new(), |u| format!("{u:.3}")),
+            r.ours.n
+        )?;
+    }
+    std::fs::write(opts.data.join("transport.csv"), csv)?;
+
+    let mut md = String::from("## Transport: call round trip through an ORT worker\n\n");
+    md += &format!(
+        "Command: `drivingagent-bench transport{}` (part of `bench/run_all.sh`). Raw data: `data/transport.csv`.\n\n",
+        if opts.quick { " --quick" } else { "" }
+    );
+    md += "One worker process runs a model on a `[1, N]` f32 tensor; the client (this process) and the worker are pinned to different cores. \
+**ours** = call round trip with the input written once into shared memory and named by each call (what a zero-copy producer does); \
+**ours, written** = the client also writes the payload into the loaned sample on every call. \
+**in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call. \
+**bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu). \
+**socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
+**output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
+    for mode in [Mode::Spin, Mode::Block] {
+        md += &format!("### {} mode\n\n", mode.name());
+        md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        for r in rows.iter().filter(|r| r.mode == mode) {
+            md += &format!(
+                "| {} | {} | {} | {} / {} | {}–{} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                r.kind.name(),
+                human_bytes(r.bytes),
+                us(r.ours.p50),
+                us(r.ours.p99),
+                us(r.ours.p999),
+                us(r.ours.min),
+                us(r.ours.max),
+                us(r.inproc.p50),
+                us(r.overhead()),
+                us(r.call_overhead()),
+                us(r.copy_us),
+                us(r.bare.p50),
+                us(r.bare_written.p50),
+                us(r.ours_written.p50),
+                r.uds.map_or("–".into(), |u| us(u.p50)),
+                r.uds_overhead().map_or("–".into(), us),
+            );
+        }
+        md += "\n";
+    }
+    // Targets, judged on this run's numbers.
+    md += "### Targets (this run)\n\n| target | measured | verdict |\n|---|---|---|\n";
+    let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
+    for mode in [Mode::Spin, Mode::Block] {
+        let rs: Vec<&Row> = rows.iter().filter(|r| r.mode == mode && r.kind == Kind::ReduceSum).collect();
+        for (what, f) in [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)] {
+            let worst = rs.iter().map(|r| f(r) / r.bare.p50).fold(f64::MIN, f64::max);
+            md += &format!(
+                "| {} mode: {what} ≤ 3× the bare round trip (ReduceSum, every size) | worst ratio {:.2}× | {} |\n",
+                mode.name(),
+                worst,
+                verdict(worst <= 3.0)
+            );
+            if let (Some(small), Some(big)) = (rs.iter().find(|r| r.bytes == 8), rs.iter().find(|r| r.bytes == 16 << 20)) {
+                let ratio = f(big) / f(small);
+                md += &format!(
+                    "| {} mode: {what} at 16 MiB within 1.5× of 8 B (ReduceSum) | {} µs vs {} µs = {:.2}× | {} |\n",
+                    mode.name(),
+                    us(f(big)),
+                    us(f(small)),
+                    ratio,
+                    verdict(ratio <= 1.5)
+                );
+            }
+        }
+        let relu16 = rows.iter().find(|r| r.mode == mode && r.kind == Kind::Relu && r.bytes == 16 << 20);
+        let rs16 = rs.iter().find(|r| r.bytes == 16 << 20);
+        if let (Some(relu), Some(rsum)) = (relu16, rs16) {
+            md += &format!(
+                "| {} mode: Relu's extra per-call overhead at 16 MiB is the named output copy | extra {} µs, output copy {} µs | {} |\n",
+                mode.name(),
+                us(relu.call_overhead() - rsum.call_overhead()),
+                us(relu.copy_us),
+                if (relu.call_overhead() - rsum.call_overhead()) <= relu.copy_us * 1.5 { "explained" } else { "**not explained by the copy alone**" }
+            );
+        }
+    }
+    if let Some(r) = rows.iter().find(|r| r.mode == Mode::Block && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
+        && let Some(u) = r.uds_overhead()
+    {
+        let ratio = u / r.call_overhead();
+        md += &format!(
+            "| socket-copy overhead ≥ 50× our per-call overhead at 16 MiB (ReduceSum, blocking) | {} µs vs {} µs = {:.0}× | {} |\n",
+            us(u),
+            us(r.call_overhead()),
+            ratio,
+            verdict(ratio >= 50.0)
+        );
+    }
+    md += "\n";
+    if !chain.is_empty() {
+        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum, blocking mode)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process. The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| intermediate | chain p50 | p99 | in-process sum | overhead | output copies (A+B) |\n|---|---|---|---|---|---|\n";
+        for c in chain {
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {} |\n",
+                human_bytes(c.bytes),
+                us(c.chain.p50),
+                us(c.chain.p99),
+                us(c.inproc_us),
+                us(c.chain.p50 - c.inproc_us),
+                us(c.copy_us)
+            );
+        }
+        if let [small, big] = chain {
+            let o_s = small.chain.p50 - small.inproc_us;
+            let o_b = big.chain.p50 - big.inproc_us;
+            md += &format!(
+                "\nChain overhead at 4 MiB is {:.2}× the overhead at 8 B; {} µs of the {} µs difference are the two named output copies.\n",
+                o_b / o_s,
+                us(big.copy_us - small.copy_us),
+                us(o_b - o_s)
+            );
+        }
+        md += "\n";
+    }
+    // Plot: round trip vs payload.
+    for mode in [Mode::Spin, Mode::Block] {
+        let mut series = Vec::new();
+        for kind in [Kind::ReduceSum, Kind::Relu] {
+            let pts = |f: &dyn Fn(&Row) -> f64| -> Vec<(f64, f64)> {
+                rows.iter().filter(|r| r.mode == mode && r.kind == kind).map(|r| (r.bytes as f64, f(r))).collect()
+            };
+            series.push(Series { name: format!("ours {}", kind.name()), points: pts(&|r| r.ours.p50) });
+            series.push(Series { name: format!("bare {}", kind.name()), points: pts(&|r| r.bare.p50) });
+            if mode == Mode::Block {
+                series.push(Series { name: format!("socket {}", kind.name()), points: pts(&|r| r.uds.map_or(0.0, |u| u.p50)) });
+            }
+            series.push(Series { name: format!("in-process {}", kind.name()), points: pts(&|r| r.inproc.p50) });
+        }
+        let svg = loglog(&format!("Round trip vs payload ({} mode), p50", mode.name()), "payload", "µs", &series, |x| human_bytes(x as usize));
+        let file = format!("transport-{}.svg", mode.name());
+        std::fs::write(opts.out.join(&file), svg)?;
+        md += &format!("![round trip, {} mode]({file})\n\n", mode.name());
+    }
+    std::fs::write(opts.out.join("transport.md"), md)?;
+    Ok(())
+}
