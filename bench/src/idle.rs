@@ -8,7 +8,7 @@ use anyhow::{Result, anyhow};
 use drivingagent_runtime::{Client, ClientSettings};
 use drivingagent_schemas::load_stack;
 
-use crate::benchstack::{Kind, ToolDef, write_stack};
+use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
 
 pub struct Opts {
     pub out: PathBuf,
@@ -29,10 +29,15 @@ pub fn run(opts: &Opts) -> Result<()> {
     std::fs::create_dir_all(&opts.data)?;
     let tmp = tempfile::tempdir()?;
     let tools: Vec<ToolDef> = (0..4)
-        .map(|i| ToolDef { name: format!("idle-{i}"), kind: Kind::ReduceSum, input_field: format!("x{i}"), output_field: format!("y{i}") })
+        .map(|i| ToolDef {
+            name: format!("idle-{i}"),
+            kind: Kind::ReduceSum,
+            input_field: format!("x{i}"),
+            output_field: format!("y{i}"),
+        })
         .collect();
     // Default worker settings: spin 50 µs, then block; heartbeat every 200 ms.
-    let path = write_stack(tmp.path(), &format!("idle{}", std::process::id()), &tools, 50, &[])?;
+    let path = write_stack(tmp.path(), &format!("idle{}", std::process::id()), &tools, &StackOpts::default())?;
     let exe = std::env::current_exe()?.with_file_name("drivingagent");
     let log = tmp.path().join("up.log");
     let mut sup = Command::new(&exe)
@@ -73,7 +78,11 @@ pub fn run(opts: &Opts) -> Result<()> {
             md += &format!("| {name} (pid {pid}) | {ticks} | {pct:.2} |\n");
             csv += &format!("{name},{pid},{ticks},{pct:.4}\n");
         }
-        md += &format!("| **total** | | **{total:.2}** |\n\nTarget: < 1 % of one core in total — **{}** (clock tick resolution: {:.2} % over this window).\n", if total < 1.0 { "met" } else { "not met" }, 100.0 / hz / wall);
+        md += &format!(
+            "| **total** | | **{total:.2}** |\n\nTarget: < 1 % of one core in total — **{}** (clock tick resolution: {:.2} % over this window).\n",
+            if total < 1.0 { "met" } else { "not met" },
+            100.0 / hz / wall
+        );
         std::fs::write(opts.data.join("idle.csv"), csv)?;
         Ok(md)
     })();

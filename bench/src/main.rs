@@ -1,7 +1,6 @@
 //! `drivingagent-bench`: the benchmark programs behind `bench/run_all.sh`. Each subcommand
 //! writes its report section (Markdown + SVG) into `--out` and its raw data into `--data`.
 
-mod benchstack;
 mod idle;
 mod peers;
 mod stats;

@@ -42,7 +42,13 @@ pub struct Summary {
 
 /// Format microseconds with a sensible number of digits.
 pub fn us(v: f64) -> String {
-    if v.abs() >= 1000.0 { format!("{:.0}", v) } else if v.abs() >= 10.0 { format!("{:.1}", v) } else { format!("{:.2}", v) }
+    if v.abs() >= 1000.0 {
+        format!("{:.0}", v)
+    } else if v.abs() >= 10.0 {
+        format!("{:.1}", v)
+    } else {
+        format!("{:.2}", v)
+    }
 }
 
 pub fn human_bytes(b: usize) -> String {

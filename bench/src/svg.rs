@@ -20,7 +20,9 @@ pub fn loglog(title: &str, x_label: &str, y_label: &str, series: &[Series], x_ti
         y1 = y1.max(y);
     }
     if x0 > x1 {
-        return format!("<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='60'><text x='10' y='30'>{title}: no data</text></svg>");
+        return format!(
+            "<svg xmlns='http://www.w3.org/2000/svg' width='{w}' height='60'><text x='10' y='30'>{title}: no data</text></svg>"
+        );
     }
     let (lx0, lx1) = (x0.log10(), (x1.log10()).max(x0.log10() + 1e-9));
     let (ly0, ly1) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
@@ -34,7 +36,13 @@ pub fn loglog(title: &str, x_label: &str, y_label: &str, series: &[Series], x_ti
     let mut d = ly0;
     while d <= ly1 + 1e-9 {
         let y = h - mb - (d - ly0) / (ly1 - ly0) * (h - mt - mb);
-        s += &format!("<line x1='{ml}' x2='{}' y1='{y}' y2='{y}' stroke='#ddd'/><text x='{}' y='{}' text-anchor='end'>{}</text>\n", w - mr, ml - 6.0, y + 4.0, fmt_decade(d));
+        s += &format!(
+            "<line x1='{ml}' x2='{}' y1='{y}' y2='{y}' stroke='#ddd'/><text x='{}' y='{}' text-anchor='end'>{}</text>\n",
+            w - mr,
+            ml - 6.0,
+            y + 4.0,
+            fmt_decade(d)
+        );
         d += 1.0;
     }
     // x ticks at the data's x values
@@ -43,20 +51,40 @@ pub fn loglog(title: &str, x_label: &str, y_label: &str, series: &[Series], x_ti
     xs.dedup();
     for x in xs {
         let xp = px(x);
-        s += &format!("<line x1='{xp}' x2='{xp}' y1='{mt}' y2='{}' stroke='#eee'/><text x='{xp}' y='{}' text-anchor='middle'>{}</text>\n", h - mb, h - mb + 16.0, x_tick(x));
+        s += &format!(
+            "<line x1='{xp}' x2='{xp}' y1='{mt}' y2='{}' stroke='#eee'/><text x='{xp}' y='{}' text-anchor='middle'>{}</text>\n",
+            h - mb,
+            h - mb + 16.0,
+            x_tick(x)
+        );
     }
     s += &format!("<text x='{}' y='{}' text-anchor='middle'>{x_label}</text>\n", (w - mr + ml) / 2.0, h - 8.0);
-    s += &format!("<text transform='translate(16,{}) rotate(-90)' text-anchor='middle'>{y_label}</text>\n", (h - mb + mt) / 2.0);
+    s += &format!(
+        "<text transform='translate(16,{}) rotate(-90)' text-anchor='middle'>{y_label}</text>\n",
+        (h - mb + mt) / 2.0
+    );
     for (i, se) in series.iter().enumerate() {
         let c = COLORS[i % COLORS.len()];
-        let path: Vec<String> = se.points.iter().filter(|p| p.0 > 0.0 && p.1 > 0.0).map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
+        let path: Vec<String> = se
+            .points
+            .iter()
+            .filter(|p| p.0 > 0.0 && p.1 > 0.0)
+            .map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y)))
+            .collect();
         s += &format!("<polyline fill='none' stroke='{c}' stroke-width='2' points='{}'/>\n", path.join(" "));
         for p in &path {
             let (a, b) = p.split_once(',').unwrap();
             s += &format!("<circle cx='{a}' cy='{b}' r='3' fill='{c}'/>\n");
         }
         let ly = mt + 16.0 * i as f64 + 10.0;
-        s += &format!("<line x1='{}' x2='{}' y1='{ly}' y2='{ly}' stroke='{c}' stroke-width='2'/><text x='{}' y='{}'>{}</text>\n", w - mr + 10.0, w - mr + 30.0, w - mr + 35.0, ly + 4.0, escape(&se.name));
+        s += &format!(
+            "<line x1='{}' x2='{}' y1='{ly}' y2='{ly}' stroke='{c}' stroke-width='2'/><text x='{}' y='{}'>{}</text>\n",
+            w - mr + 10.0,
+            w - mr + 30.0,
+            w - mr + 35.0,
+            ly + 4.0,
+            escape(&se.name)
+        );
     }
     s + "</svg>\n"
 }

@@ -12,10 +12,10 @@ use drivingagent_runtime::{Client, ClientSettings, Input, OrtModel};
 use drivingagent_schemas::{DType, load_stack};
 use ort::value::TensorRef;
 
-use crate::benchstack::{Kind, ToolDef, write_stack};
 use crate::peers::{BareClient, UdsClient};
 use crate::stats::{Recorder, Summary, human_bytes, us};
 use crate::svg::{Series, loglog};
+use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
 
 pub struct Opts {
     pub out: PathBuf,
@@ -118,7 +118,11 @@ fn spawn_peer(args: &[&str], pin: &[usize]) -> Result<Child> {
 
 fn drivingagent_exe() -> Result<PathBuf> {
     let exe = std::env::current_exe()?.with_file_name("drivingagent");
-    if exe.is_file() { Ok(exe) } else { Err(anyhow!("`{}` not found: build the workspace binaries first", exe.display())) }
+    if exe.is_file() {
+        Ok(exe)
+    } else {
+        Err(anyhow!("`{}` not found: build the workspace binaries first", exe.display()))
+    }
 }
 
 fn pattern(n: usize) -> Vec<f32> {
@@ -135,12 +139,18 @@ struct Running {
 fn start(dir: &Path, name: &str, tools: &[ToolDef], mode: Mode, log: &mut String) -> Result<Running> {
     let (_, worker_cores) = cores();
     let spin_us = if mode == Mode::Spin { 2_000_000 } else { 0 };
-    let path = write_stack(dir, name, tools, spin_us, &worker_cores)?;
+    let opts = StackOpts { spin_us, cpu_pin: worker_cores, ..Default::default() };
+    let path = write_stack(dir, name, tools, &opts)?;
     let stack = load_stack(&path, None).map_err(|d| anyhow!("{d}"))?;
     let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
     let sink = lines.clone();
-    let mut sup = Supervisor::new(&stack, &path, drivingagent_exe()?, Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))))
-        .map_err(|e| anyhow!(e))?;
+    let mut sup = Supervisor::new(
+        &stack,
+        &path,
+        drivingagent_exe()?,
+        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
+    )
+    .map_err(|e| anyhow!(e))?;
     sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
     let spin = if mode == Mode::Spin { Duration::from_secs(2) } else { Duration::ZERO };
     let mut client = Client::connect(&stack, ClientSettings { spin, max_in_flight: 8 })?;
@@ -198,7 +208,11 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
     };
     let close = got.len() == want.len() && got.iter().zip(&want).all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs().max(1.0));
     if !close {
-        return Err(anyhow!("{} at {}: worker output differs from the expected values", kind.name(), human_bytes(bytes)));
+        return Err(anyhow!(
+            "{} at {}: worker output differs from the expected values",
+            kind.name(),
+            human_bytes(bytes)
+        ));
     }
     // Payload written into the loaned input sample on every call.
     let mut written = Recorder::default();
@@ -316,7 +330,13 @@ pub fn run(opts: &Opts) -> Result<()> {
             eprintln!("transport: {} {}", mode.name(), kind.name());
             let dir = tmp.path().join(format!("{}-{}", mode.name(), kind.name()));
             let tools = [ToolDef { name: kind.name().into(), kind, input_field: "x".into(), output_field: "y".into() }];
-            let mut run = start(&dir, &format!("bench{}{}{}", std::process::id(), mode.name(), kind.name()), &tools, mode, &mut log)?;
+            let mut run = start(
+                &dir,
+                &format!("bench{}{}{}", std::process::id(), mode.name(), kind.name()),
+                &tools,
+                mode,
+                &mut log,
+            )?;
             let first = rows.len();
             for bytes in SIZES {
                 let row = measure_ours(&mut run, kind, mode, bytes, opts.quick)
@@ -344,7 +364,10 @@ pub fn run(opts: &Opts) -> Result<()> {
             if mode == Mode::Block {
                 let socket = dir.join("uds.sock");
                 let model = dir.join(format!("models/{}.onnx", kind.name()));
-                let mut peer = spawn_peer(&["uds-server", "--model", model.to_str().unwrap(), "--socket", socket.to_str().unwrap()], &worker_cores)?;
+                let mut peer = spawn_peer(
+                    &["uds-server", "--model", model.to_str().unwrap(), "--socket", socket.to_str().unwrap()],
+                    &worker_cores,
+                )?;
                 let mut uds = UdsClient::connect(&socket)?;
                 for (k, bytes) in SIZES.into_iter().enumerate() {
                     rows[first + k].uds = Some(measure_uds(&mut uds, bytes, opts.quick)?);
@@ -373,7 +396,9 @@ pub fn run(opts: &Opts) -> Result<()> {
 }
 
 fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
-    let mut csv = String::from("mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n");
+    let mut csv = String::from(
+        "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
+    );
     for r in rows {
         writeln!(
             csv,
@@ -444,7 +469,9 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
     for mode in [Mode::Spin, Mode::Block] {
         let rs: Vec<&Row> = rows.iter().filter(|r| r.mode == mode && r.kind == Kind::ReduceSum).collect();
-        for (what, f) in [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)] {
+        for (what, f) in
+            [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)]
+        {
             let worst = rs.iter().map(|r| f(r) / r.bare.p50).fold(f64::MIN, f64::max);
             md += &format!(
                 "| {} mode: {what} ≤ 3× the bare round trip (ReduceSum, every size) | worst ratio {:.2}× | {} |\n",
@@ -452,7 +479,9 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 worst,
                 verdict(worst <= 3.0)
             );
-            if let (Some(small), Some(big)) = (rs.iter().find(|r| r.bytes == 8), rs.iter().find(|r| r.bytes == 16 << 20)) {
+            if let (Some(small), Some(big)) =
+                (rs.iter().find(|r| r.bytes == 8), rs.iter().find(|r| r.bytes == 16 << 20))
+            {
                 let ratio = f(big) / f(small);
                 md += &format!(
                     "| {} mode: {what} at 16 MiB within 1.5× of 8 B (ReduceSum) | {} µs vs {} µs = {:.2}× | {} |\n",
@@ -472,7 +501,11 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 mode.name(),
                 us(relu.call_overhead() - rsum.call_overhead()),
                 us(relu.copy_us),
-                if (relu.call_overhead() - rsum.call_overhead()) <= relu.copy_us * 1.5 { "explained" } else { "**not explained by the copy alone**" }
+                if (relu.call_overhead() - rsum.call_overhead()) <= relu.copy_us * 1.5 {
+                    "explained"
+                } else {
+                    "**not explained by the copy alone**"
+                }
             );
         }
     }
@@ -524,11 +557,17 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             series.push(Series { name: format!("ours {}", kind.name()), points: pts(&|r| r.ours.p50) });
             series.push(Series { name: format!("bare {}", kind.name()), points: pts(&|r| r.bare.p50) });
             if mode == Mode::Block {
-                series.push(Series { name: format!("socket {}", kind.name()), points: pts(&|r| r.uds.map_or(0.0, |u| u.p50)) });
+                series.push(Series {
+                    name: format!("socket {}", kind.name()),
+                    points: pts(&|r| r.uds.map_or(0.0, |u| u.p50)),
+                });
             }
             series.push(Series { name: format!("in-process {}", kind.name()), points: pts(&|r| r.inproc.p50) });
         }
-        let svg = loglog(&format!("Round trip vs payload ({} mode), p50", mode.name()), "payload", "µs", &series, |x| human_bytes(x as usize));
+        let svg =
+            loglog(&format!("Round trip vs payload ({} mode), p50", mode.name()), "payload", "µs", &series, |x| {
+                human_bytes(x as usize)
+            });
         let file = format!("transport-{}.svg", mode.name());
         std::fs::write(opts.out.join(&file), svg)?;
         md += &format!("![round trip, {} mode]({file})\n\n", mode.name());

@@ -267,7 +267,8 @@ impl Client {
             .collect();
         let mut own_seq = 0;
         if !own.is_empty() {
-            let tensors: Vec<(DType, &[u64], &[u8])> = own.iter().map(|(_, d, dims, data)| (*d, *dims, *data)).collect();
+            let tensors: Vec<(DType, &[u64], &[u8])> =
+                own.iter().map(|(_, d, dims, data)| (*d, *dims, *data)).collect();
             own_seq = self.publish_for(tool, request_id, frame_id, event_time_ns, &tensors)?;
         }
         let mut k = 0u32;

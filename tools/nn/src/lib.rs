@@ -7,6 +7,7 @@
 
 pub mod demo;
 mod export;
+pub mod fixtures;
 mod inspect;
 
 pub use export::{ModelDef, NodeDef, Op, Weights};

@@ -1,10 +1,13 @@
-//! Stacks written on the fly for benchmarks: ReduceSum and Relu tools over `[1, N]` f32
-//! tensors, wired by cache fields, with real profiles, blueprint and latency table.
+//! Synthetic stacks written on the fly for benchmarks and tests: ReduceSum and Relu tools over
+//! `[1, N]` f32 tensors (any N), wired by cache fields, with real profiles, blueprint and
+//! latency table, so `drivingagent up` runs them like any stack.
 
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
-use drivingagent_nn::{ModelDef, NodeDef, Op};
+use crate::NnError;
+
+use crate::{ModelDef, NodeDef, Op};
 use drivingagent_schemas::{DType, Dim, Shape};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -53,8 +56,26 @@ pub struct ToolDef {
 }
 
 /// Write a stack with these tools into `dir`; returns the stack file's path.
-pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], spin_us: u32, cpu_pin: &[usize]) -> anyhow::Result<PathBuf> {
-    std::fs::create_dir_all(dir.join("models"))?;
+/// Worker settings applied to every tool of a synthetic stack.
+#[derive(Clone, Debug)]
+pub struct StackOpts {
+    pub spin_us: u32,
+    pub cpu_pin: Vec<usize>,
+    pub heartbeat_ms: u32,
+    /// The latency-table value of every tool.
+    pub latency_ms: f64,
+    pub pad_to_latency_table: bool,
+}
+
+impl Default for StackOpts {
+    fn default() -> Self {
+        StackOpts { spin_us: 50, cpu_pin: Vec::new(), heartbeat_ms: 200, latency_ms: 0.0, pad_to_latency_table: false }
+    }
+}
+
+pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], opts: &StackOpts) -> Result<PathBuf, NnError> {
+    let io = |source| NnError::Write { path: dir.display().to_string(), source };
+    std::fs::create_dir_all(dir.join("models")).map_err(io)?;
     let mut fields: Vec<(String, &str)> = Vec::new();
     let outputs: Vec<&str> = tools.iter().map(|t| t.output_field.as_str()).collect();
     let mut stream = Vec::new();
@@ -70,18 +91,23 @@ pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], spin_us: u32
         }
     }
     let mut bp = String::from("Blueprint(\n  name: \"bench\",\n  host_architecture: \"bench\",\n");
-    writeln!(bp, "  stream_fields: [{}],", stream.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>().join(", "))?;
+    let _ =
+        writeln!(bp, "  stream_fields: [{}],", stream.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>().join(", ")); // writing to a String cannot fail
     bp += "  cache_fields: [\n";
     for (f, shape) in &fields {
-        writeln!(bp, "    (name: {f:?}, dtype: f32, shape: {shape}),")?;
+        let _ = writeln!(bp, "    (name: {f:?}, dtype: f32, shape: {shape}),"); // writing to a String cannot fail
     }
     bp += "  ],\n  attachment_points: [(name: \"bench\", readable: [";
     bp += &fields.iter().map(|(f, _)| format!("{f:?}")).collect::<Vec<_>>().join(", ");
     bp += "])],\n  modules: [],\n)\n";
-    std::fs::write(dir.join("blueprint.ron"), bp)?;
+    std::fs::write(dir.join("blueprint.ron"), bp).map_err(io)?;
 
-    let mut lat = String::from("LatencyTable(\n  device: \"not measured\",\n  date: \"-\",\n  method: \"benchmark stack: no padding, values unused\",\n  entries: [\n");
-    let mut st = format!("Stack(\n  name: {stack_name:?},\n  blueprint: \"blueprint.ron\",\n  latency_table: \"latency.ron\",\n  tools: [\n");
+    let mut lat = String::from(
+        "LatencyTable(\n  device: \"not measured\",\n  date: \"-\",\n  method: \"synthetic stack, values set by the caller\",\n  entries: [\n",
+    );
+    let mut st = format!(
+        "Stack(\n  name: {stack_name:?},\n  blueprint: \"blueprint.ron\",\n  latency_table: \"latency.ron\",\n  tools: [\n"
+    );
     for t in tools {
         let model = t.kind.model();
         let path = dir.join("models").join(format!("{}.onnx", t.name));
@@ -108,14 +134,18 @@ pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], spin_us: u32
             out = t.output_field,
             oshape = t.kind.out_shape(),
         );
-        std::fs::write(dir.join(format!("{}.ron", t.name)), profile)?;
-        writeln!(lat, "    (tool: {:?}, latency_ms: 0.0),", t.name)?;
-        writeln!(st, "    (profile: \"{}.ron\", worker: (spin_us: {spin_us}, cpu_pin: {cpu_pin:?})),", t.name)?;
+        std::fs::write(dir.join(format!("{}.ron", t.name)), profile).map_err(io)?;
+        let _ = writeln!(lat, "    (tool: {:?}, latency_ms: {:?}),", t.name, opts.latency_ms); // writing to a String cannot fail
+        let _ = writeln!(
+            st,
+            "    (profile: \"{}.ron\", worker: (spin_us: {}, cpu_pin: {:?}, heartbeat_ms: {}, pad_to_latency_table: {})),",
+            t.name, opts.spin_us, opts.cpu_pin, opts.heartbeat_ms, opts.pad_to_latency_table
+        ); // writing to a String cannot fail
     }
     lat += "  ],\n)\n";
     st += "  ],\n)\n";
-    std::fs::write(dir.join("latency.ron"), lat)?;
+    std::fs::write(dir.join("latency.ron"), lat).map_err(io)?;
     let path = dir.join("stack.ron");
-    std::fs::write(&path, st)?;
+    std::fs::write(&path, st).map_err(io)?;
     Ok(path)
 }

@@ -1,0 +1,138 @@
+//! Edges of the transport: reuse of a held output across frames, 64 MiB calls, deadlines with
+//! late replies, latency padding, a hung worker.
+
+use std::time::Duration;
+
+use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
+use drivingagent_runtime::{CallError, Client, ClientSettings, Input};
+use drivingagent_schemas::{DType, load_stack};
+use drivingagent_tests::{TestStack, Up, alive, drivingagent_bin, unique_name};
+
+const T: Duration = Duration::from_secs(10);
+
+fn up(path: &std::path::Path) -> Up {
+    let log = path.with_file_name("up.log");
+    let out = std::fs::File::create(&log).unwrap();
+    let child = std::process::Command::new(drivingagent_bin())
+        .arg("up")
+        .arg(path)
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .unwrap();
+    Up { child: Some(child), log }
+}
+
+fn synthetic(tag: &str, tools: &[(&str, Kind)], opts: &StackOpts) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let defs: Vec<ToolDef> = tools
+        .iter()
+        .enumerate()
+        .map(|(i, (name, kind))| ToolDef {
+            name: name.to_string(),
+            kind: *kind,
+            input_field: format!("x{i}"),
+            output_field: format!("y{i}"),
+        })
+        .collect();
+    let path = write_stack(dir.path(), &unique_name(tag), &defs, opts).unwrap();
+    (dir, path)
+}
+
+#[test]
+fn one_output_is_read_in_place_by_the_planner_for_three_frames() {
+    let stack = TestStack::new("reuse");
+    let up = stack.up();
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let bev: Vec<f32> = (0..256).map(|i| (i % 5) as f32 * 0.1).collect();
+    let feat = client.call(0, 0, 0, &[Input::f32(&[1, 4, 8, 8], &bev)], T).unwrap();
+    let mut trajectories = Vec::new();
+    for frame in 0..3u64 {
+        let cmd = [1.0f32, 0.0, 0.0];
+        let p = client
+            .call(
+                1,
+                frame,
+                frame * 500_000_000,
+                &[Input::Output { tool: 0, sequence: feat.out_sequence, tensor: 0 }, Input::f32(&[1, 3], &cmd)],
+                T,
+            )
+            .unwrap();
+        trajectories.push(client.output(1, p.out_sequence).unwrap().f32s(0).unwrap().to_vec());
+    }
+    // The same cached feature and command give the same plan each frame.
+    assert_eq!(trajectories[0], trajectories[1]);
+    assert_eq!(trajectories[1], trajectories[2]);
+    // The cached feature is still held by the client, unchanged.
+    assert_eq!(client.output(0, feat.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+}
+
+#[test]
+fn a_64_mib_call_goes_through() {
+    let (_dir, path) = synthetic("big", &[("sum", Kind::ReduceSum)], &StackOpts::default());
+    let _up = up(&path);
+    let mut client = Client::connect(&load_stack(&path, None).unwrap(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    let n = 16 << 20; // 16 Mi f32 = 64 MiB
+    let x = vec![0.25f32; n];
+    let r = client.call(0, 0, 0, &[Input::f32(&[1, n as u64], &x)], Duration::from_secs(30)).unwrap();
+    let got = client.output(0, r.out_sequence).unwrap().f32s(0).unwrap()[0];
+    assert!((got - 0.25 * n as f32).abs() / (0.25 * n as f32) < 1e-3, "sum {got}");
+}
+
+#[test]
+fn a_late_reply_is_recognised_and_dropped() {
+    let opts = StackOpts { latency_ms: 300.0, pad_to_latency_table: true, ..Default::default() };
+    let (_dir, path) = synthetic("late", &[("slow", Kind::Relu)], &opts);
+    let _up = up(&path);
+    let mut client = Client::connect(&load_stack(&path, None).unwrap(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    let x = [1.0f32, -1.0];
+    let e = client.call(0, 0, 0, &[Input::f32(&[1, 2], &x)], Duration::from_millis(20)).unwrap_err();
+    assert!(matches!(e, CallError::Timeout { .. }), "{e}");
+    // The next call waits long enough; the late reply of the first arrives first and is dropped.
+    let r = client.call(0, 1, 1, &[Input::f32(&[1, 2], &x)], T).unwrap();
+    assert!(r.padded, "a padded call says so");
+    assert!(r.service_ns >= 300_000_000, "padded to the latency-table value");
+    assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap(), &[1.0, 0.0]);
+    assert_eq!(client.stats.dropped_replies, 1);
+    assert_eq!(client.stats.timed_out, 1);
+}
+
+#[test]
+fn a_hung_worker_is_killed_and_restarted() {
+    let opts = StackOpts { heartbeat_ms: 50, ..Default::default() };
+    let (_dir, path) = synthetic("hung", &[("h", Kind::Relu)], &opts);
+    let up = up(&path);
+    let mut client = Client::connect(&load_stack(&path, None).unwrap(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    let pid = client.health(0).unwrap().pid;
+    // SAFETY: stopping the worker under test; it stays alive but silent.
+    unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    up.wait_for_log("missed its heartbeats", Duration::from_secs(10));
+    up.wait_for_log("restarting h", Duration::from_secs(10));
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    assert_ne!(client.health(0).unwrap().pid, pid);
+    assert!(
+        !alive(pid) || std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.contains(" Z ")),
+        "the hung worker was killed"
+    );
+    let x = [2.0f32, -2.0];
+    let r = client.call(0, 0, 0, &[Input::f32(&[1, 2], &x)], T).unwrap();
+    assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap(), &[2.0, 0.0]);
+}
+
+#[test]
+fn the_wire_header_carries_frame_and_event_time_and_dtype() {
+    let (_dir, path) = synthetic("hdr", &[("r", Kind::Relu)], &StackOpts::default());
+    let _up = up(&path);
+    let mut client = Client::connect(&load_stack(&path, None).unwrap(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    let x = [3.0f32, -3.0, 1.5];
+    let r = client.call(0, 42, 21_000_000_000, &[Input::f32(&[1, 3], &x)], T).unwrap();
+    let s = client.output(0, r.out_sequence).unwrap();
+    assert_eq!((s.header.frame_id, s.header.event_time_ns), (42, 21_000_000_000));
+    let (view, _) = s.tensor(0).unwrap();
+    assert_eq!((view.dtype, view.dims), (DType::F32, &[1u64, 3][..]));
+}
