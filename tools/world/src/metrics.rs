@@ -1,0 +1,338 @@
+//! The benchmarks' metrics, as their protocols define them.
+//!
+//! **Open loop (VAD / ST-P3 protocol).** 6 future steps at 0.5 s. L2 at 1/2/3 s is the mean of
+//! the per-step Euclidean errors over the first 2/4/6 steps (a prefix average). A step collides
+//! when the ego box (width 1.85 m, length 4.084 m, shifted 0.5 m forward, heading ignored),
+//! rasterised at the planned waypoint on a 200 × 200 grid of 0.5 m cells over [−50, 50) m, covers
+//! any cell occupied by a vehicle or pedestrian box at that step; collision at 1/2/3 s is the
+//! fraction of colliding steps in the prefix. Steps where the ground-truth trajectory itself
+//! collides are zeroed but stay in the denominator. Only frames with 6 valid future steps count.
+//! The **UniAD variant** takes the value at the step instead of the prefix average.
+//!
+//! **Closed loop (Bench2Drive).** Driving score = route completion × the product of the
+//! infraction penalties (pedestrian collision 0.5, vehicle 0.6, static/layout 0.65, red light 0.7,
+//! stop sign 0.8, timeout 0.7, failure to yield 0.7, each per occurrence) × (1 − off-route % /
+//! 100); averaged over all routes (an unfinished route counts with its score). Success rate =
+//! share of routes completed with no infraction.
+
+use crate::frame::{FUTURE_STEPS, FutureBox};
+use crate::sim::{Class, EGO_LENGTH, EGO_WIDTH};
+
+pub const GRID: usize = 200;
+pub const GRID_RES: f64 = 0.5;
+pub const GRID_HALF: f64 = 50.0;
+pub const EGO_SHIFT: f64 = 0.5;
+
+/// The grid cell whose area holds (x, y), if inside the grid.
+fn grid_cell(x: f64, y: f64) -> Option<(usize, usize)> {
+    let (i, j) = ((x + GRID_HALF) / GRID_RES, (y + GRID_HALF) / GRID_RES);
+    (i >= 0.0 && j >= 0.0 && i < GRID as f64 && j < GRID as f64).then_some((i as usize, j as usize))
+}
+
+fn centre(i: usize) -> f64 {
+    (i as f64 + 0.5) * GRID_RES - GRID_HALF
+}
+
+/// Cells whose centres lie inside an axis-aligned rectangle [x0, x1] × [y0, y1].
+fn rect_cells(x0: f64, x1: f64, y0: f64, y1: f64) -> impl Iterator<Item = (usize, usize)> {
+    let lo = |v: f64| (((v + GRID_HALF) / GRID_RES - 0.5).ceil().max(0.0)) as usize;
+    let hi = |v: f64| (((v + GRID_HALF) / GRID_RES - 0.5).floor().min(GRID as f64 - 1.0)) as i64;
+    let (i0, i1, j0, j1) = (lo(x0), hi(x1), lo(y0), hi(y1));
+    (i0 as i64..=i1).flat_map(move |i| (j0 as i64..=j1).map(move |j| (i as usize, j as usize)))
+}
+
+/// Occupancy of vehicle and pedestrian boxes (cell centres inside a box).
+pub struct Occupancy(Vec<bool>);
+
+impl Occupancy {
+    pub fn of(boxes: &[FutureBox]) -> Occupancy {
+        let mut grid = vec![false; GRID * GRID];
+        for b in boxes.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
+            let r = b.bbox.length.hypot(b.bbox.width) / 2.0;
+            for (i, j) in rect_cells(b.bbox.x - r, b.bbox.x + r, b.bbox.y - r, b.bbox.y + r) {
+                if b.bbox.contains(centre(i), centre(j)) {
+                    grid[i * GRID + j] = true;
+                }
+            }
+        }
+        Occupancy(grid)
+    }
+
+    pub fn occupied(&self, x: f64, y: f64) -> bool {
+        grid_cell(x, y).is_some_and(|(i, j)| self.0[i * GRID + j])
+    }
+
+    /// Whether the ego box at waypoint (x, y) covers an occupied cell.
+    pub fn ego_collides(&self, x: f64, y: f64) -> bool {
+        let cx = x + EGO_SHIFT;
+        rect_cells(cx - EGO_LENGTH / 2.0, cx + EGO_LENGTH / 2.0, y - EGO_WIDTH / 2.0, y + EGO_WIDTH / 2.0)
+            .any(|(i, j)| self.0[i * GRID + j])
+    }
+}
+
+/// Per-step L2 errors and collision flags of one frame, GT collisions already zeroed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameScore {
+    pub l2: [f64; FUTURE_STEPS],
+    pub collision: [bool; FUTURE_STEPS],
+}
+
+/// Score one frame; `None` when it does not count (fewer than 6 GT or planned steps).
+pub fn score_frame(plan: &[(f64, f64)], gt: &[(f64, f64)], objects: &[Vec<FutureBox>]) -> Option<FrameScore> {
+    if plan.len() < FUTURE_STEPS || gt.len() < FUTURE_STEPS || objects.len() < FUTURE_STEPS {
+        return None;
+    }
+    let mut l2 = [0.0; FUTURE_STEPS];
+    let mut collision = [false; FUTURE_STEPS];
+    for t in 0..FUTURE_STEPS {
+        l2[t] = (plan[t].0 - gt[t].0).hypot(plan[t].1 - gt[t].1);
+        let occ = Occupancy::of(&objects[t]);
+        let gt_collides = occ.ego_collides(gt[t].0, gt[t].1);
+        collision[t] = !gt_collides && occ.ego_collides(plan[t].0, plan[t].1);
+    }
+    Some(FrameScore { l2, collision })
+}
+
+/// L2 (m) and collision rate at 1, 2 and 3 s.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OpenLoop {
+    pub frames: usize,
+    pub l2: [f64; 3],
+    pub collision: [f64; 3],
+}
+
+impl OpenLoop {
+    pub fn l2_avg(&self) -> f64 {
+        self.l2.iter().sum::<f64>() / 3.0
+    }
+    pub fn collision_avg(&self) -> f64 {
+        self.collision.iter().sum::<f64>() / 3.0
+    }
+}
+
+/// Which reduction over the steps of a horizon.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Protocol {
+    /// VAD / ST-P3: mean over the first 2/4/6 steps.
+    Vad,
+    /// UniAD: the value at step 2/4/6.
+    UniAd,
+}
+
+/// Accumulates frame scores into the protocol's averages.
+#[derive(Clone, Debug, Default)]
+pub struct OpenLoopAccumulator {
+    scores: Vec<FrameScore>,
+}
+
+impl OpenLoopAccumulator {
+    pub fn add(&mut self, s: FrameScore) {
+        self.scores.push(s);
+    }
+
+    pub fn result(&self, protocol: Protocol) -> OpenLoop {
+        let n = self.scores.len();
+        let mut out = OpenLoop { frames: n, ..Default::default() };
+        if n == 0 {
+            return out;
+        }
+        for (h, steps) in [2usize, 4, 6].into_iter().enumerate() {
+            let (mut l2, mut col) = (0.0, 0.0);
+            for s in &self.scores {
+                match protocol {
+                    Protocol::Vad => {
+                        l2 += s.l2[..steps].iter().sum::<f64>() / steps as f64;
+                        col += s.collision[..steps].iter().filter(|c| **c).count() as f64 / steps as f64;
+                    }
+                    Protocol::UniAd => {
+                        l2 += s.l2[steps - 1];
+                        col += s.collision[steps - 1] as u8 as f64;
+                    }
+                }
+            }
+            out.l2[h] = l2 / n as f64;
+            out.collision[h] = col / n as f64;
+        }
+        out
+    }
+}
+
+/// Infractions of one closed-loop route (counts), and the share of the route driven off-route.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Infractions {
+    pub pedestrian: u32,
+    pub vehicle: u32,
+    pub layout: u32,
+    pub red_light: u32,
+    pub stop_sign: u32,
+    pub timeout: u32,
+    pub yield_: u32,
+    pub off_route_pct: f64,
+}
+
+impl Infractions {
+    pub fn any(&self) -> bool {
+        self.pedestrian + self.vehicle + self.layout + self.red_light + self.stop_sign + self.timeout + self.yield_ > 0
+            || self.off_route_pct > 0.0
+    }
+
+    /// The product of the penalties.
+    pub fn penalty(&self) -> f64 {
+        0.5f64.powi(self.pedestrian as i32)
+            * 0.6f64.powi(self.vehicle as i32)
+            * 0.65f64.powi(self.layout as i32)
+            * 0.7f64.powi(self.red_light as i32)
+            * 0.8f64.powi(self.stop_sign as i32)
+            * 0.7f64.powi(self.timeout as i32)
+            * 0.7f64.powi(self.yield_ as i32)
+            * (1.0 - self.off_route_pct.clamp(0.0, 100.0) / 100.0)
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RouteResult {
+    /// Route completion, 0–100 %.
+    pub completion: f64,
+    pub infractions: Infractions,
+}
+
+impl RouteResult {
+    pub fn driving_score(&self) -> f64 {
+        self.completion.clamp(0.0, 100.0) * self.infractions.penalty()
+    }
+    pub fn success(&self) -> bool {
+        self.completion >= 100.0 && !self.infractions.any()
+    }
+}
+
+/// (mean driving score, success rate in %) over routes.
+pub fn closed_loop_summary(routes: &[RouteResult]) -> (f64, f64) {
+    if routes.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = routes.len() as f64;
+    (
+        routes.iter().map(RouteResult::driving_score).sum::<f64>() / n,
+        routes.iter().filter(|r| r.success()).count() as f64 / n * 100.0,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Box2;
+
+    #[test]
+    fn the_ego_box_is_shifted_forward_and_rasterised_on_cell_centres() {
+        // A 0.5 × 0.5 m pedestrian box centred on cell (x 2.75, y 0.25) — its only centre.
+        let ped = FutureBox {
+            id: 2,
+            class: Class::Pedestrian,
+            bbox: Box2 { x: 2.75, y: 0.25, yaw: 0.0, length: 0.5, width: 0.5 },
+        };
+        let occ = Occupancy::of(&[ped]);
+        assert!(occ.occupied(2.75, 0.25));
+        assert!(!occ.occupied(2.25, 0.25));
+        // Ego at x = 0: box spans x ∈ [0.5 − 2.042, 0.5 + 2.042] = [−1.542, 2.542]: the centre
+        // 2.75 is outside, so no collision; at x = 0.3 it spans up to 2.842 and collides.
+        assert!(!occ.ego_collides(0.0, 0.0));
+        assert!(occ.ego_collides(0.3, 0.0));
+        // Laterally: half width 0.925; the centre 0.25 is inside for y ∈ [−0.675, 1.175].
+        assert!(occ.ego_collides(0.3, 1.1));
+        assert!(!occ.ego_collides(0.3, 1.2));
+        // Hazards do not count in this protocol.
+        let junk = FutureBox {
+            id: 3,
+            class: Class::Hazard(crate::scene::HazardKind::Debris),
+            bbox: Box2 { x: 0.0, y: 0.0, yaw: 0.0, length: 4.0, width: 4.0 },
+        };
+        assert!(!Occupancy::of(&[junk]).ego_collides(0.0, 0.0));
+    }
+
+    #[test]
+    fn vad_and_uniad_reductions_by_hand() {
+        // GT drives straight at 2 m per step; the plan drifts 0.1 m per step to the left.
+        let gt: Vec<(f64, f64)> = (1..=6).map(|t| (2.0 * t as f64, 0.0)).collect();
+        let plan: Vec<(f64, f64)> = (1..=6).map(|t| (2.0 * t as f64, 0.1 * t as f64)).collect();
+        let ped = |x: f64, y: f64| FutureBox {
+            id: 9,
+            class: Class::Pedestrian,
+            bbox: Box2 { x, y, yaw: 0.0, length: 0.5, width: 0.5 },
+        };
+
+        // A pedestrian on the cell centred (4.75, 0.75) at step index 1: the GT box there,
+        // x ∈ [2.458, 6.542], y ∈ [−0.925, 0.925], covers it, so the GT collides and the step is
+        // zeroed for the plan as well.
+        let mut objects: Vec<Vec<FutureBox>> = vec![vec![]; 6];
+        objects[1] = vec![ped(4.75, 0.75)];
+        let s = score_frame(&plan, &gt, &objects).unwrap();
+        assert!(!s.collision[1], "steps where the GT collides are zeroed");
+
+        // A pedestrian on the cell centred (10.75, 1.25) at step index 4: the plan there is at
+        // y = 0.5, its box reaches y = 1.425 ≥ 1.25 (collision); the GT box reaches 0.925 (none).
+        let mut objects: Vec<Vec<FutureBox>> = vec![vec![]; 6];
+        objects[4] = vec![ped(10.75, 1.25)];
+        let s = score_frame(&plan, &gt, &objects).unwrap();
+        assert_eq!(s.collision, [false, false, false, false, true, false]);
+        for t in 0..6 {
+            assert!((s.l2[t] - 0.1 * (t + 1) as f64).abs() < 1e-12);
+        }
+
+        let mut acc = OpenLoopAccumulator::default();
+        acc.add(s);
+        acc.add(FrameScore { l2: [0.0; 6], collision: [false; 6] });
+        let vad = acc.result(Protocol::Vad);
+        assert_eq!(vad.frames, 2);
+        // L2@1s: frame 1 mean(0.1, 0.2) = 0.15, frame 2: 0 → 0.075.
+        assert!((vad.l2[0] - 0.075).abs() < 1e-12);
+        // L2@3s: frame 1 mean(0.1 … 0.6) = 0.35 → 0.175.
+        assert!((vad.l2[2] - 0.175).abs() < 1e-12);
+        // Collision@3s: frame 1 has 1 colliding step of 6 → (1/6 + 0) / 2.
+        assert!((vad.collision[2] - 1.0 / 12.0).abs() < 1e-12);
+        assert_eq!(vad.collision[1], 0.0, "the collision is at step 5, outside the 2 s prefix");
+        let uni = acc.result(Protocol::UniAd);
+        // UniAD L2@2s: the value at step index 3 → (0.4 + 0) / 2.
+        assert!((uni.l2[1] - 0.2).abs() < 1e-12);
+        // UniAD collision@3s: the value at step index 5 → none there.
+        assert_eq!(uni.collision[2], 0.0);
+    }
+
+    #[test]
+    fn frames_without_six_future_steps_do_not_count() {
+        let gt = vec![(1.0, 0.0); 5];
+        assert!(score_frame(&[(0.0, 0.0); 6], &gt, &vec![vec![]; 5]).is_none());
+    }
+
+    #[test]
+    fn driving_score_by_hand() {
+        let clean = RouteResult { completion: 100.0, infractions: Infractions::default() };
+        assert_eq!(clean.driving_score(), 100.0);
+        assert!(clean.success());
+        // 80 % completion, one vehicle collision and one red light, 10 % off-route:
+        // 80 × 0.6 × 0.7 × 0.9 = 30.24.
+        let r = RouteResult {
+            completion: 80.0,
+            infractions: Infractions { vehicle: 1, red_light: 1, off_route_pct: 10.0, ..Default::default() },
+        };
+        assert!((r.driving_score() - 30.24).abs() < 1e-9);
+        assert!(!r.success());
+        // Two pedestrians: 0.5² = 0.25.
+        let p = RouteResult { completion: 100.0, infractions: Infractions { pedestrian: 2, ..Default::default() } };
+        assert!((p.driving_score() - 25.0).abs() < 1e-9);
+        let (ds, sr) = closed_loop_summary(&[clean, r, p, RouteResult::default()]);
+        assert!((ds - (100.0 + 30.24 + 25.0 + 0.0) / 4.0).abs() < 1e-9);
+        assert!((sr - 25.0).abs() < 1e-9);
+        // Every coefficient, once each: 0.5·0.6·0.65·0.7·0.8·0.7·0.7.
+        let all = Infractions {
+            pedestrian: 1,
+            vehicle: 1,
+            layout: 1,
+            red_light: 1,
+            stop_sign: 1,
+            timeout: 1,
+            yield_: 1,
+            off_route_pct: 0.0,
+        };
+        assert!((all.penalty() - 0.5 * 0.6 * 0.65 * 0.7 * 0.8 * 0.7 * 0.7).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,127 @@
+//! The world is deterministic, and its scenario mix makes scheduling matter.
+
+use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, channel};
+use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
+use drivingagent_world::scene::{ScenarioKind, Split, VAL_SCENES, scene};
+use drivingagent_world::sim::Class;
+use drivingagent_world::{Frame, scene_frames};
+
+fn val_frames() -> Vec<(drivingagent_world::SceneSpec, Vec<Frame>)> {
+    (0..VAL_SCENES)
+        .map(|i| {
+            let s = scene(Split::Val, i);
+            let f = scene_frames(&s);
+            (s, f)
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_split_and_index_give_the_same_frames() {
+    let a = scene_frames(&scene(Split::Val, 7));
+    let b = scene_frames(&scene(Split::Val, 7));
+    assert_eq!(a, b);
+    let c = scene_frames(&scene(Split::Train, 7));
+    assert_ne!(a[0].bev, c[0].bev, "splits differ");
+    assert_eq!(a.len(), 40);
+    assert_eq!(a[0].bev.len(), BEV_CHANNELS * BEV_SIZE * BEV_SIZE);
+    assert!(a.windows(2).all(|w| w[1].event_time_ns - w[0].event_time_ns == 500_000_000));
+}
+
+#[test]
+fn the_val_split_has_the_scenario_mix_scheduling_needs() {
+    let scenes = val_frames();
+    let frames: usize = scenes.iter().map(|(_, f)| f.len()).sum();
+    assert_eq!(frames, 6000, "150 scenes × 40 frames, like nuScenes val");
+
+    // Stationary waits: a real share of frames with the ego (nearly) stopped.
+    let stopped = scenes.iter().flat_map(|(_, f)| f).filter(|f| f.ego_speed < 0.5).count() as f64 / frames as f64;
+    // High-speed stretches.
+    let fast = scenes.iter().flat_map(|(_, f)| f).filter(|f| f.ego_speed > 20.0).count() as f64 / frames as f64;
+    // Crowded scenes: many agents at once.
+    let crowded = scenes.iter().filter(|(_, f)| f.iter().any(|fr| fr.gt.snapshot.objects.len() >= 8)).count();
+    // Long-tail hazards: a small share of scenes, visible for several frames each.
+    let hazard_scenes: Vec<usize> =
+        scenes.iter().map(|(_, f)| f.iter().filter(|fr| fr.gt.hazard_visible).count()).filter(|&n| n > 0).collect();
+    let hazard_share = hazard_scenes.len() as f64 / VAL_SCENES as f64;
+    // Instruction changes are rare.
+    let changes = scenes.iter().flat_map(|(_, f)| f.windows(2)).filter(|w| w[0].instruction != w[1].instruction).count()
+        as f64
+        / frames as f64;
+    eprintln!(
+        "stopped {:.1} %, fast {:.1} %, crowded scenes {crowded}, hazard scenes {} ({:.1} %) visible {:?} frames, instruction changes {:.2} % of frames",
+        stopped * 100.0,
+        fast * 100.0,
+        hazard_scenes.len(),
+        hazard_share * 100.0,
+        hazard_scenes,
+        changes * 100.0
+    );
+    assert!(stopped > 0.05, "stationary waits: {stopped}");
+    assert!(fast > 0.10, "high-speed stretches: {fast}");
+    assert!(crowded >= 10, "crowded scenes: {crowded}");
+    assert!((0.04..=0.11).contains(&hazard_share), "hazard share {hazard_share}");
+    assert!(hazard_scenes.iter().all(|&n| n >= 3), "each hazard lasts several frames: {hazard_scenes:?}");
+    assert!(changes > 0.0 && changes < 0.02, "instruction changes are rare: {changes}");
+    for kind in [ScenarioKind::Urban, ScenarioKind::Highway, ScenarioKind::Crowded, ScenarioKind::Queue] {
+        assert!(scenes.iter().any(|(s, _)| s.kind == kind), "{kind:?} present");
+    }
+}
+
+#[test]
+fn long_tail_hazards_are_in_the_sensor_but_not_in_the_closed_set_channels() {
+    let (mut seen, mut drawn) = (0, 0);
+    for i in 0..VAL_SCENES {
+        let spec = scene(Split::Val, i);
+        if spec.hazard.is_none() {
+            continue;
+        }
+        for f in scene_frames(&spec).iter().filter(|f| f.gt.hazard_visible) {
+            let ego = f.gt.snapshot.ego;
+            let h = f.gt.snapshot.objects.iter().find(|o| matches!(o.class, Class::Hazard(_))).unwrap();
+            let b = h.bbox.in_frame(&ego);
+            let (r, c) = ((b.x + 32.0) as usize, (b.y + 32.0) as usize);
+            let at = |ch: usize| f.bev[(ch * BEV_SIZE + r) * BEV_SIZE + c];
+            seen += 1;
+            // Noise is σ = 0.05; a painted cell is ≥ 0.4; occlusion may blank a few.
+            if at(channel::OTHER) > 0.25 {
+                drawn += 1;
+            }
+            assert!(
+                at(channel::VEHICLE) < 0.3 && at(channel::PEDESTRIAN) < 0.3,
+                "a hazard is never drawn as a known class"
+            );
+        }
+    }
+    assert!(seen > 30, "hazard frames: {seen}");
+    assert!(drawn as f64 > 0.8 * seen as f64, "hazards are visible in the OTHER channel: {drawn}/{seen}");
+}
+
+#[test]
+fn baselines_give_a_floor_and_a_ceiling() {
+    let scenes = val_frames();
+    let mut expert = OpenLoopAccumulator::default();
+    let mut cv = OpenLoopAccumulator::default();
+    let mut stop = OpenLoopAccumulator::default();
+    for f in scenes.iter().flat_map(|(_, f)| f) {
+        let gt = &f.gt;
+        let v = f.ego_speed as f64;
+        let cv_plan: Vec<(f64, f64)> = (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect();
+        if let Some(s) = score_frame(&gt.ego_future, &gt.ego_future, &gt.objects_future) {
+            expert.add(s);
+        }
+        if let Some(s) = score_frame(&cv_plan, &gt.ego_future, &gt.objects_future) {
+            cv.add(s);
+        }
+        if let Some(s) = score_frame(&[(0.0, 0.0); 6], &gt.ego_future, &gt.objects_future) {
+            stop.add(s);
+        }
+    }
+    let (e, c, s) = (expert.result(Protocol::Vad), cv.result(Protocol::Vad), stop.result(Protocol::Vad));
+    eprintln!("expert {e:?}\nconst-vel {c:?}\nstop {s:?}");
+    assert_eq!(e.frames, 150 * 34, "frames with 6 future steps");
+    assert_eq!(e.l2_avg(), 0.0);
+    assert_eq!(e.collision_avg(), 0.0);
+    assert!(c.l2_avg() > 0.1 && s.l2_avg() > c.l2_avg(), "stop is the floor on L2");
+    assert!(c.collision_avg() > 0.0, "constant velocity collides sometimes");
+}
