@@ -176,11 +176,12 @@ impl<'a> World<'a> {
                         self.agents[i].s += a.v * dt;
                         continue;
                     }
-                    // Leader: nearest vehicle ahead in the same lane, or a red light.
+                    // Leader: nearest vehicle or hazard ahead in the same lane, or a red light.
                     let mut gap = f64::MAX;
                     let mut dv = 0.0;
                     for (j, &(s, d, v, class, active)) in snapshot.iter().enumerate() {
-                        if j != i && active && class == Class::Vehicle && (d - a.d).abs() < 1.5 && s > a.s {
+                        let obstacle = matches!(class, Class::Vehicle | Class::Hazard(_));
+                        if j != i && active && obstacle && (d - a.d).abs() < 1.5 && s > a.s {
                             let g = s - a.s - a.length;
                             if g < gap {
                                 gap = g;

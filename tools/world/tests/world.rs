@@ -1,7 +1,8 @@
 //! The world is deterministic, and its scenario mix makes scheduling matter.
 
-use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, channel};
+use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, channel, render_bev};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
+use drivingagent_world::rng::Rng;
 use drivingagent_world::scene::{ScenarioKind, Split, VAL_SCENES, scene};
 use drivingagent_world::sim::Class;
 use drivingagent_world::{Frame, scene_frames};
@@ -81,16 +82,19 @@ fn long_tail_hazards_are_in_the_sensor_but_not_in_the_closed_set_channels() {
             let h = f.gt.snapshot.objects.iter().find(|o| matches!(o.class, Class::Hazard(_))).unwrap();
             let b = h.bbox.in_frame(&ego);
             let (r, c) = ((b.x + 32.0) as usize, (b.y + 32.0) as usize);
-            let at = |ch: usize| f.bev[(ch * BEV_SIZE + r) * BEV_SIZE + c];
+            let at = |bev: &[f32], ch: usize| bev[(ch * BEV_SIZE + r) * BEV_SIZE + c];
             seen += 1;
             // Noise is σ = 0.05; a painted cell is ≥ 0.4; occlusion may blank a few.
-            if at(channel::OTHER) > 0.25 {
+            if at(&f.bev, channel::OTHER) > 0.25 {
                 drawn += 1;
             }
-            assert!(
-                at(channel::VEHICLE) < 0.3 && at(channel::PEDESTRIAN) < 0.3,
-                "a hazard is never drawn as a known class"
-            );
+            // The hazard alone paints nothing in the closed-set channels (a pedestrian may
+            // walk over it in the full scene, so render it alone to check).
+            let mut alone = f.gt.snapshot.clone();
+            alone.objects.retain(|o| matches!(o.class, Class::Hazard(_)));
+            let bev = render_bev(&spec, &alone, &mut Rng::new(1));
+            let (v, p) = (at(&bev, channel::VEHICLE), at(&bev, channel::PEDESTRIAN));
+            assert!(v < 0.3 && p < 0.3, "a hazard is drawn as a known class: vehicle {v}, pedestrian {p}");
         }
     }
     assert!(seen > 30, "hazard frames: {seen}");
