@@ -17,6 +17,7 @@ BENCHES=(
   "contracts|validate every shipped contract file|5|5"
   "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket|30|120"
   "idle|CPU of a supervisor and 4 idle workers|8|15"
+  "world|the reference world's baselines on the val split (open and closed loop)|15|60"
 )
 
 quick=0
@@ -116,6 +117,12 @@ bench_transport() {
   local args=(--out "$report" --data "$report/data")
   [[ $quick -eq 1 ]] && args+=(--quick)
   "$bin/drivingagent-bench" transport "${args[@]}"
+}
+
+bench_world() {
+  local args=(--out "$report" --data "$report/data")
+  [[ $quick -eq 1 ]] && args+=(--quick)
+  "$bin/drivingagent-bench" world "${args[@]}"
 }
 
 bench_idle() {

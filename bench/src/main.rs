@@ -6,6 +6,7 @@ mod peers;
 mod stats;
 mod svg;
 mod transport;
+mod world;
 
 use std::path::PathBuf;
 
@@ -22,6 +23,15 @@ struct Cli {
 enum Cmd {
     /// Call round trip through an ORT worker vs in-process ORT, bare iceoryx2 and a Unix socket.
     Transport {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
+    /// The reference world's baselines on the val split (expert, constant velocity, stop).
+    World {
         #[arg(long, default_value = "bench/report")]
         out: PathBuf,
         #[arg(long, default_value = "bench/report/data")]
@@ -59,6 +69,7 @@ enum Cmd {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
+        Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),
         Cmd::UdsServer { model, socket } => peers::uds_server(&model, &socket),

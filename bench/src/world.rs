@@ -1,0 +1,140 @@
+//! The reference world's baselines on the val split: a floor and a ceiling for every later
+//! planner, open loop (VAD and UniAD protocols) and closed loop (Bench2Drive driving score).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use drivingagent_world::closed::run_closed_loop;
+use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, closed_loop_summary, score_frame};
+use drivingagent_world::scene::{ScenarioKind, Split, VAL_SCENES, scene};
+use drivingagent_world::{Frame, scene_frames};
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    pub quick: bool,
+}
+
+fn constant_velocity(f: &Frame) -> Vec<(f64, f64)> {
+    let v = f.ego_speed as f64;
+    (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect()
+}
+
+fn stop(_: &Frame) -> Vec<(f64, f64)> {
+    vec![(0.0, 0.0); 6]
+}
+
+pub fn run(opts: &Opts) -> Result<()> {
+    std::fs::create_dir_all(&opts.data)?;
+    let n = if opts.quick { 30 } else { VAL_SCENES };
+    let mut acc: Vec<(&str, OpenLoopAccumulator)> =
+        vec![("expert", Default::default()), ("constant velocity", Default::default()), ("stop", Default::default())];
+    let mut long_tail: Vec<(&str, OpenLoopAccumulator)> =
+        vec![("constant velocity", Default::default()), ("stop", Default::default())];
+    let (mut frames, mut stopped, mut fast, mut hazard_frames) = (0usize, 0usize, 0usize, 0usize);
+    let mut kinds = [0usize; 4];
+    for i in 0..n {
+        let spec = scene(Split::Val, i);
+        kinds[match spec.kind {
+            ScenarioKind::Urban => 0,
+            ScenarioKind::Highway => 1,
+            ScenarioKind::Crowded => 2,
+            ScenarioKind::Queue => 3,
+        }] += 1;
+        for f in scene_frames(&spec) {
+            frames += 1;
+            stopped += (f.ego_speed < 0.5) as usize;
+            fast += (f.ego_speed > 20.0) as usize;
+            hazard_frames += f.gt.hazard_visible as usize;
+            let gt = &f.gt;
+            let plans = [gt.ego_future.clone(), constant_velocity(&f), stop(&f)];
+            for (k, plan) in plans.iter().enumerate() {
+                if let Some(s) = score_frame(plan, &gt.ego_future, &gt.objects_future) {
+                    if gt.hazard_visible && k > 0 {
+                        long_tail[k - 1].1.add(s.clone());
+                    }
+                    acc[k].1.add(s);
+                }
+            }
+        }
+    }
+    let closed: Vec<(&str, Vec<_>)> = vec![
+        ("constant velocity", (0..n).map(|i| run_closed_loop(&scene(Split::Val, i), &mut constant_velocity)).collect()),
+        ("stop", (0..n).map(|i| run_closed_loop(&scene(Split::Val, i), &mut stop)).collect()),
+    ];
+
+    let mut md = String::from("## The reference world: baselines on the val split\n\n");
+    md += &format!(
+        "Command: `drivingagent-bench world{}`. {n} val scene(s) × 40 frames at 2 Hz = {frames} frames; scenes: {} urban (traffic light), {} highway, {} crowded, {} queue. \
+{:.1} % of frames have the ego (nearly) stopped, {:.1} % are above 20 m/s, {} frame(s) show a long-tail hazard.\n\n",
+        if opts.quick { " --quick" } else { "" },
+        kinds[0],
+        kinds[1],
+        kinds[2],
+        kinds[3],
+        stopped as f64 / frames as f64 * 100.0,
+        fast as f64 / frames as f64 * 100.0,
+        hazard_frames
+    );
+    let mut csv = String::from("planner,protocol,frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg\n");
+    for (protocol, name) in
+        [(Protocol::Vad, "VAD / ST-P3 (prefix average)"), (Protocol::UniAd, "UniAD (value at the step)")]
+    {
+        md += &format!(
+            "### Open loop, {name}\n\nL2 in metres, collision in % of steps; frames with 6 valid future steps only.\n\n| planner | frames | L2 1 s | L2 2 s | L2 3 s | L2 avg | Col 1 s | Col 2 s | Col 3 s | Col avg |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        );
+        for (label, a) in &acc {
+            let r = a.result(protocol);
+            md += &format!(
+                "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+                r.frames,
+                r.l2[0],
+                r.l2[1],
+                r.l2[2],
+                r.l2_avg(),
+                r.collision[0] * 100.0,
+                r.collision[1] * 100.0,
+                r.collision[2] * 100.0,
+                r.collision_avg() * 100.0
+            );
+            csv += &format!(
+                "{label},{protocol:?},{},{},{},{},{},{},{},{},{}\n",
+                r.frames,
+                r.l2[0],
+                r.l2[1],
+                r.l2[2],
+                r.l2_avg(),
+                r.collision[0],
+                r.collision[1],
+                r.collision[2],
+                r.collision_avg()
+            );
+        }
+        md += "\n";
+    }
+    md += "Long-tail frames only (VAD protocol):\n\n| planner | frames | L2 avg | Col avg |\n|---|---|---|---|\n";
+    for (label, a) in &long_tail {
+        let r = a.result(Protocol::Vad);
+        md += &format!("| {label} | {} | {:.3} | {:.3} |\n", r.frames, r.l2_avg(), r.collision_avg() * 100.0);
+    }
+    md += "\n### Closed loop (Bench2Drive driving score)\n\nThe expert's own rollout defines each route (90 % of its distance), so the expert scores 100 by construction and is not listed.\n\n| planner | routes | driving score | success rate % | collisions (ped / veh / static) | red lights | yields | timeouts |\n|---|---|---|---|---|---|---|---|\n";
+    for (label, routes) in &closed {
+        let (ds, sr) = closed_loop_summary(routes);
+        let sum = |f: &dyn Fn(&drivingagent_world::metrics::Infractions) -> u32| {
+            routes.iter().map(|r| f(&r.infractions)).sum::<u32>()
+        };
+        md += &format!(
+            "| {label} | {} | {ds:.1} | {sr:.1} | {} / {} / {} | {} | {} | {} |\n",
+            routes.len(),
+            sum(&|i| i.pedestrian),
+            sum(&|i| i.vehicle),
+            sum(&|i| i.layout),
+            sum(&|i| i.red_light),
+            sum(&|i| i.yield_),
+            sum(&|i| i.timeout)
+        );
+    }
+    std::fs::write(opts.data.join("world.csv"), csv)?;
+    std::fs::write(opts.out.join("world.md"), md)?;
+    Ok(())
+}
