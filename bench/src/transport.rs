@@ -483,13 +483,19 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 (rs.iter().find(|r| r.bytes == 8), rs.iter().find(|r| r.bytes == 16 << 20))
             {
                 let ratio = f(big) / f(small);
+                // A difference of two p50s can come out negative where the model's own time
+                // dominates and varies: that measures nothing, so it gives no verdict.
+                let v = if f(big) <= 0.0 || f(small) <= 0.0 {
+                    "inconclusive (negative difference)"
+                } else {
+                    verdict(ratio <= 1.5)
+                };
                 md += &format!(
-                    "| {} mode: {what} at 16 MiB within 1.5× of 8 B (ReduceSum) | {} µs vs {} µs = {:.2}× | {} |\n",
+                    "| {} mode: {what} at 16 MiB within 1.5× of 8 B (ReduceSum) | {} µs vs {} µs = {:.2}× | {v} |\n",
                     mode.name(),
                     us(f(big)),
                     us(f(small)),
                     ratio,
-                    verdict(ratio <= 1.5)
                 );
             }
         }

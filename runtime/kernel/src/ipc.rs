@@ -376,29 +376,26 @@ impl<T: Pod> MsgSubscriber<T> {
     }
 }
 
-/// Wake-up events: a notifier and a listener on one event service.
-pub fn notifier(node: &Node<Svc>, name: &str) -> Result<Notifier<Svc>, TransportError> {
+fn event_service(
+    node: &Node<Svc>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, TransportError> {
     node.service_builder(&service_name(name)?)
         .event()
         .max_notifiers(16)
         .max_listeners(4)
         .open_or_create()
-        .map_err(|e| svc_err("event service", name, e))?
-        .notifier_builder()
-        .create()
-        .map_err(|e| svc_err("notifier", name, e))
+        .map_err(|e| svc_err("event service", name, e))
 }
 
+/// The sending end of a wake-up event.
+pub fn notifier(node: &Node<Svc>, name: &str) -> Result<Notifier<Svc>, TransportError> {
+    event_service(node, name)?.notifier_builder().create().map_err(|e| svc_err("notifier", name, e))
+}
+
+/// The waiting end of a wake-up event.
 pub fn listener(node: &Node<Svc>, name: &str) -> Result<Listener<Svc>, TransportError> {
-    node.service_builder(&service_name(name)?)
-        .event()
-        .max_notifiers(16)
-        .max_listeners(4)
-        .open_or_create()
-        .map_err(|e| svc_err("event service", name, e))?
-        .listener_builder()
-        .create()
-        .map_err(|e| svc_err("listener", name, e))
+    event_service(node, name)?.listener_builder().create().map_err(|e| svc_err("listener", name, e))
 }
 
 /// Wait for work: spin on `ready()` for `spin`, then block on the listener for at most

@@ -101,22 +101,27 @@ pub struct Completion {
 
 impl Completion {
     pub fn message(&self) -> &str {
-        let n = (self.message_len as usize).min(MESSAGE_BYTES);
-        std::str::from_utf8(&self.message[..n]).unwrap_or("(invalid UTF-8)")
+        text_of(&self.message, self.message_len)
     }
     pub fn set_message(&mut self, text: &str) {
-        let bytes = truncate_utf8(text, MESSAGE_BYTES);
-        self.message[..bytes.len()].copy_from_slice(bytes);
-        self.message_len = bytes.len() as u32;
+        self.message_len = set_text(&mut self.message, text);
     }
 }
 
-fn truncate_utf8(s: &str, max: usize) -> &[u8] {
-    let mut end = s.len().min(max);
-    while !s.is_char_boundary(end) {
+/// The UTF-8 text held in a fixed message buffer.
+fn text_of(buf: &[u8; MESSAGE_BYTES], len: u32) -> &str {
+    let n = (len as usize).min(MESSAGE_BYTES);
+    std::str::from_utf8(&buf[..n]).unwrap_or("(invalid UTF-8)")
+}
+
+/// Store `text` in a fixed message buffer, cut on a char boundary; returns the stored length.
+fn set_text(buf: &mut [u8; MESSAGE_BYTES], text: &str) -> u32 {
+    let mut end = text.len().min(MESSAGE_BYTES);
+    while !text.is_char_boundary(end) {
         end -= 1;
     }
-    &s.as_bytes()[..end]
+    buf[..end].copy_from_slice(&text.as_bytes()[..end]);
+    end as u32
 }
 
 #[repr(u32)]
@@ -160,13 +165,10 @@ impl Health {
         Health { pid, state: state as u32, ..Zeroable::zeroed() }
     }
     pub fn message(&self) -> &str {
-        let n = (self.message_len as usize).min(MESSAGE_BYTES);
-        std::str::from_utf8(&self.message[..n]).unwrap_or("(invalid UTF-8)")
+        text_of(&self.message, self.message_len)
     }
     pub fn set_message(&mut self, text: &str) {
-        let bytes = truncate_utf8(text, MESSAGE_BYTES);
-        self.message[..bytes.len()].copy_from_slice(bytes);
-        self.message_len = bytes.len() as u32;
+        self.message_len = set_text(&mut self.message, text);
     }
 }
 

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
-use crate::frame::{BEV_CHANNELS, BEV_SIZE, FUTURE_STEPS, Frame, FutureBox, GroundTruth, channel, tokenize};
+use crate::frame::{BEV_CHANNELS, BEV_SIZE, Frame, channel, ground_truth, tokenize};
 use crate::geom::{Box2, Pose};
 use crate::scene::{HazardKind, NavCommand};
 use crate::sim::{Class, Object, Snapshot};
@@ -209,29 +209,18 @@ impl NuScenesSource {
                 }
                 token = next.to_string();
             }
+            let snaps = snapshots(&chain);
             for i in 0..chain.len() {
-                frames.push(frame_of(&name, &chain, i));
+                frames.push(frame_of(&name, &chain, &snaps, i));
             }
         }
         Ok(NuScenesSource { frames: frames.into_iter() })
     }
 }
 
-fn frame_of(scene: &str, chain: &[Sample], i: usize) -> Frame {
+fn frame_of(scene: &str, chain: &[Sample], snaps: &[Snapshot], i: usize) -> Frame {
     let cur = &chain[i];
     let ego = cur.ego;
-    let future: Vec<&Sample> = chain.iter().skip(i + 1).take(FUTURE_STEPS).collect();
-    let ego_future = future.iter().map(|s| ego.to_local(s.ego.x, s.ego.y)).collect();
-    let objects_future = future
-        .iter()
-        .map(|s| {
-            s.objects.iter().map(|o| FutureBox { id: o.id, class: o.class, bbox: o.bbox.in_frame(&ego) }).collect()
-        })
-        .collect();
-    let speed = chain.get(i + 1).map_or(0.0, |n| {
-        let dt = (n.timestamp_us.saturating_sub(cur.timestamp_us)) as f64 / 1e6;
-        if dt > 0.0 { (n.ego.x - ego.x).hypot(n.ego.y - ego.y) / dt } else { 0.0 }
-    });
     let mut bev = vec![0.0f32; BEV_CHANNELS * BEV_SIZE * BEV_SIZE];
     for o in &cur.objects {
         let b = o.bbox.in_frame(&ego);
@@ -249,7 +238,6 @@ fn frame_of(scene: &str, chain: &[Sample], i: usize) -> Frame {
             }
         }
     }
-    let hazard_visible = cur.objects.iter().any(|o| matches!(o.class, Class::Hazard(_)));
     Frame {
         scene: scene.to_string(),
         index: i,
@@ -257,23 +245,32 @@ fn frame_of(scene: &str, chain: &[Sample], i: usize) -> Frame {
         bev,
         instruction: tokenize(""),
         instruction_text: String::new(),
-        ego_speed: speed as f32,
+        ego_speed: snaps[i].ego_v as f32,
         command: NavCommand::Straight,
-        gt: GroundTruth {
-            ego_future,
-            objects_future,
-            hazard_visible,
-            snapshot: Snapshot {
+        gt: ground_truth(snaps, i),
+    }
+}
+
+/// The samples of a scene as world snapshots (speed from the next sample's displacement).
+fn snapshots(chain: &[Sample]) -> Vec<Snapshot> {
+    (0..chain.len())
+        .map(|i| {
+            let cur = &chain[i];
+            let speed = chain.get(i + 1).map_or(0.0, |n| {
+                let dt = (n.timestamp_us.saturating_sub(cur.timestamp_us)) as f64 / 1e6;
+                if dt > 0.0 { (n.ego.x - cur.ego.x).hypot(n.ego.y - cur.ego.y) / dt } else { 0.0 }
+            });
+            Snapshot {
                 t: cur.timestamp_us as f64 / 1e6,
-                ego,
+                ego: cur.ego,
                 ego_v: speed,
                 ego_s: 0.0,
                 ego_d: 0.0,
                 objects: cur.objects.clone(),
                 light: None,
-            },
-        },
-    }
+            }
+        })
+        .collect()
 }
 
 impl FrameSource for NuScenesSource {
