@@ -17,6 +17,26 @@ pub const OPSET: i64 = 17;
 /// Named weights of a model, each a flat f32 buffer in row-major order.
 pub type Weights = BTreeMap<String, Vec<f32>>;
 
+/// SplitMix64: seeded, portable, and enough for initialisation and batch sampling.
+pub(crate) struct SplitMix(u64);
+
+impl SplitMix {
+    pub(crate) fn new(seed: u64) -> SplitMix {
+        SplitMix(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+    pub(crate) fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub(crate) fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 /// A layer or operator. Parameterised ops own weights named `<node>.weight`, `<node>.bias`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Op {
@@ -128,22 +148,13 @@ impl ModelDef {
 
     /// Deterministic initial weights: uniform in ±1/√fan_in from a seeded generator.
     pub fn init_weights(&self, seed: u64) -> Weights {
-        let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
-        let mut next = move || {
-            // splitmix64
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = SplitMix::new(seed);
         self.parameters()
             .into_iter()
             .map(|(name, shape)| {
                 let bound = 1.0 / (shape[0] as f64).sqrt();
                 let n: usize = shape.iter().product();
-                let v = (0..n).map(|_| ((next() * 2.0 - 1.0) * bound) as f32).collect();
+                let v = (0..n).map(|_| ((rng.unit() * 2.0 - 1.0) * bound) as f32).collect();
                 (name, v)
             })
             .collect()

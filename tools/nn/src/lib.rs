@@ -9,6 +9,7 @@ pub mod demo;
 mod export;
 pub mod fixtures;
 mod inspect;
+pub mod train;
 
 pub use export::{ModelDef, NodeDef, Op, Weights};
 pub use inspect::{OnnxInspector, inspect_bytes, inspect_file};

@@ -1,0 +1,138 @@
+//! One model definition, two executions: the candle forward pass used for training and the
+//! exported ONNX file run by ONNX Runtime must agree within 1e-4.
+
+use candle_core::{Device, Tensor};
+use drivingagent_nn::train::{Dataset, TrainConfig, Trainable, train};
+use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
+use drivingagent_runtime::OrtModel;
+use drivingagent_schemas::{DType, Dim, Shape};
+
+fn b() -> Dim {
+    Dim::Symbol("B".into())
+}
+
+fn node(name: &str, op: Op, inputs: &[&str], output: &str) -> NodeDef {
+    NodeDef { name: name.into(), op, inputs: inputs.iter().map(|s| s.to_string()).collect(), output: output.into() }
+}
+
+/// Every op the toolchain knows, in one graph with two inputs and two outputs.
+fn every_op() -> ModelDef {
+    ModelDef {
+        name: "every-op".into(),
+        inputs: vec![
+            ("grid".into(), DType::F32, Shape(vec![b(), Dim::Fixed(2), Dim::Fixed(3), Dim::Fixed(4)])),
+            ("v".into(), DType::F32, Shape(vec![b(), Dim::Fixed(5)])),
+        ],
+        nodes: vec![
+            node("flat", Op::Flatten { axis: 1 }, &["grid"], "g"),
+            node("fc1", Op::Linear { in_features: 24, out_features: 8 }, &["g"], "h1"),
+            node("act1", Op::Relu, &["h1"], "a1"),
+            node("cat", Op::Concat { axis: 1 }, &["a1", "v"], "c"),
+            node("fc2", Op::Linear { in_features: 13, out_features: 8 }, &["c"], "h2"),
+            node("act2", Op::Tanh, &["h2"], "a2"),
+            node("gate", Op::Sigmoid, &["h1"], "s"),
+            node("mul", Op::Mul, &["a2", "s"], "m"),
+            node("add", Op::Add, &["m", "a1"], "y"),
+            node("id", Op::Identity, &["y"], "out"),
+            node("sum", Op::ReduceSum { axes: vec![1], keepdims: false }, &["y"], "total"),
+        ],
+        outputs: vec![
+            ("out".into(), DType::F32, Shape(vec![b(), Dim::Fixed(8)])),
+            ("total".into(), DType::F32, Shape(vec![b()])),
+        ],
+    }
+}
+
+fn inputs(batch: usize) -> (Vec<f32>, Vec<f32>) {
+    let grid = (0..batch * 24).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect();
+    let v = (0..batch * 5).map(|i| ((i * 13 % 7) as f32 / 3.5) - 1.0).collect();
+    (grid, v)
+}
+
+/// Largest absolute difference between candle (weights `candle_w`) and ORT on the ONNX file
+/// exported with `onnx_w`.
+fn max_disagreement(def: &ModelDef, candle_w: &Weights, onnx_w: &Weights, batch: usize) -> f32 {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.onnx");
+    def.write_onnx(onnx_w, &path).unwrap();
+    let (grid, v) = inputs(batch);
+    let mut ort = OrtModel::load(&path, 1).unwrap();
+    let got = ort.run_f32(&[("grid", &[batch as u64, 2, 3, 4], &grid), ("v", &[batch as u64, 5], &v)]).unwrap();
+    let m = Trainable::new(def.clone(), candle_w).unwrap();
+    let x = [
+        Tensor::from_vec(grid, (batch, 2, 3, 4), &Device::Cpu).unwrap(),
+        Tensor::from_vec(v, (batch, 5), &Device::Cpu).unwrap(),
+    ];
+    let want = m.forward(&x).unwrap();
+    let mut worst = 0.0f32;
+    for (o, t) in got.iter().zip(&want) {
+        let c: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(o.2.len(), c.len(), "output `{}` sizes", o.0);
+        for (a, b) in o.2.iter().zip(&c) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    worst
+}
+
+#[test]
+fn candle_and_onnx_runtime_agree_on_every_op() {
+    let def = every_op();
+    let w = def.init_weights(3);
+    let d = max_disagreement(&def, &w, &w, 4);
+    assert!(d <= 1e-4, "max |candle − ORT| = {d}");
+}
+
+#[test]
+fn a_trained_model_exports_what_it_learned() {
+    let def = every_op();
+    let mut m = Trainable::new(def.clone(), &def.init_weights(1)).unwrap();
+    // Regress `out` onto a fixed function of the inputs.
+    let n = 256;
+    let (grid, v) = inputs(n);
+    let targets: Vec<f32> = (0..n * 8).map(|i| ((i % 8) as f32 - 3.5) / 4.0).collect();
+    let data =
+        Dataset { inputs: vec![(vec![2, 3, 4], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+    let report = train(&mut m, &data, &TrainConfig { steps: 150, progress: false, ..Default::default() }).unwrap();
+    assert!(report.held_out_loss < report.initial_held_out_loss, "training reduced the held-out loss: {report:?}");
+    let trained = m.weights().unwrap();
+    let d = max_disagreement(&def, &trained, &trained, 3);
+    assert!(d <= 1e-4, "max |candle − ORT| = {d}");
+}
+
+#[test]
+fn a_definition_and_an_export_that_disagree_are_caught() {
+    let def = every_op();
+    let w = def.init_weights(3);
+    let mut other = w.clone();
+    other.get_mut("fc2.bias").unwrap()[0] += 0.01;
+    let d = max_disagreement(&def, &w, &other, 2);
+    assert!(d > 1e-4, "the comparison must see a 0.01 change, saw {d}");
+}
+
+#[test]
+fn training_is_deterministic_and_cached() {
+    let def = every_op();
+    let n = 64;
+    let (grid, v) = inputs(n);
+    let targets: Vec<f32> = (0..n * 8).map(|i| (i % 5) as f32 / 5.0).collect();
+    let data =
+        Dataset { inputs: vec![(vec![2, 3, 4], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+    let cfg = TrainConfig { steps: 30, progress: false, ..Default::default() };
+    let cache = tempfile::tempdir().unwrap();
+    let (w1, r1, p1) = drivingagent_nn::train::train_cached(&def, &data, &cfg, cache.path()).unwrap();
+    assert!(r1.is_some(), "first call trains");
+    let (w2, r2, p2) = drivingagent_nn::train::train_cached(&def, &data, &cfg, cache.path()).unwrap();
+    assert!(r2.is_none(), "second call loads the cache");
+    assert_eq!(p1, p2);
+    assert_eq!(w1, w2);
+    // A fresh cache trains again and gets the same weights (deterministic seed).
+    let cache2 = tempfile::tempdir().unwrap();
+    let (w3, _, _) = drivingagent_nn::train::train_cached(&def, &data, &cfg, cache2.path()).unwrap();
+    assert_eq!(w1, w3);
+    // Other data: another key.
+    let mut data2 = data.clone();
+    data2.targets.1[0] += 1.0;
+    let (_, r4, p4) = drivingagent_nn::train::train_cached(&def, &data2, &cfg, cache.path()).unwrap();
+    assert!(r4.is_some() && p4 != p1);
+}

@@ -1,0 +1,303 @@
+//! Training: the same [`ModelDef`] that writes ONNX builds a candle forward pass, so a trained
+//! model and its exported file cannot drift apart (a test runs both and compares).
+//!
+//! CPU only, deterministic in the seed: batches are drawn by a seeded generator and candle's CPU
+//! kernels are deterministic for a fixed thread count.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType as CDType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use sha2::{Digest, Sha256};
+
+use crate::{ModelDef, NnError, Op, Weights};
+
+fn cerr(model: &str) -> impl Fn(candle_core::Error) -> NnError + '_ {
+    move |e| NnError::Definition { model: model.to_string(), message: format!("candle: {e}") }
+}
+
+/// Run a definition forward with candle, parameters looked up by name.
+pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]) -> Result<Vec<Tensor>, NnError> {
+    let e = cerr(&def.name);
+    let mut values: HashMap<&str, Tensor> = HashMap::new();
+    for ((name, _, _), t) in def.inputs.iter().zip(inputs) {
+        values.insert(name.as_str(), t.clone());
+    }
+    for n in &def.nodes {
+        let arg = |i: usize| -> Result<&Tensor, NnError> {
+            values.get(n.inputs[i].as_str()).ok_or_else(|| NnError::Definition {
+                model: def.name.clone(),
+                message: format!("node `{}` reads `{}`, which nothing before it produces", n.name, n.inputs[i]),
+            })
+        };
+        let out = match &n.op {
+            Op::Linear { .. } => {
+                let w = param(&format!("{}.weight", n.name));
+                let b = param(&format!("{}.bias", n.name));
+                arg(0)?.broadcast_matmul(&w).and_then(|y| y.broadcast_add(&b)).map_err(&e)?
+            }
+            Op::Relu => arg(0)?.relu().map_err(&e)?,
+            Op::Tanh => arg(0)?.tanh().map_err(&e)?,
+            Op::Sigmoid => candle_nn::ops::sigmoid(arg(0)?).map_err(&e)?,
+            Op::Identity => arg(0)?.clone(),
+            Op::Add => arg(0)?.broadcast_add(arg(1)?).map_err(&e)?,
+            Op::Mul => arg(0)?.broadcast_mul(arg(1)?).map_err(&e)?,
+            Op::Flatten { axis } => {
+                let x = arg(0)?;
+                let dims = x.dims();
+                let k = (*axis as usize).min(dims.len());
+                let outer: usize = dims[..k].iter().product();
+                let inner: usize = dims[k..].iter().product();
+                x.reshape((outer, inner)).map_err(&e)?
+            }
+            Op::Concat { axis } => {
+                let parts: Vec<&Tensor> = (0..n.inputs.len()).map(arg).collect::<Result<_, _>>()?;
+                Tensor::cat(&parts, *axis as usize).map_err(&e)?
+            }
+            Op::ReduceSum { axes, keepdims } => {
+                let mut x = arg(0)?.clone();
+                let mut sorted = axes.clone();
+                sorted.sort_unstable_by(|a, b| b.cmp(a));
+                for a in sorted {
+                    x = if *keepdims { x.sum_keepdim(a as usize) } else { x.sum(a as usize) }.map_err(&e)?;
+                }
+                x
+            }
+        };
+        values.insert(n.output.as_str(), out);
+    }
+    def.outputs
+        .iter()
+        .map(|(o, _, _)| {
+            values.get(o.as_str()).cloned().ok_or_else(|| NnError::Definition {
+                model: def.name.clone(),
+                message: format!("output `{o}` is produced by no node"),
+            })
+        })
+        .collect()
+}
+
+/// A model being trained: its definition and its parameters as candle variables.
+pub struct Trainable {
+    pub def: ModelDef,
+    vars: BTreeMap<String, Var>,
+}
+
+impl Trainable {
+    pub fn new(def: ModelDef, weights: &Weights) -> Result<Trainable, NnError> {
+        let model = def.name.clone();
+        let e = cerr(&model);
+        let mut vars = BTreeMap::new();
+        for (name, shape) in def.parameters() {
+            let w = weights.get(&name).ok_or_else(|| NnError::Definition {
+                model: def.name.clone(),
+                message: format!("missing weight `{name}`"),
+            })?;
+            let t = Tensor::from_slice(w, shape.as_slice(), &Device::Cpu).map_err(&e)?;
+            vars.insert(name, Var::from_tensor(&t).map_err(&e)?);
+        }
+        Ok(Trainable { def, vars })
+    }
+
+    pub fn forward(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>, NnError> {
+        forward(&self.def, &|n| self.vars[n].as_tensor().clone(), inputs)
+    }
+
+    pub fn weights(&self) -> Result<Weights, NnError> {
+        let e = cerr(&self.def.name);
+        self.vars
+            .iter()
+            .map(|(k, v)| Ok((k.clone(), v.as_tensor().flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(&e)?)))
+            .collect()
+    }
+
+    fn vars(&self) -> Vec<Var> {
+        self.vars.values().cloned().collect()
+    }
+}
+
+/// A supervised data set: per model input, `n` samples of `dims` f32 values; one target per
+/// sample (the first model output is regressed onto it).
+#[derive(Clone, Debug, Default)]
+pub struct Dataset {
+    pub inputs: Vec<(Vec<usize>, Vec<f32>)>,
+    pub targets: (Vec<usize>, Vec<f32>),
+    /// Per-sample weights of the loss (empty: all 1).
+    pub weights: Vec<f32>,
+}
+
+impl Dataset {
+    pub fn len(&self) -> usize {
+        let per: usize = self.targets.0.iter().product();
+        self.targets.1.len().checked_div(per).unwrap_or(0)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// A fingerprint of the data, for the training cache.
+    pub fn fingerprint(&self) -> String {
+        let mut h = Sha256::new();
+        for (dims, v) in self.inputs.iter().chain(std::iter::once(&self.targets)) {
+            h.update(format!("{dims:?}"));
+            h.update(bytemuck_f32(v));
+        }
+        h.update(bytemuck_f32(&self.weights));
+        format!("{:x}", h.finalize())
+    }
+
+    fn batch(&self, rows: &[usize]) -> Result<(Vec<Tensor>, Tensor, Tensor), candle_core::Error> {
+        let take = |dims: &[usize], v: &[f32]| -> Result<Tensor, candle_core::Error> {
+            let per: usize = dims.iter().product();
+            let mut out = Vec::with_capacity(rows.len() * per);
+            for &r in rows {
+                out.extend_from_slice(&v[r * per..(r + 1) * per]);
+            }
+            let mut shape = vec![rows.len()];
+            shape.extend_from_slice(dims);
+            Tensor::from_vec(out, shape, &Device::Cpu)
+        };
+        let inputs = self.inputs.iter().map(|(d, v)| take(d, v)).collect::<Result<Vec<_>, _>>()?;
+        let targets = take(&self.targets.0, &self.targets.1)?;
+        let w: Vec<f32> = rows.iter().map(|&r| self.weights.get(r).copied().unwrap_or(1.0)).collect();
+        let w = Tensor::from_vec(w, rows.len(), &Device::Cpu)?;
+        Ok((inputs, targets, w))
+    }
+}
+
+fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainConfig {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Share of samples held out for the check after training.
+    pub held_out: f64,
+    pub progress: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig { steps: 600, batch: 64, lr: 3e-3, seed: 0, held_out: 0.1, progress: true }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainReport {
+    pub steps: usize,
+    pub train_loss: f64,
+    pub held_out_loss: f64,
+    pub initial_held_out_loss: f64,
+}
+
+fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Result<Tensor, candle_core::Error> {
+    let d = (pred - target)?.sqr()?;
+    let per_sample = d.flatten_from(1)?.mean(1)?;
+    (per_sample * w)?.mean_all()
+}
+
+/// Train the first output of `model` onto the targets with weighted MSE and AdamW.
+pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result<TrainReport, NnError> {
+    let name = model.def.name.clone();
+    let e = cerr(&name);
+    let n = data.len();
+    if n < 2 {
+        return Err(NnError::Definition {
+            model: name.clone(),
+            message: format!("{n} training sample(s): need at least 2"),
+        });
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut rng = crate::export::SplitMix::new(cfg.seed);
+    for i in (1..n).rev() {
+        order.swap(i, (rng.next() % (i as u64 + 1)) as usize);
+    }
+    let cut = ((n as f64 * cfg.held_out) as usize).clamp(1, n - 1);
+    let (held, train_rows) = order.split_at(cut);
+    let eval = |m: &Trainable, rows: &[usize]| -> Result<f64, NnError> {
+        let mut total = 0.0;
+        for chunk in rows.chunks(256) {
+            let (x, y, w) = data.batch(chunk).map_err(&e)?;
+            let p = m.forward(&x)?.remove(0);
+            total +=
+                weighted_mse(&p, &y, &w).and_then(|l| l.to_scalar::<f32>()).map_err(&e)? as f64 * chunk.len() as f64;
+        }
+        Ok(total / rows.len() as f64)
+    };
+    let initial_held_out_loss = eval(model, held)?;
+    let mut opt =
+        AdamW::new(model.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() }).map_err(&e)?;
+    let bar =
+        if cfg.progress { indicatif::ProgressBar::new(cfg.steps as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("  {prefix} [{bar:30}] {pos}/{len} loss {msg}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(name.clone());
+    let mut last = f64::NAN;
+    for step in 0..cfg.steps {
+        let rows: Vec<usize> = (0..cfg.batch.min(train_rows.len()))
+            .map(|_| train_rows[(rng.next() % train_rows.len() as u64) as usize])
+            .collect();
+        let (x, y, w) = data.batch(&rows).map_err(&e)?;
+        let p = model.forward(&x)?.remove(0);
+        let loss = weighted_mse(&p, &y, &w).map_err(&e)?;
+        opt.backward_step(&loss).map_err(&e)?;
+        if step % 20 == 0 || step + 1 == cfg.steps {
+            last = loss.to_scalar::<f32>().map_err(&e)? as f64;
+            bar.set_message(format!("{last:.4}"));
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(TrainReport { steps: cfg.steps, train_loss: last, held_out_loss: eval(model, held)?, initial_held_out_loss })
+}
+
+/// Train once and cache: the weights are stored under `cache_dir` keyed by a hash of the model
+/// definition, the data and the configuration, so they are rebuilt only when one of them changes.
+/// Returns the weights and whether they came from the cache.
+pub fn train_cached(
+    def: &ModelDef,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    cache_dir: &Path,
+) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
+    let mut h = Sha256::new();
+    h.update(format!("{def:?}"));
+    h.update(data.fingerprint());
+    h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out)));
+    let key = format!("{:x}", h.finalize());
+    let path = cache_dir.join(format!("{}-{}.safetensors", def.name, &key[..16]));
+    let e = cerr(&def.name);
+    if path.is_file() {
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(&e)?;
+        let weights: Weights = tensors
+            .into_iter()
+            .map(|(k, t)| {
+                Ok((
+                    k,
+                    t.flatten_all()
+                        .and_then(|t| t.to_dtype(CDType::F32))
+                        .and_then(|t| t.to_vec1::<f32>())
+                        .map_err(&e)?,
+                ))
+            })
+            .collect::<Result<_, NnError>>()?;
+        return Ok((weights, None, path));
+    }
+    let mut model = Trainable::new(def.clone(), &def.init_weights(cfg.seed))?;
+    let report = train(&mut model, data, cfg)?;
+    std::fs::create_dir_all(cache_dir)
+        .map_err(|source| NnError::Write { path: cache_dir.display().to_string(), source })?;
+    let tensors: HashMap<String, Tensor> = model.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(&tensors, &tmp).map_err(&e)?;
+    std::fs::rename(&tmp, &path).map_err(|source| NnError::Write { path: path.display().to_string(), source })?;
+    Ok((model.weights()?, Some(report), path))
+}
