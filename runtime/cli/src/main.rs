@@ -35,6 +35,18 @@ enum Command {
         #[arg(long)]
         tool: String,
     },
+    /// Measure the fixed latency table of a stack on this machine (one forward call per tool,
+    /// 1 intra-op thread, median after warm-up) and write it as RON.
+    Profile {
+        stack: PathBuf,
+        #[arg(long, default_value_t = 50)]
+        runs: usize,
+        #[arg(long, default_value_t = 10)]
+        warmup: usize,
+        /// Output file (default: the stack's latency table).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
         /// Print only the ONNX Runtime version.
@@ -59,6 +71,23 @@ fn main() -> ExitCode {
         }
         Command::Up { stack, ready_timeout } => drivingagent_cli::up::up(&stack, ready_timeout),
         Command::Worker { stack, tool } => drivingagent_cli::up::worker(&stack, &tool),
+        Command::Profile { stack, runs, warmup, out } => {
+            match drivingagent_cli::profile::profile(&drivingagent_cli::profile::Opts {
+                stack,
+                runs: runs.max(1),
+                warmup,
+                out,
+            }) {
+                Ok((table, path)) => {
+                    println!("wrote {} ({} tools, {})", path.display(), table.entries.len(), table.device);
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
         Command::Info { ort_version } => {
             let found = drivingagent_runtime::onnx::find_library()
                 .and_then(|path| drivingagent_runtime::onnx::loaded_version().map(|v| (path, v)));

@@ -10,6 +10,7 @@ use std::sync::OnceLock;
 use drivingagent_schemas::{DType, Dim, ModelInspector, ModelSignature, ModelTensor, Shape};
 use ort::environment::Environment;
 use ort::session::Session;
+use ort::session::SessionInputValue;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
@@ -204,6 +205,67 @@ impl OrtModel {
             result.push((name.to_string(), shape.iter().map(|&d| d as u64).collect(), data.to_vec()));
         }
         Ok(result)
+    }
+}
+
+impl OrtModel {
+    /// Run on inputs of any carried dtype, (name, dtype, dims, bytes), discarding the outputs;
+    /// returns how long ONNX Runtime took. For profiling.
+    pub fn run_timed(&mut self, inputs: &[(&str, DType, &[u64], &[u8])]) -> Result<std::time::Duration, OrtError> {
+        let model = self.path.display().to_string();
+        let rerr = |message: String| OrtError::Run { model: model.clone(), message };
+        let mut values = Vec::with_capacity(inputs.len());
+        for (name, dtype, dims, bytes) in inputs {
+            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            values.push((
+                name.to_string(),
+                input_view(*dtype, shape, bytes).map_err(|e| rerr(format!("input `{name}`: {e}")))?,
+            ));
+        }
+        let t0 = std::time::Instant::now();
+        let out = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
+        let dt = t0.elapsed();
+        drop(out);
+        Ok(dt)
+    }
+}
+
+/// A zero-copy ONNX Runtime input over `bytes` (which must be aligned for `dtype`).
+pub fn input_view<'a>(dtype: DType, shape: Vec<i64>, bytes: &'a [u8]) -> Result<SessionInputValue<'a>, String> {
+    fn view<'a, T: ort::value::PrimitiveTensorElementType + bytemuck::Pod + std::fmt::Debug>(
+        shape: Vec<i64>,
+        bytes: &'a [u8],
+    ) -> Result<SessionInputValue<'a>, String> {
+        let data: &[T] = bytemuck::try_cast_slice(bytes).map_err(|e| format!("{e:?}"))?;
+        TensorRef::from_array_view((shape, data)).map(Into::into).map_err(|e| e.to_string())
+    }
+    match dtype {
+        DType::F32 => view::<f32>(shape, bytes),
+        DType::F64 => view::<f64>(shape, bytes),
+        DType::I64 => view::<i64>(shape, bytes),
+        DType::I32 => view::<i32>(shape, bytes),
+        DType::I8 => view::<i8>(shape, bytes),
+        DType::U8 => view::<u8>(shape, bytes),
+        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
+    }
+}
+
+/// An output's dims and bytes, read in place from ONNX Runtime's buffer.
+pub fn output_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<(Vec<u64>, &[u8]), String> {
+    fn get<T: ort::value::PrimitiveTensorElementType + bytemuck::Pod>(
+        value: &ort::value::DynValue,
+    ) -> Result<(Vec<u64>, &[u8]), String> {
+        let (shape, data) = value.try_extract_tensor::<T>().map_err(|e| e.to_string())?;
+        Ok((shape.iter().map(|&d| d as u64).collect(), bytemuck::cast_slice(data)))
+    }
+    match dtype {
+        DType::F32 => get::<f32>(value),
+        DType::F64 => get::<f64>(value),
+        DType::I64 => get::<i64>(value),
+        DType::I32 => get::<i32>(value),
+        DType::I8 => get::<i8>(value),
+        DType::U8 => get::<u8>(value),
+        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
     }
 }
 

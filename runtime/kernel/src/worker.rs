@@ -17,7 +17,6 @@ use drivingagent_schemas::tensor::compare_signature;
 use drivingagent_schemas::wire::WireKind;
 use drivingagent_schemas::{DType, Dim, LoadedStack, TensorSpec, WorkerSettings};
 use ort::session::SessionInputValue;
-use ort::value::TensorRef;
 
 use crate::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, Sizing, TensorPublisher, TensorSubscriber};
 use crate::onnx::OrtModel;
@@ -218,7 +217,7 @@ impl Serving<'_> {
                 ));
             }
             let shape: Vec<i64> = view.dims.iter().map(|&d| d as i64).collect();
-            let value = tensor_view(view.dtype, shape, bytes)
+            let value = crate::onnx::input_view(view.dtype, shape, bytes)
                 .map_err(|e| fail(Status::ModelError, format!("input `{}`: {e}", spec.name)))?;
             values.push((spec.name.clone(), value));
         }
@@ -229,7 +228,7 @@ impl Serving<'_> {
             let value = outputs
                 .get(spec.name.as_str())
                 .ok_or_else(|| fail(Status::ModelError, format!("the model produced no output `{}`", spec.name)))?;
-            let (dims, bytes) = tensor_bytes(spec.dtype, value)
+            let (dims, bytes) = crate::onnx::output_bytes(spec.dtype, value)
                 .map_err(|e| fail(Status::ModelError, format!("output `{}`: {e}", spec.name)))?;
             if let Err(why) = spec.shape.accepts(&dims) {
                 return Err(fail(
@@ -282,43 +281,6 @@ fn accepts_with(shape: &[Dim], dims: &[u64], bound: &mut Vec<(String, u64)>) -> 
         }
     }
     Ok(())
-}
-
-fn tensor_view<'a>(dtype: DType, shape: Vec<i64>, bytes: &'a [u8]) -> Result<SessionInputValue<'a>, String> {
-    fn view<'a, T: ort::value::PrimitiveTensorElementType + bytemuck::Pod + std::fmt::Debug>(
-        shape: Vec<i64>,
-        bytes: &'a [u8],
-    ) -> Result<SessionInputValue<'a>, String> {
-        let data: &[T] = bytemuck::try_cast_slice(bytes).map_err(|e| format!("{e:?}"))?;
-        TensorRef::from_array_view((shape, data)).map(Into::into).map_err(|e| e.to_string())
-    }
-    match dtype {
-        DType::F32 => view::<f32>(shape, bytes),
-        DType::F64 => view::<f64>(shape, bytes),
-        DType::I64 => view::<i64>(shape, bytes),
-        DType::I32 => view::<i32>(shape, bytes),
-        DType::I8 => view::<i8>(shape, bytes),
-        DType::U8 => view::<u8>(shape, bytes),
-        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
-    }
-}
-
-fn tensor_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<(Vec<u64>, &[u8]), String> {
-    fn get<T: ort::value::PrimitiveTensorElementType + bytemuck::Pod>(
-        value: &ort::value::DynValue,
-    ) -> Result<(Vec<u64>, &[u8]), String> {
-        let (shape, data) = value.try_extract_tensor::<T>().map_err(|e| e.to_string())?;
-        Ok((shape.iter().map(|&d| d as u64).collect(), bytemuck::cast_slice(data)))
-    }
-    match dtype {
-        DType::F32 => get::<f32>(value),
-        DType::F64 => get::<f64>(value),
-        DType::I64 => get::<i64>(value),
-        DType::I32 => get::<i32>(value),
-        DType::I8 => get::<i8>(value),
-        DType::U8 => get::<u8>(value),
-        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
-    }
 }
 
 /// Serve until `stop` is set or a Stop command arrives. Publishes its health (Starting, Ready

@@ -1,0 +1,122 @@
+//! `drivingagent profile <stack>`: measure the fixed latency table on this machine — one
+//! forward call per tool in ONNX Runtime, single intra-op thread, median of N after warm-up —
+//! and write it as a `LatencyTable` RON file.
+
+use std::path::{Path, PathBuf};
+
+use drivingagent_runtime::OrtModel;
+use drivingagent_schemas::{DType, LatencyEntry, LatencyTable, load_stack, resolve, to_ron};
+
+pub struct Opts {
+    pub stack: PathBuf,
+    pub runs: usize,
+    pub warmup: usize,
+    /// Where to write; default: the stack's own latency table.
+    pub out: Option<PathBuf>,
+}
+
+/// "Intel(R) Xeon(R) …, 2 cores" from /proc/cpuinfo.
+pub fn machine() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = info
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim().to_string()));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{}, {cores} cores", model.unwrap_or_else(|| "unknown CPU".into()))
+}
+
+/// Today's UTC date as YYYY-MM-DD (civil-from-days, no time-zone database needed).
+pub fn today() -> String {
+    let days =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() / 86_400) as i64;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!("{y:04}-{m:02}-{d:02}")
+}
+
+fn filler(dtype: DType, n: usize) -> Vec<u8> {
+    // Deterministic, non-trivial values; integers stay small (valid token ids, indices).
+    let mut out = Vec::with_capacity(n * dtype.size());
+    for i in 0..n {
+        let f = ((i * 2_654_435_761) % 1000) as f32 / 1000.0 - 0.5;
+        match dtype {
+            DType::F32 => out.extend_from_slice(&f.to_le_bytes()),
+            DType::F64 => out.extend_from_slice(&(f as f64).to_le_bytes()),
+            DType::I64 => out.extend_from_slice(&((i % 7) as i64).to_le_bytes()),
+            DType::I32 => out.extend_from_slice(&((i % 7) as i32).to_le_bytes()),
+            DType::I8 | DType::U8 | DType::Bool => out.push((i % 2) as u8),
+            DType::F16 => out.extend_from_slice(&[0, 0]),
+        }
+    }
+    out
+}
+
+/// Measure every tool; returns the table and where it was written.
+pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
+    let stack = load_stack(&opts.stack, None).map_err(|d| d.to_string())?;
+    let mut entries = Vec::new();
+    for p in &stack.profiles {
+        let prof = &p.value;
+        let model = prof.model.as_ref().ok_or_else(|| format!("tool `{}` names no model", prof.name))?;
+        let path = resolve(&p.path, &model.path);
+        let mut m = OrtModel::load(&path, 1).map_err(|e| e.to_string())?;
+        let data: Vec<(String, DType, Vec<u64>, Vec<u8>)> = model
+            .inputs
+            .iter()
+            .map(|t| {
+                let dims: Vec<u64> = t
+                    .shape
+                    .0
+                    .iter()
+                    .map(|d| match d {
+                        drivingagent_schemas::Dim::Fixed(n) => *n,
+                        drivingagent_schemas::Dim::Symbol(_) => 1,
+                    })
+                    .collect();
+                let n: u64 = dims.iter().product();
+                (t.name.clone(), t.dtype, dims, filler(t.dtype, n as usize))
+            })
+            .collect();
+        let inputs: Vec<(&str, DType, &[u64], &[u8])> =
+            data.iter().map(|(n, d, dims, b)| (n.as_str(), *d, dims.as_slice(), b.as_slice())).collect();
+        let mut times = Vec::with_capacity(opts.runs);
+        for k in 0..opts.warmup + opts.runs {
+            let dt = m.run_timed(&inputs).map_err(|e| e.to_string())?;
+            if k >= opts.warmup {
+                times.push(dt.as_secs_f64() * 1e3);
+            }
+        }
+        times.sort_by(f64::total_cmp);
+        let median = times[times.len() / 2];
+        eprintln!("  {:<32} {median:>10.4} ms", prof.name);
+        entries.push(LatencyEntry { tool: prof.name.clone(), latency_ms: median, samples: Some(opts.runs as u32) });
+    }
+    let version = drivingagent_runtime::onnx::loaded_version().unwrap_or_else(|_| "?".into());
+    let table = LatencyTable {
+        device: machine(),
+        date: today(),
+        method: format!(
+            "drivingagent profile: median of {} ONNX Runtime {version} forward calls after {} warm-up, 1 intra-op thread, symbolic dims = 1, inputs already in memory",
+            opts.runs, opts.warmup
+        ),
+        entries,
+    };
+    let out = opts.out.clone().unwrap_or_else(|| resolve(&stack.stack.path, &stack.stack.value.latency_table));
+    let text = to_ron(&table).map_err(|e| e.to_string())?;
+    write_atomic(&out, &format!("// Measured by `drivingagent profile {}`.\n{text}\n", opts.stack.display()))?;
+    Ok((table, out))
+}
+
+fn write_atomic(path: &Path, text: &str) -> Result<(), String> {
+    let tmp = path.with_extension("ron.tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("cannot write `{}`: {e}", path.display()))
+}
