@@ -10,7 +10,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::tensor::{DType, Shape};
 
 pub const WIRE_MAGIC: u32 = u32::from_le_bytes(*b"DAT1");
-pub const WIRE_VERSION: u16 = 1;
+pub const WIRE_VERSION: u16 = 2;
 pub const MAX_TENSORS: usize = 8;
 pub const MAX_RANK: usize = 6;
 /// Alignment of each tensor's first byte within a sample (one cache line).
@@ -53,6 +53,14 @@ pub struct WireHeader {
     /// 0 = ok; otherwise an error code (see the runtime's error reply).
     pub status: u32,
     pub tensor_count: u32,
+    /// In a response: the model's own time (ns), the copy of its outputs into this sample
+    /// (ns), and command-received-to-published (ns). Zero in a request.
+    pub compute_ns: u64,
+    pub copy_ns: u64,
+    pub service_ns: u64,
+    /// Bit 0: the call was padded to its latency-table value.
+    pub flags: u32,
+    pub _reserved: u32,
     pub tensors: [TensorDesc; MAX_TENSORS],
 }
 
@@ -142,6 +150,11 @@ impl WireHeader {
             request_id,
             status: 0,
             tensor_count: 0,
+            compute_ns: 0,
+            copy_ns: 0,
+            service_ns: 0,
+            flags: 0,
+            _reserved: 0,
             tensors: [TensorDesc::zeroed(); MAX_TENSORS],
         }
     }

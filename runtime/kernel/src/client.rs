@@ -326,7 +326,7 @@ impl Client {
             }
         }
         let shapes: Vec<(DType, &[u64])> = tensors.iter().map(|(d, dims, _)| (*d, *dims)).collect();
-        let meta = SampleMeta { kind: WireKind::Request, request_id, frame_id, event_time_ns };
+        let meta = SampleMeta::request(request_id, frame_id, event_time_ns);
         let seq = t
             .input_pub
             .publish(meta, &shapes, |k, dst| dst.copy_from_slice(tensors[k].2))
@@ -337,18 +337,7 @@ impl Client {
     /// Collect completions, expire deadlines, notice dead workers. Never blocks.
     pub fn poll(&mut self) {
         for ti in 0..self.tools.len() {
-            while let Ok(Some(done)) = self.tools[ti].done.try_recv() {
-                let name = &self.tools[ti].name;
-                match self.pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
-                    Some(p) if p.result.is_none() => {
-                        p.result = Some(completion_result(name, ti, &done));
-                    }
-                    _ => self.stats.dropped_replies += 1,
-                }
-            }
-            if let Err(e) = self.tools[ti].out.drain() {
-                eprintln!("client: {e}");
-            }
+            collect(&mut self.tools[ti], ti, &mut self.pending, &mut self.stats, self.next_request);
         }
         let now = Instant::now();
         for ti in 0..self.tools.len() {
@@ -397,35 +386,14 @@ impl Client {
                 return r;
             }
             let spin = self.settings.spin;
-            let tool = ticket.tool;
-            let rid = ticket.request_id;
-            let tools = &self.tools;
+            let (ti, rid) = (ticket.tool, ticket.request_id);
+            let next = self.next_request;
+            let Client { listener, tools, pending, stats, .. } = self;
             // Block at most 5 ms at a time so deadlines and dead workers are noticed.
-            let mut early: Option<Completion> = None;
-            ipc::wait_for(&self.listener, spin, Duration::from_millis(5), || {
-                if early.is_some() {
-                    return true;
-                }
-                match tools[tool].done.try_recv() {
-                    Ok(Some(c)) => {
-                        early = Some(c);
-                        true
-                    }
-                    _ => false,
-                }
+            ipc::wait_for(listener, spin, Duration::from_millis(5), || {
+                collect(&mut tools[ti], ti, pending, stats, next);
+                pending.iter().any(|p| p.ticket.request_id == rid && p.result.is_some())
             });
-            if let Some(done) = early {
-                let name = self.tools[tool].name.clone();
-                match self.pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == tool)
-                {
-                    Some(p) if p.result.is_none() => p.result = Some(completion_result(&name, tool, &done)),
-                    _ => self.stats.dropped_replies += 1,
-                }
-                if done.request_id == rid && done.status == Status::Ok as u32 {
-                    // Make sure the output sample is received before returning.
-                    let _ = self.tools[tool].out.drain();
-                }
-            }
         }
     }
 
@@ -468,22 +436,47 @@ impl Client {
     }
 }
 
-fn completion_result(tool: &str, index: usize, done: &Completion) -> Result<CallOutput, CallError> {
+/// Take what one tool's worker has sent: output samples (successes, announced by their wire
+/// header) and failure messages, matched to pending calls by request id. A reply for a call
+/// that already ended (timed out, or answered) is dropped and counted.
+fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut ClientStats, next_request: u64) {
+    while let Ok(Some(done)) = t.done.try_recv() {
+        match pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
+            Some(p) if p.result.is_none() => p.result = Some(Err(failure(&t.name, &done))),
+            _ => stats.dropped_replies += 1,
+        }
+    }
+    let drained = t.out.drain_with(|h| {
+        if h.kind != WireKind::Response as u16 || h.request_id == 0 || h.request_id >= next_request {
+            return; // not a reply to this client (e.g. history from before it connected)
+        }
+        match pending.iter_mut().find(|p| p.ticket.request_id == h.request_id && p.ticket.tool == ti) {
+            Some(p) if p.result.is_none() => {
+                p.result = Some(Ok(CallOutput {
+                    tool: ti,
+                    out_sequence: h.sequence,
+                    compute_ns: h.compute_ns,
+                    copy_ns: h.copy_ns,
+                    service_ns: h.service_ns,
+                    padded: h.flags & FLAG_PADDED != 0,
+                }))
+            }
+            _ => stats.dropped_replies += 1,
+        }
+    });
+    if let Err(e) = drained {
+        eprintln!("client: {e}");
+    }
+}
+
+fn failure(tool: &str, done: &Completion) -> CallError {
     let tool = tool.to_string();
     let message = done.message().to_string();
     match Status::from_code(done.status) {
-        Status::Ok => Ok(CallOutput {
-            tool: index,
-            out_sequence: done.out_sequence,
-            compute_ns: done.compute_ns,
-            copy_ns: done.copy_ns,
-            service_ns: done.service_ns,
-            padded: done.flags & FLAG_PADDED != 0,
-        }),
-        Status::ShapeRejected => Err(CallError::ShapeRejected { tool, message }),
-        Status::InputMissing => Err(CallError::InputMissing { tool, message }),
-        Status::ModelError => Err(CallError::ModelError { tool, message }),
-        Status::OutputExhausted => Err(CallError::OutputExhausted { tool, message }),
-        Status::BadCommand => Err(CallError::BadCommand { tool, message }),
+        Status::ShapeRejected => CallError::ShapeRejected { tool, message },
+        Status::InputMissing => CallError::InputMissing { tool, message },
+        Status::ModelError => CallError::ModelError { tool, message },
+        Status::OutputExhausted => CallError::OutputExhausted { tool, message },
+        Status::Ok | Status::BadCommand => CallError::BadCommand { tool, message },
     }
 }

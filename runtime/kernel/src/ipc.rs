@@ -137,6 +137,25 @@ pub struct SampleMeta {
     pub request_id: u64,
     pub frame_id: u64,
     pub event_time_ns: u64,
+    /// Response timing: the model's time, and when the service of the command began (its
+    /// `service_ns` is measured up to the moment the header is written).
+    pub compute_ns: u64,
+    pub started: Option<std::time::Instant>,
+    pub flags: u32,
+}
+
+impl SampleMeta {
+    pub fn request(request_id: u64, frame_id: u64, event_time_ns: u64) -> SampleMeta {
+        SampleMeta {
+            kind: WireKind::Request,
+            request_id,
+            frame_id,
+            event_time_ns,
+            compute_ns: 0,
+            started: None,
+            flags: 0,
+        }
+    }
 }
 
 impl TensorPublisher {
@@ -171,6 +190,8 @@ impl TensorPublisher {
         let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
         header.sequence = self.sequence;
         header.set_tensors(&descs);
+        header.compute_ns = meta.compute_ns;
+        header.flags = meta.flags;
         {
             let payload: &mut [MaybeUninit<u64>] = sample.payload_mut();
             // SAFETY: the payload is `words` u64s of shared memory we hold exclusively until
@@ -178,11 +199,15 @@ impl TensorPublisher {
             // and every byte a reader may look at (header, tensors) is written below.
             let bytes: &mut [u8] =
                 unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), words * 8) };
-            bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
+            // Tensors first, then the header, so the header can carry the time the copy took.
+            let t0 = std::time::Instant::now();
             for (i, d) in descs.iter().enumerate() {
                 let start = d.byte_offset as usize;
                 fill(i, &mut bytes[start..start + d.byte_len as usize]);
             }
+            header.copy_ns = t0.elapsed().as_nanos() as u64;
+            header.service_ns = meta.started.map_or(0, |s| s.elapsed().as_nanos() as u64);
+            bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
         }
         // SAFETY: header and tensors were written above; padding bytes between tensors are
         // never read as values (readers go through the header's offsets).
@@ -251,6 +276,11 @@ impl TensorSubscriber {
     /// Receive everything pending, keeping the newest `hold` samples. Returns how many arrived.
     /// A malformed sample is dropped and reported after the others were received.
     pub fn drain(&mut self) -> Result<usize, TransportError> {
+        self.drain_with(|_| {})
+    }
+
+    /// As [`drain`](Self::drain), calling `seen` with the header of each sample that arrived.
+    pub fn drain_with(&mut self, mut seen: impl FnMut(&WireHeader)) -> Result<usize, TransportError> {
         let mut n = 0;
         let mut bad = None;
         loop {
@@ -262,7 +292,10 @@ impl TensorSubscriber {
                     n += 1;
                     let bytes: &[u8] = bytemuck::cast_slice(sample.payload());
                     match WireHeader::read(bytes) {
-                        Ok(header) => self.held.push_back(HeldSample { sample, header }),
+                        Ok(header) => {
+                            seen(&header);
+                            self.held.push_back(HeldSample { sample, header });
+                        }
                         Err(source) => bad = Some(source),
                     }
                 }

@@ -76,26 +76,19 @@ impl Status {
     }
 }
 
-/// Flag: the call was padded to its latency-table value.
+/// Flag (in a response's wire header): the call was padded to its latency-table value.
 pub const FLAG_PADDED: u32 = 1;
 
-/// Worker → client: a call finished. On success the outputs are sample `out_sequence` on the
-/// worker's output service.
+/// Worker → client: a call failed. (A successful call is announced by its output sample,
+/// whose wire header carries the request id and the timings.)
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
 pub struct Completion {
     pub request_id: u64,
-    pub out_sequence: u64,
-    /// ONNX Runtime's share: creating the input views, the run, extracting the outputs.
-    pub compute_ns: u64,
-    /// Copying ORT's outputs into the loaned output sample (the one copy rc.15 forces).
-    pub copy_ns: u64,
-    /// Command received to completion published.
+    /// Command received to this message published.
     pub service_ns: u64,
     pub status: u32,
-    pub flags: u32,
     pub message_len: u32,
-    pub _pad: u32,
     pub message: [u8; MESSAGE_BYTES],
 }
 

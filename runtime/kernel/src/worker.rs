@@ -152,7 +152,9 @@ fn fail(status: Status, message: String) -> Failure {
 
 impl Serving<'_> {
     /// Run one command; on success returns (out_sequence, compute_ns, copy_ns).
-    fn run(&mut self, cmd: &Command) -> Result<(u64, u64, u64), Failure> {
+    /// Run one command and publish its outputs. `pad_to`: hold the outputs back until this
+    /// long after `started` (latency padding). Returns the output sample's sequence.
+    fn run(&mut self, cmd: &Command, started: Instant, pad_to: Option<Duration>) -> Result<u64, Failure> {
         for (_, sub) in &mut self.subs {
             if let Err(e) = sub.drain() {
                 eprintln!("worker {}: {e}", self.spec.tool);
@@ -245,20 +247,28 @@ impl Serving<'_> {
             results.push((spec.dtype, dims, bytes));
         }
         let compute_ns = t0.elapsed().as_nanos() as u64;
-        let t1 = Instant::now();
+        let mut flags = 0;
+        if let Some(target) = pad_to {
+            if let Some(rest) = target.checked_sub(started.elapsed()) {
+                std::thread::sleep(rest);
+            }
+            flags |= FLAG_PADDED;
+        }
         let shapes: Vec<(DType, &[u64])> = results.iter().map(|(d, dims, _)| (*d, dims.as_slice())).collect();
         let meta = SampleMeta {
             kind: WireKind::Response,
             request_id: cmd.request_id,
             frame_id: cmd.frame_id,
             event_time_ns: cmd.event_time_ns,
+            compute_ns,
+            started: Some(started),
+            flags,
         };
-        // The output-side copy (see the module doc): ORT's buffer -> the loaned sample.
-        let seq = self
-            .out
+        // The output-side copy (see the module doc): ORT's buffer -> the loaned sample. The
+        // sample's header is the completion: request id, status 0, timings.
+        self.out
             .publish(meta, &shapes, |i, dst| dst.copy_from_slice(results[i].2))
-            .map_err(|e| fail(Status::OutputExhausted, e.to_string()))?;
-        Ok((seq, compute_ns, t1.elapsed().as_nanos() as u64))
+            .map_err(|e| fail(Status::OutputExhausted, e.to_string()))
     }
 }
 
@@ -360,31 +370,22 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
                 return Ok(());
             }
             let started = Instant::now();
-            let mut done = Completion::zeroed();
-            done.request_id = cmd.request_id;
-            match serving.run(&cmd) {
-                Ok((seq, compute_ns, copy_ns)) => {
-                    done.out_sequence = seq;
-                    done.compute_ns = compute_ns;
-                    done.copy_ns = copy_ns;
-                }
-                Err(f) => {
-                    done.status = f.status as u32;
-                    done.set_message(&f.message);
-                }
-            }
-            if spec.settings.pad_to_latency_table
-                && let Some(ms) = spec.latency_ms
-            {
-                let target = Duration::from_secs_f64(ms / 1e3);
-                if let Some(rest) = target.checked_sub(started.elapsed()) {
-                    std::thread::sleep(rest);
-                }
-                done.flags |= FLAG_PADDED;
-            }
-            done.service_ns = started.elapsed().as_nanos() as u64;
+            let pad_to = spec
+                .settings
+                .pad_to_latency_table
+                .then_some(spec.latency_ms)
+                .flatten()
+                .map(|ms| Duration::from_secs_f64(ms / 1e3));
             health.calls += 1;
-            done_pub.send(&done)?;
+            // Success is announced by the output sample itself; only failures need a message.
+            if let Err(f) = serving.run(&cmd, started, pad_to) {
+                let mut done = Completion::zeroed();
+                done.request_id = cmd.request_id;
+                done.status = f.status as u32;
+                done.set_message(&f.message);
+                done.service_ns = started.elapsed().as_nanos() as u64;
+                done_pub.send(&done)?;
+            }
             let _ = client_wake.notify();
         }
     }
