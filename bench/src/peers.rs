@@ -55,13 +55,16 @@ fn ends(id: &str, me: &str, peer: &str, max_words: usize) -> Result<Ends> {
 }
 
 impl Ends {
-    /// Send a sample of `words`, writing `write_words` of it (the rest is not rewritten).
-    fn send(&self, words: usize, write_words: usize, tag: u64, blocking: bool) -> Result<()> {
+    /// Send a sample of `words` (at least 2: tag and delay), writing `write_words` of it (the
+    /// rest is not rewritten).
+    fn send(&self, words: usize, write_words: usize, tag: u64, delay_ns: u64, blocking: bool) -> Result<()> {
+        let words = words.max(2);
         let mut s = self.tx.loan_slice_uninit(words).map_err(|e| anyhow!("loan: {e:?}"))?;
         let p = s.payload_mut();
-        for w in p.iter_mut().take(write_words.max(1)) {
+        for w in p.iter_mut().take(write_words.max(2)) {
             w.write(tag);
         }
+        p[1].write(delay_ns);
         // SAFETY: the first `write_words` words are written; the peer reads only word 0 and
         // the last word, which is treated as an opaque value (any bit pattern is a valid u64,
         // and the shared memory was zeroed by the OS when it was first mapped).
@@ -92,13 +95,16 @@ impl Ends {
 }
 
 /// The echo peer (run as `drivingagent-bench echo`): answers each ping with a 1-word pong, or
-/// with a pong as large as the ping, written once (`full_reply`).
+/// with a pong as large as the ping, written once (`full_reply`). Word 1 of a ping asks it to
+/// busy-wait that many nanoseconds first, standing in for a model's compute time, so the caller
+/// waits as long as it waits for a real call.
 pub fn echo_server(id: &str, blocking: bool, full_reply: bool) -> Result<()> {
     let e = ends(id, "pong", "ping", 1 << 20)?;
     loop {
         let s = e.recv(blocking, Duration::from_secs(3600))?;
         let words = s.payload();
         let tag = words[0];
+        let delay = Duration::from_nanos(words.get(1).copied().unwrap_or(0));
         let last = words[words.len() - 1];
         std::hint::black_box(last);
         let n = words.len();
@@ -106,8 +112,12 @@ pub fn echo_server(id: &str, blocking: bool, full_reply: bool) -> Result<()> {
         if tag == u64::MAX {
             return Ok(());
         }
+        let t0 = Instant::now();
+        while t0.elapsed() < delay {
+            std::hint::spin_loop();
+        }
         let (reply, write) = if full_reply { (n, n) } else { (1, 1) };
-        e.send(reply, write, tag, blocking)?;
+        e.send(reply, write, tag, 0, blocking)?;
     }
 }
 
@@ -126,7 +136,7 @@ impl BareClient {
         let t0 = Instant::now();
         loop {
             c.tag += 1;
-            c.ends.send(1, 1, c.tag, true)?;
+            c.ends.send(1, 1, c.tag, 0, true)?;
             if c.ends.recv(true, Duration::from_millis(100)).is_ok() {
                 break;
             }
@@ -141,12 +151,12 @@ impl BareClient {
     }
 
     /// One round trip with a `bytes` ping; `rewrite` writes every byte of it, else only its
-    /// first word (the payload is "not rewritten").
-    pub fn round_trip(&mut self, bytes: usize, rewrite: bool) -> Result<Duration> {
+    /// first words (the payload is "not rewritten"); the peer waits `delay` before answering.
+    pub fn round_trip(&mut self, bytes: usize, rewrite: bool, delay: Duration) -> Result<Duration> {
         let words = bytes.div_ceil(8).max(1);
         self.tag += 1;
         let t0 = Instant::now();
-        self.ends.send(words, if rewrite { words } else { 1 }, self.tag, self.blocking)?;
+        self.ends.send(words, if rewrite { words } else { 1 }, self.tag, delay.as_nanos() as u64, self.blocking)?;
         let s = self.ends.recv(self.blocking, Duration::from_secs(10))?;
         let dt = t0.elapsed();
         if s.payload()[0] != self.tag {
@@ -156,7 +166,7 @@ impl BareClient {
     }
 
     pub fn stop(&mut self) {
-        let _ = self.ends.send(1, 1, u64::MAX, true);
+        let _ = self.ends.send(1, 1, u64::MAX, 0, true);
     }
 }
 

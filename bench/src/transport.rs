@@ -68,6 +68,8 @@ struct Row {
     per_call_overhead: Summary,
     bare: Summary,
     bare_written: Summary,
+    /// Bare round trip with the peer waiting the model's time, minus that time.
+    bare_waiting: Summary,
     uds: Option<Summary>,
 }
 
@@ -236,23 +238,33 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
         per_call_overhead: per_call.summary(),
         bare: Summary::default(),
         bare_written: Summary::default(),
+        bare_waiting: Summary::default(),
         uds: None,
     })
 }
 
-/// The bare iceoryx2 ping-pong at one size (no stack runs).
-fn measure_bare(bare: &mut BareClient, bytes: usize, quick: bool) -> Result<(Summary, Summary)> {
+/// The bare iceoryx2 ping-pong at one size (no stack runs): as is, rewritten every time, and
+/// with the peer waiting `delay` (the model's time) before it answers — reported minus
+/// `delay`, the bare overhead in the same waiting regime as a real call.
+fn measure_bare(
+    bare: &mut BareClient,
+    bytes: usize,
+    quick: bool,
+    delay: Duration,
+) -> Result<(Summary, Summary, Summary)> {
     let iters = iterations(bytes, quick);
-    let (mut b, mut bw) = (Recorder::default(), Recorder::default());
+    let (mut b, mut bw, mut bd) = (Recorder::default(), Recorder::default(), Recorder::default());
     for i in 0..iters + warmup(iters) {
-        let d = bare.round_trip(bytes, false)?;
-        let dw = bare.round_trip(bytes, true)?;
+        let d = bare.round_trip(bytes, false, Duration::ZERO)?;
+        let dw = bare.round_trip(bytes, true, Duration::ZERO)?;
+        let dd = bare.round_trip(bytes, false, delay)?;
         if i >= warmup(iters) {
             b.record_ns(d.as_nanos() as u64);
             bw.record_ns(dw.as_nanos() as u64);
+            bd.record_ns(dd.saturating_sub(delay).as_nanos() as u64);
         }
     }
-    Ok((b.summary(), bw.summary()))
+    Ok((b.summary(), bw.summary(), bd.summary()))
 }
 
 /// The Unix-socket call at one size (no stack or echo peer runs).
@@ -354,9 +366,11 @@ pub fn run(opts: &Opts) -> Result<()> {
             let mut echo = spawn_peer(&echo_args, &worker_cores)?;
             let mut bare = BareClient::connect(&id, mode == Mode::Block)?;
             for (k, bytes) in SIZES.into_iter().enumerate() {
-                let (b, bw) = measure_bare(&mut bare, bytes, opts.quick)?;
+                let delay = Duration::from_nanos((rows[first + k].inproc.p50 * 1e3) as u64);
+                let (b, bw, bd) = measure_bare(&mut bare, bytes, opts.quick, delay)?;
                 rows[first + k].bare = b;
                 rows[first + k].bare_written = bw;
+                rows[first + k].bare_waiting = bd;
             }
             bare.stop();
             let _ = echo.wait();
@@ -397,12 +411,12 @@ pub fn run(opts: &Opts) -> Result<()> {
 
 fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     let mut csv = String::from(
-        "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
+        "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,bare_waiting_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
     );
     for r in rows {
         writeln!(
             csv,
-            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
+            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
             r.mode.name(),
             r.kind.name(),
             r.bytes,
@@ -418,6 +432,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             r.bare.p50,
             r.bare.p99,
             r.bare_written.p50,
+            r.bare_waiting.p50,
             r.uds.map_or(String::new(), |u| format!("{:.3}", u.p50)),
             r.uds.map_or(String::new(), |u| format!("{:.3}", u.p99)),
             r.uds_overhead().map_or(String::new(), |u| format!("{u:.3}")),
@@ -435,15 +450,15 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
 **ours** = call round trip with the input written once into shared memory and named by each call (what a zero-copy producer does); \
 **ours, written** = the client also writes the payload into the loaned sample on every call. \
 **in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call. \
-**bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu). \
+**bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up). \
 **socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
 **output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
     for mode in [Mode::Spin, Mode::Block] {
         md += &format!("### {} mode\n\n", mode.name());
-        md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, waiting | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows.iter().filter(|r| r.mode == mode) {
             md += &format!(
-                "| {} | {} | {} | {} / {} | {}–{} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} / {} | {}–{} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 r.kind.name(),
                 human_bytes(r.bytes),
                 us(r.ours.p50),
@@ -456,6 +471,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 us(r.call_overhead()),
                 us(r.copy_us),
                 us(r.bare.p50),
+                us(r.bare_waiting.p50),
                 us(r.bare_written.p50),
                 us(r.ours_written.p50),
                 r.uds.map_or("–".into(), |u| us(u.p50)),
@@ -472,13 +488,18 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
         for (what, f) in
             [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)]
         {
-            let worst = rs.iter().map(|r| f(r) / r.bare.p50).fold(f64::MIN, f64::max);
-            md += &format!(
-                "| {} mode: {what} ≤ 3× the bare round trip (ReduceSum, every size) | worst ratio {:.2}× | {} |\n",
-                mode.name(),
-                worst,
-                verdict(worst <= 3.0)
-            );
+            for (base, b) in [
+                ("the bare round trip", &(|r: &Row| r.bare.p50) as &dyn Fn(&Row) -> f64),
+                ("the bare round trip, waiting", &|r: &Row| r.bare_waiting.p50),
+            ] {
+                let worst = rs.iter().map(|r| f(r) / b(r)).fold(f64::MIN, f64::max);
+                md += &format!(
+                    "| {} mode: {what} ≤ 3× {base} (ReduceSum, every size) | worst ratio {:.2}× | {} |\n",
+                    mode.name(),
+                    worst,
+                    verdict(worst <= 3.0)
+                );
+            }
             if let (Some(small), Some(big)) =
                 (rs.iter().find(|r| r.bytes == 8), rs.iter().find(|r| r.bytes == 16 << 20))
             {
