@@ -20,12 +20,13 @@ fn every_op() -> ModelDef {
     ModelDef {
         name: "every-op".into(),
         inputs: vec![
-            ("grid".into(), DType::F32, Shape(vec![b(), Dim::Fixed(2), Dim::Fixed(3), Dim::Fixed(4)])),
+            ("grid".into(), DType::F32, Shape(vec![b(), Dim::Fixed(2), Dim::Fixed(4), Dim::Fixed(6)])),
             ("v".into(), DType::F32, Shape(vec![b(), Dim::Fixed(5)])),
         ],
         nodes: vec![
-            node("flat", Op::Flatten { axis: 1 }, &["grid"], "g"),
-            node("fc1", Op::Linear { in_features: 24, out_features: 8 }, &["g"], "h1"),
+            node("pool", Op::AvgPool { k: 2 }, &["grid"], "pooled"),
+            node("flat", Op::Flatten { axis: 1 }, &["pooled"], "g"),
+            node("fc1", Op::Linear { in_features: 12, out_features: 8 }, &["g"], "h1"),
             node("act1", Op::Relu, &["h1"], "a1"),
             node("cat", Op::Concat { axis: 1 }, &["a1", "v"], "c"),
             node("fc2", Op::Linear { in_features: 13, out_features: 8 }, &["c"], "h2"),
@@ -44,7 +45,7 @@ fn every_op() -> ModelDef {
 }
 
 fn inputs(batch: usize) -> (Vec<f32>, Vec<f32>) {
-    let grid = (0..batch * 24).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect();
+    let grid = (0..batch * 48).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect();
     let v = (0..batch * 5).map(|i| ((i * 13 % 7) as f32 / 3.5) - 1.0).collect();
     (grid, v)
 }
@@ -57,10 +58,10 @@ fn max_disagreement(def: &ModelDef, candle_w: &Weights, onnx_w: &Weights, batch:
     def.write_onnx(onnx_w, &path).unwrap();
     let (grid, v) = inputs(batch);
     let mut ort = OrtModel::load(&path, 1).unwrap();
-    let got = ort.run_f32(&[("grid", &[batch as u64, 2, 3, 4], &grid), ("v", &[batch as u64, 5], &v)]).unwrap();
+    let got = ort.run_f32(&[("grid", &[batch as u64, 2, 4, 6], &grid), ("v", &[batch as u64, 5], &v)]).unwrap();
     let m = Trainable::new(def.clone(), candle_w).unwrap();
     let x = [
-        Tensor::from_vec(grid, (batch, 2, 3, 4), &Device::Cpu).unwrap(),
+        Tensor::from_vec(grid, (batch, 2, 4, 6), &Device::Cpu).unwrap(),
         Tensor::from_vec(v, (batch, 5), &Device::Cpu).unwrap(),
     ];
     let want = m.forward(&x).unwrap();
@@ -92,7 +93,7 @@ fn a_trained_model_exports_what_it_learned() {
     let (grid, v) = inputs(n);
     let targets: Vec<f32> = (0..n * 8).map(|i| ((i % 8) as f32 - 3.5) / 4.0).collect();
     let data =
-        Dataset { inputs: vec![(vec![2, 3, 4], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+        Dataset { inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
     let report = train(&mut m, &data, &TrainConfig { steps: 150, progress: false, ..Default::default() }).unwrap();
     assert!(report.held_out_loss < report.initial_held_out_loss, "training reduced the held-out loss: {report:?}");
     let trained = m.weights().unwrap();
@@ -117,7 +118,7 @@ fn training_is_deterministic_and_cached() {
     let (grid, v) = inputs(n);
     let targets: Vec<f32> = (0..n * 8).map(|i| (i % 5) as f32 / 5.0).collect();
     let data =
-        Dataset { inputs: vec![(vec![2, 3, 4], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+        Dataset { inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
     let cfg = TrainConfig { steps: 30, progress: false, ..Default::default() };
     let cache = tempfile::tempdir().unwrap();
     let (w1, r1, p1) = drivingagent_nn::train::train_cached(&def, &data, &cfg, cache.path()).unwrap();

@@ -62,6 +62,10 @@ pub enum Op {
         axis: i64,
     },
     Identity,
+    /// Average pooling of a `[B, C, H, W]` tensor over `k × k` windows with stride `k`.
+    AvgPool {
+        k: usize,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -268,6 +272,18 @@ impl ModelDef {
                 Op::Mul => nodes.push(simple(OpType::Mul, vec![])),
                 Op::Flatten { axis } => nodes.push(simple(OpType::Flatten, vec![int_attr("axis", *axis)])),
                 Op::Concat { axis } => nodes.push(simple(OpType::Concat, vec![int_attr("axis", *axis)])),
+                Op::AvgPool { k } => {
+                    let ints = |name: &'static str, v: i64| Attribute {
+                        name,
+                        r#type: AttributeType::Ints,
+                        ints: vec![v, v],
+                        ..Default::default()
+                    };
+                    nodes.push(simple(
+                        OpType::AveragePool,
+                        vec![ints("kernel_shape", *k as i64), ints("strides", *k as i64)],
+                    ));
+                }
                 Op::ReduceSum { axes, keepdims } => {
                     initializer.push(TensorProto::from_i64(nm.axes.as_str(), vec![axes.len() as i64], axes.clone()));
                     let mut node = simple(OpType::ReduceSum, vec![int_attr("keepdims", *keepdims as i64)]);

@@ -41,6 +41,7 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
             Op::Tanh => arg(0)?.tanh().map_err(&e)?,
             Op::Sigmoid => candle_nn::ops::sigmoid(arg(0)?).map_err(&e)?,
             Op::Identity => arg(0)?.clone(),
+            Op::AvgPool { k } => arg(0)?.avg_pool2d(*k).map_err(&e)?,
             Op::Add => arg(0)?.broadcast_add(arg(1)?).map_err(&e)?,
             Op::Mul => arg(0)?.broadcast_mul(arg(1)?).map_err(&e)?,
             Op::Flatten { axis } => {
