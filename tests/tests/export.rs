@@ -2,7 +2,7 @@
 //! exported ONNX file run by ONNX Runtime must agree within 1e-4.
 
 use candle_core::{Device, Tensor};
-use drivingagent_nn::train::{Dataset, TrainConfig, Trainable, train};
+use drivingagent_nn::train::{Dataset, Target, TrainConfig, Trainable, train};
 use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::{DType, Dim, Shape};
@@ -92,8 +92,11 @@ fn a_trained_model_exports_what_it_learned() {
     let n = 256;
     let (grid, v) = inputs(n);
     let targets: Vec<f32> = (0..n * 8).map(|i| ((i % 8) as f32 - 3.5) / 4.0).collect();
-    let data =
-        Dataset { inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+    let data = Dataset {
+        inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)],
+        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0 }],
+        weights: vec![],
+    };
     let report = train(&mut m, &data, &TrainConfig { steps: 150, progress: false, ..Default::default() }).unwrap();
     assert!(report.held_out_loss < report.initial_held_out_loss, "training reduced the held-out loss: {report:?}");
     let trained = m.weights().unwrap();
@@ -117,8 +120,11 @@ fn training_is_deterministic_and_cached() {
     let n = 64;
     let (grid, v) = inputs(n);
     let targets: Vec<f32> = (0..n * 8).map(|i| (i % 5) as f32 / 5.0).collect();
-    let data =
-        Dataset { inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)], targets: (vec![8], targets), weights: vec![] };
+    let data = Dataset {
+        inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)],
+        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0 }],
+        weights: vec![],
+    };
     let cfg = TrainConfig { steps: 30, progress: false, ..Default::default() };
     let cache = tempfile::tempdir().unwrap();
     let (w1, r1, p1) = drivingagent_nn::train::train_cached(&def, &data, &cfg, cache.path()).unwrap();
@@ -133,7 +139,7 @@ fn training_is_deterministic_and_cached() {
     assert_eq!(w1, w3);
     // Other data: another key.
     let mut data2 = data.clone();
-    data2.targets.1[0] += 1.0;
+    data2.targets[0].data[0] += 1.0;
     let (_, r4, p4) = drivingagent_nn::train::train_cached(&def, &data2, &cfg, cache.path()).unwrap();
     assert!(r4.is_some() && p4 != p1);
 }

@@ -118,20 +118,28 @@ impl Trainable {
     }
 }
 
-/// A supervised data set: per model input, `n` samples of `dims` f32 values; one target per
-/// sample (the first model output is regressed onto it).
+/// One supervised output: model output `output` is regressed onto `data` (`dims` per sample)
+/// with loss weight `weight`.
+#[derive(Clone, Debug, Default)]
+pub struct Target {
+    pub output: usize,
+    pub dims: Vec<usize>,
+    pub data: Vec<f32>,
+    pub weight: f32,
+}
+
+/// A supervised data set: per model input, samples of `dims` f32 values; one or more targets.
 #[derive(Clone, Debug, Default)]
 pub struct Dataset {
     pub inputs: Vec<(Vec<usize>, Vec<f32>)>,
-    pub targets: (Vec<usize>, Vec<f32>),
+    pub targets: Vec<Target>,
     /// Per-sample weights of the loss (empty: all 1).
     pub weights: Vec<f32>,
 }
 
 impl Dataset {
     pub fn len(&self) -> usize {
-        let per: usize = self.targets.0.iter().product();
-        self.targets.1.len().checked_div(per).unwrap_or(0)
+        self.targets.first().map_or(0, |t| t.data.len().checked_div(t.dims.iter().product()).unwrap_or(0))
     }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
@@ -140,15 +148,20 @@ impl Dataset {
     /// A fingerprint of the data, for the training cache.
     pub fn fingerprint(&self) -> String {
         let mut h = Sha256::new();
-        for (dims, v) in self.inputs.iter().chain(std::iter::once(&self.targets)) {
+        for (dims, v) in &self.inputs {
             h.update(format!("{dims:?}"));
             h.update(bytemuck_f32(v));
+        }
+        for t in &self.targets {
+            h.update(format!("{} {:?} {}", t.output, t.dims, t.weight));
+            h.update(bytemuck_f32(&t.data));
         }
         h.update(bytemuck_f32(&self.weights));
         format!("{:x}", h.finalize())
     }
 
-    fn batch(&self, rows: &[usize]) -> Result<(Vec<Tensor>, Tensor, Tensor), candle_core::Error> {
+    #[allow(clippy::type_complexity)]
+    fn batch(&self, rows: &[usize]) -> Result<(Vec<Tensor>, Vec<Tensor>, Tensor), candle_core::Error> {
         let take = |dims: &[usize], v: &[f32]| -> Result<Tensor, candle_core::Error> {
             let per: usize = dims.iter().product();
             let mut out = Vec::with_capacity(rows.len() * per);
@@ -160,10 +173,23 @@ impl Dataset {
             Tensor::from_vec(out, shape, &Device::Cpu)
         };
         let inputs = self.inputs.iter().map(|(d, v)| take(d, v)).collect::<Result<Vec<_>, _>>()?;
-        let targets = take(&self.targets.0, &self.targets.1)?;
+        let targets = self.targets.iter().map(|t| take(&t.dims, &t.data)).collect::<Result<Vec<_>, _>>()?;
         let w: Vec<f32> = rows.iter().map(|&r| self.weights.get(r).copied().unwrap_or(1.0)).collect();
         let w = Tensor::from_vec(w, rows.len(), &Device::Cpu)?;
         Ok((inputs, targets, w))
+    }
+
+    /// The summed, weighted loss of a model's outputs against every target.
+    fn loss(&self, outputs: &[Tensor], targets: &[Tensor], w: &Tensor) -> Result<Tensor, candle_core::Error> {
+        let mut total: Option<Tensor> = None;
+        for (t, y) in self.targets.iter().zip(targets) {
+            let l = (weighted_mse(&outputs[t.output], y, w)? * t.weight as f64)?;
+            total = Some(match total {
+                None => l,
+                Some(acc) => (acc + l)?,
+            });
+        }
+        total.ok_or_else(|| candle_core::Error::Msg("no targets".into()))
     }
 }
 
@@ -202,7 +228,7 @@ fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Result<Tensor, ca
     (per_sample * w)?.mean_all()
 }
 
-/// Train the first output of `model` onto the targets with weighted MSE and AdamW.
+/// Train `model` onto the data's targets (weighted MSE per target, summed) with AdamW.
 pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result<TrainReport, NnError> {
     let name = model.def.name.clone();
     let e = cerr(&name);
@@ -224,9 +250,8 @@ pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result
         let mut total = 0.0;
         for chunk in rows.chunks(256) {
             let (x, y, w) = data.batch(chunk).map_err(&e)?;
-            let p = m.forward(&x)?.remove(0);
-            total +=
-                weighted_mse(&p, &y, &w).and_then(|l| l.to_scalar::<f32>()).map_err(&e)? as f64 * chunk.len() as f64;
+            let p = m.forward(&x)?;
+            total += data.loss(&p, &y, &w).and_then(|l| l.to_scalar::<f32>()).map_err(&e)? as f64 * chunk.len() as f64;
         }
         Ok(total / rows.len() as f64)
     };
@@ -247,8 +272,8 @@ pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result
             .map(|_| train_rows[(rng.next() % train_rows.len() as u64) as usize])
             .collect();
         let (x, y, w) = data.batch(&rows).map_err(&e)?;
-        let p = model.forward(&x)?.remove(0);
-        let loss = weighted_mse(&p, &y, &w).map_err(&e)?;
+        let p = model.forward(&x)?;
+        let loss = data.loss(&p, &y, &w).map_err(&e)?;
         opt.backward_step(&loss).map_err(&e)?;
         if step % 20 == 0 || step + 1 == cfg.steps {
             last = loss.to_scalar::<f32>().map_err(&e)? as f64;
