@@ -18,6 +18,7 @@ BENCHES=(
   "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket|30|120"
   "idle|CPU of a supervisor and 4 idle workers|8|15"
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
+  "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies|90|420"
 )
 
 quick=0
@@ -123,6 +124,12 @@ bench_world() {
   local args=(--out "$report" --data "$report/data")
   [[ $quick -eq 1 ]] && args+=(--quick)
   "$bin/drivingagent-bench" world "${args[@]}"
+}
+
+bench_stack() {
+  local args=(--out "$report" --data "$report/data" --cache "$root/.cache/models")
+  [[ $quick -eq 1 ]] && args+=(--quick)
+  "$bin/drivingagent-bench" stack "${args[@]}"
 }
 
 bench_idle() {

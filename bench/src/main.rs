@@ -3,6 +3,7 @@
 
 mod idle;
 mod peers;
+mod stack;
 mod stats;
 mod svg;
 mod transport;
@@ -39,6 +40,18 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// Train the reference stacks A and B on the world and measure their quality gradient.
+    Stack {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        /// Where trained weights and exported models are cached.
+        #[arg(long, default_value = ".cache/models")]
+        cache: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
         #[arg(long, default_value = "bench/report")]
@@ -69,6 +82,7 @@ enum Cmd {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
+        Cmd::Stack { out, data, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),
         Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),

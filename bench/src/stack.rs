@@ -1,0 +1,264 @@
+//! The reference stacks' quality gradient: train stack A (dense) and B (light) on the world's
+//! train split, export one ONNX model per tool, and score them on val through ONNX Runtime —
+//! all fresh, and stack A with detection/occupancy reused from k frames ago — so that the
+//! report shows whether staleness costs quality and whether the expensive tools buy it.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, anyhow};
+use drivingagent_nn::train::{TrainConfig, train_cached};
+use drivingagent_runtime::OrtModel;
+use drivingagent_schemas::DType;
+use drivingagent_stack::{StackDef, meta_inputs, stack_a, stack_b};
+use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
+use drivingagent_world::scene::{Split, VAL_SCENES, scene};
+use drivingagent_world::{Frame, scene_frames};
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    pub cache: PathBuf,
+    pub quick: bool,
+}
+
+struct Trained {
+    tools: Vec<(String, OrtModel)>,
+    report: String,
+}
+
+fn build(def: &StackDef, frames: &[Frame], opts: &Opts) -> Result<Trained> {
+    let data = drivingagent_stack::dataset(def, frames);
+    let cfg = TrainConfig {
+        steps: if opts.quick { 300 } else { 1000 },
+        batch: 32,
+        lr: 3e-3,
+        seed: 7,
+        held_out: 0.1,
+        progress: true,
+    };
+    let t0 = std::time::Instant::now();
+    let (weights, report, path) = train_cached(&def.graph, &data, &cfg, &opts.cache)?;
+    let report = match report {
+        Some(r) => format!(
+            "trained {} steps in {:.0} s on {} samples: held-out loss {:.3} → {:.3} (cached at `{}`)",
+            r.steps,
+            t0.elapsed().as_secs_f64(),
+            data.len(),
+            r.initial_held_out_loss,
+            r.held_out_loss,
+            path.display()
+        ),
+        None => format!("loaded from the training cache `{}`", path.display()),
+    };
+    let dir = opts.cache.join(def.name);
+    let mut tools = Vec::new();
+    for part in &def.parts {
+        let (m, w) = def.tool_model(part, &weights);
+        let file = dir.join(format!("{}.onnx", part.tool));
+        m.write_onnx(&w, &file)?;
+        tools.push((part.tool.to_string(), OrtModel::load(&file, 1)?));
+    }
+    Ok(Trained { tools, report })
+}
+
+fn run(m: &mut OrtModel, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<f32>> {
+    Ok(m.run_f32(inputs)?.remove(0).2)
+}
+
+fn plan_of(v: &[f32]) -> Vec<(f64, f64)> {
+    v.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect()
+}
+
+fn median_ms(m: &mut OrtModel, inputs: &[(&str, &[u64], &[f32])]) -> Result<f64> {
+    let bytes: Vec<(&str, DType, &[u64], &[u8])> =
+        inputs.iter().map(|(n, d, v)| (*n, DType::F32, *d, bytemuck::cast_slice::<f32, u8>(v))).collect();
+    let mut t = Vec::new();
+    for i in 0..60 {
+        let dt = m.run_timed(&bytes)?;
+        if i >= 10 {
+            t.push(dt.as_secs_f64() * 1e3);
+        }
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+pub fn bench(opts: &Opts) -> Result<()> {
+    std::fs::create_dir_all(&opts.data)?;
+    let n_train = if opts.quick { 20 } else { 80 };
+    let n_val = if opts.quick { 30 } else { VAL_SCENES };
+    eprintln!("stack: rendering {n_train} train scenes");
+    let train: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
+    let (a_def, b_def) = (stack_a(), stack_b());
+    eprintln!("stack: training stack A");
+    let mut a = build(&a_def, &train, opts)?;
+    eprintln!("stack: training stack B");
+    let mut b = build(&b_def, &train, opts)?;
+    drop(train);
+
+    const KS: [usize; 3] = [1, 2, 4];
+    let mut acc: Vec<(String, OpenLoopAccumulator)> =
+        vec![("A, all fresh".into(), Default::default()), ("B, all fresh".into(), Default::default())];
+    for k in KS {
+        acc.push((format!("A, detection + occupancy reused from {k} frame(s) ago"), Default::default()));
+    }
+    let mut tail: Vec<(String, OpenLoopAccumulator, OpenLoopAccumulator)> = vec![
+        ("A, all fresh".into(), Default::default(), Default::default()),
+        ("B, all fresh".into(), Default::default(), Default::default()),
+    ];
+    let bev_dims = [1u64, 8, 64, 64];
+    let mut latency: Vec<(String, f64)> = Vec::new();
+    for i in 0..n_val {
+        let frames = scene_frames(&scene(Split::Val, i));
+        // Stack A per frame: the expensive outputs, kept to be reused by later frames.
+        let (mut feats, mut dets, mut occs) = (Vec::new(), Vec::new(), Vec::new());
+        for f in &frames {
+            let feat = run(&mut a.tools[0].1, &[("bev", &bev_dims, &f.bev)])?;
+            dets.push(run(&mut a.tools[1].1, &[("bev_feat", &[1, 128], &feat)])?);
+            occs.push(run(&mut a.tools[2].1, &[("bev", &bev_dims, &f.bev)])?);
+            feats.push(feat);
+        }
+        for (t, f) in frames.iter().enumerate() {
+            let (cmd, speed) = meta_inputs(f);
+            let gt = &f.gt;
+            let mut plan_a = |det: &[f32], occ: &[f32]| -> Result<Vec<(f64, f64)>> {
+                Ok(plan_of(&run(
+                    &mut a.tools[3].1,
+                    &[
+                        ("bev_feat", &[1, 128], &feats[t]),
+                        ("det_grid", &[1, 512], det),
+                        ("occ_grid", &[1, 1536], occ),
+                        ("command", &[1, 3], &cmd),
+                        ("speed", &[1, 1], &speed),
+                    ],
+                )?))
+            };
+            let fresh = plan_a(&dets[t], &occs[t])?;
+            let mut stale = Vec::new();
+            for k in KS {
+                let s = t.saturating_sub(k);
+                stale.push(plan_a(&dets[s], &occs[s])?);
+            }
+            let bf = run(&mut b.tools[0].1, &[("bev", &bev_dims, &f.bev)])?;
+            let bd = run(&mut b.tools[1].1, &[("bev_feat", &[1, 64], &bf)])?;
+            let plan_b = plan_of(&run(
+                &mut b.tools[2].1,
+                &[
+                    ("bev_feat", &[1, 64], &bf),
+                    ("det_grid", &[1, 512], &bd),
+                    ("command", &[1, 3], &cmd),
+                    ("speed", &[1, 1], &speed),
+                ],
+            )?);
+            let plans = [&fresh, &plan_b];
+            for (j, p) in plans.iter().chain(stale.iter().collect::<Vec<_>>().iter()).enumerate() {
+                if let Some(s) = score_frame(p, &gt.ego_future, &gt.objects_future) {
+                    acc[j].1.add(s.clone());
+                    if j < 2 {
+                        if gt.hazard_visible { tail[j].1.add(s) } else { tail[j].2.add(s) }
+                    }
+                }
+            }
+            if i == 0 && t == 0 {
+                for (name, m) in a.tools.iter_mut().chain(b.tools.iter_mut()) {
+                    let ms = match name.as_str() {
+                        "henet-backbone" | "henet-occupancy" | "diffdrive-backbone" => {
+                            median_ms(m, &[("bev", &bev_dims, &f.bev)])?
+                        }
+                        "henet-detection" => median_ms(m, &[("bev_feat", &[1, 128], &feats[0])])?,
+                        "diffdrive-perception" => median_ms(m, &[("bev_feat", &[1, 64], &bf)])?,
+                        "henet-planner" => median_ms(
+                            m,
+                            &[
+                                ("bev_feat", &[1, 128], &feats[0]),
+                                ("det_grid", &[1, 512], &dets[0]),
+                                ("occ_grid", &[1, 1536], &occs[0]),
+                                ("command", &[1, 3], &cmd),
+                                ("speed", &[1, 1], &speed),
+                            ],
+                        )?,
+                        "diffdrive-planner" => median_ms(
+                            m,
+                            &[
+                                ("bev_feat", &[1, 64], &bf),
+                                ("det_grid", &[1, 512], &bd),
+                                ("command", &[1, 3], &cmd),
+                                ("speed", &[1, 1], &speed),
+                            ],
+                        )?,
+                        other => return Err(anyhow!("no latency input for {other}")),
+                    };
+                    latency.push((name.clone(), ms));
+                }
+            }
+        }
+    }
+    write(opts, &a.report, &b.report, &acc, &tail, &latency, n_train, n_val)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn write(
+    opts: &Opts,
+    a_report: &str,
+    b_report: &str,
+    acc: &[(String, OpenLoopAccumulator)],
+    tail: &[(String, OpenLoopAccumulator, OpenLoopAccumulator)],
+    latency: &[(String, f64)],
+    n_train: usize,
+    n_val: usize,
+) -> Result<()> {
+    let mut md = String::from("## Reference stacks: the quality gradient\n\n");
+    md += &format!(
+        "Command: `drivingagent-bench stack{}`. Stacks A (dense: backbone → detection, occupancy → planner) and B (light: backbone → perception → planner) are each trained as one graph on {n_train} `train` scenes, split into one ONNX model per tool, and run through ONNX Runtime on {n_val} `val` scenes. Stack A: {a_report}. Stack B: {b_report}.\n\n",
+        if opts.quick { " --quick" } else { "" }
+    );
+    md += "Open loop, VAD protocol (L2 in m, collision in %):\n\n| configuration | frames | L2 1 s | L2 2 s | L2 3 s | L2 avg | Col 1 s | Col 2 s | Col 3 s | Col avg |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    let mut csv = String::from("configuration,frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg\n");
+    for (name, a) in acc {
+        let r = a.result(Protocol::Vad);
+        md += &format!(
+            "| {name} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            r.frames,
+            r.l2[0],
+            r.l2[1],
+            r.l2[2],
+            r.l2_avg(),
+            r.collision[0] * 100.0,
+            r.collision[1] * 100.0,
+            r.collision[2] * 100.0,
+            r.collision_avg() * 100.0
+        );
+        csv += &format!(
+            "{name},{},{},{},{},{},{},{},{},{}\n",
+            r.frames,
+            r.l2[0],
+            r.l2[1],
+            r.l2[2],
+            r.l2_avg(),
+            r.collision[0],
+            r.collision[1],
+            r.collision[2],
+            r.collision_avg()
+        );
+    }
+    md += "\nLong-tail frames (a hazard in view) vs the rest:\n\n| configuration | long-tail frames | L2 avg | Col avg | other frames | L2 avg | Col avg |\n|---|---|---|---|---|---|---|\n";
+    for (name, lt, rest) in tail {
+        let (x, y) = (lt.result(Protocol::Vad), rest.result(Protocol::Vad));
+        md += &format!(
+            "| {name} | {} | {:.3} | {:.3} | {} | {:.3} | {:.3} |\n",
+            x.frames,
+            x.l2_avg(),
+            x.collision_avg() * 100.0,
+            y.frames,
+            y.l2_avg(),
+            y.collision_avg() * 100.0
+        );
+    }
+    md += "\nOne forward call per tool (ONNX Runtime, 1 intra-op thread, median of 50 after 10 warm-up, batch 1):\n\n| tool | ms |\n|---|---|\n";
+    for (t, ms) in latency {
+        md += &format!("| {t} | {ms:.4} |\n");
+    }
+    std::fs::write(opts.data.join("stack.csv"), csv)?;
+    std::fs::write(opts.out.join("stack.md"), md)?;
+    Ok(())
+}

@@ -1,0 +1,373 @@
+//! The reference agent-tool stacks, scaled to a CPU.
+//!
+//! **Stack A, dense** (HENet++-like): backbone → detection, occupancy (the expensive one) →
+//! planner. **Stack B, light** (DiffusionDrive-like): backbone → perception → planner. Each
+//! stack is defined, and trained, as one graph whose node names carry the tool they belong to;
+//! splitting the graph at its attachment points (`post_backbone`, `pre_planning`) gives one
+//! ONNX model per tool with exactly the trained weights, so the planners are white-box: a
+//! module can read or rewrite what crosses an attachment point.
+//!
+//! Training data comes from the world's `train` split; evaluation from `val`.
+
+use drivingagent_nn::train::{Dataset, Target};
+use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
+use drivingagent_schemas::{DType, Dim, Shape};
+use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, FUTURE_STEPS, Frame, FutureBox};
+use drivingagent_world::sim::Class;
+
+/// Cells per side of the coarse detection / occupancy grids (4 m cells over ±32 m).
+pub const GRID: usize = 16;
+pub const DET_LEN: usize = 2 * GRID * GRID;
+pub const OCC_LEN: usize = FUTURE_STEPS * GRID * GRID;
+pub const PLAN_LEN: usize = 2 * FUTURE_STEPS;
+
+fn b() -> Dim {
+    Dim::Symbol("B".into())
+}
+
+fn sh(dims: &[u64]) -> Shape {
+    let mut v = vec![b()];
+    v.extend(dims.iter().map(|&d| Dim::Fixed(d)));
+    Shape(v)
+}
+
+fn node(name: &str, op: Op, inputs: &[&str], output: &str) -> NodeDef {
+    NodeDef { name: name.into(), op, inputs: inputs.iter().map(|s| s.to_string()).collect(), output: output.into() }
+}
+
+/// One tool of a stack: its name, the node-name prefix of its part of the graph, its inputs
+/// and outputs (tensor names of the combined graph).
+#[derive(Clone, Debug)]
+pub struct ToolPart {
+    pub tool: &'static str,
+    pub prefix: &'static str,
+    pub inputs: Vec<(&'static str, DType, Shape)>,
+    pub outputs: Vec<(&'static str, DType, Shape)>,
+}
+
+/// A stack: the combined training graph and how it splits into tools.
+#[derive(Clone, Debug)]
+pub struct StackDef {
+    pub name: &'static str,
+    pub graph: ModelDef,
+    pub parts: Vec<ToolPart>,
+    /// Which graph outputs are supervised, and how strongly: (output index, target kind, weight).
+    pub targets: Vec<(usize, TargetKind, f32)>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TargetKind {
+    Plan,
+    Detection,
+    Occupancy,
+}
+
+fn bev_shape() -> Shape {
+    sh(&[BEV_CHANNELS as u64, BEV_SIZE as u64, BEV_SIZE as u64])
+}
+
+/// Stack A, dense: a 4× pooled backbone, a detection head on its feature, a wide occupancy
+/// head predicting 6 future occupancy grids (the expensive tool), and a planner reading
+/// everything.
+pub fn stack_a() -> StackDef {
+    let feat = 128u64;
+    let graph = ModelDef {
+        name: "stack-a".into(),
+        inputs: vec![
+            ("bev".into(), DType::F32, bev_shape()),
+            ("command".into(), DType::F32, sh(&[3])),
+            ("speed".into(), DType::F32, sh(&[1])),
+        ],
+        nodes: vec![
+            node("backbone.pool", Op::AvgPool { k: 4 }, &["bev"], "backbone/pooled"),
+            node("backbone.flat", Op::Flatten { axis: 1 }, &["backbone/pooled"], "backbone/flat"),
+            node(
+                "backbone.fc",
+                Op::Linear { in_features: 2048, out_features: feat as usize },
+                &["backbone/flat"],
+                "backbone/h",
+            ),
+            node("backbone.act", Op::Relu, &["backbone/h"], "bev_feat"),
+            node(
+                "detection.fc1",
+                Op::Linear { in_features: feat as usize, out_features: 768 },
+                &["bev_feat"],
+                "detection/h",
+            ),
+            node("detection.act", Op::Relu, &["detection/h"], "detection/a"),
+            node(
+                "detection.fc2",
+                Op::Linear { in_features: 768, out_features: DET_LEN },
+                &["detection/a"],
+                "detection/logits",
+            ),
+            node("detection.sig", Op::Sigmoid, &["detection/logits"], "det_grid"),
+            node("occupancy.pool", Op::AvgPool { k: 4 }, &["bev"], "occupancy/pooled"),
+            node("occupancy.flat", Op::Flatten { axis: 1 }, &["occupancy/pooled"], "occupancy/flat"),
+            node(
+                "occupancy.fc1",
+                Op::Linear { in_features: 2048, out_features: 512 },
+                &["occupancy/flat"],
+                "occupancy/h",
+            ),
+            node("occupancy.act", Op::Relu, &["occupancy/h"], "occupancy/a"),
+            node(
+                "occupancy.fc2",
+                Op::Linear { in_features: 512, out_features: OCC_LEN },
+                &["occupancy/a"],
+                "occupancy/logits",
+            ),
+            node("occupancy.sig", Op::Sigmoid, &["occupancy/logits"], "occ_grid"),
+            node(
+                "planner.cat",
+                Op::Concat { axis: 1 },
+                &["bev_feat", "det_grid", "occ_grid", "command", "speed"],
+                "plan_queries",
+            ),
+            node(
+                "planner.fc1",
+                Op::Linear { in_features: feat as usize + DET_LEN + OCC_LEN + 4, out_features: 96 },
+                &["plan_queries"],
+                "planner/h",
+            ),
+            node("planner.act", Op::Relu, &["planner/h"], "planner/a"),
+            node(
+                "planner.fc2",
+                Op::Linear { in_features: 96, out_features: PLAN_LEN },
+                &["planner/a"],
+                "planner/residual",
+            ),
+            // A linear path from the speed can represent constant-velocity extrapolation; the
+            // network learns the correction on top of it.
+            node("planner.kin", Op::Linear { in_features: 1, out_features: PLAN_LEN }, &["speed"], "planner/kinematic"),
+            node("planner.sum", Op::Add, &["planner/residual", "planner/kinematic"], "trajectory"),
+        ],
+        outputs: vec![
+            ("trajectory".into(), DType::F32, sh(&[PLAN_LEN as u64])),
+            ("det_grid".into(), DType::F32, sh(&[DET_LEN as u64])),
+            ("occ_grid".into(), DType::F32, sh(&[OCC_LEN as u64])),
+        ],
+    };
+    StackDef {
+        name: "stack-a",
+        graph,
+        parts: vec![
+            ToolPart {
+                tool: "henet-backbone",
+                prefix: "backbone.",
+                inputs: vec![("bev", DType::F32, bev_shape())],
+                outputs: vec![("bev_feat", DType::F32, sh(&[feat]))],
+            },
+            ToolPart {
+                tool: "henet-detection",
+                prefix: "detection.",
+                inputs: vec![("bev_feat", DType::F32, sh(&[feat]))],
+                outputs: vec![("det_grid", DType::F32, sh(&[DET_LEN as u64]))],
+            },
+            ToolPart {
+                tool: "henet-occupancy",
+                prefix: "occupancy.",
+                inputs: vec![("bev", DType::F32, bev_shape())],
+                outputs: vec![("occ_grid", DType::F32, sh(&[OCC_LEN as u64]))],
+            },
+            ToolPart {
+                tool: "henet-planner",
+                prefix: "planner.",
+                inputs: vec![
+                    ("bev_feat", DType::F32, sh(&[feat])),
+                    ("det_grid", DType::F32, sh(&[DET_LEN as u64])),
+                    ("occ_grid", DType::F32, sh(&[OCC_LEN as u64])),
+                    ("command", DType::F32, sh(&[3])),
+                    ("speed", DType::F32, sh(&[1])),
+                ],
+                outputs: vec![("trajectory", DType::F32, sh(&[PLAN_LEN as u64]))],
+            },
+        ],
+        targets: vec![(0, TargetKind::Plan, 1.0), (1, TargetKind::Detection, 5.0), (2, TargetKind::Occupancy, 5.0)],
+    }
+}
+
+/// Stack B, light: an 8× pooled backbone, a small perception head, a small planner.
+pub fn stack_b() -> StackDef {
+    let feat = 64u64;
+    let graph = ModelDef {
+        name: "stack-b".into(),
+        inputs: vec![
+            ("bev".into(), DType::F32, bev_shape()),
+            ("command".into(), DType::F32, sh(&[3])),
+            ("speed".into(), DType::F32, sh(&[1])),
+        ],
+        nodes: vec![
+            node("backbone.pool", Op::AvgPool { k: 8 }, &["bev"], "backbone/pooled"),
+            node("backbone.flat", Op::Flatten { axis: 1 }, &["backbone/pooled"], "backbone/flat"),
+            node(
+                "backbone.fc",
+                Op::Linear { in_features: 512, out_features: feat as usize },
+                &["backbone/flat"],
+                "backbone/h",
+            ),
+            node("backbone.act", Op::Relu, &["backbone/h"], "bev_feat"),
+            node(
+                "perception.fc1",
+                Op::Linear { in_features: feat as usize, out_features: 128 },
+                &["bev_feat"],
+                "perception/h",
+            ),
+            node("perception.act", Op::Relu, &["perception/h"], "perception/a"),
+            node(
+                "perception.fc2",
+                Op::Linear { in_features: 128, out_features: DET_LEN },
+                &["perception/a"],
+                "perception/logits",
+            ),
+            node("perception.sig", Op::Sigmoid, &["perception/logits"], "det_grid"),
+            node("planner.cat", Op::Concat { axis: 1 }, &["bev_feat", "det_grid", "command", "speed"], "plan_queries"),
+            node(
+                "planner.fc1",
+                Op::Linear { in_features: feat as usize + DET_LEN + 4, out_features: 64 },
+                &["plan_queries"],
+                "planner/h",
+            ),
+            node("planner.act", Op::Relu, &["planner/h"], "planner/a"),
+            node(
+                "planner.fc2",
+                Op::Linear { in_features: 64, out_features: PLAN_LEN },
+                &["planner/a"],
+                "planner/residual",
+            ),
+            node("planner.kin", Op::Linear { in_features: 1, out_features: PLAN_LEN }, &["speed"], "planner/kinematic"),
+            node("planner.sum", Op::Add, &["planner/residual", "planner/kinematic"], "trajectory"),
+        ],
+        outputs: vec![
+            ("trajectory".into(), DType::F32, sh(&[PLAN_LEN as u64])),
+            ("det_grid".into(), DType::F32, sh(&[DET_LEN as u64])),
+        ],
+    };
+    StackDef {
+        name: "stack-b",
+        graph,
+        parts: vec![
+            ToolPart {
+                tool: "diffdrive-backbone",
+                prefix: "backbone.",
+                inputs: vec![("bev", DType::F32, bev_shape())],
+                outputs: vec![("bev_feat", DType::F32, sh(&[feat]))],
+            },
+            ToolPart {
+                tool: "diffdrive-perception",
+                prefix: "perception.",
+                inputs: vec![("bev_feat", DType::F32, sh(&[feat]))],
+                outputs: vec![("det_grid", DType::F32, sh(&[DET_LEN as u64]))],
+            },
+            ToolPart {
+                tool: "diffdrive-planner",
+                prefix: "planner.",
+                inputs: vec![
+                    ("bev_feat", DType::F32, sh(&[feat])),
+                    ("det_grid", DType::F32, sh(&[DET_LEN as u64])),
+                    ("command", DType::F32, sh(&[3])),
+                    ("speed", DType::F32, sh(&[1])),
+                ],
+                outputs: vec![("trajectory", DType::F32, sh(&[PLAN_LEN as u64]))],
+            },
+        ],
+        targets: vec![(0, TargetKind::Plan, 1.0), (1, TargetKind::Detection, 5.0)],
+    }
+}
+
+impl StackDef {
+    /// The model of one tool: its part of the graph, with the graph's weights.
+    pub fn tool_model(&self, part: &ToolPart, weights: &Weights) -> (ModelDef, Weights) {
+        let def = ModelDef {
+            name: part.tool.into(),
+            inputs: part.inputs.iter().map(|(n, d, s)| (n.to_string(), *d, s.clone())).collect(),
+            nodes: self.graph.nodes.iter().filter(|n| n.name.starts_with(part.prefix)).cloned().collect(),
+            outputs: part.outputs.iter().map(|(n, d, s)| (n.to_string(), *d, s.clone())).collect(),
+        };
+        let w =
+            weights.iter().filter(|(k, _)| k.starts_with(part.prefix)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        (def, w)
+    }
+}
+
+/// Coarse occupancy of vehicle and pedestrian boxes (ego frame) on a 16 × 16 grid of 4 m cells:
+/// a cell is occupied when any of its 4 × 4 sample points lies in a box.
+pub fn coarse_grid(boxes: &[FutureBox], class: Option<Class>, out: &mut [f32]) {
+    for bx in boxes.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
+        if class.is_some_and(|c| c != bx.class) {
+            continue;
+        }
+        for r in 0..GRID {
+            for c in 0..GRID {
+                let hit = (0..16).any(|k| {
+                    let x = -32.0 + r as f64 * 4.0 + 0.5 + (k / 4) as f64;
+                    let y = -32.0 + c as f64 * 4.0 + 0.5 + (k % 4) as f64;
+                    bx.bbox.contains(x, y)
+                });
+                if hit {
+                    out[r * GRID + c] = 1.0;
+                }
+            }
+        }
+    }
+}
+
+/// The non-sensor inputs of a frame: command one-hot, speed in m/s (unscaled, so that the
+/// planner's kinematic path needs weights of order 0.5 s × step).
+pub fn meta_inputs(f: &Frame) -> ([f32; 3], [f32; 1]) {
+    let mut cmd = [0.0; 3];
+    cmd[f.command.index()] = 1.0;
+    (cmd, [f.ego_speed])
+}
+
+/// A stack's training set from frames with 6 future steps.
+pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
+    let usable: Vec<&Frame> = frames
+        .iter()
+        .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
+        .collect();
+    let (mut bev, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut plan, mut det, mut occ) = (Vec::new(), Vec::new(), Vec::new());
+    for f in &usable {
+        bev.extend_from_slice(&f.bev);
+        let (c, s) = meta_inputs(f);
+        cmd.extend_from_slice(&c);
+        speed.extend_from_slice(&s);
+        for (x, y) in &f.gt.ego_future {
+            plan.push(*x as f32);
+            plan.push(*y as f32);
+        }
+        let now: Vec<FutureBox> =
+            f.gt.snapshot
+                .objects
+                .iter()
+                .map(|o| FutureBox { id: o.id, class: o.class, bbox: o.bbox.in_frame(&f.gt.snapshot.ego) })
+                .collect();
+        let mut d = vec![0.0f32; DET_LEN];
+        coarse_grid(&now, Some(Class::Vehicle), &mut d[..GRID * GRID]);
+        coarse_grid(&now, Some(Class::Pedestrian), &mut d[GRID * GRID..]);
+        det.extend_from_slice(&d);
+        let mut o = vec![0.0f32; OCC_LEN];
+        for (t, step) in f.gt.objects_future.iter().enumerate() {
+            coarse_grid(step, None, &mut o[t * GRID * GRID..(t + 1) * GRID * GRID]);
+        }
+        occ.extend_from_slice(&o);
+    }
+    let targets = stack
+        .targets
+        .iter()
+        .map(|&(output, kind, weight)| {
+            let (dims, data) = match kind {
+                TargetKind::Plan => (vec![PLAN_LEN], plan.clone()),
+                TargetKind::Detection => (vec![DET_LEN], det.clone()),
+                TargetKind::Occupancy => (vec![OCC_LEN], occ.clone()),
+            };
+            Target { output, dims, data, weight }
+        })
+        .collect();
+    Dataset {
+        inputs: vec![(vec![BEV_CHANNELS, BEV_SIZE, BEV_SIZE], bev), (vec![3], cmd), (vec![1], speed)],
+        targets,
+        weights: vec![],
+    }
+}
