@@ -9,14 +9,20 @@ use std::time::{Duration, Instant};
 use drivingagent_nn::{ModelDef, NodeDef, Op};
 use drivingagent_schemas::{DType, Dim, Shape};
 
-/// The `drivingagent` binary of this build (built on first use, so `cargo test -p
-/// drivingagent-tests` works alone).
+/// The `drivingagent` binary of this build. `cargo test --workspace` builds it (the CLI crate
+/// has integration tests); when it is missing (`cargo test -p drivingagent-tests` alone) it is
+/// built here. An existing binary is used as it is: building it again from inside a test
+/// resolves features for the CLI crate alone and can recompile half the workspace.
 pub fn drivingagent_bin() -> PathBuf {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
     BIN.get_or_init(|| {
         let exe = std::env::current_exe().unwrap();
         // target/<profile>/deps/<test> -> target/<profile>/drivingagent
         let profile_dir = exe.parent().and_then(Path::parent).unwrap().to_path_buf();
+        let bin = profile_dir.join("drivingagent");
+        if bin.is_file() {
+            return bin;
+        }
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(env!("CARGO"));
         cmd.args(["build", "-q", "-p", "drivingagent-cli", "--bin", "drivingagent"]);
