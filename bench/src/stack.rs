@@ -216,30 +216,8 @@ fn write(
     let mut csv = String::from("configuration,frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg\n");
     for (name, a) in acc {
         let r = a.result(Protocol::Vad);
-        md += &format!(
-            "| {name} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
-            r.frames,
-            r.l2[0],
-            r.l2[1],
-            r.l2[2],
-            r.l2_avg(),
-            r.collision[0] * 100.0,
-            r.collision[1] * 100.0,
-            r.collision[2] * 100.0,
-            r.collision_avg() * 100.0
-        );
-        csv += &format!(
-            "{name},{},{},{},{},{},{},{},{},{}\n",
-            r.frames,
-            r.l2[0],
-            r.l2[1],
-            r.l2[2],
-            r.l2_avg(),
-            r.collision[0],
-            r.collision[1],
-            r.collision[2],
-            r.collision_avg()
-        );
+        md += &crate::stats::open_loop_md_row(name, &r);
+        csv += &format!("{name},{}\n", crate::stats::open_loop_csv_fields(&r));
     }
     md += "\nLong-tail frames (a hazard in view) vs the rest:\n\n| configuration | long-tail frames | L2 avg | Col avg | other frames | L2 avg | Col avg |\n|---|---|---|---|---|---|---|\n";
     for (name, lt, rest) in tail {

@@ -58,3 +58,36 @@ pub fn human_bytes(b: usize) -> String {
         b => format!("{b} B"),
     }
 }
+
+/// A Markdown table row of an open-loop result: frames, L2 at 1/2/3 s and average (m),
+/// collision at 1/2/3 s and average (%).
+pub fn open_loop_md_row(label: &str, r: &drivingagent_world::OpenLoop) -> String {
+    format!(
+        "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+        r.frames,
+        r.l2[0],
+        r.l2[1],
+        r.l2[2],
+        r.l2_avg(),
+        r.collision[0] * 100.0,
+        r.collision[1] * 100.0,
+        r.collision[2] * 100.0,
+        r.collision_avg() * 100.0
+    )
+}
+
+/// The same result as CSV fields (collision as a fraction), without a trailing newline.
+pub fn open_loop_csv_fields(r: &drivingagent_world::OpenLoop) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{}",
+        r.frames,
+        r.l2[0],
+        r.l2[1],
+        r.l2[2],
+        r.l2_avg(),
+        r.collision[0],
+        r.collision[1],
+        r.collision[2],
+        r.collision_avg()
+    )
+}

@@ -85,30 +85,8 @@ pub fn run(opts: &Opts) -> Result<()> {
         );
         for (label, a) in &acc {
             let r = a.result(protocol);
-            md += &format!(
-                "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
-                r.frames,
-                r.l2[0],
-                r.l2[1],
-                r.l2[2],
-                r.l2_avg(),
-                r.collision[0] * 100.0,
-                r.collision[1] * 100.0,
-                r.collision[2] * 100.0,
-                r.collision_avg() * 100.0
-            );
-            csv += &format!(
-                "{label},{protocol:?},{},{},{},{},{},{},{},{},{}\n",
-                r.frames,
-                r.l2[0],
-                r.l2[1],
-                r.l2[2],
-                r.l2_avg(),
-                r.collision[0],
-                r.collision[1],
-                r.collision[2],
-                r.collision_avg()
-            );
+            md += &crate::stats::open_loop_md_row(label, &r);
+            csv += &format!("{label},{protocol:?},{}\n", crate::stats::open_loop_csv_fields(&r));
         }
         md += "\n";
     }
