@@ -169,6 +169,20 @@ fn cross_check(s: &LoadedStack, found: &mut Diagnostics) {
             }
         }
     }
+    for (i, field) in s.stack.value.scheduler.control_outputs.iter().enumerate() {
+        let producer = s.profiles.iter().find(|p| p.value.output_fields().any(|o| o == field));
+        let problem = match producer {
+            None => Some(format!("control output `{field}` is produced by no tool of the stack")),
+            Some(p) if p.value.runtime_contract.execution_class != crate::ExecutionClass::Inline => Some(format!(
+                "control output `{field}` is produced by async tool `{}`; the control output must come from an inline tool",
+                p.value.name
+            )),
+            Some(_) => None,
+        };
+        if let Some(msg) = problem {
+            s.stack.checker(found).error(format!("scheduler.control_outputs[{i}]"), msg);
+        }
+    }
     check_shapes(s, found);
 }
 

@@ -255,14 +255,17 @@ fn stack() -> impl Strategy<Value = Stack> {
         },
     );
     let tools = vec((text(), worker).prop_map(|(profile, worker)| StackTool { profile, worker }), 0..4);
-    let sched = (num(), num(), ident(), vec(0usize..64, 0..3), num(), any::<u32>()).prop_map(
-        |(input_hz, fps_requirement, policy, cpu_pin, min_plan_interval_ms, max_background)| SchedulerSettings {
-            input_hz,
-            fps_requirement,
-            policy,
-            cpu_pin,
-            min_plan_interval_ms,
-            max_background,
+    let sched = (num(), num(), ident(), vec(0usize..64, 0..3), num(), any::<u32>(), vec(ident(), 0..3)).prop_map(
+        |(input_hz, fps_requirement, policy, cpu_pin, min_plan_interval_ms, max_background, control_outputs)| {
+            SchedulerSettings {
+                input_hz,
+                fps_requirement,
+                policy,
+                cpu_pin,
+                min_plan_interval_ms,
+                max_background,
+                control_outputs,
+            }
         },
     );
     (ident(), text(), text(), tools, sched).prop_map(|(name, blueprint, latency_table, tools, scheduler)| Stack {
