@@ -6,7 +6,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Result, anyhow};
-use drivingagent_nn::train::{TrainConfig, train_cached};
+use drivingagent_nn::train::train_cached;
+use drivingagent_stack::reference::Size;
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
 use drivingagent_stack::{StackDef, meta_inputs, stack_a, stack_b};
@@ -21,6 +22,11 @@ pub struct Opts {
     pub quick: bool,
 }
 
+/// The same sizes as the reference stack's, so both share the training cache.
+fn size(opts: &Opts) -> Size {
+    if opts.quick { Size::Quick } else { Size::Full }
+}
+
 struct Trained {
     tools: Vec<(String, OrtModel)>,
     report: String,
@@ -28,14 +34,7 @@ struct Trained {
 
 fn build(def: &StackDef, frames: &[Frame], opts: &Opts) -> Result<Trained> {
     let data = drivingagent_stack::dataset(def, frames);
-    let cfg = TrainConfig {
-        steps: if opts.quick { 300 } else { 1000 },
-        batch: 32,
-        lr: 3e-3,
-        seed: 7,
-        held_out: 0.1,
-        progress: true,
-    };
+    let (_, cfg) = size(opts).training();
     let t0 = std::time::Instant::now();
     let (weights, report, path) = train_cached(&def.graph, &data, &cfg, &opts.cache)?;
     let report = match report {
@@ -85,7 +84,7 @@ fn median_ms(m: &mut OrtModel, inputs: &[(&str, &[u64], &[f32])]) -> Result<f64>
 
 pub fn bench(opts: &Opts) -> Result<()> {
     std::fs::create_dir_all(&opts.data)?;
-    let n_train = if opts.quick { 20 } else { 80 };
+    let (n_train, _) = size(opts).training();
     let n_val = if opts.quick { 30 } else { VAL_SCENES };
     eprintln!("stack: rendering {n_train} train scenes");
     let train: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();

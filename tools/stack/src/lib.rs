@@ -9,6 +9,8 @@
 //!
 //! Training data comes from the world's `train` split; evaluation from `val`.
 
+pub mod reference;
+
 use drivingagent_nn::train::{Dataset, Target};
 use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
 use drivingagent_schemas::{DType, Dim, Shape};
