@@ -7,9 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::{Result, anyhow};
 use drivingagent_nn::train::train_cached;
-use drivingagent_stack::reference::Size;
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
+use drivingagent_stack::reference::Size;
 use drivingagent_stack::{StackDef, meta_inputs, stack_a, stack_b};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::scene::{Split, VAL_SCENES, scene};

@@ -2,5 +2,6 @@
 //! runs. Each subcommand is a module; `main.rs` only parses arguments and sets the exit code.
 
 pub mod profile;
+pub mod run;
 pub mod up;
 pub mod validate;

@@ -47,6 +47,54 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Train (or load from the cache) the reference stacks A and B on the world and write the
+    /// reference stack: per-tool ONNX models, profiles, blueprint, stack file, latency table.
+    Reference {
+        /// Output folder.
+        #[arg(long, default_value = ".cache/reference")]
+        out: PathBuf,
+        /// Training cache folder.
+        #[arg(long, default_value = ".cache/models")]
+        cache: PathBuf,
+        /// smoke (seconds, barely trained), quick or full.
+        #[arg(long, default_value = "full")]
+        size: String,
+    },
+    /// Run the scheduling agent over a stream and publish one control output per frame.
+    Run {
+        stack: PathBuf,
+        /// world[:train|val[:A..B]], recording:PATH or nuscenes:DIR.
+        #[arg(long, default_value = "world:val")]
+        source: String,
+        /// all-on, fixed-rate, zero-shot, llm, oracle (default: the stack file's).
+        #[arg(long)]
+        policy: Option<String>,
+        /// The FPS requirement ("require N FPS"; default: the stack file's).
+        #[arg(long)]
+        fps: Option<f64>,
+        /// Run through the stack's workers (started here) instead of in-process theoretical mode.
+        #[arg(long)]
+        kernel: bool,
+        /// Charge this latency table (default: the stack's).
+        #[arg(long)]
+        latency: Option<PathBuf>,
+        /// Folder for frames.csv, timing.csv, summary.md.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Pace the replay to event time (default: as fast as possible).
+        #[arg(long)]
+        realtime: bool,
+        /// OpenAI-compatible endpoint for the llm policy, e.g. http://127.0.0.1:8080/v1.
+        #[arg(long)]
+        llm_endpoint: Option<String>,
+        #[arg(long, default_value = "default")]
+        llm_model: String,
+        #[arg(long, default_value_t = 5000)]
+        llm_timeout_ms: u64,
+        /// Stop after this many frames.
+        #[arg(long)]
+        max_frames: Option<usize>,
+    },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
         /// Print only the ONNX Runtime version.
@@ -80,6 +128,74 @@ fn main() -> ExitCode {
             }) {
                 Ok((table, path)) => {
                     println!("wrote {} ({} tools, {})", path.display(), table.entries.len(), table.device);
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::Reference { out, cache, size } => {
+            use drivingagent_stack::reference::{Size, train_stacks, write_reference};
+            let size = match size.as_str() {
+                "smoke" => Size::Smoke,
+                "quick" => Size::Quick,
+                "full" => Size::Full,
+                other => {
+                    eprintln!("error: unknown size `{other}` (smoke, quick, full)");
+                    return ExitCode::from(2);
+                }
+            };
+            match train_stacks(size, &cache).and_then(|s| write_reference(&out, &s)) {
+                Ok(path) => {
+                    println!("wrote {}", path.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::Run {
+            stack,
+            source,
+            policy,
+            fps,
+            kernel,
+            latency,
+            out,
+            realtime,
+            llm_endpoint,
+            llm_model,
+            llm_timeout_ms,
+            max_frames,
+        } => {
+            use drivingagent_cli::run::{Mode, RunOpts, Source, run, summary_md};
+            let source = match Source::parse(&source) {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            let mut opts = RunOpts::new(stack, source);
+            opts.policy = policy;
+            opts.fps = fps;
+            opts.mode = if kernel { Mode::Kernel } else { Mode::Theoretical };
+            opts.latency = latency;
+            opts.out = out;
+            opts.realtime = realtime;
+            opts.max_frames = max_frames;
+            opts.llm = llm_endpoint.map(|endpoint| drivingagent_scheduler::llm::LlmSettings {
+                endpoint,
+                model: llm_model,
+                timeout: std::time::Duration::from_millis(llm_timeout_ms),
+            });
+            match run(&opts) {
+                Ok(r) => {
+                    print!("{}", summary_md(&r));
                     ExitCode::SUCCESS
                 }
                 Err(e) => {

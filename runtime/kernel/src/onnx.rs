@@ -209,6 +209,31 @@ impl OrtModel {
 }
 
 impl OrtModel {
+    /// Run on f32 inputs and copy output `k` into `outputs[k]` (which must have its exact
+    /// length). The in-process path of the scheduler's theoretical mode; inputs are views.
+    pub fn run_into(&mut self, inputs: &[(&str, &[u64], &[f32])], outputs: &mut [&mut [f32]]) -> Result<(), OrtError> {
+        let model = self.path.display().to_string();
+        let rerr = |message: String| OrtError::Run { model: model.clone(), message };
+        let mut values = Vec::with_capacity(inputs.len());
+        for (name, dims, data) in inputs {
+            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            let t = TensorRef::from_array_view((shape, *data)).map_err(|e| rerr(format!("input `{name}`: {e}")))?;
+            values.push((name.to_string(), t));
+        }
+        let result = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
+        if result.len() != outputs.len() {
+            return Err(rerr(format!("{} outputs, {} expected", result.len(), outputs.len())));
+        }
+        for (k, (name, value)) in result.iter().enumerate() {
+            let (_, data) = value.try_extract_tensor::<f32>().map_err(|e| rerr(format!("output `{name}`: {e}")))?;
+            if data.len() != outputs[k].len() {
+                return Err(rerr(format!("output `{name}` has {} values, {} expected", data.len(), outputs[k].len())));
+            }
+            outputs[k].copy_from_slice(data);
+        }
+        Ok(())
+    }
+
     /// Run on inputs of any carried dtype, (name, dtype, dims, bytes), discarding the outputs;
     /// returns how long ONNX Runtime took. For profiling.
     pub fn run_timed(&mut self, inputs: &[(&str, DType, &[u64], &[u8])]) -> Result<std::time::Duration, OrtError> {

@@ -149,3 +149,202 @@ pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], opts: &Stack
     std::fs::write(&path, st).map_err(io)?;
     Ok(path)
 }
+
+/// A small stack for scheduler tests, with every kind of tool the scheduler distinguishes:
+///
+/// - stream fields `x` [B, 8] and `speed` [B, 1];
+/// - `enc` (inline): x → `feat`; `det` (inline, reusable 1000 ms): feat → `det`;
+///   `plan` (inline): feat + optional det → `traj` [B, 12] (the preferred control output);
+/// - `lite` (inline): x → `traj_lite` (the fallback planner, a second control family);
+/// - `slow` (async external, reusable 1500 ms): x → `ext`.
+///
+/// Latency table (ms): enc 10, det 40, plan 10, lite 15, slow 300. Seeded weights, no training.
+pub fn write_sched_stack(dir: &Path, stack_name: &str) -> Result<PathBuf, NnError> {
+    use drivingagent_schemas::profile::*;
+    use drivingagent_schemas::{
+        AttachmentPoint, Blueprint, CacheField, LatencyEntry, LatencyTable, SchedulerSettings, Stack, StackTool,
+        TensorSpec, ToolMode,
+    };
+    let io = |source| NnError::Write { path: dir.display().to_string(), source };
+    std::fs::create_dir_all(dir.join("models")).map_err(io)?;
+    let b = |n: u64| Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(n)]);
+    let node = |name: &str, op: Op, inputs: &[&str], output: &str| NodeDef {
+        name: name.into(),
+        op,
+        inputs: inputs.iter().map(|s| s.to_string()).collect(),
+        output: output.into(),
+    };
+    let lin = |i, o| Op::Linear { in_features: i, out_features: o };
+    // (name, class, inputs (field, dims, optional), output (field, dims), nodes, validity ms, latency)
+    type In = (&'static str, u64, bool);
+    let tools: Vec<(&str, ExecutionClass, Vec<In>, (&str, u64), Vec<NodeDef>, Option<f64>, f64)> = vec![
+        (
+            "enc",
+            ExecutionClass::Inline,
+            vec![("x", 8, false)],
+            ("feat", 8),
+            vec![node("fc", lin(8, 8), &["x"], "h"), node("act", Op::Tanh, &["h"], "feat")],
+            None,
+            10.0,
+        ),
+        (
+            "det",
+            ExecutionClass::Inline,
+            vec![("feat", 8, false)],
+            ("det", 8),
+            vec![node("fc", lin(8, 8), &["feat"], "h"), node("act", Op::Sigmoid, &["h"], "det")],
+            Some(1000.0),
+            40.0,
+        ),
+        (
+            "plan",
+            ExecutionClass::Inline,
+            vec![("feat", 8, false), ("det", 8, true)],
+            ("traj", 12),
+            vec![node("cat", Op::Concat { axis: 1 }, &["feat", "det"], "q"), node("fc", lin(16, 12), &["q"], "traj")],
+            None,
+            10.0,
+        ),
+        (
+            "lite",
+            ExecutionClass::Inline,
+            vec![("x", 8, false)],
+            ("traj_lite", 12),
+            vec![node("fc", lin(8, 12), &["x"], "traj_lite")],
+            None,
+            15.0,
+        ),
+        (
+            "slow",
+            ExecutionClass::Async,
+            vec![("x", 8, false)],
+            ("ext", 8),
+            vec![node("fc", lin(8, 8), &["x"], "h"), node("act", Op::Relu, &["h"], "ext")],
+            Some(1500.0),
+            300.0,
+        ),
+    ];
+    let mut cache_fields = vec![
+        CacheField { name: "x".into(), dtype: DType::F32, shape: b(8), description: "stream".into() },
+        CacheField { name: "speed".into(), dtype: DType::F32, shape: b(1), description: "stream".into() },
+    ];
+    let mut stack_tools = Vec::new();
+    let mut entries = Vec::new();
+    for (seed, (name, class, inputs, (out, out_n), nodes, validity, latency)) in tools.into_iter().enumerate() {
+        let model = ModelDef {
+            name: name.into(),
+            inputs: inputs.iter().map(|(f, n, _)| (f.to_string(), DType::F32, b(*n))).collect(),
+            nodes,
+            outputs: vec![(out.to_string(), DType::F32, b(out_n))],
+        };
+        let file = dir.join("models").join(format!("{name}.onnx"));
+        model.write_onnx(&model.init_weights(seed as u64 + 1), &file)?;
+        let params = crate::inspect_file(&file)?.parameter_count.unwrap_or(0);
+        cache_fields.push(CacheField {
+            name: out.into(),
+            dtype: DType::F32,
+            shape: b(out_n),
+            description: name.into(),
+        });
+        let profile = AgentToolProfile {
+            name: name.into(),
+            kind: if class == ExecutionClass::Async {
+                ProfileKind::ExternalProfile
+            } else {
+                ProfileKind::ModuleProfile
+            },
+            status: ProfileStatus::Reference,
+            host_architecture: "sched-test".into(),
+            hook_point: "all".into(),
+            capabilities: vec![],
+            role: format!("test tool {name}"),
+            purpose: "exercise the scheduler".into(),
+            attachment_rationale: "-".into(),
+            activation_narrative: None,
+            activation_policy: ActivationPolicy {
+                signal: "always".into(),
+                default_mode: ToolMode::Refresh,
+                default_threshold: 0.0,
+            },
+            planning_phases: vec![],
+            inputs: ProfileInputs {
+                required_cache_fields: inputs.iter().filter(|i| !i.2).map(|i| i.0.to_string()).collect(),
+                optional_cache_fields: inputs.iter().filter(|i| i.2).map(|i| i.0.to_string()).collect(),
+                ..Default::default()
+            },
+            outputs: ProfileOutputs { main_planner_outputs: vec![out.into()], ..Default::default() },
+            runtime_contract: RuntimeContract {
+                execution_class: class,
+                affects_current_frame: class == ExecutionClass::Inline,
+                latest_wins: true,
+                output_key: out.into(),
+                output_shape: b(out_n),
+            },
+            model_profile: ModelProfile { parameter_count: params, latency_ms: None, latency_note: None },
+            scheduler_note: "-".into(),
+            claim_alignment: None,
+            limitations: vec![],
+            model: Some(ModelBinding {
+                path: format!("models/{name}.onnx"),
+                inputs: inputs
+                    .iter()
+                    .map(|(f, n, _)| TensorSpec {
+                        name: f.to_string(),
+                        field: f.to_string(),
+                        dtype: DType::F32,
+                        shape: b(*n),
+                    })
+                    .collect(),
+                outputs: vec![TensorSpec { name: out.into(), field: out.into(), dtype: DType::F32, shape: b(out_n) }],
+            }),
+            validity: validity
+                .map(|ms| vec![OutputValidity { field: out.into(), rule: Validity::MaxAgeMs(ms) }])
+                .unwrap_or_default(),
+        };
+        std::fs::write(dir.join(format!("{name}.ron")), ron(&profile)).map_err(io)?;
+        stack_tools.push(StackTool { profile: format!("{name}.ron"), worker: Default::default() });
+        entries.push(LatencyEntry { tool: name.into(), latency_ms: latency, samples: None });
+    }
+    let names: Vec<String> = cache_fields.iter().map(|f| f.name.clone()).collect();
+    let bp = Blueprint {
+        name: "sched-test".into(),
+        host_architecture: "sched-test".into(),
+        stream_fields: vec!["x".into(), "speed".into()],
+        cache_fields,
+        meta_fields: vec![],
+        attachment_points: vec![AttachmentPoint {
+            name: "all".into(),
+            readable: names.clone(),
+            writable: names,
+            description: String::new(),
+        }],
+        modules: vec![],
+    };
+    std::fs::write(dir.join("blueprint.ron"), ron(&bp)).map_err(io)?;
+    let table = LatencyTable {
+        device: "hand-set (test)".into(),
+        date: "-".into(),
+        method: "set by the fixture".into(),
+        entries,
+    };
+    std::fs::write(dir.join("latency.ron"), ron(&table)).map_err(io)?;
+    let stack = Stack {
+        name: stack_name.into(),
+        blueprint: "blueprint.ron".into(),
+        latency_table: "latency.ron".into(),
+        tools: stack_tools,
+        scheduler: SchedulerSettings {
+            control_outputs: vec!["traj".into(), "traj_lite".into()],
+            fps_requirement: 10.0,
+            ..Default::default()
+        },
+    };
+    let path = dir.join("stack.ron");
+    std::fs::write(&path, ron(&stack)).map_err(io)?;
+    Ok(path)
+}
+
+/// RON of a contract value (contract types always serialise).
+fn ron<T: serde::Serialize>(v: &T) -> String {
+    drivingagent_schemas::to_ron(v).expect("contract types serialise")
+}

@@ -22,6 +22,8 @@ pub const GRID: usize = 16;
 pub const DET_LEN: usize = 2 * GRID * GRID;
 pub const OCC_LEN: usize = FUTURE_STEPS * GRID * GRID;
 pub const PLAN_LEN: usize = 2 * FUTURE_STEPS;
+/// The long-tail proposer's output: [hazard in view, 16 × 16 hazard grid].
+pub const PROPOSAL_LEN: usize = 1 + GRID * GRID;
 
 fn b() -> Dim {
     Dim::Symbol("B".into())
@@ -62,6 +64,7 @@ pub enum TargetKind {
     Plan,
     Detection,
     Occupancy,
+    Proposal,
 }
 
 fn bev_shape() -> Shape {
@@ -277,6 +280,60 @@ pub fn stack_b() -> StackDef {
     }
 }
 
+/// The long-tail proposer (the VLM's role, scaled to a CPU): is there something unusual in
+/// view, and where. It reads the full-resolution BEV (hazards appear only in the *other*
+/// channel, with their own texture) through a wide layer: the slowest tool of the reference set.
+/// An external component: no planner reads it yet (the design agent's adapters will).
+pub fn longtail() -> StackDef {
+    let graph = ModelDef {
+        name: "longtail".into(),
+        inputs: vec![("bev".into(), DType::F32, bev_shape())],
+        nodes: vec![
+            node("proposer.pool", Op::AvgPool { k: 2 }, &["bev"], "proposer/pooled"),
+            node("proposer.flat", Op::Flatten { axis: 1 }, &["proposer/pooled"], "proposer/flat"),
+            node("proposer.fc1", Op::Linear { in_features: 8192, out_features: 256 }, &["proposer/flat"], "proposer/h"),
+            node("proposer.act", Op::Relu, &["proposer/h"], "proposer/a"),
+            node(
+                "proposer.fc2",
+                Op::Linear { in_features: 256, out_features: PROPOSAL_LEN },
+                &["proposer/a"],
+                "proposer/logits",
+            ),
+            node("proposer.sig", Op::Sigmoid, &["proposer/logits"], "proposal"),
+        ],
+        outputs: vec![("proposal".into(), DType::F32, sh(&[PROPOSAL_LEN as u64]))],
+    };
+    StackDef {
+        name: "longtail",
+        graph,
+        parts: vec![ToolPart {
+            tool: "longtail-proposer",
+            prefix: "proposer.",
+            inputs: vec![("bev", DType::F32, bev_shape())],
+            outputs: vec![("proposal", DType::F32, sh(&[PROPOSAL_LEN as u64]))],
+        }],
+        targets: vec![(0, TargetKind::Proposal, 1.0)],
+    }
+}
+
+/// Coarse grid of long-tail hazards (ego frame), like [`coarse_grid`] for the closed set.
+pub fn hazard_grid(boxes: &[FutureBox], out: &mut [f32]) {
+    for bx in boxes.iter().filter(|b| matches!(b.class, Class::Hazard(_))) {
+        for r in 0..GRID {
+            for c in 0..GRID {
+                let hit = (0..16).any(|k| {
+                    let x = -32.0 + r as f64 * 4.0 + 0.5 + (k / 4) as f64;
+                    let y = -32.0 + c as f64 * 4.0 + 0.5 + (k % 4) as f64;
+                    bx.bbox.contains(x, y)
+                });
+                if hit {
+                    out[r * GRID + c] = 1.0;
+                }
+            }
+        }
+    }
+}
+
 impl StackDef {
     /// The model of one tool: its part of the graph, with the graph's weights.
     pub fn tool_model(&self, part: &ToolPart, weights: &Weights) -> (ModelDef, Weights) {
@@ -329,7 +386,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
         .collect();
     let (mut bev, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut plan, mut det, mut occ) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut plan, mut det, mut occ, mut prop) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for f in &usable {
         bev.extend_from_slice(&f.bev);
         let (c, s) = meta_inputs(f);
@@ -349,6 +406,10 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         coarse_grid(&now, Some(Class::Vehicle), &mut d[..GRID * GRID]);
         coarse_grid(&now, Some(Class::Pedestrian), &mut d[GRID * GRID..]);
         det.extend_from_slice(&d);
+        let mut p = vec![0.0f32; PROPOSAL_LEN];
+        p[0] = f.gt.hazard_visible as u8 as f32;
+        hazard_grid(&now, &mut p[1..]);
+        prop.extend_from_slice(&p);
         let mut o = vec![0.0f32; OCC_LEN];
         for (t, step) in f.gt.objects_future.iter().enumerate() {
             coarse_grid(step, None, &mut o[t * GRID * GRID..(t + 1) * GRID * GRID]);
@@ -363,13 +424,30 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
                 TargetKind::Plan => (vec![PLAN_LEN], plan.clone()),
                 TargetKind::Detection => (vec![DET_LEN], det.clone()),
                 TargetKind::Occupancy => (vec![OCC_LEN], occ.clone()),
+                TargetKind::Proposal => (vec![PROPOSAL_LEN], prop.clone()),
             };
             Target { output, dims, data, weight }
         })
         .collect();
-    Dataset {
-        inputs: vec![(vec![BEV_CHANNELS, BEV_SIZE, BEV_SIZE], bev), (vec![3], cmd), (vec![1], speed)],
-        targets,
-        weights: vec![],
-    }
+    let mut available = vec![
+        ("bev", (vec![BEV_CHANNELS, BEV_SIZE, BEV_SIZE], bev)),
+        ("command", (vec![3], cmd)),
+        ("speed", (vec![1], speed)),
+    ];
+    let inputs = stack
+        .graph
+        .inputs
+        .iter()
+        .map(|(name, _, _)| {
+            let i = available.iter().position(|(n, _)| n == name).expect("stack inputs are stream fields");
+            available.swap_remove(i).1
+        })
+        .collect();
+    // Hazards are rare (a few % of frames): weigh them up where they are the target.
+    let weights = if stack.targets.iter().any(|t| t.1 == TargetKind::Proposal) {
+        usable.iter().map(|f| if f.gt.hazard_visible { 8.0 } else { 1.0 }).collect()
+    } else {
+        vec![]
+    };
+    Dataset { inputs, targets, weights }
 }

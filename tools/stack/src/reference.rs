@@ -21,7 +21,7 @@ use drivingagent_schemas::{
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::{Frame, scene_frames};
 
-use crate::{StackDef, ToolPart, stack_a, stack_b};
+use crate::{StackDef, ToolPart, longtail, stack_a, stack_b};
 
 /// Fields the sensor stream provides each frame.
 pub const STREAM_FIELDS: [&str; 3] = ["bev", "command", "speed"];
@@ -50,7 +50,11 @@ impl Size {
 
 /// The family prefix of a stack's fields.
 fn family(def: &StackDef) -> &'static str {
-    if def.name == "stack-a" { "henet" } else { "diffdrive" }
+    match def.name {
+        "stack-a" => "henet",
+        "stack-b" => "diffdrive",
+        other => other,
+    }
 }
 
 /// The cache field a graph tensor binds to.
@@ -66,12 +70,13 @@ pub struct TrainedStack {
     pub cache_file: PathBuf,
 }
 
-/// Train (or load from the cache) stacks A and B on the world's train split.
+/// Train (or load from the cache) stacks A and B and the long-tail proposer on the world's
+/// train split.
 pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, String> {
     let (n_train, cfg) = size.training();
     let frames: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
     let mut out = Vec::new();
-    for def in [stack_a(), stack_b()] {
+    for def in [stack_a(), stack_b(), longtail()] {
         let data = crate::dataset(&def, &frames);
         let (weights, report, cache_file) =
             train_cached(&def.graph, &data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
@@ -82,6 +87,7 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
 
 /// What the scheduler is told about one tool beyond its tensors.
 struct ToolCard {
+    kind: ProfileKind,
     hook_point: &'static str,
     execution: ExecutionClass,
     role: &'static str,
@@ -96,6 +102,7 @@ struct ToolCard {
 
 fn card(tool: &str) -> ToolCard {
     let backbone = ToolCard {
+        kind: ProfileKind::ModuleProfile,
         hook_point: "post_backbone",
         execution: ExecutionClass::Inline,
         role: "Encodes the BEV raster into the stack's scene feature.",
@@ -118,12 +125,22 @@ fn card(tool: &str) -> ToolCard {
         },
         "henet-occupancy" => ToolCard {
             hook_point: "post_backbone",
-            execution: ExecutionClass::Async,
             role: "Forecasts occupancy of agents for 6 future steps (0.5 s) on the 16 x 16 grid.",
             purpose: "The expensive look-ahead the dense planner reads.",
             capabilities: &["occupancy_forecast"],
-            max_age_ms: Some(2000.0),
-            note: "The most expensive tool: refreshed in the background, its forecast is read by later frames.",
+            max_age_ms: Some(1500.0),
+            note: "The most expensive planner module. The planner was trained on detection and occupancy of the same frame: refresh them together (a fresh one beside a stale one reads as motion).",
+            ..backbone
+        },
+        "longtail-proposer" => ToolCard {
+            kind: ProfileKind::ExternalProfile,
+            hook_point: "post_backbone",
+            execution: ExecutionClass::Async,
+            role: "Says whether an unusual object (long-tail hazard) is in view, and where on the 16 x 16 grid.",
+            purpose: "The VLM's role in the paper: open-set attention for what the closed-set detector misses.",
+            capabilities: &["long_tail_proposal"],
+            max_age_ms: Some(1500.0),
+            note: "The slowest tool; an external component no planner reads yet (the design agent's adapters connect it). Runs in the background.",
             ..backbone
         },
         "diffdrive-perception" => ToolCard {
@@ -170,14 +187,17 @@ fn profile_of(def: &StackDef, part: &ToolPart, parameter_count: u64) -> AgentToo
     let stream: Vec<String> = required.iter().filter(|f| STREAM_FIELDS.contains(&f.as_str())).cloned().collect();
     AgentToolProfile {
         name: part.tool.to_string(),
-        kind: ProfileKind::ModuleProfile,
+        kind: c.kind,
         status: ProfileStatus::Reference,
         host_architecture: def.name.to_string(),
         hook_point: c.hook_point.to_string(),
         capabilities: c.capabilities.iter().map(|s| s.to_string()).collect(),
         role: c.role.into(),
         purpose: c.purpose.into(),
-        attachment_rationale: format!("Part `{}` of {}'s trained graph, split at its attachment points.", part.prefix, def.name),
+        attachment_rationale: format!(
+            "Part `{}` of {}'s trained graph, split at its attachment points.",
+            part.prefix, def.name
+        ),
         activation_narrative: None,
         activation_policy: ActivationPolicy {
             signal: "always".into(),
@@ -218,7 +238,7 @@ fn profile_of(def: &StackDef, part: &ToolPart, parameter_count: u64) -> AgentToo
 /// The paper's A100 latencies (appendix table) under this stack's tool names: the timing regime
 /// theoretical mode charges by default. Not measured here; `drivingagent profile` measures this
 /// machine's table.
-pub const A100_MS: [(&str, f64); 7] = [
+pub const A100_MS: [(&str, f64); 8] = [
     ("henet-backbone", 11.85),
     ("henet-detection", 41.85),
     ("henet-occupancy", 164.43),
@@ -226,6 +246,7 @@ pub const A100_MS: [(&str, f64); 7] = [
     ("diffdrive-backbone", 12.93),
     ("diffdrive-perception", 76.89),
     ("diffdrive-planner", 33.34),
+    ("longtail-proposer", 446.44),
 ];
 
 fn write(path: &Path, header: &str, text: &str) -> Result<(), String> {
@@ -262,7 +283,11 @@ pub fn write_reference(out: &Path, stacks: &[TrainedStack]) -> Result<PathBuf, S
                 .ok_or("the ONNX inspector counts no parameters")?;
             let profile = profile_of(&s.def, part, params);
             for (n, d, sh) in part.inputs.iter().chain(&part.outputs) {
-                let what = if STREAM_FIELDS.contains(n) { "from the sensor stream".to_string() } else { format!("{n} of {}", s.def.name) };
+                let what = if STREAM_FIELDS.contains(n) {
+                    "from the sensor stream".to_string()
+                } else {
+                    format!("{n} of {}", s.def.name)
+                };
                 add_field(field_of(&s.def, n), *d, sh, what);
             }
             modules.push(Module {
@@ -304,14 +329,25 @@ pub fn write_reference(out: &Path, stacks: &[TrainedStack]) -> Result<PathBuf, S
         meta_fields: vec![],
         modules,
     };
-    write(&out.join("blueprint.ron"), "// Written by drivingagent-stack (reference::write_reference).\n", &ron(&blueprint)?)?;
+    write(
+        &out.join("blueprint.ron"),
+        "// Written by drivingagent-stack (reference::write_reference).\n",
+        &ron(&blueprint)?,
+    )?;
     let a100 = LatencyTable {
         device: "Nvidia A100 (the paper's appendix table, mapped onto this stack's tool names)".into(),
         date: "2026".into(),
         method: "copied from the paper, not measured: the timing regime theoretical mode charges by default".into(),
-        entries: A100_MS.iter().map(|(t, ms)| LatencyEntry { tool: t.to_string(), latency_ms: *ms, samples: None }).collect(),
+        entries: A100_MS
+            .iter()
+            .map(|(t, ms)| LatencyEntry { tool: t.to_string(), latency_ms: *ms, samples: None })
+            .collect(),
     };
-    write(&out.join("latency_a100.ron"), "// The paper's A100 latencies under the reference tool names.\n", &ron(&a100)?)?;
+    write(
+        &out.join("latency_a100.ron"),
+        "// The paper's A100 latencies under the reference tool names.\n",
+        &ron(&a100)?,
+    )?;
     let stack = Stack {
         name: "reference".into(),
         blueprint: "blueprint.ron".into(),

@@ -22,12 +22,16 @@ fn the_reference_stack_validates_against_its_models() {
             "henet-planner",
             "diffdrive-backbone",
             "diffdrive-perception",
-            "diffdrive-planner"
+            "diffdrive-planner",
+            "longtail-proposer"
         ]
     );
     let occ = loaded.profile("henet-occupancy").unwrap();
-    assert_eq!(occ.runtime_contract.execution_class, ExecutionClass::Async);
+    assert_eq!(occ.runtime_contract.execution_class, ExecutionClass::Inline);
     assert!(occ.model_profile.parameter_count > 1_000_000, "{}", occ.model_profile.parameter_count);
+    let proposer = loaded.profile("longtail-proposer").unwrap();
+    assert_eq!(proposer.runtime_contract.execution_class, ExecutionClass::Async);
+    assert_eq!(proposer.kind, drivingagent_schemas::ProfileKind::ExternalProfile);
     let planner = loaded.profile("henet-planner").unwrap();
     assert_eq!(planner.inputs.optional_cache_fields, ["henet_det_grid", "henet_occ_grid"]);
     assert_eq!(loaded.stack.value.scheduler.control_outputs, ["henet_trajectory", "diffdrive_trajectory"]);

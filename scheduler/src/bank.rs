@@ -1,0 +1,236 @@
+//! The timescale memory bank (paper §3.2.1), owned by the scheduler thread: no lock, no
+//! allocation per frame after warm-up (every buffer is sized from the stack at start).
+//!
+//! - **Long-term** (cross-frame): the active plan and a pending one, one cached entry per field
+//!   (the value, the event time it was computed for, its validity), per-tool refresh and
+//!   completion records, refreshes in flight.
+//! - **Short-term** (the context of one plan-policy call): ego motion, scene change, background
+//!   work in flight, observed latencies, recent outcomes, predicted vs measured FPS.
+//!
+//! It starts empty and fills from evidence.
+
+use drivingagent_schemas::profile::Validity;
+
+use crate::graph::Graph;
+use crate::plan::ResolvedPlan;
+
+/// Where a cached tensor lives in shared memory (kernel mode): tensor `tensor` of sample
+/// `sequence` of tool `tool`'s output service. Reuse hands this reference to the next call,
+/// never the bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ShmRef {
+    pub tool: usize,
+    pub sequence: u64,
+    pub tensor: u32,
+}
+
+/// One field of the memory bank.
+#[derive(Clone, Debug)]
+pub struct Entry {
+    /// The value (in-process mode, stream fields and the control output in every mode).
+    pub data: Vec<f32>,
+    /// Kernel mode: the output sample holding it.
+    pub shm: Option<ShmRef>,
+    pub present: bool,
+    /// Event time of the frame it was computed for.
+    pub computed_for_ns: u64,
+    pub frame: u64,
+}
+
+impl Entry {
+    /// Whether it may be used for a frame at event time `now`.
+    pub fn valid_at(&self, rule: &Validity, now_ns: u64, now_frame: u64) -> bool {
+        if !self.present || self.computed_for_ns > now_ns {
+            return false;
+        }
+        match rule {
+            Validity::CurrentFrame => self.frame == now_frame,
+            Validity::MaxAgeMs(ms) => (now_ns - self.computed_for_ns) as f64 <= ms * 1e6,
+            // The inputs of such a tool are stream fields the scheduler watches; until one
+            // changes, the scheduler keeps the entry (it clears it when they change).
+            Validity::UntilInputsChange => true,
+        }
+    }
+}
+
+/// A refresh in flight.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InFlight {
+    pub frame: u64,
+    pub for_ns: u64,
+    /// Theoretical mode: the event time it lands at (dispatch + the latency-table value).
+    pub lands_ns: u64,
+}
+
+/// What the bank remembers of each tool.
+#[derive(Clone, Debug, Default)]
+pub struct ToolRecord {
+    pub last_refresh_frame: Option<u64>,
+    pub invocations: u64,
+    pub completions: u64,
+    pub failures: u64,
+    /// Refresh asked for but degraded (inputs missing, budget, worker unavailable).
+    pub degraded: u64,
+    pub last_error: Option<String>,
+    /// Exponential moving average of the measured compute time (ms), when measured.
+    pub observed_ms: Option<f64>,
+    pub in_flight: Option<InFlight>,
+}
+
+#[derive(Clone, Debug)]
+pub struct LongTerm {
+    pub entries: Vec<Entry>,
+    /// Theoretical mode: outputs of a refresh in flight, computed at dispatch from that frame's
+    /// inputs, landing into `entries` when event time reaches the charged latency.
+    pub staged: Vec<Vec<f32>>,
+    pub tools: Vec<ToolRecord>,
+    pub active: ResolvedPlan,
+    pub pending: Option<ResolvedPlan>,
+    /// Plans made and rejected so far.
+    pub plans_made: u64,
+    pub plans_rejected: u64,
+    pub last_rejection: Option<String>,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ShortTerm {
+    pub event_time_ns: u64,
+    pub frame: u64,
+    /// Ego speed (m/s) if the stream has a `speed` field, and its change since the last frame.
+    pub ego_speed: f32,
+    pub ego_accel: f32,
+    /// Mean absolute change of the stream's largest field since the last frame (scene change),
+    /// its slow running baseline (sensor noise and ego motion), and the novelty
+    /// `scene_change / baseline − 1` (> 0: the scene changes faster than usual).
+    pub scene_change: f32,
+    pub scene_baseline: f32,
+    pub scene_novelty: f32,
+    /// Measured / charged compute of recent frames (1 in theoretical mode; in kernel mode the
+    /// latency table's estimation error). Policies divide their budget by it.
+    pub cost_ratio: f64,
+    /// Frames since the active plan took effect.
+    pub plan_age_frames: u64,
+    pub background_in_flight: u32,
+    /// The FPS calculator's prediction for the active plan and the measured rate (over the
+    /// last window), and their relative discrepancy (measured / predicted − 1).
+    pub predicted_fps: f64,
+    pub measured_fps: f64,
+    pub discrepancy: f64,
+    /// Frames of the last window whose action degraded, and whose control output fell back.
+    pub recent_degraded: u32,
+    pub recent_fallbacks: u32,
+    pub last_control_path_us: f64,
+}
+
+/// The memory bank.
+#[derive(Clone, Debug)]
+pub struct MemoryBank {
+    pub long: LongTerm,
+    pub short: ShortTerm,
+    /// The previous frame's value of the largest stream field (for the scene-change signal).
+    prev_stream: Vec<f32>,
+    /// Per-frame compute latencies of the last window (ms): theoretical and measured.
+    theoretical: Ring,
+    measured: Ring,
+}
+
+/// The last [`FPS_WINDOW`] per-frame latencies.
+#[derive(Clone, Debug)]
+struct Ring {
+    values: [f64; FPS_WINDOW],
+    pos: usize,
+    len: usize,
+}
+
+impl Ring {
+    fn new() -> Ring {
+        Ring { values: [0.0; FPS_WINDOW], pos: 0, len: 0 }
+    }
+
+    /// Push one latency (ms); the window's FPS (frames / summed seconds).
+    fn push(&mut self, ms: f64) -> f64 {
+        self.values[self.pos] = ms;
+        self.pos = (self.pos + 1) % FPS_WINDOW;
+        self.len = (self.len + 1).min(FPS_WINDOW);
+        fps_of(self.len, self.values[..self.len].iter().sum())
+    }
+}
+
+/// Frames per second of `frames` frames that took `ms` of compute in all.
+pub fn fps_of(frames: usize, ms: f64) -> f64 {
+    if ms > 0.0 { frames as f64 * 1000.0 / ms } else { f64::INFINITY }
+}
+
+pub const FPS_WINDOW: usize = 16;
+
+impl MemoryBank {
+    pub fn new(g: &Graph, plan: ResolvedPlan) -> MemoryBank {
+        let entries = g
+            .fields
+            .iter()
+            .map(|f| Entry { data: vec![0.0; f.elements], shm: None, present: false, computed_for_ns: 0, frame: 0 })
+            .collect();
+        let staged =
+            g.fields.iter().map(|f| if f.producer.is_some() { vec![0.0; f.elements] } else { Vec::new() }).collect();
+        let biggest = g.stream.iter().map(|&f| g.fields[f].elements).max().unwrap_or(0);
+        MemoryBank {
+            long: LongTerm {
+                entries,
+                staged,
+                tools: vec![ToolRecord::default(); g.tools.len()],
+                active: plan,
+                pending: None,
+                plans_made: 0,
+                plans_rejected: 0,
+                last_rejection: None,
+            },
+            short: ShortTerm::default(),
+            prev_stream: vec![0.0; biggest],
+            theoretical: Ring::new(),
+            measured: Ring::new(),
+        }
+    }
+
+    /// Forget every cached output (a new scene / stream); records and plans stay.
+    pub fn clear_cache(&mut self) {
+        for e in &mut self.long.entries {
+            e.present = false;
+            e.shm = None;
+        }
+        for t in &mut self.long.tools {
+            t.last_refresh_frame = None;
+            t.in_flight = None;
+        }
+        self.prev_stream.iter_mut().for_each(|v| *v = 0.0);
+        self.short.scene_change = 0.0;
+    }
+
+    /// Update the ego-motion and scene-change signals from this frame's stream fields.
+    pub fn observe_stream(&mut self, g: &Graph, first_of_scene: bool) {
+        let speed = g.field("speed").map(|f| self.long.entries[f].data[0]).unwrap_or(0.0);
+        self.short.ego_accel = if first_of_scene { 0.0 } else { speed - self.short.ego_speed };
+        self.short.ego_speed = speed;
+        if let Some(&big) = g.stream.iter().max_by_key(|&&f| g.fields[f].elements) {
+            let cur = &self.long.entries[big].data;
+            let n = cur.len().max(1);
+            let change: f32 = cur.iter().zip(&self.prev_stream).map(|(a, b)| (a - b).abs()).sum::<f32>() / n as f32;
+            self.prev_stream.copy_from_slice(cur);
+            let s = &mut self.short;
+            if first_of_scene {
+                s.scene_change = 0.0;
+                s.scene_novelty = 0.0;
+            } else {
+                s.scene_change = change;
+                s.scene_baseline =
+                    if s.scene_baseline > 0.0 { 0.95 * s.scene_baseline + 0.05 * change } else { change };
+                s.scene_novelty = if s.scene_baseline > 0.0 { change / s.scene_baseline - 1.0 } else { 0.0 };
+            }
+        }
+    }
+
+    /// Record one frame's theoretical (latency-table) and measured compute latency; returns
+    /// the windowed (theoretical, measured) FPS.
+    pub fn push_frame_latency(&mut self, theoretical_ms: f64, measured_ms: f64) -> (f64, f64) {
+        (self.theoretical.push(theoretical_ms), self.measured.push(measured_ms))
+    }
+}

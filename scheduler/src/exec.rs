@@ -1,0 +1,355 @@
+//! How tools are executed: in-process through ONNX Runtime charging the latency table
+//! (theoretical mode), or through the microkernel's workers, measured (kernel mode). The
+//! scheduler sees one interface; both write their results into the memory bank.
+
+use std::time::{Duration, Instant};
+
+use drivingagent_runtime::{CallError, Client, Input, OrtModel, Ticket};
+use drivingagent_schemas::LoadedStack;
+
+use crate::SchedError;
+use crate::bank::{InFlight, LongTerm, ShmRef};
+use crate::graph::Graph;
+
+/// What one call cost.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CallCost {
+    /// The fixed latency table's value for the tool.
+    pub theoretical_ms: f64,
+    /// Measured compute: in-process wall time of the ONNX Runtime run, or the worker's reported
+    /// compute time (kernel mode).
+    pub measured_ms: f64,
+}
+
+/// A finished background refresh, landed (or failed) in the bank.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Landed {
+    pub tool: usize,
+    pub frame: u64,
+    pub result: Result<CallCost, String>,
+}
+
+/// Where a frame is in event time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Now {
+    pub frame: u64,
+    pub event_time_ns: u64,
+}
+
+pub trait Executor {
+    /// `theoretical` or `kernel`.
+    fn mode(&self) -> &'static str;
+    /// Whether the tool can be called now (its worker is ready).
+    fn available(&mut self, tool: usize) -> bool;
+    /// Run an inline tool for the current frame: inputs from the bank (`avail[field]` false →
+    /// zeros, only for optional inputs), outputs written into the bank.
+    fn run_inline(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<CallCost, String>;
+    /// Start a background refresh from this frame's inputs; never waits for the tool.
+    fn dispatch(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<InFlight, String>;
+    /// Land finished refreshes into the bank (appending to `out`), judged at event time `now_ns`.
+    fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>);
+}
+
+/// Store a landed or inline output as the field's cached value for `(frame, for_ns)`.
+fn mark(long: &mut LongTerm, field: usize, frame: u64, for_ns: u64, shm: Option<ShmRef>) {
+    let e = &mut long.entries[field];
+    e.present = true;
+    e.frame = frame;
+    e.computed_for_ns = for_ns;
+    e.shm = shm;
+}
+
+/// Theoretical mode: every tool in-process (no worker process), charged its latency-table value
+/// in event time. Deterministic: the same stream gives the same decisions at any replay speed.
+pub struct InProcess {
+    models: Vec<OrtModel>,
+    zeros: Vec<f32>,
+    dims: Vec<Vec<u64>>,
+}
+
+impl InProcess {
+    pub fn new(stack: &LoadedStack, g: &Graph) -> Result<InProcess, SchedError> {
+        let mut models = Vec::new();
+        for i in 0..stack.profiles.len() {
+            let path = stack.model_path(i).ok_or_else(|| SchedError::Stack("a tool names no model".into()))?;
+            models
+                .push(OrtModel::load(&path, 1).map_err(|e| SchedError::Tool(g.tools[i].name.clone(), e.to_string()))?);
+        }
+        let biggest = g.fields.iter().map(|f| f.elements).max().unwrap_or(0);
+        let dims = g.fields.iter().map(|f| f.dims.clone()).collect();
+        Ok(InProcess { models, zeros: vec![0.0; biggest], dims })
+    }
+
+    /// Run the model, outputs into `entries` (inline) or `staged` (background).
+    fn compute(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        long: &mut LongTerm,
+        avail: &[bool],
+        staged: bool,
+    ) -> Result<f64, String> {
+        let t = &g.tools[tool];
+        let mut inputs: Vec<(&str, &[u64], &[f32])> = Vec::with_capacity(t.inputs.len());
+        // Outputs are written after the inputs are read: split the borrow through a copy of
+        // the output buffers' ownership (take, run, put back).
+        let mut outs: Vec<Vec<f32>> = t
+            .outputs
+            .iter()
+            .map(|&f| std::mem::take(if staged { &mut long.staged[f] } else { &mut long.entries[f].data }))
+            .collect();
+        for i in &t.inputs {
+            let f = &g.fields[i.field];
+            let data: &[f32] = if avail[i.field] { &long.entries[i.field].data } else { &self.zeros[..f.elements] };
+            inputs.push((i.tensor.as_str(), &self.dims[i.field], data));
+        }
+        let t0 = Instant::now();
+        let r = {
+            let mut views: Vec<&mut [f32]> = outs.iter_mut().map(|v| v.as_mut_slice()).collect();
+            self.models[tool].run_into(&inputs, &mut views)
+        };
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        drop(inputs);
+        for (&f, v) in t.outputs.iter().zip(outs) {
+            if staged { long.staged[f] = v } else { long.entries[f].data = v }
+        }
+        r.map(|_| ms).map_err(|e| e.to_string())
+    }
+}
+
+impl Executor for InProcess {
+    fn mode(&self) -> &'static str {
+        "theoretical"
+    }
+
+    fn available(&mut self, _tool: usize) -> bool {
+        true
+    }
+
+    fn run_inline(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<CallCost, String> {
+        let measured_ms = self.compute(g, tool, long, avail, false)?;
+        for &f in &g.tools[tool].outputs {
+            mark(long, f, now.frame, now.event_time_ns, None);
+        }
+        Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms })
+    }
+
+    fn dispatch(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<InFlight, String> {
+        let measured_ms = self.compute(g, tool, long, avail, true)?;
+        let rec = &mut long.tools[tool];
+        rec.observed_ms = Some(measured_ms);
+        let lands_ns = now.event_time_ns + (g.tools[tool].latency_ms * 1e6) as u64;
+        Ok(InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns })
+    }
+
+    fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>) {
+        for tool in 0..g.tools.len() {
+            let Some(f) = long.tools[tool].in_flight else { continue };
+            if f.lands_ns > now_ns {
+                continue;
+            }
+            long.tools[tool].in_flight = None;
+            for &field in &g.tools[tool].outputs {
+                // Swap, not copy: the staged buffer becomes the entry and vice versa.
+                let LongTerm { entries, staged, .. } = long;
+                std::mem::swap(&mut entries[field].data, &mut staged[field]);
+                mark(long, field, f.frame, f.for_ns, None);
+            }
+            let theoretical_ms = g.tools[tool].latency_ms;
+            let measured_ms = long.tools[tool].observed_ms.unwrap_or(0.0);
+            out.push(Landed { tool, frame: f.frame, result: Ok(CallCost { theoretical_ms, measured_ms }) });
+        }
+    }
+}
+
+/// Kernel mode: every tool is a worker process of the microkernel; inline calls wait (spin,
+/// then block) for their reply, background refreshes are submitted and collected later.
+/// Cached outputs stay in the workers' shared-memory samples: a reused output is handed to the
+/// next call by reference, never copied.
+pub struct Kernel {
+    pub client: Client,
+    /// Client tool index per graph tool.
+    index: Vec<usize>,
+    tickets: Vec<Option<(Ticket, InFlight)>>,
+    zeros: Vec<f32>,
+    dims: Vec<Vec<u64>>,
+    timeout: Vec<Duration>,
+}
+
+fn input_for<'a>(
+    g: &Graph,
+    field: usize,
+    long: &'a LongTerm,
+    avail: &[bool],
+    zeros: &'a [f32],
+    dims: &'a [u64],
+) -> Input<'a> {
+    let e = &long.entries[field];
+    match (avail[field], e.shm) {
+        (true, Some(r)) => Input::Output { tool: r.tool, sequence: r.sequence, tensor: r.tensor },
+        (true, None) => Input::f32(dims, &e.data),
+        (false, _) => Input::f32(dims, &zeros[..g.fields[field].elements]),
+    }
+}
+
+impl Kernel {
+    /// Connect to a running stack (`drivingagent up`). `timeout_factor` × the latency-table
+    /// value (at least 200 ms) is each call's deadline.
+    pub fn connect(stack: &LoadedStack, g: &Graph, spin: Duration) -> Result<Kernel, SchedError> {
+        let client = Client::connect(stack, drivingagent_runtime::ClientSettings { spin, max_in_flight: 2 })
+            .map_err(|e| SchedError::Transport(e.to_string()))?;
+        let index = g
+            .tools
+            .iter()
+            .map(|t| client.tool_index(&t.name).ok_or_else(|| SchedError::Stack(format!("no worker for `{}`", t.name))))
+            .collect::<Result<Vec<_>, _>>()?;
+        let biggest = g.fields.iter().map(|f| f.elements).max().unwrap_or(0);
+        Ok(Kernel {
+            client,
+            index,
+            tickets: vec![None; g.tools.len()],
+            zeros: vec![0.0; biggest],
+            dims: g.fields.iter().map(|f| f.dims.clone()).collect(),
+            timeout: g.tools.iter().map(|t| Duration::from_secs_f64((t.latency_ms * 20.0 / 1e3).max(0.2))).collect(),
+        })
+    }
+
+    fn submit(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &LongTerm,
+        avail: &[bool],
+    ) -> Result<Ticket, CallError> {
+        let t = &g.tools[tool];
+        let placeholder = Input::Published { sequence: 0, tensor: 0 };
+        let mut inputs = [placeholder; drivingagent_runtime::protocol::MAX_INPUTS];
+        for (k, i) in t.inputs.iter().enumerate() {
+            inputs[k] = input_for(g, i.field, long, avail, &self.zeros, &self.dims[i.field]);
+        }
+        self.client.submit(
+            self.index[tool],
+            now.frame,
+            now.event_time_ns,
+            &inputs[..t.inputs.len()],
+            self.timeout[tool],
+        )
+    }
+
+    /// Point the tool's output fields at the reply's sample; copy the control output (small)
+    /// into the bank so the frame can publish it.
+    fn store(
+        &self,
+        g: &Graph,
+        tool: usize,
+        out_sequence: u64,
+        frame: u64,
+        for_ns: u64,
+        long: &mut LongTerm,
+    ) -> Result<(), String> {
+        let ci = self.index[tool];
+        for (k, &field) in g.tools[tool].outputs.iter().enumerate() {
+            if g.control.contains(&field) {
+                let sample = self.client.output(ci, out_sequence).ok_or("the reply's sample is not held")?;
+                let data = sample.f32s(k).map_err(|e| e.to_string())?;
+                let dst = &mut long.entries[field].data;
+                if data.len() != dst.len() {
+                    return Err(format!(
+                        "output `{}` has {} values, {} expected",
+                        g.fields[field].name,
+                        data.len(),
+                        dst.len()
+                    ));
+                }
+                dst.copy_from_slice(data);
+            }
+            mark(long, field, frame, for_ns, Some(ShmRef { tool: ci, sequence: out_sequence, tensor: k as u32 }));
+        }
+        Ok(())
+    }
+}
+
+impl Executor for Kernel {
+    fn mode(&self) -> &'static str {
+        "kernel"
+    }
+
+    fn available(&mut self, tool: usize) -> bool {
+        self.client.is_ready(self.index[tool])
+    }
+
+    fn run_inline(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<CallCost, String> {
+        let ticket = self.submit(g, tool, now, long, avail).map_err(|e| e.to_string())?;
+        let out = self.client.wait(&ticket).map_err(|e| e.to_string())?;
+        self.store(g, tool, out.out_sequence, now.frame, now.event_time_ns, long)?;
+        Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms: out.compute_ns as f64 / 1e6 })
+    }
+
+    fn dispatch(
+        &mut self,
+        g: &Graph,
+        tool: usize,
+        now: Now,
+        long: &mut LongTerm,
+        avail: &[bool],
+    ) -> Result<InFlight, String> {
+        let ticket = self.submit(g, tool, now, long, avail).map_err(|e| e.to_string())?;
+        let f = InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns: u64::MAX };
+        self.tickets[tool] = Some((ticket, f));
+        Ok(f)
+    }
+
+    fn land(&mut self, g: &Graph, _now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>) {
+        self.client.poll();
+        for tool in 0..g.tools.len() {
+            let Some((ticket, f)) = self.tickets[tool] else { continue };
+            let Some(r) = self.client.try_take(&ticket) else { continue };
+            self.tickets[tool] = None;
+            long.tools[tool].in_flight = None;
+            let result = match r {
+                Ok(o) => self.store(g, tool, o.out_sequence, f.frame, f.for_ns, long).map(|_| CallCost {
+                    theoretical_ms: g.tools[tool].latency_ms,
+                    measured_ms: o.compute_ns as f64 / 1e6,
+                }),
+                Err(e) => Err(e.to_string()),
+            };
+            out.push(Landed { tool, frame: f.frame, result });
+        }
+    }
+}

@@ -1,0 +1,39 @@
+//! The concurrent scheduling agent (paper §3.2.1): an event-time scheduler over agent-tool
+//! profiles, with a timescale memory bank, schedule plans resolved per frame, an FPS
+//! calculator and pluggable plan policies.
+//!
+//! - [`graph`]: the stack as the scheduler sees it (fields, tools, dependency order).
+//! - [`bank`]: the memory bank (long-term and short-term).
+//! - [`plan`]: plans checked against the stack; the FPS calculator.
+//! - [`sched`]: the per-frame loop.
+//! - [`exec`]: in-process theoretical execution, or the microkernel's workers.
+//! - [`policy`], [`llm`], [`oracle`]: plan policies.
+//! - [`log`]: the per-frame log and the summary.
+
+pub mod bank;
+pub mod exec;
+pub mod graph;
+pub mod llm;
+pub mod log;
+pub mod oracle;
+pub mod plan;
+pub mod policy;
+pub mod sched;
+
+pub use exec::{Executor, InProcess, Kernel};
+pub use graph::Graph;
+pub use plan::{ResolvedPlan, predicted_fps};
+pub use policy::{PlanPolicy, PolicyContext, Reply};
+pub use sched::{FrameRecord, Outcome, Scheduler, Settings, State, StreamFrame};
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SchedError {
+    #[error("stack: {0}")]
+    Stack(String),
+    #[error("tool `{0}`: {1}")]
+    Tool(String, String),
+    #[error("transport: {0}")]
+    Transport(String),
+    #[error("policy: {0}")]
+    Policy(String),
+}

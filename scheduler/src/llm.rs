@@ -1,0 +1,284 @@
+//! The `llm` plan policy: any OpenAI-compatible chat-completions endpoint (llama.cpp server,
+//! vLLM, Ollama). The prompt is structured JSON built from the profiles and short-term memory;
+//! the answer is asked for under a JSON schema. The call runs on its own thread, so the control
+//! path never waits for it; an answer that is invalid is repaired where it can be (unknown
+//! tools dropped, a missing or zero period set to 1) and otherwise, like a late or failed
+//! answer, counted and ignored — the last valid plan stays active.
+//!
+//! Plain `http://` only (a local or on-vehicle endpoint); no TLS.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::sync::mpsc::{Receiver, TryRecvError, channel};
+use std::time::{Duration, Instant};
+
+use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
+use serde_json::{Value, json};
+
+use crate::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply};
+
+#[derive(Clone, Debug)]
+pub struct LlmSettings {
+    /// Base URL, e.g. `http://127.0.0.1:8080/v1`.
+    pub endpoint: String,
+    pub model: String,
+    /// An answer later than this is ignored (the last valid plan stays).
+    pub timeout: Duration,
+}
+
+pub struct Llm {
+    settings: LlmSettings,
+    tools: Vec<String>,
+    waiting: Option<(Receiver<Result<String, String>>, Instant, u64, f64)>,
+    stats: PolicyStats,
+    pub last_prompt: String,
+}
+
+pub const SYSTEM: &str = "You are the scheduling agent of an autonomous-driving stack. Every tool has a fixed latency per call. \
+Choose for each tool one action: refresh (recompute every period_frames frames), reuse (use the cached output while valid) or skip. \
+Meet the FPS requirement (theoretical compute FPS = 1000 / expected ms per frame) while keeping planning quality. \
+A tool whose required input comes from a skipped tool cannot run; at least one planner must run. Answer with JSON only.";
+
+/// The JSON schema of an answer.
+pub fn answer_schema(tools: &[String]) -> Value {
+    json!({
+        "type": "object",
+        "properties": {
+            "tools": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "tool": {"type": "string", "enum": tools},
+                        "action": {"type": "string", "enum": ["refresh", "reuse", "skip"]},
+                        "period_frames": {"type": "integer", "minimum": 1}
+                    },
+                    "required": ["tool", "action"]
+                }
+            },
+            "rationale": {"type": "string"}
+        },
+        "required": ["tools"]
+    })
+}
+
+/// The structured prompt: profiles (through the graph) and short-term memory.
+pub fn prompt(cx: &PolicyContext) -> Value {
+    let g = cx.g;
+    let long = cx.long;
+    let s = cx.short;
+    let tools: Vec<Value> = g
+        .tools
+        .iter()
+        .enumerate()
+        .map(|(t, tool)| {
+            let rec = &long.tools[t];
+            json!({
+                "name": tool.name,
+                "execution": format!("{:?}", tool.class).to_lowercase(),
+                "latency_ms": tool.latency_ms,
+                "inputs": tool.inputs.iter().map(|i| json!({"field": g.fields[i.field].name, "optional": i.optional})).collect::<Vec<_>>(),
+                "outputs": tool.outputs.iter().map(|&f| json!({"field": g.fields[f].name, "validity": format!("{:?}", g.fields[f].validity)})).collect::<Vec<_>>(),
+                "current_action": format!("{:?}", long.active.actions[t]),
+                "invocations": rec.invocations,
+                "observed_ms": rec.observed_ms,
+                "in_flight": rec.in_flight.is_some(),
+                "last_error": rec.last_error,
+            })
+        })
+        .collect();
+    json!({
+        "instruction": format!("require {} FPS", cx.fps_requirement),
+        "budget_ms_per_frame": 1000.0 / cx.fps_requirement,
+        "frame_interval_ms": cx.frame_interval_ns as f64 / 1e6,
+        "control_outputs": g.control.iter().map(|&c| g.fields[c].name.clone()).collect::<Vec<_>>(),
+        "tools": tools,
+        "short_term": {
+            "event_time_s": cx.now_ns as f64 / 1e9,
+            "ego_speed_mps": s.ego_speed,
+            "ego_accel_mps_per_frame": s.ego_accel,
+            "scene_change": s.scene_change,
+            "background_in_flight": s.background_in_flight,
+            "predicted_fps": finite(s.predicted_fps),
+            "measured_fps": finite(s.measured_fps),
+            "discrepancy": finite(s.discrepancy),
+            "recent_degraded": s.recent_degraded,
+            "recent_fallbacks": s.recent_fallbacks,
+        },
+    })
+}
+
+fn finite(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { Value::Null }
+}
+
+/// POST a JSON body to `url` (http only); the response body.
+pub fn post_json(url: &str, body: &str, timeout: Duration) -> Result<String, String> {
+    let rest = url.strip_prefix("http://").ok_or_else(|| format!("endpoint `{url}`: only http:// is supported"))?;
+    let (host, path) = rest.split_once('/').map_or((rest, "/".to_string()), |(h, p)| (h, format!("/{p}")));
+    let mut s = TcpStream::connect(host).map_err(|e| format!("cannot connect to `{host}`: {e}"))?;
+    s.set_read_timeout(Some(timeout)).ok();
+    s.set_write_timeout(Some(timeout)).ok();
+    let req = format!(
+        "POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).map_err(|e| format!("sending to `{host}`: {e}"))?;
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).map_err(|e| format!("reading from `{host}`: {e}"))?;
+    let text = String::from_utf8_lossy(&raw);
+    let (head, body) = text.split_once("\r\n\r\n").ok_or("malformed HTTP response (no header end)")?;
+    let status = head.lines().next().unwrap_or("");
+    if !status.split_whitespace().nth(1).is_some_and(|c| c.starts_with('2')) {
+        return Err(format!("endpoint answered `{status}`"));
+    }
+    if head.to_ascii_lowercase().contains("transfer-encoding: chunked") {
+        return dechunk(body);
+    }
+    Ok(body.to_string())
+}
+
+fn dechunk(mut body: &str) -> Result<String, String> {
+    let mut out = String::new();
+    loop {
+        let (len, rest) = body.split_once("\r\n").ok_or("malformed chunked body")?;
+        let n = usize::from_str_radix(len.trim(), 16).map_err(|_| "malformed chunk length")?;
+        if n == 0 {
+            return Ok(out);
+        }
+        out.push_str(rest.get(..n).ok_or("truncated chunk")?);
+        body = rest.get(n + 2..).unwrap_or("");
+    }
+}
+
+/// Turn the model's message into a plan, repairing what can be repaired. Returns the plan and
+/// whether it needed repair.
+pub fn parse_answer(content: &str, tools: &[String], now_ns: u64, fps: f64) -> Result<(SchedulePlan, bool), String> {
+    let mut repaired = false;
+    let v: Value = match serde_json::from_str(content) {
+        Ok(v) => v,
+        Err(e) => {
+            // Models sometimes wrap the JSON in prose or a code fence: take the outer object.
+            let (a, b) = (content.find('{'), content.rfind('}'));
+            match (a, b) {
+                (Some(a), Some(b)) if a < b => {
+                    repaired = true;
+                    serde_json::from_str(&content[a..=b]).map_err(|_| format!("the answer is not JSON: {e}"))?
+                }
+                _ => return Err(format!("the answer is not JSON: {e}")),
+            }
+        }
+    };
+    let list = v.get("tools").and_then(Value::as_array).ok_or("the answer has no `tools` array")?;
+    let mut plan_tools = Vec::new();
+    for item in list {
+        let name = item.get("tool").and_then(Value::as_str).unwrap_or("");
+        if !tools.iter().any(|t| t == name) || plan_tools.iter().any(|p: &ToolPlan| p.tool == name) {
+            repaired = true;
+            continue;
+        }
+        let action = match item.get("action").and_then(Value::as_str).map(str::to_ascii_lowercase).as_deref() {
+            Some("refresh") => {
+                let p = item.get("period_frames").and_then(Value::as_u64).unwrap_or(0);
+                if p == 0 {
+                    repaired = true;
+                }
+                Action::Refresh { period_frames: p.clamp(1, u32::MAX as u64) as u32 }
+            }
+            Some("reuse") => Action::Reuse,
+            Some("skip") => Action::Skip,
+            _ => {
+                repaired = true;
+                continue;
+            }
+        };
+        plan_tools.push(ToolPlan { tool: name.to_string(), action });
+    }
+    if plan_tools.is_empty() {
+        return Err("the answer names no known tool with a known action".into());
+    }
+    let plan = SchedulePlan {
+        made_at_ns: now_ns,
+        effective_from_ns: now_ns + 1,
+        fps_requirement: Some(fps),
+        tools: plan_tools,
+        rationale: v.get("rationale").and_then(Value::as_str).map(str::to_string),
+    };
+    Ok((plan, repaired))
+}
+
+impl Llm {
+    pub fn new(settings: LlmSettings, tools: Vec<String>) -> Llm {
+        Llm { settings, tools, waiting: None, stats: PolicyStats::default(), last_prompt: String::new() }
+    }
+}
+
+impl PlanPolicy for Llm {
+    fn name(&self) -> &'static str {
+        "llm"
+    }
+
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        self.stats.calls += 1;
+        let user = prompt(cx).to_string();
+        let body = json!({
+            "model": self.settings.model,
+            "temperature": 0,
+            "messages": [{"role": "system", "content": SYSTEM}, {"role": "user", "content": user}],
+            "response_format": {"type": "json_schema", "json_schema": {"name": "schedule_plan", "strict": true, "schema": answer_schema(&self.tools)}},
+        })
+        .to_string();
+        self.last_prompt = user;
+        let url = format!("{}/chat/completions", self.settings.endpoint.trim_end_matches('/'));
+        let timeout = self.settings.timeout;
+        let (tx, rx) = channel();
+        std::thread::spawn(move || {
+            let r = post_json(&url, &body, timeout).and_then(|text| {
+                let v: Value =
+                    serde_json::from_str(&text).map_err(|e| format!("the endpoint's reply is not JSON: {e}"))?;
+                v.pointer("/choices/0/message/content")
+                    .and_then(Value::as_str)
+                    .map(str::to_string)
+                    .ok_or_else(|| "the reply has no choices[0].message.content".to_string())
+            });
+            let _ = tx.send(r);
+        });
+        self.waiting = Some((rx, Instant::now(), cx.now_ns, cx.fps_requirement));
+        Reply::Pending
+    }
+
+    fn poll(&mut self) -> Option<Result<SchedulePlan, String>> {
+        let (rx, since, asked_ns, fps) = self.waiting.as_ref()?;
+        let fps = *fps;
+        let r = match rx.try_recv() {
+            Ok(Ok(content)) => match parse_answer(&content, &self.tools, *asked_ns, fps) {
+                Ok((plan, repaired)) => {
+                    self.stats.repaired += repaired as u64;
+                    Ok(plan)
+                }
+                Err(e) => Err(e),
+            },
+            Ok(Err(e)) => Err(e),
+            Err(TryRecvError::Empty) if since.elapsed() <= self.settings.timeout => return None,
+            Err(TryRecvError::Empty) => Err(format!("no answer within {:?} (late)", self.settings.timeout)),
+            Err(TryRecvError::Disconnected) => Err("the request thread ended without an answer".into()),
+        };
+        self.waiting = None;
+        if r.is_err() {
+            self.stats.kept_last += 1;
+        }
+        Some(r)
+    }
+
+    fn stats(&self) -> PolicyStats {
+        self.stats
+    }
+
+    fn rejected(&mut self) {
+        self.stats.kept_last += 1;
+    }
+
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        None
+    }
+}

@@ -1,0 +1,218 @@
+//! The per-frame log and the run summary.
+//!
+//! Two files per run: `frames.csv` holds the decisions and what is charged from the latency
+//! table — deterministic, byte-identical for the same stream at any replay speed in theoretical
+//! mode — and `timing.csv` holds what was measured (wall clock), which is not.
+//!
+//! FPS definitions (all *theoretical compute FPS*, from the fixed latency table, as the paper):
+//! a frame's compute latency ℓ is the sum of the table latencies of every tool invoked for it
+//! (inline and background); the run's average FPS is `frames / Σℓ`; σ/μ is given per frame
+//! (FPS_t = 1/ℓ_t over all frames) and over windows of [`WINDOW`] frames (FPS_w = W / Σ_w ℓ).
+
+use std::fmt::Write as _;
+use std::io::Write;
+
+use crate::graph::Graph;
+use crate::sched::FrameRecord;
+
+/// Frames per window for the windowed σ/μ.
+pub const WINDOW: usize = 16;
+
+/// Per-frame open-loop quality, filled by whoever knows the ground truth.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameMetric {
+    /// L2 (m) at 1, 2, 3 s and collision (0/1) at 1, 2, 3 s, VAD protocol.
+    pub l2: [f64; 3],
+    pub collision: [f64; 3],
+}
+
+pub struct FrameLog {
+    frames: Box<dyn Write>,
+    timing: Box<dyn Write>,
+    line: String,
+}
+
+impl FrameLog {
+    pub fn new(g: &Graph, mut frames: Box<dyn Write>, mut timing: Box<dyn Write>) -> std::io::Result<FrameLog> {
+        let tools: Vec<String> = g.tools.iter().map(|t| t.name.clone()).collect();
+        writeln!(
+            frames,
+            "frame,event_time_ns,plan,{},control_from,theoretical_ms,predicted_fps,window_fps,policy_called,plan_activated,landed,failures,ego_speed,scene_change,plan_rejected,l2_1s,l2_2s,l2_3s,col_1s,col_2s,col_3s,control",
+            tools.join(",")
+        )?;
+        writeln!(timing, "frame,control_path_us,overhead_us,measured_ms,measured_window_fps")?;
+        Ok(FrameLog { frames, timing, line: String::with_capacity(512) })
+    }
+
+    pub fn write(&mut self, g: &Graph, r: &FrameRecord, metric: Option<&FrameMetric>) -> std::io::Result<()> {
+        let l = &mut self.line;
+        l.clear();
+        let _ = write!(l, "{},{},{}", r.frame_id, r.event_time_ns, r.plan_code);
+        for (o, why) in &r.outcome {
+            l.push(',');
+            l.push(o.map_or('-', |o| o.code()));
+            if let Some(w) = why {
+                let _ = write!(l, " ({w})");
+            }
+        }
+        let from = r.control_field.map_or("fallback", |c| g.fields[c].name.as_str());
+        let _ = write!(
+            l,
+            ",{from},{:.3},{:.4},{:.4},{},{},{},{},{:.2},{:.4},{}",
+            r.theoretical_ms,
+            r.predicted_fps,
+            r.window_fps,
+            r.policy_called as u8,
+            r.plan_activated as u8,
+            r.landed,
+            r.failures,
+            r.ego_speed,
+            r.scene_change,
+            r.plan_rejected.as_deref().map(|s| s.replace([',', '\n'], ";")).unwrap_or_default()
+        );
+        match metric {
+            Some(m) => {
+                for v in m.l2.iter().chain(&m.collision) {
+                    let _ = write!(l, ",{v:.4}");
+                }
+            }
+            None => l.push_str(",,,,,,"),
+        }
+        l.push(',');
+        for (i, v) in r.control.iter().enumerate() {
+            if i > 0 {
+                l.push(' ');
+            }
+            let _ = write!(l, "{v:.4}");
+        }
+        writeln!(self.frames, "{l}")?;
+        writeln!(
+            self.timing,
+            "{},{:.2},{:.2},{:.4},{:.4}",
+            r.frame_id,
+            r.control_path_ns as f64 / 1e3,
+            r.overhead_ns as f64 / 1e3,
+            r.measured_ms,
+            r.measured_window_fps
+        )
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.frames.flush()?;
+        self.timing.flush()
+    }
+}
+
+/// Accumulates a run.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    pub frames: u64,
+    /// Per tool: inline runs + background dispatches.
+    pub invocations: Vec<u64>,
+    pub reused: Vec<u64>,
+    pub skipped: Vec<u64>,
+    pub degraded: Vec<u64>,
+    pub frame_ms: Vec<f64>,
+    pub fallbacks: u64,
+    pub policy_calls: u64,
+    pub plans_rejected: u64,
+    pub failures: u64,
+    pub metric_frames: u64,
+    pub l2: [f64; 3],
+    pub collision: [f64; 3],
+}
+
+/// Mean and σ/μ of a list of values.
+pub fn cv(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    if n == 0.0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = values.iter().sum::<f64>() / n;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt() / mean)
+}
+
+impl Summary {
+    pub fn new(g: &Graph) -> Summary {
+        let n = g.tools.len();
+        Summary {
+            invocations: vec![0; n],
+            reused: vec![0; n],
+            skipped: vec![0; n],
+            degraded: vec![0; n],
+            ..Default::default()
+        }
+    }
+
+    pub fn add(&mut self, r: &FrameRecord, metric: Option<&FrameMetric>) {
+        use crate::sched::Outcome::*;
+        self.frames += 1;
+        for (t, (o, why)) in r.outcome.iter().enumerate() {
+            match o {
+                Some(Ran | Dispatched) if !(why.is_some() && *o == Some(Dispatched)) => self.invocations[t] += 1,
+                Some(Reused) => self.reused[t] += 1,
+                Some(Skipped) => self.skipped[t] += 1,
+                _ => {}
+            }
+            if why.is_some() {
+                self.degraded[t] += 1;
+            }
+        }
+        self.frame_ms.push(r.theoretical_ms);
+        self.fallbacks += r.control_field.is_none() as u64;
+        self.policy_calls += r.policy_called as u64;
+        self.plans_rejected += r.plan_rejected.is_some() as u64;
+        self.failures += r.failures as u64;
+        if let Some(m) = metric {
+            self.metric_frames += 1;
+            for k in 0..3 {
+                self.l2[k] += m.l2[k];
+                self.collision[k] += m.collision[k];
+            }
+        }
+    }
+
+    /// Average theoretical compute FPS: frames / Σℓ.
+    pub fn avg_fps(&self) -> f64 {
+        let total: f64 = self.frame_ms.iter().sum();
+        if total > 0.0 { self.frames as f64 * 1000.0 / total } else { f64::INFINITY }
+    }
+
+    /// σ/μ of FPS per frame (FPS_t = 1000/ℓ_t).
+    pub fn cv_per_frame(&self) -> f64 {
+        let fps: Vec<f64> = self.frame_ms.iter().filter(|&&ms| ms > 0.0).map(|ms| 1000.0 / ms).collect();
+        cv(&fps).1
+    }
+
+    /// σ/μ of FPS over consecutive windows of [`WINDOW`] frames.
+    pub fn cv_windowed(&self) -> f64 {
+        let fps: Vec<f64> = self
+            .frame_ms
+            .chunks_exact(WINDOW)
+            .map(|w| w.iter().sum::<f64>())
+            .filter(|&s| s > 0.0)
+            .map(|s| WINDOW as f64 * 1000.0 / s)
+            .collect();
+        cv(&fps).1
+    }
+
+    /// Mean L2 (m) and collision rate (%) at 1/2/3 s over the frames with a metric.
+    pub fn open_loop(&self) -> ([f64; 3], [f64; 3]) {
+        let n = self.metric_frames.max(1) as f64;
+        (self.l2.map(|v| v / n), self.collision.map(|v| v / n * 100.0))
+    }
+
+    /// The paper's appendix table for this run, as Markdown rows: tool, latency, invocations.
+    pub fn tool_rows(&self, g: &Graph) -> String {
+        let mut s = String::new();
+        for (t, tool) in g.tools.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                "| {} | {:.2} | {} | {} | {} | {} |",
+                tool.name, tool.latency_ms, self.invocations[t], self.reused[t], self.skipped[t], self.degraded[t]
+            );
+        }
+        s
+    }
+}

@@ -1,0 +1,104 @@
+//! The `oracle` (evaluation only): per window of frames, the best plan found offline with
+//! ground truth — every candidate plan is rolled out from a fork of the scheduler's state over
+//! the window and scored; the best one that meets the FPS requirement is applied to the real
+//! run (the fastest one if none meets it). It sees the future, so it is the ceiling of the
+//! speed–accuracy frontier, not a deployable policy. Theoretical mode only (forks share the
+//! in-process executor, which keeps no state of its own).
+
+use drivingagent_schemas::Action;
+
+use crate::exec::Executor;
+use crate::log::FrameMetric;
+use crate::plan::ResolvedPlan;
+use crate::policy::Fixed;
+use crate::sched::{FrameRecord, Scheduler, StreamFrame};
+
+/// Periods tried for each optional tool of a family.
+const PERIODS: [Option<u32>; 4] = [Some(1), Some(2), Some(4), None];
+
+/// Candidate plans: per control family, its essential tools every frame and every combination
+/// of periods (1, 2, 4, skip) for its other tools; external tools are skipped (they feed no
+/// planner, so they cannot improve quality).
+pub fn candidates(sched: &Scheduler) -> Vec<Vec<Action>> {
+    let g = &sched.g;
+    let mut out = Vec::new();
+    for (fi, &c) in g.control.iter().enumerate() {
+        let essential = g.essential(c);
+        let optional: Vec<usize> = g.families[fi].iter().copied().filter(|t| !essential.contains(t)).collect();
+        let combos = PERIODS.len().pow(optional.len() as u32);
+        for k in 0..combos {
+            let mut actions = vec![Action::Skip; g.tools.len()];
+            for &t in &essential {
+                actions[t] = Action::Refresh { period_frames: 1 };
+            }
+            let mut code = k;
+            for &t in &optional {
+                actions[t] =
+                    PERIODS[code % PERIODS.len()].map_or(Action::Skip, |p| Action::Refresh { period_frames: p });
+                code /= PERIODS.len();
+            }
+            out.push(actions);
+        }
+    }
+    out
+}
+
+/// The window objective (lower is better): mean L2 over 1/2/3 s + 5 × the mean collision rate.
+pub fn cost(m: &FrameMetric) -> f64 {
+    m.l2.iter().sum::<f64>() / 3.0 + 5.0 * m.collision.iter().sum::<f64>() / 3.0
+}
+
+/// Install a plan at once (the oracle only: it takes effect on the current frame).
+pub fn install(sched: &mut Scheduler, actions: &[Action], now_ns: u64) {
+    let mut plan = ResolvedPlan::defaults(&sched.g);
+    plan.actions = actions.to_vec();
+    plan.made_at_ns = now_ns;
+    plan.effective_from_ns = now_ns;
+    plan.source = "oracle";
+    sched.set_policy(Box::new(Fixed { actions: actions.to_vec(), label: "oracle" }));
+    sched.state.bank.long.active = plan;
+    sched.state.bank.long.pending = None;
+}
+
+/// Choose the best candidate for `window` from the scheduler's current state. `score(i, control)`
+/// scores the control output of frame `i` of the window. Returns the candidate's index.
+pub fn choose(
+    sched: &Scheduler,
+    exec: &mut dyn Executor,
+    window: &[StreamFrame],
+    fps_requirement: f64,
+    cands: &[Vec<Action>],
+    score: &mut dyn FnMut(usize, &[f32]) -> Option<FrameMetric>,
+) -> usize {
+    let mut rec: FrameRecord = sched.record();
+    let mut best: Option<(bool, f64, f64, usize)> = None; // (meets, cost, fps, index)
+    for (ci, actions) in cands.iter().enumerate() {
+        let Some(mut f) = sched.fork() else { return 0 };
+        install(&mut f, actions, window.first().map_or(0, |w| w.event_time_ns));
+        let (mut total_ms, mut total_cost, mut n) = (0.0, 0.0, 0usize);
+        for (i, frame) in window.iter().enumerate() {
+            f.step(exec, frame, &mut rec);
+            total_ms += rec.theoretical_ms;
+            if let Some(m) = score(i, &rec.control) {
+                total_cost += cost(&m);
+                n += 1;
+            }
+        }
+        let fps = if total_ms > 0.0 { window.len() as f64 * 1000.0 / total_ms } else { f64::INFINITY };
+        let c = if n > 0 { total_cost / n as f64 } else { 0.0 };
+        let meets = fps >= fps_requirement;
+        let better = match best {
+            None => true,
+            Some((bm, bc, bf, _)) => match (meets, bm) {
+                (true, false) => true,
+                (false, true) => false,
+                (true, true) => c < bc - 1e-12 || ((c - bc).abs() <= 1e-12 && fps > bf),
+                (false, false) => fps > bf,
+            },
+        };
+        if better {
+            best = Some((meets, c, fps, ci));
+        }
+    }
+    best.map_or(0, |b| b.3)
+}

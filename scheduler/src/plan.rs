@@ -1,0 +1,142 @@
+//! Schedule plans resolved against the stack, and the FPS calculator.
+
+use drivingagent_schemas::diag::Diagnostics;
+use drivingagent_schemas::{Action, SchedulePlan, ToolMode};
+
+use crate::graph::Graph;
+
+/// A plan checked against the stack: one action per tool, by tool index.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResolvedPlan {
+    pub actions: Vec<Action>,
+    pub made_at_ns: u64,
+    pub effective_from_ns: u64,
+    pub fps_requirement: Option<f64>,
+    /// Which policy wrote it.
+    pub source: &'static str,
+    pub rationale: Option<String>,
+}
+
+impl ResolvedPlan {
+    /// Every tool in its profile's default mode (the plan before any policy has spoken).
+    pub fn defaults(g: &Graph) -> ResolvedPlan {
+        ResolvedPlan {
+            actions: g
+                .tools
+                .iter()
+                .map(|t| match t.default_mode {
+                    ToolMode::Refresh => Action::Refresh { period_frames: 1 },
+                    ToolMode::Reuse => Action::Reuse,
+                    ToolMode::Skip => Action::Skip,
+                })
+                .collect(),
+            made_at_ns: 0,
+            effective_from_ns: 0,
+            fps_requirement: None,
+            source: "profile defaults",
+            rationale: None,
+        }
+    }
+
+    /// Check a policy's plan against the stack. Tools it does not name keep their profile's
+    /// default mode. Every reason it is invalid is returned, named.
+    pub fn resolve(g: &Graph, plan: &SchedulePlan, source: &'static str) -> Result<ResolvedPlan, String> {
+        let mut problems = Vec::new();
+        let mut found = Diagnostics::default();
+        let loaded = drivingagent_schemas::Loaded {
+            value: plan.clone(),
+            path: std::path::PathBuf::from(format!("<plan from {source}>")),
+            map: Default::default(),
+        };
+        plan.check(&mut loaded.checker(&mut found));
+        problems.extend(found.iter().map(|d| d.message.clone()));
+        let mut out = ResolvedPlan::defaults(g);
+        out.made_at_ns = plan.made_at_ns;
+        out.effective_from_ns = plan.effective_from_ns;
+        out.fps_requirement = plan.fps_requirement;
+        out.source = source;
+        out.rationale = plan.rationale.clone();
+        for tp in &plan.tools {
+            match g.tool(&tp.tool) {
+                Some(t) => out.actions[t] = tp.action.clone(),
+                None => problems.push(format!(
+                    "unknown tool `{}` (the stack has: {})",
+                    tp.tool,
+                    g.tools.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+                )),
+            }
+        }
+        for &t in &g.order {
+            if out.actions[t] == Action::Skip {
+                continue;
+            }
+            for i in g.tools[t].inputs.iter().filter(|i| !i.optional) {
+                if let Some(p) = g.fields[i.field].producer
+                    && out.actions[p] == Action::Skip
+                {
+                    problems.push(format!(
+                        "tool `{}` is not skipped but its required input `{}` comes from skipped tool `{}`",
+                        g.tools[t].name, g.fields[i.field].name, g.tools[p].name
+                    ));
+                }
+            }
+        }
+        let drivable = g.control.iter().any(|&c| g.essential(c).iter().all(|&t| out.actions[t] != Action::Skip));
+        if !drivable {
+            problems.push(format!(
+                "the plan skips a tool every control output needs ({}): no frame would get a control output",
+                g.control.iter().map(|&c| g.fields[c].name.as_str()).collect::<Vec<_>>().join(", ")
+            ));
+        }
+        if problems.is_empty() { Ok(out) } else { Err(problems.join("; ")) }
+    }
+
+    /// As a schema plan (for logs, prompts and the LLM's examples).
+    pub fn to_plan(&self, g: &Graph) -> SchedulePlan {
+        SchedulePlan {
+            made_at_ns: self.made_at_ns,
+            effective_from_ns: self.effective_from_ns,
+            fps_requirement: self.fps_requirement,
+            tools: g
+                .tools
+                .iter()
+                .zip(&self.actions)
+                .map(|(t, a)| drivingagent_schemas::ToolPlan { tool: t.name.clone(), action: a.clone() })
+                .collect(),
+            rationale: self.rationale.clone(),
+        }
+    }
+
+    /// A short fixed-format summary, e.g. `R1 R2 U S`.
+    pub fn code(&self, out: &mut String) {
+        use std::fmt::Write;
+        for (i, a) in self.actions.iter().enumerate() {
+            if i > 0 {
+                out.push(' ');
+            }
+            let _ = match a {
+                Action::Refresh { period_frames } => write!(out, "R{period_frames}"),
+                Action::Reuse => write!(out, "U"),
+                Action::Skip => write!(out, "S"),
+            };
+        }
+    }
+}
+
+/// The FPS calculator: predicted theoretical compute throughput of a plan from the fixed
+/// latency table — each refreshed tool costs its table latency once per `period_frames`.
+pub fn predicted_fps(g: &Graph, plan: &ResolvedPlan) -> f64 {
+    1000.0 / predicted_frame_ms(g, &plan.actions)
+}
+
+/// Expected compute (ms) per frame of a set of actions.
+pub fn predicted_frame_ms(g: &Graph, actions: &[Action]) -> f64 {
+    g.tools
+        .iter()
+        .zip(actions)
+        .map(|(t, a)| match a {
+            Action::Refresh { period_frames } => t.latency_ms / (*period_frames).max(1) as f64,
+            _ => 0.0,
+        })
+        .sum()
+}

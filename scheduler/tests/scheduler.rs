@@ -1,0 +1,277 @@
+//! The scheduler's per-frame rules, its determinism, forks, plans and the FPS calculator, on a
+//! small stack in theoretical mode (tools in-process, charged the latency table).
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Shared, fixture, frames};
+use drivingagent_scheduler::log::{FrameLog, Summary};
+use drivingagent_scheduler::policy::{Fixed, PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
+use drivingagent_scheduler::{InProcess, Outcome, ResolvedPlan, Scheduler, Settings, predicted_fps};
+use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
+
+fn settings(f: &common::Fixture) -> Settings {
+    Settings::from_stack(&f.stack.stack.value.scheduler)
+}
+
+fn idx(f: &common::Fixture, name: &str) -> usize {
+    f.graph.tool(name).unwrap()
+}
+
+/// Run `frames` through a scheduler; the deterministic log and the summary.
+fn run(
+    f: &common::Fixture,
+    policy: Box<dyn PlanPolicy>,
+    stream: &[drivingagent_scheduler::StreamFrame],
+    pause: Option<Duration>,
+) -> (String, Summary) {
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), settings(f), policy);
+    let out = Shared::default();
+    let mut log = FrameLog::new(&f.graph, Box::new(out.clone()), Box::new(std::io::sink())).unwrap();
+    let mut rec = s.record();
+    let mut sum = Summary::new(&f.graph);
+    for fr in stream {
+        s.step(&mut exec, fr, &mut rec);
+        log.write(&f.graph, &rec, None).unwrap();
+        sum.add(&rec, None);
+        if let Some(p) = pause {
+            std::thread::sleep(p);
+        }
+    }
+    log.flush().unwrap();
+    (out.text(), sum)
+}
+
+#[test]
+fn every_frame_gets_a_control_output_and_a_plan_never_changes_the_frame_it_was_asked_on() {
+    let f = fixture();
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    let mut asked_at = None;
+    for fr in frames(60, 20) {
+        s.step(&mut exec, &fr, &mut rec);
+        assert!(rec.control_field.is_some(), "frame {}: no control output", fr.frame_id);
+        // (The initial plan is made before the first frame and governs it.)
+        if rec.plan_activated && fr.event_time_ns > 0 {
+            let active = &s.state.bank.long.active;
+            assert!(active.effective_from_ns > active.made_at_ns);
+            assert!(active.made_at_ns < fr.event_time_ns, "a plan took effect on the frame it was asked on");
+        }
+        if rec.policy_called {
+            asked_at = Some(fr.event_time_ns);
+        }
+    }
+    assert!(asked_at.is_some());
+    assert!(s.state.policy_calls >= 2, "the policy is asked again when the plan goes stale");
+    assert!(s.state.policy_calls < 60, "…but not every frame: {}", s.state.policy_calls);
+}
+
+#[test]
+fn theoretical_mode_is_byte_identical_at_any_replay_speed() {
+    let f = fixture();
+    let stream = frames(50, 25);
+    let (fast, _) = run(&f, Box::new(ZeroShot::default()), &stream, None);
+    let (slow, _) = run(&f, Box::new(ZeroShot::default()), &stream, Some(Duration::from_millis(2)));
+    assert_eq!(fast, slow);
+    assert_eq!(fast.lines().count(), 51);
+}
+
+#[test]
+fn a_fork_continues_exactly_like_the_original() {
+    let f = fixture();
+    let stream = frames(40, 40);
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut a = Scheduler::new(f.graph.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = a.record();
+    for fr in &stream[..17] {
+        a.step(&mut exec, fr, &mut rec);
+    }
+    let mut b = a.fork().expect("zero-shot forks");
+    let (mut ra, mut rb) = (a.record(), b.record());
+    for fr in &stream[17..] {
+        a.step(&mut exec, fr, &mut ra);
+        b.step(&mut exec, fr, &mut rb);
+        assert_eq!(
+            (ra.plan_code.as_str(), &ra.outcome, &ra.control),
+            (rb.plan_code.as_str(), &rb.outcome, &rb.control)
+        );
+        assert_eq!(ra.theoretical_ms, rb.theoretical_ms);
+    }
+    // A fork rolled out with another plan diverges from the same state.
+    let mut c = a.fork().unwrap();
+    let mut lite = vec![Action::Skip; f.graph.tools.len()];
+    lite[idx(&f, "lite")] = Action::Refresh { period_frames: 1 };
+    drivingagent_scheduler::oracle::install(&mut c, &lite, 0);
+    let mut rc = c.record();
+    c.step(&mut exec, &frames(1, 1)[0], &mut rc);
+    assert_eq!(f.graph.fields[rc.control_field.unwrap()].name, "traj_lite");
+}
+
+/// Answers one valid plan, then one that skips every planner.
+struct BadSecond {
+    n: u32,
+}
+
+impl PlanPolicy for BadSecond {
+    fn name(&self) -> &'static str {
+        "bad-second"
+    }
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        self.n += 1;
+        let tools = if self.n == 1 {
+            vec![ToolPlan { tool: "det".into(), action: Action::Refresh { period_frames: 2 } }]
+        } else {
+            vec![
+                ToolPlan { tool: "enc".into(), action: Action::Skip },
+                ToolPlan { tool: "lite".into(), action: Action::Skip },
+                ToolPlan { tool: "nosuch".into(), action: Action::Reuse },
+            ]
+        };
+        Reply::Plan(SchedulePlan {
+            made_at_ns: cx.now_ns,
+            effective_from_ns: cx.now_ns + 1,
+            fps_requirement: None,
+            tools,
+            rationale: None,
+        })
+    }
+    fn stats(&self) -> PolicyStats {
+        PolicyStats::default()
+    }
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        None
+    }
+}
+
+#[test]
+fn an_invalid_plan_is_rejected_with_its_reasons_and_the_last_valid_plan_stays() {
+    let f = fixture();
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut st = settings(&f);
+    st.min_plan_interval_ns = 0;
+    let mut s = Scheduler::new(f.graph.clone(), st, Box::new(BadSecond { n: 0 }));
+    let mut rec = s.record();
+    let mut rejected = None;
+    for fr in frames(30, 30) {
+        s.step(&mut exec, &fr, &mut rec);
+        assert!(rec.control_field.is_some());
+        if let Some(why) = &rec.plan_rejected {
+            rejected = Some(why.clone());
+        }
+    }
+    let why = rejected.expect("the second plan is rejected");
+    assert!(why.contains("unknown tool `nosuch`"), "{why}");
+    assert!(
+        why.contains("tool `det` is not skipped but its required input `feat` comes from skipped tool `enc`"),
+        "{why}"
+    );
+    assert!(why.contains("no frame would get a control output"), "{why}");
+    let active = &s.state.bank.long.active;
+    assert_eq!(active.actions[idx(&f, "det")], Action::Refresh { period_frames: 2 });
+    assert_eq!(active.source, "bad-second");
+    assert!(s.state.bank.long.plans_rejected >= 1);
+}
+
+#[test]
+fn reuse_only_while_valid_then_the_tool_degrades_to_skip_and_its_consumer_reads_zeros() {
+    let f = fixture();
+    let stream = frames(8, 8);
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    let det = idx(&f, "det");
+    // Frame 0 under defaults refreshes everything; then det is only reused.
+    s.step(&mut exec, &stream[0], &mut rec);
+    assert_eq!(rec.outcome[det].0, Some(Outcome::Ran));
+    let mut only_reuse = vec![Action::Refresh { period_frames: 1 }; f.graph.tools.len()];
+    only_reuse[det] = Action::Reuse;
+    drivingagent_scheduler::oracle::install(&mut s, &only_reuse, stream[1].event_time_ns);
+    let mut seen = Vec::new();
+    for fr in &stream[1..5] {
+        s.step(&mut exec, fr, &mut rec);
+        seen.push(rec.outcome[det]);
+    }
+    // det is valid for 1000 ms: reused at +0.5 s and +1.0 s, then skipped as invalid.
+    assert_eq!(seen[0], (Some(Outcome::Reused), None));
+    assert_eq!(seen[1], (Some(Outcome::Reused), None));
+    assert_eq!(seen[2], (Some(Outcome::Skipped), Some("cache invalid")));
+    assert!(rec.control_field.is_some(), "the planner still runs, reading zeros for its optional input");
+}
+
+#[test]
+fn a_background_refresh_lands_by_event_time_and_is_not_dispatched_twice() {
+    let f = fixture();
+    let mut table = f.stack.latency.value.clone();
+    table.entries.iter_mut().find(|e| e.tool == "slow").unwrap().latency_ms = 1200.0; // lands 3 frames later
+    let g = std::sync::Arc::new(drivingagent_scheduler::Graph::new(&f.stack, Some(&table)).unwrap());
+    let mut exec = InProcess::new(&f.stack, &g).unwrap();
+    let mut s = Scheduler::new(
+        g.clone(),
+        settings(&f),
+        Box::new(Fixed { actions: vec![Action::Refresh { period_frames: 1 }; g.tools.len()], label: "every-frame" }),
+    );
+    let slow = g.tool("slow").unwrap();
+    let mut rec = s.record();
+    let mut log = Vec::new();
+    for fr in frames(8, 8) {
+        s.step(&mut exec, &fr, &mut rec);
+        log.push((rec.outcome[slow], rec.landed));
+    }
+    assert_eq!(log[0].0, (Some(Outcome::Dispatched), None));
+    assert_eq!(log[1].0, (Some(Outcome::Skipped), Some("refresh in flight")));
+    assert_eq!(log[2].0.1, Some("refresh in flight"));
+    // Dispatched at 0.0 s, 1.2 s later: lands at the frame of 1.5 s (frame 3), reused there.
+    assert_eq!(log[3], ((Some(Outcome::Dispatched), None), 1));
+    assert_eq!(log[6], ((Some(Outcome::Dispatched), None), 1));
+    assert_eq!(s.state.bank.long.tools[slow].completions, 2);
+}
+
+#[test]
+fn the_fps_calculator_predicts_from_the_latency_table_and_the_modes() {
+    let f = fixture();
+    let g = &f.graph;
+    let mut p = ResolvedPlan::defaults(g);
+    p.actions = g
+        .tools
+        .iter()
+        .map(|t| match t.name.as_str() {
+            "enc" | "plan" => Action::Refresh { period_frames: 1 },
+            "det" => Action::Refresh { period_frames: 2 },
+            "slow" => Action::Refresh { period_frames: 4 },
+            _ => Action::Skip,
+        })
+        .collect();
+    // 10 + 10 + 40/2 + 300/4 = 115 ms per frame.
+    assert!((predicted_fps(g, &p) - 1000.0 / 115.0).abs() < 1e-9);
+    // And the run charges exactly that on average once the periods have cycled.
+    let (_, sum) = run(&f, Box::new(Fixed { actions: p.actions.clone(), label: "fixed" }), &frames(41, 41), None);
+    let steady: f64 = sum.frame_ms[1..41].iter().sum::<f64>() / 40.0;
+    assert!((steady - 115.0).abs() < 1e-9, "{steady}");
+}
+
+#[test]
+fn zero_shot_meets_a_tight_requirement_by_switching_planner() {
+    let f = fixture();
+    let mut st = settings(&f);
+    st.fps_requirement = 40.0; // 25 ms per frame: enc + plan (20 ms) fits, det does not
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), st.clone(), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    let mut sum = Summary::new(&f.graph);
+    for fr in frames(40, 40) {
+        s.step(&mut exec, &fr, &mut rec);
+        sum.add(&rec, None);
+    }
+    assert!(rec.predicted_fps >= 40.0 - 1e-9, "{}", rec.predicted_fps);
+    // The external tool's first run (300 ms) is the only excess over 40 frames.
+    assert!(sum.avg_fps() >= 36.0, "{}", sum.avg_fps());
+    st.fps_requirement = 60.0; // 16.7 ms: enc + plan (20 ms) do not fit, lite (15 ms) does
+    let mut s = Scheduler::new(f.graph.clone(), st, Box::new(ZeroShot::default()));
+    for fr in frames(10, 10) {
+        s.step(&mut exec, &fr, &mut rec);
+    }
+    assert_eq!(f.graph.fields[rec.control_field.unwrap()].name, "traj_lite");
+}
