@@ -264,9 +264,7 @@ impl PlanPolicy for Llm {
             Err(TryRecvError::Disconnected) => Err("the request thread ended without an answer".into()),
         };
         self.waiting = None;
-        if r.is_err() {
-            self.stats.kept_last += 1;
-        }
+        // An error is counted when the scheduler rejects it (`rejected`), like an invalid plan.
         Some(r)
     }
 

@@ -1,0 +1,101 @@
+//! The control path allocates nothing per frame after warm-up: routing, the memory bank, the
+//! FPS calculator and the record (tool compute excluded: an executor that allocates nothing).
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use common::{fixture, frames};
+use drivingagent_scheduler::bank::{InFlight, LongTerm};
+use drivingagent_scheduler::exec::{CallCost, Landed, Now};
+use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::{Executor, Graph, Scheduler, Settings};
+use drivingagent_schemas::Action;
+
+struct Counting;
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+/// Writes constants, charges the table, lands background work by event time.
+struct Null;
+
+fn put(g: &Graph, tool: usize, long: &mut LongTerm, frame: u64, ns: u64) {
+    for &f in &g.tools[tool].outputs {
+        let e = &mut long.entries[f];
+        e.data.iter_mut().for_each(|v| *v = frame as f32);
+        e.present = true;
+        e.frame = frame;
+        e.computed_for_ns = ns;
+    }
+}
+
+impl Executor for Null {
+    fn mode(&self) -> &'static str {
+        "theoretical"
+    }
+    fn available(&mut self, _: usize) -> bool {
+        true
+    }
+    fn run_inline(&mut self, g: &Graph, t: usize, now: Now, long: &mut LongTerm, _: &[bool]) -> Result<CallCost, String> {
+        put(g, t, long, now.frame, now.event_time_ns);
+        Ok(CallCost { theoretical_ms: g.tools[t].latency_ms, measured_ms: 0.0 })
+    }
+    fn dispatch(&mut self, g: &Graph, t: usize, now: Now, _: &mut LongTerm, _: &[bool]) -> Result<InFlight, String> {
+        Ok(InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns: now.event_time_ns + (g.tools[t].latency_ms * 1e6) as u64 })
+    }
+    fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>) {
+        for t in 0..g.tools.len() {
+            if let Some(f) = long.tools[t].in_flight.filter(|f| f.lands_ns <= now_ns) {
+                long.tools[t].in_flight = None;
+                put(g, t, long, f.frame, f.for_ns);
+                out.push(Landed { tool: t, frame: f.frame, result: Ok(CallCost::default()) });
+            }
+        }
+    }
+}
+
+#[test]
+fn a_frame_allocates_nothing_after_warm_up() {
+    let f = fixture();
+    let g = f.graph.clone();
+    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    actions[g.tool("det").unwrap()] = Action::Refresh { period_frames: 2 };
+    actions[g.tool("slow").unwrap()] = Action::Refresh { period_frames: 3 };
+    let mut s = Scheduler::new(g.clone(), Settings::from_stack(&f.stack.stack.value.scheduler), Box::new(Fixed { actions, label: "fixed" }));
+    let stream = frames(300, 100);
+    let mut rec = s.record();
+    let mut exec = Null;
+    for fr in &stream[..20] {
+        s.step(&mut exec, fr, &mut rec);
+    }
+    let mut counted = 0;
+    for fr in &stream[20..] {
+        let before = ALLOCS.load(Ordering::Relaxed);
+        s.step(&mut exec, fr, &mut rec);
+        let n = ALLOCS.load(Ordering::Relaxed) - before;
+        // A plan-policy call (occasional, not per frame) builds a plan; a scene start is warm-up.
+        if rec.policy_called || rec.plan_activated || fr.first_of_scene {
+            continue;
+        }
+        assert_eq!(n, 0, "frame {} allocated {n} times (outcomes {:?})", fr.frame_id, rec.outcome);
+        counted += 1;
+    }
+    assert!(counted > 100, "{counted}");
+}
