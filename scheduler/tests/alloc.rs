@@ -53,12 +53,23 @@ impl Executor for Null {
     fn available(&mut self, _: usize) -> bool {
         true
     }
-    fn run_inline(&mut self, g: &Graph, t: usize, now: Now, long: &mut LongTerm, _: &[bool]) -> Result<CallCost, String> {
+    fn run_inline(
+        &mut self,
+        g: &Graph,
+        t: usize,
+        now: Now,
+        long: &mut LongTerm,
+        _: &[bool],
+    ) -> Result<CallCost, String> {
         put(g, t, long, now.frame, now.event_time_ns);
         Ok(CallCost { theoretical_ms: g.tools[t].latency_ms, measured_ms: 0.0 })
     }
     fn dispatch(&mut self, g: &Graph, t: usize, now: Now, _: &mut LongTerm, _: &[bool]) -> Result<InFlight, String> {
-        Ok(InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns: now.event_time_ns + (g.tools[t].latency_ms * 1e6) as u64 })
+        Ok(InFlight {
+            frame: now.frame,
+            for_ns: now.event_time_ns,
+            lands_ns: now.event_time_ns + (g.tools[t].latency_ms * 1e6) as u64,
+        })
     }
     fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>) {
         for t in 0..g.tools.len() {
@@ -78,7 +89,11 @@ fn a_frame_allocates_nothing_after_warm_up() {
     let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
     actions[g.tool("det").unwrap()] = Action::Refresh { period_frames: 2 };
     actions[g.tool("slow").unwrap()] = Action::Refresh { period_frames: 3 };
-    let mut s = Scheduler::new(g.clone(), Settings::from_stack(&f.stack.stack.value.scheduler), Box::new(Fixed { actions, label: "fixed" }));
+    let mut s = Scheduler::new(
+        g.clone(),
+        Settings::from_stack(&f.stack.stack.value.scheduler),
+        Box::new(Fixed { actions, label: "fixed" }),
+    );
     let stream = frames(300, 100);
     let mut rec = s.record();
     let mut exec = Null;

@@ -41,8 +41,13 @@ fn serve(answers: Vec<(Duration, String)>) -> (String, Arc<Mutex<Vec<String>>>) 
             r.read_exact(&mut body).unwrap();
             log.lock().unwrap().push(format!("{head}{}", String::from_utf8_lossy(&body)));
             std::thread::sleep(delay);
-            let reply = serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
-            let _ = write!(s, "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}", reply.len());
+            let reply =
+                serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
+            let _ = write!(
+                s,
+                "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}",
+                reply.len()
+            );
         }
     });
     (url, seen)
@@ -93,7 +98,9 @@ fn the_llm_policy_uses_repairs_or_ignores_each_answer_and_keeps_the_last_valid_p
 #[test]
 fn answers_are_parsed_strictly_and_repairs_are_named() {
     let tools = vec!["a".to_string(), "b".to_string()];
-    let (p, repaired) = parse_answer(r#"{"tools":[{"tool":"a","action":"Reuse"},{"tool":"b","action":"skip"}]}"#, &tools, 7, 5.0).unwrap();
+    let (p, repaired) =
+        parse_answer(r#"{"tools":[{"tool":"a","action":"Reuse"},{"tool":"b","action":"skip"}]}"#, &tools, 7, 5.0)
+            .unwrap();
     assert!(!repaired);
     assert_eq!((p.made_at_ns, p.effective_from_ns, p.fps_requirement), (7, 8, Some(5.0)));
     assert_eq!(p.tools[0].action, Action::Reuse);

@@ -142,17 +142,22 @@ impl TestStack {
 
     /// `drivingagent up` on this stack, output captured to a log file.
     pub fn up(&self) -> Up {
-        let log = self.path("up.log");
-        let out = std::fs::File::create(&log).unwrap();
-        let child = Command::new(drivingagent_bin())
-            .arg("up")
-            .arg(self.path("stack.ron"))
-            .stdout(Stdio::from(out.try_clone().unwrap()))
-            .stderr(Stdio::from(out))
-            .spawn()
-            .unwrap();
-        Up { child: Some(child), log }
+        up_stack(&self.path("stack.ron"))
     }
+}
+
+/// `drivingagent up <stack>`, output captured to `up.log` beside the stack file.
+pub fn up_stack(stack: &Path) -> Up {
+    let log = stack.with_file_name("up.log");
+    let out = std::fs::File::create(&log).unwrap();
+    let child = Command::new(drivingagent_bin())
+        .arg("up")
+        .arg(stack)
+        .stdout(Stdio::from(out.try_clone().unwrap()))
+        .stderr(Stdio::from(out))
+        .spawn()
+        .unwrap();
+    Up { child: Some(child), log }
 }
 
 /// A running supervisor; stopped (SIGTERM) on drop.

@@ -1,0 +1,75 @@
+//! The scheduler through the microkernel: real worker processes under a supervisor. A worker
+//! killed mid-run: every frame still gets its control output, the tool degrades (reuse, then
+//! skip), the supervisor restarts it and the scheduler uses it again.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use drivingagent_nn::OnnxInspector;
+use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::{Graph, Kernel, Outcome, Scheduler, Settings, StreamFrame};
+use drivingagent_schemas::{Action, load_stack};
+use drivingagent_tests::{unique_name, up_stack};
+
+fn frame(i: usize) -> StreamFrame {
+    StreamFrame {
+        frame_id: i as u64,
+        event_time_ns: i as u64 * 500_000_000,
+        first_of_scene: i == 0,
+        fields: vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
+    }
+}
+
+#[test]
+fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("sched-kill")).unwrap();
+    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
+    let g = Arc::new(Graph::new(&stack, None).unwrap());
+    let up = up_stack(&path);
+    let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(100)).unwrap();
+    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    actions[g.tool("lite").unwrap()] = Action::Skip;
+    let mut s = Scheduler::new(
+        g.clone(),
+        Settings::from_stack(&stack.stack.value.scheduler),
+        Box::new(Fixed { actions, label: "fixed" }),
+    );
+    let det = g.tool("det").unwrap();
+    let det_worker = exec.client.tool_index("det").unwrap();
+    let mut rec = s.record();
+    let mut killed: Option<u32> = None;
+    let mut degraded = false;
+    let t0 = Instant::now();
+    let mut i = 0;
+    let used_again = loop {
+        s.step(&mut exec, &frame(i), &mut rec);
+        assert!(rec.control_field.is_some(), "frame {i}: no control output ({:?})", rec.outcome);
+        assert_eq!(g.fields[rec.control_field.unwrap()].name, "traj");
+        if i == 10 {
+            let pid = exec.client.health(det_worker).unwrap().pid;
+            // SAFETY: killing a worker process of our own stack.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            killed = Some(pid);
+        }
+        if killed.is_some() && rec.outcome[det].1.is_some() {
+            degraded = true;
+        }
+        if degraded && rec.outcome[det] == (Some(Outcome::Ran), None) {
+            let pid = exec.client.health(det_worker).unwrap().pid;
+            break pid;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "det was not used again after the kill:\n{}", up.log());
+        i += 1;
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_ne!(Some(used_again), killed, "the restarted worker is a new process");
+    let r = &s.state.bank.long.tools[det];
+    assert!(r.failures + r.degraded >= 1, "{r:?}");
+    // Later frames keep using it.
+    for k in 1..=5 {
+        s.step(&mut exec, &frame(i + k), &mut rec);
+        assert_eq!(rec.outcome[det], (Some(Outcome::Ran), None));
+    }
+}
