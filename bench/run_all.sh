@@ -19,6 +19,7 @@ BENCHES=(
   "idle|CPU of a supervisor and 4 idle workers|8|15"
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies|90|420"
+  "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, overhead, control path with a background refresh|150|1500"
 )
 
 quick=0
@@ -130,6 +131,29 @@ bench_stack() {
   local args=(--out "$report" --data "$report/data" --cache "$root/.cache/models")
   [[ $quick -eq 1 ]] && args+=(--quick)
   "$bin/drivingagent-bench" stack "${args[@]}"
+}
+
+bench_scheduler() {
+  local size=full dir="$root/.cache/reference"
+  [[ $quick -eq 1 ]] && size=quick && dir="$root/.cache/reference-quick"
+  echo "building the reference stack ($size) into $dir"
+  "$bin/drivingagent" reference --out "$dir" --cache "$root/.cache/models" --size "$size"
+  "$bin/drivingagent" validate "$dir"
+  echo "measuring this machine's latency table"
+  "$bin/drivingagent" profile "$dir/stack.ron" --out "$report/data/latency_cpu.ron" --runs 30
+  local args=(--out "$report" --data "$report/data" --stack "$dir/stack.ron")
+  [[ $quick -eq 1 ]] && args+=(--quick)
+  "$bin/drivingagent-bench" scheduler "${args[@]}"
+  {
+    echo
+    echo "### This machine's latency table"
+    echo
+    echo "\`drivingagent profile $dir/stack.ron\` (one forward call per tool, 1 intra-op thread, median of 30 after 10 warm-up; written to \`bench/report/data/latency_cpu.ron\`):"
+    echo
+    echo "| tool | ms |"
+    echo "|---|---|"
+    awk -F': ' '/tool:/ { gsub(/[",]/, "", $2); t = $2 } /latency_ms:/ { gsub(/,/, "", $2); printf "| %s | %.4f |\n", t, $2 }' "$report/data/latency_cpu.ron"
+  } >>"$report/scheduler.md"
 }
 
 bench_idle() {

@@ -3,6 +3,7 @@
 
 mod idle;
 mod peers;
+mod sched;
 mod stack;
 mod stats;
 mod svg;
@@ -52,6 +53,18 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// The scheduling agent: speed–accuracy per policy and FPS requirement, FPS stability, tool
+    /// invocations, scheduler overhead, control-path latency with a background refresh.
+    Scheduler {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long, default_value = ".cache/reference/stack.ron")]
+        stack: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
         #[arg(long, default_value = "bench/report")]
@@ -84,6 +97,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
         Cmd::Stack { out, data, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),
         Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
+        Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),
         Cmd::UdsServer { model, socket } => peers::uds_server(&model, &socket),

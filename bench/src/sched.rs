@@ -1,0 +1,297 @@
+//! The scheduling agent's figures: speed–accuracy at "require 2 / 5 / 8 FPS" for every policy
+//! (theoretical mode, the paper's A100 latency table; the paper's Figure 3), σ/μ of FPS and the
+//! FPS-instruction error (Table 3), the invocation-count table (the appendix table), the
+//! scheduler's own overhead per frame, and the control-path latency through the microkernel
+//! with and without a slow tool refreshing in the background on another core.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use drivingagent_cli::run::{RunOpts, RunReport, Source, Workers, run, to_stream};
+use drivingagent_nn::OnnxInspector;
+use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
+use drivingagent_schemas::profile::ExecutionClass;
+use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
+use drivingagent_world::scene::Split;
+use drivingagent_world::stream::{FrameSource, WorldSource};
+
+use crate::stats::Recorder;
+use crate::svg::{Series, linear};
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    /// The reference stack file (`drivingagent reference` writes it).
+    pub stack: PathBuf,
+    pub quick: bool,
+}
+
+const POLICIES: [&str; 4] = ["all-on", "fixed-rate", "zero-shot", "oracle"];
+const REQUIRE: [f64; 3] = [2.0, 5.0, 8.0];
+
+fn pct(v: &mut [u64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_unstable();
+    v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3
+}
+
+pub fn bench(opts: &Opts) -> Result<()> {
+    if !opts.stack.is_file() {
+        return Err(anyhow!("no reference stack at `{}` (run `drivingagent reference` first)", opts.stack.display()));
+    }
+    let scenes = if opts.quick { 0..6 } else { 0..150 };
+    let mut md = String::from("## The scheduling agent\n\n");
+    md += &format!(
+        "Command: `drivingagent-bench scheduler{}` (each run is `drivingagent run {} --source world:val:{}..{} --policy P --fps F`). Theoretical mode: the tools run in-process through ONNX Runtime and each call is charged the paper's A100 latency (`latency_a100.ron`), so FPS is *theoretical compute FPS* as in the paper (frames / Σ per-frame latency of every tool invoked, inline and background). Quality: VAD protocol on the world's val split. The oracle sees the ground truth (evaluation only). The `llm` policy needs an OpenAI-compatible endpoint (`--llm-endpoint`); none is reachable here, so it is not in the table (its test runs against a local endpoint).\n\n",
+        if opts.quick { " --quick" } else { "" },
+        opts.stack.display(),
+        scenes.start,
+        scenes.end
+    );
+    let mut reports: Vec<(String, f64, RunReport)> = Vec::new();
+    for p in POLICIES {
+        for f in REQUIRE {
+            eprintln!("scheduler: {p} at {f} FPS");
+            let mut o = RunOpts::new(opts.stack.clone(), Source::World { split: Split::Val, scenes: scenes.clone() });
+            o.policy = Some(p.into());
+            o.fps = Some(f);
+            o.out = Some(opts.data.join("scheduler").join(format!("{p}-{f}")));
+            let r = run(&o).map_err(|e| anyhow!("{p} at {f} FPS: {e}"))?;
+            reports.push((p.to_string(), f, r));
+        }
+    }
+    md += "### Speed–accuracy (the paper's Figure 3 and Table 3)\n\n| policy | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 1/2/3 s (m) | L2 avg | Col 1/2/3 s (%) | Col avg | policy calls |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
+    let mut csv = String::from(
+        "policy,require_fps,frames,avg_fps,fps_error,cv_frame,cv_window,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,policy_calls\n",
+    );
+    for (p, f, r) in &reports {
+        let s = &r.summary;
+        let (l2, col) = s.open_loop();
+        let (l2a, cola) = (l2.iter().sum::<f64>() / 3.0, col.iter().sum::<f64>() / 3.0);
+        let err = s.avg_fps() / f - 1.0;
+        md += &format!(
+            "| {p} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {l2a:.3} | {:.3} / {:.3} / {:.3} | {cola:.3} | {} |\n",
+            s.avg_fps(),
+            err * 100.0,
+            s.cv_per_frame(),
+            s.cv_windowed(),
+            l2[0],
+            l2[1],
+            l2[2],
+            col[0],
+            col[1],
+            col[2],
+            s.policy_calls
+        );
+        csv += &format!(
+            "{p},{f},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{:.4},{:.4},{:.4},{cola:.4},{}\n",
+            s.frames,
+            s.avg_fps(),
+            err,
+            s.cv_per_frame(),
+            s.cv_windowed(),
+            l2[0],
+            l2[1],
+            l2[2],
+            col[0],
+            col[1],
+            col[2],
+            s.policy_calls
+        );
+    }
+    std::fs::write(opts.data.join("scheduler_speed_accuracy.csv"), csv)?;
+    let series = |metric: &dyn Fn(&RunReport) -> f64| -> Vec<Series> {
+        POLICIES
+            .iter()
+            .map(|p| Series {
+                name: p.to_string(),
+                points: reports
+                    .iter()
+                    .filter(|r| r.0 == *p)
+                    .map(|(_, _, r)| (r.summary.avg_fps(), metric(r)))
+                    .collect(),
+            })
+            .collect()
+    };
+    let col_avg = |r: &RunReport| r.summary.open_loop().1.iter().sum::<f64>() / 3.0;
+    let l2_avg = |r: &RunReport| r.summary.open_loop().0.iter().sum::<f64>() / 3.0;
+    std::fs::write(
+        opts.out.join("scheduler-fps-collision.svg"),
+        linear(
+            "Theoretical compute FPS vs collision (require 2/5/8 FPS)",
+            "avg FPS (A100 table)",
+            "collision avg (%)",
+            &series(&col_avg),
+        ),
+    )?;
+    std::fs::write(
+        opts.out.join("scheduler-fps-l2.svg"),
+        linear(
+            "Theoretical compute FPS vs L2 (require 2/5/8 FPS)",
+            "avg FPS (A100 table)",
+            "L2 avg (m)",
+            &series(&l2_avg),
+        ),
+    )?;
+    md += "\nEach point is one policy at one requirement (2, 5, 8 FPS from left to right for the adaptive policies):\n\n![FPS vs collision](scheduler-fps-collision.svg)\n![FPS vs L2](scheduler-fps-l2.svg)\n\n";
+
+    // The appendix table: invocations per tool, per policy and requirement.
+    let g = reports[0].2.graph.clone();
+    md += "### Tool invocations (the paper's appendix table)\n\n| tool | latency (ms) |";
+    for (p, f, _) in &reports {
+        md += &format!(" {p} {f} |");
+    }
+    md += "\n|---|---|";
+    md += &"---|".repeat(reports.len());
+    md += "\n";
+    for (t, tool) in g.tools.iter().enumerate() {
+        md += &format!("| {} | {:.2} |", tool.name, tool.latency_ms);
+        for (_, _, r) in &reports {
+            md += &format!(" {} |", r.summary.invocations[t]);
+        }
+        md += "\n";
+    }
+    md += "| plan-policy calls | |";
+    for (_, _, r) in &reports {
+        md += &format!(" {} |", r.summary.policy_calls);
+    }
+    md += "\n| total frames | |";
+    for (_, _, r) in &reports {
+        md += &format!(" {} |", r.summary.frames);
+    }
+    md += "\n| avg FPS | |";
+    for (_, _, r) in &reports {
+        md += &format!(" {:.3} |", r.summary.avg_fps());
+    }
+    md += "\n\n";
+
+    // Scheduler overhead (routing + memory bank + policy, tool calls excluded).
+    let mut over: Vec<u64> =
+        reports.iter().filter(|r| r.0 != "oracle").flat_map(|r| r.2.overhead_ns.iter().copied()).collect();
+    md += &format!(
+        "### Scheduler overhead per frame\n\nRouting, memory bank, FPS calculator and plan-policy calls, tool compute excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n\n",
+        over.len(),
+        pct(&mut over, 0.5),
+        pct(&mut over, 0.99),
+        pct(&mut over, 0.999)
+    );
+
+    md += &control_path(opts)?;
+    std::fs::write(opts.out.join("scheduler.md"), md)?;
+    Ok(())
+}
+
+/// Control-path latency through the workers, with the long-tail proposer refreshing in the
+/// background (pinned to its own core) and without it, in alternating blocks of frames.
+fn control_path(opts: &Opts) -> Result<String> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let base = load::<Stack>(&opts.stack).map_err(|d| anyhow!("{d}"))?;
+    let mut stack = base.value.clone();
+    stack.name = format!("bench-pinned-{}", std::process::id());
+    let dir = opts.stack.parent().unwrap_or(Path::new("."));
+    let loaded = load_stack(&opts.stack, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
+    for (t, p) in stack.tools.iter_mut().zip(&loaded.profiles) {
+        let background = p.value.runtime_contract.execution_class == ExecutionClass::Async;
+        t.worker.cpu_pin = if cores >= 2 && background { vec![1] } else { vec![0] };
+        t.worker.spin_us = 20;
+    }
+    let path = dir.join(format!("{}.ron", stack.name));
+    std::fs::write(&path, to_ron(&stack)?)?;
+    let result = control_path_run(opts, &path, cores);
+    let _ = std::fs::remove_file(&path);
+    result
+}
+
+fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
+    let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
+    let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
+    let exe = std::env::current_exe()?.parent().map(|d| d.join("drivingagent")).context("no executable folder")?;
+    let _workers = Workers::start(&exe, path, Duration::from_secs(60)).map_err(|e| anyhow!(e))?;
+    let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(20)).map_err(|e| anyhow!("{e}"))?;
+    exec.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
+    drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
+    let family: Vec<usize> = g.families[0].clone();
+    let proposer = g.externals();
+    let plan = |with_bg: bool| -> Vec<Action> {
+        (0..g.tools.len())
+            .map(|t| {
+                if family.contains(&t) || (with_bg && proposer.contains(&t)) {
+                    Action::Refresh { period_frames: 1 }
+                } else {
+                    Action::Skip
+                }
+            })
+            .collect()
+    };
+    let (quiet, busy) = (plan(false), plan(true));
+    let mut s = Scheduler::new(
+        g.clone(),
+        Settings::from_stack(&stack.stack.value.scheduler),
+        Box::new(Fixed { actions: quiet.clone(), label: "fixed" }),
+    );
+    let frames_total = if opts.quick { 400 } else { 3000 };
+    let mut src = WorldSource::new(Split::Val, 0..150);
+    let mut rec = s.record();
+    let (mut a, mut b) = (Recorder::default(), Recorder::default());
+    let mut landed_bg = 0u64;
+    let mut over = Vec::new();
+    let mut sf = StreamFrame::default();
+    for i in 0..frames_total {
+        let Some(f) = src.next_frame()? else { break };
+        to_stream(&g, &f, &mut sf).map_err(|e| anyhow!(e))?;
+        let block = i / 50;
+        if i % 50 == 0 {
+            oracle::install(&mut s, if block % 2 == 0 { &quiet } else { &busy }, sf.event_time_ns);
+        }
+        s.step(&mut exec, &sf, &mut rec);
+        if rec.control_field.is_none() {
+            return Err(anyhow!("frame {i}: no control output (outcomes {:?})", rec.outcome));
+        }
+        if i % 50 >= 5 {
+            // skip the first frames of a block (the switch)
+            if block % 2 == 0 { a.record_ns(rec.control_path_ns) } else { b.record_ns(rec.control_path_ns) }
+        }
+        landed_bg += if block % 2 == 1 { rec.landed as u64 } else { 0 };
+        over.push(rec.overhead_ns);
+    }
+    let (qa, qb) = (a.summary(), b.summary());
+    let pinned = if cores >= 2 {
+        "the proposer's worker pinned to core 1, the scheduler thread and the inline workers to core 0"
+    } else {
+        "one core only: nothing could be pinned apart"
+    };
+    let mut md = format!(
+        "### Control-path latency, with and without a background refresh\n\nKernel mode: stack A's four tools as worker processes, called inline every frame; in alternate blocks of 50 frames the long-tail proposer (the slowest tool) is also refreshed in the background every frame it is not already running ({pinned}). Control path = frame arrival → control output published. {} frames without / {} with the background tool; {landed_bg} background refreshes landed.\n\n| | p50 (µs) | p99 (µs) | p99.9 (µs) | max (µs) |\n|---|---|---|---|---|\n| without background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| with background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio | {:.2} | {:.2} | {:.2} | |\n\n",
+        qa.n,
+        qb.n,
+        qa.p50,
+        qa.p99,
+        qa.p999,
+        qa.max,
+        qb.p50,
+        qb.p99,
+        qb.p999,
+        qb.max,
+        qb.p50 / qa.p50,
+        qb.p99 / qa.p99,
+        qb.p999 / qa.p999,
+    );
+    md += &format!(
+        "Target: ratio ≤ 1.2 — {} at p50, {} at p99.\n\nScheduler overhead in kernel mode (tool calls excluded): p50 {:.1} µs, p99 {:.1} µs.\n",
+        if qb.p50 / qa.p50 <= 1.2 { "met" } else { "**not met**" },
+        if qb.p99 / qa.p99 <= 1.2 { "met" } else { "**not met**" },
+        pct(&mut over.clone(), 0.5),
+        pct(&mut over, 0.99)
+    );
+    let mut csv = String::from("run,n,p50_us,p99_us,p999_us,max_us\n");
+    for (n, q) in [("without", qa), ("with", qb)] {
+        csv += &format!("{n},{},{:.2},{:.2},{:.2},{:.2}\n", q.n, q.p50, q.p99, q.p999, q.max);
+    }
+    std::fs::write(opts.data.join("scheduler_control_path.csv"), csv)?;
+    Ok(md)
+}
