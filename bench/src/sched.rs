@@ -211,7 +211,7 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
     let exe = std::env::current_exe()?.parent().map(|d| d.join("drivingagent")).context("no executable folder")?;
-    let _workers = Workers::start(&exe, path, Duration::from_secs(60)).map_err(|e| anyhow!(e))?;
+    let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
     let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(20)).map_err(|e| anyhow!("{e}"))?;
     exec.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
     drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;

@@ -159,6 +159,12 @@ impl Graph {
                 }
             }
         }
+        if stack.stack.value.scheduler.control_outputs.is_empty() {
+            return Err(SchedError::Stack(format!(
+                "stack `{}` names no scheduler.control_outputs: the scheduler needs the field(s) that carry the control output",
+                stack.stack.value.name
+            )));
+        }
         let mut control = Vec::new();
         for c in &stack.stack.value.scheduler.control_outputs {
             let f = fields

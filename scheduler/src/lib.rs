@@ -9,10 +9,12 @@
 //! - [`exec`]: in-process theoretical execution, or the microkernel's workers.
 //! - [`policy`], [`llm`], [`oracle`]: plan policies.
 //! - [`log`]: the per-frame log and the summary.
+//! - [`io`]: frames in and control outputs out over iceoryx2 (external simulators).
 
 pub mod bank;
 pub mod exec;
 pub mod graph;
+pub mod io;
 pub mod llm;
 pub mod log;
 pub mod oracle;

@@ -26,10 +26,19 @@ pub struct LlmSettings {
     pub timeout: Duration,
 }
 
+/// A request in flight: the answer channel, when it was sent, the event time it was asked at
+/// and the FPS requirement it was asked for.
+struct Waiting {
+    rx: Receiver<Result<String, String>>,
+    since: Instant,
+    asked_ns: u64,
+    fps: f64,
+}
+
 pub struct Llm {
     settings: LlmSettings,
     tools: Vec<String>,
-    waiting: Option<(Receiver<Result<String, String>>, Instant, u64, f64)>,
+    waiting: Option<Waiting>,
     stats: PolicyStats,
     pub last_prompt: String,
 }
@@ -243,15 +252,14 @@ impl PlanPolicy for Llm {
             });
             let _ = tx.send(r);
         });
-        self.waiting = Some((rx, Instant::now(), cx.now_ns, cx.fps_requirement));
+        self.waiting = Some(Waiting { rx, since: Instant::now(), asked_ns: cx.now_ns, fps: cx.fps_requirement });
         Reply::Pending
     }
 
     fn poll(&mut self) -> Option<Result<SchedulePlan, String>> {
-        let (rx, since, asked_ns, fps) = self.waiting.as_ref()?;
-        let fps = *fps;
-        let r = match rx.try_recv() {
-            Ok(Ok(content)) => match parse_answer(&content, &self.tools, *asked_ns, fps) {
+        let w = self.waiting.as_ref()?;
+        let r = match w.rx.try_recv() {
+            Ok(Ok(content)) => match parse_answer(&content, &self.tools, w.asked_ns, w.fps) {
                 Ok((plan, repaired)) => {
                     self.stats.repaired += repaired as u64;
                     Ok(plan)
@@ -259,7 +267,7 @@ impl PlanPolicy for Llm {
                 Err(e) => Err(e),
             },
             Ok(Err(e)) => Err(e),
-            Err(TryRecvError::Empty) if since.elapsed() <= self.settings.timeout => return None,
+            Err(TryRecvError::Empty) if w.since.elapsed() <= self.settings.timeout => return None,
             Err(TryRecvError::Empty) => Err(format!("no answer within {:?} (late)", self.settings.timeout)),
             Err(TryRecvError::Disconnected) => Err("the request thread ended without an answer".into()),
         };

@@ -73,7 +73,8 @@ pub struct SchedulerSettings {
     pub max_background: u32,
     /// The fields that can carry the frame's control output (a trajectory), in order of
     /// preference: each frame publishes the first one a tool produced for it. Several entries
-    /// let a stack hold two planners and a plan choose between them.
+    /// let a stack hold two planners and a plan choose between them. Empty: the stack
+    /// publishes no control output (e.g. a transport benchmark); `drivingagent run` needs one.
     pub control_outputs: Vec<String>,
 }
 
@@ -86,7 +87,7 @@ impl Default for SchedulerSettings {
             cpu_pin: Vec::new(),
             min_plan_interval_ms: 1000.0,
             max_background: 4,
-            control_outputs: vec!["trajectory".into()],
+            control_outputs: Vec::new(),
         }
     }
 }
@@ -113,9 +114,6 @@ impl Stack {
             }
         }
         cx.finite_non_negative("scheduler.min_plan_interval_ms", "min_plan_interval_ms", s.min_plan_interval_ms);
-        if s.control_outputs.is_empty() {
-            cx.error("scheduler.control_outputs", "name at least one field that carries the control output");
-        }
         const POLICIES: [&str; 5] = ["all-on", "fixed-rate", "zero-shot", "llm", "oracle"];
         if !POLICIES.contains(&s.policy.as_str()) {
             cx.error(

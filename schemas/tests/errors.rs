@@ -245,11 +245,7 @@ fn a_bad_stack_setting() {
 #[test]
 fn a_control_output_no_inline_tool_produces() {
     let demo = Demo::new();
-    demo.edit(
-        "stack.ron",
-        "policy: \"zero-shot\",",
-        "policy: \"zero-shot\", control_outputs: [\"trajectory\", \"traj\"],",
-    );
+    demo.edit("stack.ron", "control_outputs: [\"trajectory\"]", "control_outputs: [\"trajectory\", \"traj\"]");
     let e = demo.stack_errors();
     let d = find(&e, "control output `traj` is produced by no tool of the stack");
     assert_eq!(d.field, "scheduler.control_outputs[1]");

@@ -94,6 +94,12 @@ enum Command {
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
+        /// Publish each frame's control output on da/<stack>/control (always with --source iceoryx).
+        #[arg(long)]
+        publish_control: bool,
+        /// With --source iceoryx: end after this many seconds without a frame.
+        #[arg(long, default_value_t = 10.0)]
+        idle_s: f64,
     },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
@@ -171,9 +177,14 @@ fn main() -> ExitCode {
             llm_model,
             llm_timeout_ms,
             max_frames,
+            publish_control,
+            idle_s,
         } => {
             use drivingagent_cli::run::{Mode, RunOpts, Source, run, summary_md};
             let source = match Source::parse(&source) {
+                Ok(Source::Iceoryx { .. }) => {
+                    Source::Iceoryx { idle: std::time::Duration::from_secs_f64(idle_s.max(0.0)) }
+                }
                 Ok(s) => s,
                 Err(e) => {
                     eprintln!("error: {e}");
@@ -188,6 +199,7 @@ fn main() -> ExitCode {
             opts.out = out;
             opts.realtime = realtime;
             opts.max_frames = max_frames;
+            opts.publish_control = publish_control;
             opts.llm = llm_endpoint.map(|endpoint| drivingagent_scheduler::llm::LlmSettings {
                 endpoint,
                 model: llm_model,
@@ -196,6 +208,9 @@ fn main() -> ExitCode {
             match run(&opts) {
                 Ok(r) => {
                     print!("{}", summary_md(&r));
+                    if r.rejected_frames > 0 {
+                        println!("{} input frame(s) rejected (see stderr)", r.rejected_frames);
+                    }
                     ExitCode::SUCCESS
                 }
                 Err(e) => {

@@ -31,11 +31,19 @@ pub enum Source {
     },
     Recording(PathBuf),
     NuScenes(PathBuf),
+    /// Frames published by another process on `da/<stack>/frames` (see the scheduler's `io`);
+    /// the run ends at an end-of-stream sample or after `idle` without frames.
+    Iceoryx {
+        idle: Duration,
+    },
 }
 
 impl Source {
-    /// `world`, `world:val`, `world:val:0..10`, `recording:PATH`, `nuscenes:DIR`.
+    /// `world`, `world:val`, `world:val:0..10`, `recording:PATH`, `nuscenes:DIR`, `iceoryx`.
     pub fn parse(s: &str) -> Result<Source, String> {
+        if s == "iceoryx" {
+            return Ok(Source::Iceoryx { idle: Duration::from_secs(10) });
+        }
         if let Some(p) = s.strip_prefix("recording:") {
             return Ok(Source::Recording(p.into()));
         }
@@ -70,7 +78,17 @@ impl Source {
             Source::NuScenes(d) => {
                 Box::new(drivingagent_world::nuscenes::NuScenesSource::open(d).map_err(|e| e.to_string())?)
             }
+            Source::Iceoryx { .. } => return Err("an iceoryx source is not a world frame source".into()),
         })
+    }
+}
+
+/// A source with no frames (the live iceoryx loop has run before the world loop).
+struct Empty;
+
+impl FrameSource for Empty {
+    fn next_frame(&mut self) -> Result<Option<Frame>, drivingagent_world::stream::StreamError> {
+        Ok(None)
     }
 }
 
@@ -150,6 +168,9 @@ pub struct RunOpts {
     /// Oracle window (frames).
     pub oracle_window: usize,
     pub max_frames: Option<usize>,
+    /// Publish each frame's control output on `da/<stack>/control` (always with an iceoryx
+    /// source).
+    pub publish_control: bool,
 }
 
 impl RunOpts {
@@ -166,6 +187,7 @@ impl RunOpts {
             llm: None,
             oracle_window: 8,
             max_frames: None,
+            publish_control: false,
         }
     }
 }
@@ -181,6 +203,8 @@ pub struct RunReport {
     pub control_path_ns: Vec<u64>,
     pub overhead_ns: Vec<u64>,
     pub elapsed: Duration,
+    /// Input frames rejected (malformed), each reported on stderr.
+    pub rejected_frames: u64,
 }
 
 pub fn make_policy(name: &str, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
@@ -203,15 +227,15 @@ pub struct Workers {
 }
 
 impl Workers {
-    /// Start `drivingagent up <stack>` (the executable next to this one) and wait for it.
-    pub fn start(exe: &Path, stack: &Path, timeout: Duration) -> Result<Workers, String> {
+    /// Start `drivingagent up <stack>` (`exe` is the drivingagent executable). Readiness is
+    /// the client's to wait for ([`drivingagent_runtime::Client::wait_ready`]).
+    pub fn start(exe: &Path, stack: &Path) -> Result<Workers, String> {
         let child = std::process::Command::new(exe)
             .arg("up")
             .arg(stack)
             .stdout(std::process::Stdio::null())
             .spawn()
             .map_err(|e| format!("cannot start `{} up`: {e}", exe.display()))?;
-        let _ = timeout;
         Ok(Workers { child })
     }
 }
@@ -245,6 +269,15 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     if policy_name == "oracle" && opts.mode != Mode::Theoretical {
         return Err("the oracle runs in theoretical mode only (it forks the scheduler's state)".into());
     }
+    let live = matches!(opts.source, Source::Iceoryx { .. });
+    if policy_name == "oracle" && live {
+        return Err("the oracle needs ground truth: it cannot run on an iceoryx source".into());
+    }
+    let mut control_out = if opts.publish_control || live {
+        Some(drivingagent_scheduler::io::ControlOutput::open(&g).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
     let mut _workers = None;
     let mut exec: Box<dyn Executor> = match opts.mode {
         Mode::Theoretical => Box::new(InProcess::new(&stack, &g).map_err(|e| e.to_string())?),
@@ -255,7 +288,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             } else {
                 exe.parent().map(|d| d.join("drivingagent")).ok_or("cannot find the drivingagent executable")?
             };
-            _workers = Some(Workers::start(&exe, &opts.stack, Duration::from_secs(60))?);
+            _workers = Some(Workers::start(&exe, &opts.stack)?);
             let mut k = Kernel::connect(&stack, &g, Duration::from_micros(200)).map_err(|e| e.to_string())?;
             k.client.wait_ready(Duration::from_secs(60)).map_err(|e| e.to_string())?;
             Box::new(k)
@@ -274,7 +307,6 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         }
         None => None,
     };
-    let mut source = opts.source.open()?;
     let mut summary = Summary::new(&g);
     let mut rec: FrameRecord = sched.record();
     let (mut control_path_ns, mut overhead_ns) = (Vec::new(), Vec::new());
@@ -285,6 +317,43 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     let mut buf_frames: Vec<Frame> = Vec::with_capacity(window);
     let mut buf_stream: Vec<StreamFrame> = Vec::with_capacity(window);
     let mut pace: Option<(Instant, u64)> = None;
+    let mut rejected_frames = 0;
+    if let Source::Iceoryx { idle } = opts.source {
+        let mut input = drivingagent_scheduler::io::FrameInput::open(&g).map_err(|e| e.to_string())?;
+        eprintln!("waiting for frames on da/{}/frames (control outputs on da/{}/control)", g.stack, g.stack);
+        let mut sf = StreamFrame::default();
+        let mut last = Instant::now();
+        loop {
+            use drivingagent_scheduler::io::Received;
+            match input.try_next(&g, &mut sf).map_err(|e| e.to_string())? {
+                Some(Received::Frame) => {
+                    sched.step(exec.as_mut(), &sf, &mut rec);
+                    if let Some(c) = &mut control_out {
+                        c.publish(&rec).map_err(|e| e.to_string())?;
+                    }
+                    summary.add(&rec, None);
+                    control_path_ns.push(rec.control_path_ns);
+                    overhead_ns.push(rec.overhead_ns);
+                    if let Some(log) = &mut log {
+                        log.write(&g, &rec, None).map_err(|e| e.to_string())?;
+                    }
+                    last = Instant::now();
+                    frames_done += 1;
+                    if opts.max_frames.is_some_and(|m| frames_done >= m) {
+                        break;
+                    }
+                }
+                Some(Received::End) => break,
+                Some(Received::Rejected(why)) => {
+                    rejected_frames += 1;
+                    eprintln!("rejected input: {why}");
+                }
+                None if last.elapsed() > idle => break,
+                None => std::thread::sleep(Duration::from_micros(100)),
+            }
+        }
+    }
+    let mut source: Box<dyn FrameSource> = if live { Box::new(Empty) } else { opts.source.open()? };
     'outer: loop {
         buf_frames.clear();
         while buf_frames.len() < window {
@@ -329,6 +398,9 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
                 }
             }
             sched.step(exec.as_mut(), s, &mut rec);
+            if let Some(c) = &mut control_out {
+                c.publish(&rec).map_err(|e| e.to_string())?;
+            }
             let m = metric(f, &rec.control);
             summary.add(&rec, m.as_ref());
             control_path_ns.push(rec.control_path_ns);
@@ -352,6 +424,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         control_path_ns,
         overhead_ns,
         elapsed: t_start.elapsed(),
+        rejected_frames,
     };
     if let Some(dir) = &opts.out {
         let p = dir.join("summary.md");

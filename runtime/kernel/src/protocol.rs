@@ -78,6 +78,12 @@ impl Status {
 
 /// Flag (in a response's wire header): the call was padded to its latency-table value.
 pub const FLAG_PADDED: u32 = 1;
+/// Frame input: the first frame of a scene (a new stream: cached outputs are forgotten).
+pub const FLAG_FIRST_OF_SCENE: u32 = 2;
+/// Frame input: no more frames (the sample carries no tensors).
+pub const FLAG_END_OF_STREAM: u32 = 4;
+/// Control output: no control field was available; this is the previous output, held.
+pub const FLAG_FALLBACK: u32 = 8;
 
 /// Worker → client: a call failed. (A successful call is announced by its output sample,
 /// whose wire header carries the request id and the timings.)
@@ -205,6 +211,16 @@ impl Names {
         format!("{}/{tool}/health", self.prefix)
     }
     /// Event: wakes the client (any tool completed).
+    /// Frames an external process (a simulator) publishes into the scheduler.
+    pub fn frames(&self) -> String {
+        format!("{}/frames", self.prefix)
+    }
+
+    /// The scheduler's control output, one sample per input frame.
+    pub fn control(&self) -> String {
+        format!("{}/control", self.prefix)
+    }
+
     pub fn client_wake(&self) -> String {
         format!("{}/client/wake", self.prefix)
     }

@@ -177,7 +177,8 @@ pub fn write_sched_stack(dir: &Path, stack_name: &str) -> Result<PathBuf, NnErro
     let lin = |i, o| Op::Linear { in_features: i, out_features: o };
     // (name, class, inputs (field, dims, optional), output (field, dims), nodes, validity ms, latency)
     type In = (&'static str, u64, bool);
-    let tools: Vec<(&str, ExecutionClass, Vec<In>, (&str, u64), Vec<NodeDef>, Option<f64>, f64)> = vec![
+    type Spec = (&'static str, ExecutionClass, Vec<In>, (&'static str, u64), Vec<NodeDef>, Option<f64>, f64);
+    let tools: Vec<Spec> = vec![
         (
             "enc",
             ExecutionClass::Inline,
