@@ -128,14 +128,22 @@ pub fn align_up(n: usize) -> usize {
 /// Lay out tensors (dtype, dims) after the header; returns their descriptors and the total
 /// sample size in bytes.
 pub fn layout(tensors: &[(DType, &[u64])]) -> (Vec<TensorDesc>, usize) {
+    let mut descs = [TensorDesc::zeroed(); MAX_TENSORS];
+    let total = layout_into(tensors, &mut descs);
+    (descs[..tensors.len()].to_vec(), total)
+}
+
+/// As [`layout`], into a fixed array (no allocation: the control path's form). Panics on more
+/// than [`MAX_TENSORS`] tensors.
+pub fn layout_into(tensors: &[(DType, &[u64])], descs: &mut [TensorDesc; MAX_TENSORS]) -> usize {
+    assert!(tensors.len() <= MAX_TENSORS, "{} tensors > {MAX_TENSORS}", tensors.len());
     let mut offset = align_up(HEADER_SIZE);
-    let mut descs = Vec::with_capacity(tensors.len());
-    for (dtype, dims) in tensors {
+    for (i, (dtype, dims)) in tensors.iter().enumerate() {
         let d = TensorDesc::new(*dtype, dims, offset as u64);
         offset = align_up(offset + d.byte_len as usize);
-        descs.push(d);
+        descs[i] = d;
     }
-    (descs, offset)
+    offset
 }
 
 impl WireHeader {

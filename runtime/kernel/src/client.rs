@@ -237,13 +237,12 @@ impl Client {
         timeout: Duration,
     ) -> Result<Ticket, CallError> {
         let Some(t) = self.tools.get(tool) else { return Err(CallError::UnknownTool(format!("#{tool}"))) };
-        let tool_name = t.name.clone();
         if self.pending.iter().filter(|p| p.ticket.tool == tool).count() >= self.settings.max_in_flight {
-            return Err(CallError::Busy(tool_name));
+            return Err(CallError::Busy(t.name.clone()));
         }
         if inputs.len() > MAX_INPUTS {
             return Err(CallError::BadCommand {
-                tool: tool_name,
+                tool: t.name.clone(),
                 message: format!("{} inputs > {MAX_INPUTS}", inputs.len()),
             });
         }
@@ -256,20 +255,20 @@ impl Client {
         cmd.kind = CommandKind::Run as u32;
         cmd.input_count = inputs.len() as u32;
 
-        // The call's own tensors go into one input sample, written once.
-        let own: Vec<(usize, DType, &[u64], &[u8])> = inputs
-            .iter()
-            .enumerate()
-            .filter_map(|(i, inp)| match inp {
-                Input::Tensor { dtype, dims, data } => Some((i, *dtype, *dims, *data)),
-                _ => None,
-            })
-            .collect();
+        // The call's own tensors go into one input sample, written once (fixed arrays: no
+        // allocation on the control path).
+        let empty: (DType, &[u64], &[u8]) = (DType::F32, &[], &[]);
+        let mut own = [empty; MAX_INPUTS];
+        let mut n_own = 0;
+        for inp in inputs {
+            if let Input::Tensor { dtype, dims, data } = inp {
+                own[n_own] = (*dtype, *dims, *data);
+                n_own += 1;
+            }
+        }
         let mut own_seq = 0;
-        if !own.is_empty() {
-            let tensors: Vec<(DType, &[u64], &[u8])> =
-                own.iter().map(|(_, d, dims, data)| (*d, *dims, *data)).collect();
-            own_seq = self.publish_for(tool, request_id, frame_id, event_time_ns, &tensors)?;
+        if n_own > 0 {
+            own_seq = self.publish_for(tool, request_id, frame_id, event_time_ns, &own[..n_own])?;
         }
         let mut k = 0u32;
         for (i, inp) in inputs.iter().enumerate() {
@@ -325,11 +324,20 @@ impl Client {
                 });
             }
         }
-        let shapes: Vec<(DType, &[u64])> = tensors.iter().map(|(d, dims, _)| (*d, *dims)).collect();
+        if tensors.len() > MAX_INPUTS {
+            return Err(CallError::BadCommand {
+                tool: t.name.clone(),
+                message: format!("{} tensors > {MAX_INPUTS}", tensors.len()),
+            });
+        }
+        let mut shapes: [(DType, &[u64]); MAX_INPUTS] = [(DType::F32, &[]); MAX_INPUTS];
+        for (s, (d, dims, _)) in shapes.iter_mut().zip(tensors) {
+            *s = (*d, *dims);
+        }
         let meta = SampleMeta::request(request_id, frame_id, event_time_ns);
         let seq = t
             .input_pub
-            .publish(meta, &shapes, |k, dst| dst.copy_from_slice(tensors[k].2))
+            .publish(meta, &shapes[..tensors.len()], |k, dst| dst.copy_from_slice(tensors[k].2))
             .map_err(|e| CallError::Transport(e.to_string()))?;
         Ok(seq)
     }

@@ -14,8 +14,9 @@ use std::mem::MaybeUninit;
 use std::time::Duration;
 
 use bytemuck::Pod;
+use bytemuck::Zeroable as _;
 use drivingagent_schemas::DType;
-use drivingagent_schemas::wire::{HEADER_SIZE, TensorView, WireError, WireHeader, WireKind, layout};
+use drivingagent_schemas::wire::{HEADER_SIZE, TensorView, WireError, WireHeader, WireKind};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -179,7 +180,16 @@ impl TensorPublisher {
         tensors: &[(DType, &[u64])],
         mut fill: impl FnMut(usize, &mut [u8]),
     ) -> Result<u64, TransportError> {
-        let (descs, total) = layout(tensors);
+        if tensors.len() > drivingagent_schemas::wire::MAX_TENSORS {
+            return Err(TransportError::Exhausted {
+                name: self.name.clone(),
+                bytes: 0,
+                message: format!("{} tensors > {}", tensors.len(), drivingagent_schemas::wire::MAX_TENSORS),
+            });
+        }
+        let mut all = [drivingagent_schemas::wire::TensorDesc::zeroed(); drivingagent_schemas::wire::MAX_TENSORS];
+        let total = drivingagent_schemas::wire::layout_into(tensors, &mut all);
+        let descs = &all[..tensors.len()];
         let words = total.div_ceil(8);
         let mut sample = self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
             name: self.name.clone(),
@@ -189,7 +199,7 @@ impl TensorPublisher {
         self.sequence += 1;
         let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
         header.sequence = self.sequence;
-        header.set_tensors(&descs);
+        header.set_tensors(descs);
         header.compute_ns = meta.compute_ns;
         header.flags = meta.flags;
         {
