@@ -238,6 +238,7 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     let mut src = WorldSource::new(Split::Val, 0..150);
     let mut rec = s.record();
     let (mut a, mut b) = (Recorder::default(), Recorder::default());
+    let (mut raw_a, mut raw_b) = (Vec::new(), Vec::new());
     let mut landed_bg = 0u64;
     let mut over = Vec::new();
     let mut sf = StreamFrame::default();
@@ -254,7 +255,13 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         }
         if i % 50 >= 5 {
             // skip the first frames of a block (the switch)
-            if block % 2 == 0 { a.record_ns(rec.control_path_ns) } else { b.record_ns(rec.control_path_ns) }
+            if block % 2 == 0 {
+                a.record_ns(rec.control_path_ns);
+                raw_a.push(rec.control_path_ns);
+            } else {
+                b.record_ns(rec.control_path_ns);
+                raw_b.push(rec.control_path_ns);
+            }
         }
         landed_bg += if block % 2 == 1 { rec.landed as u64 } else { 0 };
         over.push(rec.overhead_ns);
@@ -288,10 +295,51 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         pct(&mut over.clone(), 0.5),
         pct(&mut over, 0.99)
     );
+    std::fs::write(
+        opts.out.join("scheduler-control-path.svg"),
+        linear(
+            "Control-path latency histogram (kernel mode)",
+            "control path (µs)",
+            "frames",
+            &[
+                histogram("without background refresh", &raw_a, &raw_b, 0),
+                histogram("with background refresh", &raw_a, &raw_b, 1),
+            ],
+        ),
+    )?;
+    md += "![control-path histogram](scheduler-control-path.svg)\n";
+    let mut raw = String::from("run,control_path_ns\n");
+    for (n, v) in [("without", &raw_a), ("with", &raw_b)] {
+        for x in v.iter() {
+            raw += &format!("{n},{x}\n");
+        }
+    }
+    std::fs::write(opts.data.join("scheduler_control_path_raw.csv"), raw)?;
     let mut csv = String::from("run,n,p50_us,p99_us,p999_us,max_us\n");
     for (n, q) in [("without", qa), ("with", qb)] {
         csv += &format!("{n},{},{:.2},{:.2},{:.2},{:.2}\n", q.n, q.p50, q.p99, q.p999, q.max);
     }
     std::fs::write(opts.data.join("scheduler_control_path.csv"), csv)?;
     Ok(md)
+}
+
+/// Histogram (40 bins up to the larger p99.9 of both runs) of run `which` of (a, b), in µs.
+fn histogram(name: &str, a: &[u64], b: &[u64], which: usize) -> Series {
+    let mut all: Vec<u64> = a.iter().chain(b).copied().collect();
+    all.sort_unstable();
+    let (lo, hi) = match (all.first(), all.get(((all.len().max(1) - 1) as f64 * 0.999) as usize)) {
+        (Some(&lo), Some(&hi)) if hi > lo => (lo as f64, hi as f64),
+        _ => return Series { name: name.into(), points: vec![] },
+    };
+    let bins = 40;
+    let width = (hi - lo) / bins as f64;
+    let mut counts = vec![0u64; bins];
+    for &v in if which == 0 { a } else { b } {
+        let k = (((v as f64 - lo) / width) as usize).min(bins - 1);
+        counts[k] += 1;
+    }
+    Series {
+        name: name.into(),
+        points: counts.iter().enumerate().map(|(k, &c)| ((lo + (k as f64 + 0.5) * width) / 1e3, c as f64)).collect(),
+    }
 }

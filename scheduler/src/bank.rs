@@ -127,7 +127,8 @@ pub struct ShortTerm {
 pub struct MemoryBank {
     pub long: LongTerm,
     pub short: ShortTerm,
-    /// The previous frame's value of the largest stream field (for the scene-change signal).
+    /// Every [`SCENE_STRIDE`]-th (large fields) value of the previous frame's largest stream field (for the
+    /// scene-change signal).
     prev_stream: Vec<f32>,
     /// Per-frame compute latencies of the last window (ms): theoretical and measured.
     theoretical: Ring,
@@ -162,6 +163,13 @@ pub fn fps_of(frames: usize, ms: f64) -> f64 {
 }
 
 pub const FPS_WINDOW: usize = 16;
+/// The scene-change signal samples every this many values of the largest stream field when it
+/// is large (at least 4096 values, e.g. a BEV raster); smaller fields are read whole.
+pub const SCENE_STRIDE: usize = 8;
+
+fn scene_stride(elements: usize) -> usize {
+    if elements >= 4096 { SCENE_STRIDE } else { 1 }
+}
 
 impl MemoryBank {
     pub fn new(g: &Graph, plan: ResolvedPlan) -> MemoryBank {
@@ -185,7 +193,7 @@ impl MemoryBank {
                 last_rejection: None,
             },
             short: ShortTerm::default(),
-            prev_stream: vec![0.0; biggest],
+            prev_stream: vec![0.0; biggest.div_ceil(scene_stride(biggest))],
             theoretical: Ring::new(),
             measured: Ring::new(),
         }
@@ -213,8 +221,13 @@ impl MemoryBank {
         if let Some(&big) = g.stream.iter().max_by_key(|&&f| g.fields[f].elements) {
             let cur = &self.long.entries[big].data;
             let n = cur.len().max(1);
-            let change: f32 = cur.iter().zip(&self.prev_stream).map(|(a, b)| (a - b).abs()).sum::<f32>() / n as f32;
-            self.prev_stream.copy_from_slice(cur);
+            let mut sum = 0.0f32;
+            let stride = scene_stride(cur.len());
+            for (p, &c) in self.prev_stream.iter_mut().zip(cur.iter().step_by(stride)) {
+                sum += (c - *p).abs();
+                *p = c;
+            }
+            let change = sum / n.div_ceil(stride) as f32;
             let s = &mut self.short;
             if first_of_scene {
                 s.scene_change = 0.0;

@@ -294,6 +294,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             Box::new(k)
         }
     };
+    // The scheduler thread (this one) on its cores, apart from background workers.
+    drivingagent_runtime::worker::pin_to_cores(&stack.stack.value.scheduler.cpu_pin)?;
     let mut sched = Scheduler::new(g.clone(), settings.clone(), policy);
     let mut log = match &opts.out {
         Some(dir) => {
