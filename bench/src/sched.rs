@@ -45,22 +45,35 @@ pub fn bench(opts: &Opts) -> Result<()> {
         return Err(anyhow!("no reference stack at `{}` (run `drivingagent reference` first)", opts.stack.display()));
     }
     let scenes = if opts.quick { 0..6 } else { 0..150 };
+    // The llm policy runs when an OpenAI-compatible endpoint is given.
+    let llm = std::env::var("DA_LLM_ENDPOINT").ok().map(|endpoint| drivingagent_scheduler::llm::LlmSettings {
+        endpoint,
+        model: std::env::var("DA_LLM_MODEL").unwrap_or_else(|_| "default".into()),
+        timeout: Duration::from_secs(30),
+    });
     let mut md = String::from("## The scheduling agent\n\n");
     md += &format!(
-        "Command: `drivingagent-bench scheduler{}` (each run is `drivingagent run {} --source world:val:{}..{} --policy P --fps F`). Theoretical mode: the tools run in-process through ONNX Runtime and each call is charged the paper's A100 latency (`latency_a100.ron`), so FPS is *theoretical compute FPS* as in the paper (frames / Σ per-frame latency of every tool invoked, inline and background). Quality: VAD protocol on the world's val split. The oracle sees the ground truth (evaluation only). The `llm` policy needs an OpenAI-compatible endpoint (`--llm-endpoint`); none is reachable here, so it is not in the table (its test runs against a local endpoint).\n\n",
+        "Command: `drivingagent-bench scheduler{}` (each run is `drivingagent run {} --source world:val:{}..{} --policy P --fps F`). Theoretical mode: the tools run in-process through ONNX Runtime and each call is charged the paper's A100 latency (`latency_a100.ron`), so FPS is *theoretical compute FPS* as in the paper (frames / Σ per-frame latency of every tool invoked, inline and background). Quality: VAD protocol on the world's val split. The oracle sees the ground truth (evaluation only). {}\n\n",
         if opts.quick { " --quick" } else { "" },
         opts.stack.display(),
         scenes.start,
-        scenes.end
+        scenes.end,
+        if llm.is_some() {
+            "The `llm` policy asks the endpoint in `DA_LLM_ENDPOINT` (model `DA_LLM_MODEL`)."
+        } else {
+            "The `llm` policy needs an OpenAI-compatible endpoint: set `DA_LLM_ENDPOINT=http://HOST:PORT/v1` (and `DA_LLM_MODEL`) to add its rows; none was set, so it is **missing** from this run (its test runs against a local endpoint)."
+        }
     );
     let mut reports: Vec<(String, f64, RunReport)> = Vec::new();
-    for p in POLICIES {
+    let policies: Vec<&str> = POLICIES.iter().copied().chain(llm.as_ref().map(|_| "llm")).collect();
+    for &p in &policies {
         for f in REQUIRE {
             eprintln!("scheduler: {p} at {f} FPS");
             let mut o = RunOpts::new(opts.stack.clone(), Source::World { split: Split::Val, scenes: scenes.clone() });
             o.policy = Some(p.into());
             o.fps = Some(f);
             o.out = Some(opts.data.join("scheduler").join(format!("{p}-{f}")));
+            o.llm = llm.clone();
             let r = run(&o).map_err(|e| anyhow!("{p} at {f} FPS: {e}"))?;
             reports.push((p.to_string(), f, r));
         }
@@ -106,7 +119,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
     }
     std::fs::write(opts.data.join("scheduler_speed_accuracy.csv"), csv)?;
     let series = |metric: &dyn Fn(&RunReport) -> f64| -> Vec<Series> {
-        POLICIES
+        policies
             .iter()
             .map(|p| Series {
                 name: p.to_string(),

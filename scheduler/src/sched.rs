@@ -223,7 +223,10 @@ impl Scheduler {
         let Some(last) = st.last_policy_ns else { return true };
         let age = now_ns.saturating_sub(last);
         let s = &st.bank.short;
-        if age < self.settings.min_plan_interval_ns || s.background_in_flight > self.settings.max_background {
+        // The call budget: enough event time since the last call, background work bounded, and
+        // the control path keeping up with the stream (a call adds work).
+        let keeping_up = s.last_control_path_us * 1e3 <= self.settings.frame_interval_ns as f64;
+        if age < self.settings.min_plan_interval_ns || s.background_in_flight > self.settings.max_background || !keeping_up {
             return false;
         }
         // Once the plan has filled the FPS window, the achieved rate should match the prediction.
