@@ -35,6 +35,9 @@ pub struct Entry {
     /// Event time of the frame it was computed for.
     pub computed_for_ns: u64,
     pub frame: u64,
+    /// Event time at which its value last changed (stream fields: compared on arrival, for the
+    /// fields an `UntilInputsChange` output depends on; tool outputs: when computed).
+    pub changed_ns: u64,
 }
 
 impl Entry {
@@ -46,8 +49,8 @@ impl Entry {
         match rule {
             Validity::CurrentFrame => self.frame == now_frame,
             Validity::MaxAgeMs(ms) => (now_ns - self.computed_for_ns) as f64 <= ms * 1e6,
-            // The inputs of such a tool are stream fields the scheduler watches; until one
-            // changes, the scheduler keeps the entry (it clears it when they change).
+            // Valid here; the scheduler also checks that none of the producer's inputs changed
+            // since (`Scheduler::step`, which knows the producer).
             Validity::UntilInputsChange => true,
         }
     }
@@ -176,7 +179,14 @@ impl MemoryBank {
         let entries = g
             .fields
             .iter()
-            .map(|f| Entry { data: vec![0.0; f.elements], shm: None, present: false, computed_for_ns: 0, frame: 0 })
+            .map(|f| Entry {
+                data: vec![0.0; f.elements],
+                shm: None,
+                present: false,
+                computed_for_ns: 0,
+                frame: 0,
+                changed_ns: 0,
+            })
             .collect();
         let staged =
             g.fields.iter().map(|f| if f.producer.is_some() { vec![0.0; f.elements] } else { Vec::new() }).collect();

@@ -70,6 +70,7 @@ fn mark(long: &mut LongTerm, field: usize, frame: u64, for_ns: u64, shm: Option<
     e.present = true;
     e.frame = frame;
     e.computed_for_ns = for_ns;
+    e.changed_ns = for_ns;
     e.shm = shm;
 }
 

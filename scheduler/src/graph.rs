@@ -55,6 +55,8 @@ pub struct Graph {
     /// Per control field, the tools it needs (its upstream closure through every input).
     pub families: Vec<Vec<usize>>,
     pub latency_device: String,
+    /// Per field: whether an `UntilInputsChange` output depends on it (its changes are watched).
+    pub watched: Vec<bool>,
 }
 
 fn dims_of(shape: &drivingagent_schemas::Shape) -> Vec<u64> {
@@ -183,7 +185,16 @@ impl Graph {
             control,
             families: Vec::new(),
             latency_device: table.device.clone(),
+            watched: Vec::new(),
         };
+        g.watched = vec![false; g.fields.len()];
+        for t in &g.tools {
+            if t.outputs.iter().any(|&f| g.fields[f].validity == Validity::UntilInputsChange) {
+                for i in &t.inputs {
+                    g.watched[i.field] = true;
+                }
+            }
+        }
         g.families = g.control.iter().map(|&c| g.closure(c)).collect();
         Ok(g)
     }

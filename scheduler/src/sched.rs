@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use drivingagent_schemas::Action;
-use drivingagent_schemas::profile::ExecutionClass;
+use drivingagent_schemas::profile::{ExecutionClass, Validity};
 
 use crate::bank::MemoryBank;
 use crate::exec::{Executor, Landed, Now};
@@ -226,7 +226,10 @@ impl Scheduler {
         // The call budget: enough event time since the last call, background work bounded, and
         // the control path keeping up with the stream (a call adds work).
         let keeping_up = s.last_control_path_us * 1e3 <= self.settings.frame_interval_ns as f64;
-        if age < self.settings.min_plan_interval_ns || s.background_in_flight > self.settings.max_background || !keeping_up {
+        if age < self.settings.min_plan_interval_ns
+            || s.background_in_flight > self.settings.max_background
+            || !keeping_up
+        {
             return false;
         }
         // Once the plan has filled the FPS window, the achieved rate should match the prediction.
@@ -313,6 +316,9 @@ impl Scheduler {
             let long = &mut self.state.bank.long;
             for (k, &f) in g.stream.iter().enumerate() {
                 let e = &mut long.entries[f];
+                if !e.present || (g.watched[f] && e.data != frame.fields[k]) {
+                    e.changed_ns = now_ns;
+                }
                 e.data.copy_from_slice(&frame.fields[k]);
                 e.present = true;
                 e.shm = None;
@@ -418,8 +424,13 @@ impl Scheduler {
                 long.tools[t].degraded += 1;
             }
             // Reuse: only while every output is valid for this frame.
-            let valid =
-                tool.outputs.iter().all(|&f| long.entries[f].valid_at(&g.fields[f].validity, now_ns, now.frame));
+            let valid = tool.outputs.iter().all(|&f| {
+                let e = &long.entries[f];
+                let rule = &g.fields[f].validity;
+                e.valid_at(rule, now_ns, now.frame)
+                    && (*rule != Validity::UntilInputsChange
+                        || tool.inputs.iter().all(|i| long.entries[i.field].changed_ns <= e.computed_for_ns))
+            });
             if valid {
                 for &f in &tool.outputs {
                     avail[f] = true;

@@ -275,3 +275,37 @@ fn zero_shot_meets_a_tight_requirement_by_switching_planner() {
     }
     assert_eq!(f.graph.fields[rec.control_field.unwrap()].name, "traj_lite");
 }
+
+#[test]
+fn an_output_valid_until_its_inputs_change_is_reused_until_they_do() {
+    let f = fixture();
+    let slow_profile = f.path.with_file_name("slow.ron");
+    let text = std::fs::read_to_string(&slow_profile).unwrap();
+    assert!(text.contains("MaxAgeMs(1500.0)"));
+    std::fs::write(&slow_profile, text.replace("MaxAgeMs(1500.0)", "UntilInputsChange")).unwrap();
+    let stack = drivingagent_schemas::load_stack(&f.path, None).unwrap();
+    let g = std::sync::Arc::new(drivingagent_scheduler::Graph::new(&stack, None).unwrap());
+    let slow = g.tool("slow").unwrap();
+    let mut exec = InProcess::new(&stack, &g).unwrap();
+    let mut s = Scheduler::new(g.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    // x stays the same for 8 frames (4 s, beyond any age limit), then changes.
+    let mut stream = frames(12, 12);
+    for fr in stream.iter_mut() {
+        if fr.frame_id < 8 {
+            fr.fields[0] = vec![0.5; 8];
+        }
+    }
+    s.step(&mut exec, &stream[0], &mut rec); // everything refreshed, slow dispatched
+    let mut reuse = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    reuse[slow] = Action::Reuse;
+    drivingagent_scheduler::oracle::install(&mut s, &reuse, stream[1].event_time_ns);
+    let mut seen = Vec::new();
+    for fr in &stream[1..10] {
+        s.step(&mut exec, fr, &mut rec);
+        seen.push(rec.outcome[slow]);
+    }
+    // Landed at frame 1 (300 ms), reused through frame 7, invalid once x changed at frame 8.
+    assert!(seen[..7].iter().all(|o| *o == (Some(Outcome::Reused), None)), "{seen:?}");
+    assert_eq!(seen[7], (Some(Outcome::Skipped), Some("cache invalid")));
+}
