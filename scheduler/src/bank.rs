@@ -74,6 +74,8 @@ pub struct ToolRecord {
     pub failures: u64,
     /// Refresh asked for but degraded (inputs missing, budget, worker unavailable).
     pub degraded: u64,
+    /// Refreshes not run because the activation signal was below its threshold.
+    pub gated: u64,
     pub last_error: Option<String>,
     /// Exponential moving average of the measured compute time (ms), when measured.
     pub observed_ms: Option<f64>,

@@ -279,7 +279,7 @@ impl Kernel {
     ) -> Result<(), String> {
         let ci = self.index[tool];
         for (k, &field) in g.tools[tool].outputs.iter().enumerate() {
-            if g.control.contains(&field) {
+            if g.local[field] {
                 let sample = self.client.output(ci, out_sequence).ok_or("the reply's sample is not held")?;
                 let data = sample.f32s(k).map_err(|e| e.to_string())?;
                 let dst = &mut long.entries[field].data;

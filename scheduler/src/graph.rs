@@ -40,6 +40,9 @@ pub struct ToolInfo {
     /// calculator predicts from.
     pub latency_ms: f64,
     pub parameter_count: u64,
+    /// The profile's activation policy when its signal names a field: (field, threshold) —
+    /// the tool is refreshed only while the signal's first value reaches the threshold.
+    pub gate: Option<(usize, f32)>,
 }
 
 #[derive(Clone, Debug)]
@@ -57,6 +60,9 @@ pub struct Graph {
     pub latency_device: String,
     /// Per field: whether an `UntilInputsChange` output depends on it (its changes are watched).
     pub watched: Vec<bool>,
+    /// Per field: whether its values are needed in the scheduler's process (control outputs,
+    /// activation signals); kernel mode copies those few values out of shared memory.
+    pub local: Vec<bool>,
 }
 
 fn dims_of(shape: &drivingagent_schemas::Shape) -> Vec<u64> {
@@ -90,6 +96,7 @@ impl Graph {
             stream.push(field(&mut fields, s, dims_of(&cf.shape)));
         }
         let mut tools = Vec::new();
+        let mut gates = Vec::new();
         for (ti, p) in stack.profiles.iter().enumerate() {
             let prof = &p.value;
             let model =
@@ -129,7 +136,14 @@ impl Graph {
                 default_mode: prof.activation_policy.default_mode,
                 latency_ms,
                 parameter_count: prof.model_profile.parameter_count,
+                gate: None,
             });
+            gates.push((prof.activation_policy.signal.clone(), prof.activation_policy.default_threshold));
+        }
+        for (t, (signal, threshold)) in tools.iter_mut().zip(gates) {
+            if let Some(f) = fields.iter().position(|f| f.name == signal) {
+                t.gate = Some((f, threshold as f32));
+            }
         }
         for (ti, t) in tools.iter().enumerate() {
             for i in &t.inputs {
@@ -186,7 +200,11 @@ impl Graph {
             families: Vec::new(),
             latency_device: table.device.clone(),
             watched: Vec::new(),
+            local: Vec::new(),
         };
+        g.local = (0..g.fields.len())
+            .map(|f| g.control.contains(&f) || g.tools.iter().any(|t| t.gate.is_some_and(|(s, _)| s == f)))
+            .collect();
         g.watched = vec![false; g.fields.len()];
         for t in &g.tools {
             if t.outputs.iter().any(|&f| g.fields[f].validity == Validity::UntilInputsChange) {

@@ -371,6 +371,15 @@ impl Scheduler {
                     .is_none_or(|l| now.frame.saturating_sub(l) >= *period_frames as u64),
             };
             let mut degraded: Option<&'static str> = None;
+            // The profile's activation policy: refresh only while the signal says so.
+            let gated = due
+                && tool.gate.is_some_and(|(f, threshold)| {
+                    !(avail[f] && long.entries[f].data.first().is_some_and(|&v| v >= threshold))
+                });
+            let due = due && !gated;
+            if gated {
+                long.tools[t].gated += 1;
+            }
             if due {
                 let inputs_ok = tool.inputs.iter().all(|i| i.optional || avail[i.field]);
                 let busy = tool.class == ExecutionClass::Async
@@ -441,7 +450,7 @@ impl Scheduler {
             } else if valid {
                 Outcome::Reused
             } else {
-                if !due && degraded.is_none() {
+                if !due && !gated && degraded.is_none() {
                     degraded = Some("cache invalid");
                     long.tools[t].degraded += 1;
                 }

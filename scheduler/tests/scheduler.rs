@@ -309,3 +309,34 @@ fn an_output_valid_until_its_inputs_change_is_reused_until_they_do() {
     assert!(seen[..7].iter().all(|o| *o == (Some(Outcome::Reused), None)), "{seen:?}");
     assert_eq!(seen[7], (Some(Outcome::Skipped), Some("cache invalid")));
 }
+
+#[test]
+fn a_tool_is_refreshed_only_while_its_activation_signal_reaches_the_threshold() {
+    let f = fixture();
+    let det_profile = f.path.with_file_name("det.ron");
+    let text = std::fs::read_to_string(&det_profile).unwrap();
+    let from = "signal: \"always\",\n        default_mode: Refresh,\n        default_threshold: 0.0,";
+    assert!(text.contains(from), "{text}");
+    let to = "signal: \"speed\",\n        default_mode: Refresh,\n        default_threshold: 5.0,";
+    std::fs::write(&det_profile, text.replace(from, to)).unwrap();
+    let stack = drivingagent_schemas::load_stack(&f.path, None).unwrap();
+    let g = std::sync::Arc::new(drivingagent_scheduler::Graph::new(&stack, None).unwrap());
+    let det = g.tool("det").unwrap();
+    assert_eq!(g.tools[det].gate, Some((g.field("speed").unwrap(), 5.0)));
+    let mut exec = InProcess::new(&stack, &g).unwrap();
+    let all = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut s = Scheduler::new(g.clone(), settings(&f), Box::new(Fixed { actions: all, label: "every-frame" }));
+    let mut rec = s.record();
+    for fr in frames(20, 20) {
+        s.step(&mut exec, &fr, &mut rec);
+        let speed = fr.fields[1][0];
+        let (o, why) = rec.outcome[det];
+        assert_eq!(why, None, "gating is the profile's policy, not a degradation");
+        if speed >= 5.0 {
+            assert_eq!(o, Some(Outcome::Ran), "speed {speed}");
+        } else {
+            assert_ne!(o, Some(Outcome::Ran), "speed {speed}");
+        }
+    }
+    assert!(s.state.bank.long.tools[det].gated > 0);
+}

@@ -110,8 +110,14 @@ pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), Stri
             }
             "speed" => dst.push(f.ego_speed),
             "instruction" => dst.extend(f.instruction.iter().map(|&t| t as f32)),
+            "instruction_bow" => {
+                dst.resize(drivingagent_stack::externals::BOW_LEN, 0.0);
+                drivingagent_stack::externals::bag_of_words(&f.instruction, dst);
+            }
             other => {
-                return Err(format!("the stream has no field `{other}` (it has bev, command, speed, instruction)"));
+                return Err(format!(
+                    "the stream has no field `{other}` (it has bev, command, speed, instruction, instruction_bow)"
+                ));
             }
         }
         if dst.len() != info.elements {

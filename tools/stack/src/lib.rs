@@ -9,6 +9,7 @@
 //!
 //! Training data comes from the world's `train` split; evaluation from `val`.
 
+pub mod externals;
 pub mod reference;
 
 use drivingagent_nn::train::{Dataset, Target};
@@ -65,6 +66,8 @@ pub enum TargetKind {
     Detection,
     Occupancy,
     Proposal,
+    /// The long-tail segmenter's 32 × 32 hazard mask.
+    Mask,
 }
 
 fn bev_shape() -> Shape {
@@ -386,7 +389,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
         .collect();
     let (mut bev, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut plan, mut det, mut occ, mut prop) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut plan, mut det, mut occ, mut prop, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for f in &usable {
         bev.extend_from_slice(&f.bev);
         let (c, s) = meta_inputs(f);
@@ -410,6 +413,9 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         p[0] = f.gt.hazard_visible as u8 as f32;
         hazard_grid(&now, &mut p[1..]);
         prop.extend_from_slice(&p);
+        let mut m = vec![0.0f32; externals::MASK_LEN];
+        externals::hazard_mask(&now, &mut m);
+        mask.extend_from_slice(&m);
         let mut o = vec![0.0f32; OCC_LEN];
         for (t, step) in f.gt.objects_future.iter().enumerate() {
             coarse_grid(step, None, &mut o[t * GRID * GRID..(t + 1) * GRID * GRID]);
@@ -425,6 +431,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
                 TargetKind::Detection => (vec![DET_LEN], det.clone()),
                 TargetKind::Occupancy => (vec![OCC_LEN], occ.clone()),
                 TargetKind::Proposal => (vec![PROPOSAL_LEN], prop.clone()),
+                TargetKind::Mask => (vec![externals::MASK_LEN], mask.clone()),
             };
             Target { output, dims, data, weight }
         })
@@ -444,7 +451,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         })
         .collect();
     // Hazards are rare (a few % of frames): weigh them up where they are the target.
-    let weights = if stack.targets.iter().any(|t| t.1 == TargetKind::Proposal) {
+    let weights = if stack.targets.iter().any(|t| matches!(t.1, TargetKind::Proposal | TargetKind::Mask)) {
         usable.iter().map(|f| if f.gt.hazard_visible { 8.0 } else { 1.0 }).collect()
     } else {
         vec![]

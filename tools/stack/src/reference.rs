@@ -21,10 +21,11 @@ use drivingagent_schemas::{
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::{Frame, scene_frames};
 
+use crate::externals::{RULES, instruction_encoder, retrieval, segmenter};
 use crate::{StackDef, ToolPart, longtail, stack_a, stack_b};
 
 /// Fields the sensor stream provides each frame.
-pub const STREAM_FIELDS: [&str; 3] = ["bev", "command", "speed"];
+pub const STREAM_FIELDS: [&str; 4] = ["bev", "command", "speed", "instruction_bow"];
 
 /// How much training: `quick` for CI and tests of the pipeline, full for the numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -76,11 +77,15 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
     let (n_train, cfg) = size.training();
     let frames: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
     let mut out = Vec::new();
-    for def in [stack_a(), stack_b(), longtail()] {
+    for def in [stack_a(), stack_b(), longtail(), segmenter()] {
         let data = crate::dataset(&def, &frames);
         let (weights, report, cache_file) =
             train_cached(&def.graph, &data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
         out.push(TrainedStack { def, weights, report, cache_file });
+    }
+    // The analytic components: hand-set weights, nothing to train.
+    for (def, weights) in [retrieval(), instruction_encoder()] {
+        out.push(TrainedStack { def, weights, report: None, cache_file: PathBuf::new() });
     }
     Ok(out)
 }
@@ -96,8 +101,12 @@ struct ToolCard {
     /// Inputs that may be missing (skipped producer): the tool then reads zeros.
     optional: &'static [&'static str],
     /// How long the main output may be reused (None: current frame only).
-    max_age_ms: Option<f64>,
+    validity: Option<Validity>,
+    /// The activation signal (a field) and threshold: refreshed only while the signal's first
+    /// value reaches the threshold.
+    signal: Option<(&'static str, f64)>,
     note: &'static str,
+    limitation: &'static str,
 }
 
 fn card(tool: &str) -> ToolCard {
@@ -109,8 +118,10 @@ fn card(tool: &str) -> ToolCard {
         purpose: "The feature every later module of its stack reads.",
         capabilities: &["scene_encoding"],
         optional: &[],
-        max_age_ms: None,
+        validity: None,
+        signal: None,
         note: "Cheap; its stack's planner needs it every frame it runs.",
+        limitation: "a small MLP trained on the project's own world, not on nuScenes",
     };
     match tool {
         "henet-backbone" | "diffdrive-backbone" => backbone,
@@ -119,7 +130,7 @@ fn card(tool: &str) -> ToolCard {
             role: "Detects vehicles and pedestrians on a 16 x 16 grid of 4 m cells.",
             purpose: "Tells the planner where agents are now.",
             capabilities: &["detection"],
-            max_age_ms: Some(1500.0),
+            validity: Some(Validity::MaxAgeMs(1500.0)),
             note: "Reusable for up to 3 frames at 2 Hz; staleness costs collisions (see the stack benchmark).",
             ..backbone
         },
@@ -128,7 +139,7 @@ fn card(tool: &str) -> ToolCard {
             role: "Forecasts occupancy of agents for 6 future steps (0.5 s) on the 16 x 16 grid.",
             purpose: "The expensive look-ahead the dense planner reads.",
             capabilities: &["occupancy_forecast"],
-            max_age_ms: Some(1500.0),
+            validity: Some(Validity::MaxAgeMs(1500.0)),
             note: "The most expensive planner module. The planner was trained on detection and occupancy of the same frame: refresh them together (a fresh one beside a stale one reads as motion).",
             ..backbone
         },
@@ -139,8 +150,44 @@ fn card(tool: &str) -> ToolCard {
             role: "Says whether an unusual object (long-tail hazard) is in view, and where on the 16 x 16 grid.",
             purpose: "The VLM's role in the paper: open-set attention for what the closed-set detector misses.",
             capabilities: &["long_tail_proposal"],
-            max_age_ms: Some(1500.0),
+            validity: Some(Validity::MaxAgeMs(1500.0)),
             note: "The slowest tool; an external component no planner reads yet (the design agent's adapters connect it). Runs in the background.",
+            ..backbone
+        },
+        "longtail-segmenter" => ToolCard {
+            kind: ProfileKind::ExternalProfile,
+            hook_point: "post_backbone",
+            execution: ExecutionClass::Async,
+            role: "Segments the unusual object the proposer found: a 32 x 32 mask of 2 m cells.",
+            purpose: "VL-SAM's role in the paper: where exactly the long-tail object is.",
+            capabilities: &["long_tail_segmentation"],
+            validity: Some(Validity::MaxAgeMs(1500.0)),
+            signal: Some(("longtail_proposal", 0.5)),
+            note: "The most expensive tool; useful only when the proposer fired (its activation signal). Background.",
+            ..backbone
+        },
+        "knowledge-retrieval" => ToolCard {
+            kind: ProfileKind::ExternalProfile,
+            hook_point: "post_backbone",
+            execution: ExecutionClass::Async,
+            role: "Retrieves the driving rule that applies to the current zone from an embedded rule base (nearest-neighbour search by dot product).",
+            purpose: "Knowledge retrieval: rules for the zone (lights, limits, closed lanes).",
+            capabilities: &["rule_retrieval"],
+            validity: Some(Validity::MaxAgeMs(3000.0)),
+            note: "Zones change slowly: reusable for seconds.",
+            limitation: "analytic: hand-set zone descriptor and rule embeddings (see tools/stack/src/externals.rs), not learned",
+            ..backbone
+        },
+        "instruction-encoder" => ToolCard {
+            kind: ProfileKind::ExternalProfile,
+            hook_point: "post_backbone",
+            execution: ExecutionClass::Async,
+            role: "Embeds the free-text instruction (its hashed bag of words) into 32 numbers.",
+            purpose: "The language encoder's role: the instruction as a tensor for later adapters.",
+            capabilities: &["instruction_embedding"],
+            validity: Some(Validity::UntilInputsChange),
+            note: "The instruction rarely changes: reuse until it does.",
+            limitation: "analytic: a fixed seeded random projection, not a trained language model",
             ..backbone
         },
         "diffdrive-perception" => ToolCard {
@@ -148,7 +195,7 @@ fn card(tool: &str) -> ToolCard {
             role: "Detects vehicles and pedestrians from the light feature.",
             purpose: "The light stack's perception.",
             capabilities: &["detection"],
-            max_age_ms: Some(1500.0),
+            validity: Some(Validity::MaxAgeMs(1500.0)),
             note: "Reusable for up to 3 frames at 2 Hz.",
             ..backbone
         },
@@ -198,11 +245,14 @@ fn profile_of(def: &StackDef, part: &ToolPart, parameter_count: u64) -> AgentToo
             "Part `{}` of {}'s trained graph, split at its attachment points.",
             part.prefix, def.name
         ),
-        activation_narrative: None,
+        activation_narrative: (part.tool == "knowledge-retrieval").then(|| {
+            let rules: Vec<String> = RULES.iter().enumerate().map(|(i, r)| format!("{i}: {}", r.0)).collect();
+            format!("Output `scores` ranks the rule base: {}.", rules.join("; "))
+        }),
         activation_policy: ActivationPolicy {
-            signal: "always".into(),
+            signal: c.signal.map_or("always", |s| s.0).into(),
             default_mode: ToolMode::Refresh,
-            default_threshold: 0.0,
+            default_threshold: c.signal.map_or(0.0, |s| s.1),
         },
         planning_phases: vec![if c.hook_point == "pre_planning" { "planning" } else { "perception" }.into()],
         inputs: ProfileInputs {
@@ -226,19 +276,16 @@ fn profile_of(def: &StackDef, part: &ToolPart, parameter_count: u64) -> AgentToo
         },
         scheduler_note: c.note.into(),
         claim_alignment: None,
-        limitations: vec!["a small MLP trained on the project's own world, not on nuScenes".into()],
+        limitations: vec![c.limitation.into()],
         model: Some(ModelBinding { path: format!("../models/{}.onnx", part.tool), inputs, outputs }),
-        validity: c
-            .max_age_ms
-            .map(|ms| vec![OutputValidity { field: output_key, rule: Validity::MaxAgeMs(ms) }])
-            .unwrap_or_default(),
+        validity: c.validity.map(|rule| vec![OutputValidity { field: output_key, rule }]).unwrap_or_default(),
     }
 }
 
 /// The paper's A100 latencies (appendix table) under this stack's tool names: the timing regime
 /// theoretical mode charges by default. Not measured here; `drivingagent profile` measures this
 /// machine's table.
-pub const A100_MS: [(&str, f64); 8] = [
+pub const A100_MS: [(&str, f64); 11] = [
     ("henet-backbone", 11.85),
     ("henet-detection", 41.85),
     ("henet-occupancy", 164.43),
@@ -247,6 +294,10 @@ pub const A100_MS: [(&str, f64); 8] = [
     ("diffdrive-perception", 76.89),
     ("diffdrive-planner", 33.34),
     ("longtail-proposer", 446.44),
+    ("longtail-segmenter", 1095.89),
+    ("knowledge-retrieval", 82.70),
+    // Not in the paper's table (its language encoders are folded into other modules); set here.
+    ("instruction-encoder", 5.0),
 ];
 
 fn write(path: &Path, header: &str, text: &str) -> Result<(), String> {

@@ -23,7 +23,10 @@ fn the_reference_stack_validates_against_its_models() {
             "diffdrive-backbone",
             "diffdrive-perception",
             "diffdrive-planner",
-            "longtail-proposer"
+            "longtail-proposer",
+            "longtail-segmenter",
+            "knowledge-retrieval",
+            "instruction-encoder"
         ]
     );
     let occ = loaded.profile("henet-occupancy").unwrap();
@@ -32,6 +35,14 @@ fn the_reference_stack_validates_against_its_models() {
     let proposer = loaded.profile("longtail-proposer").unwrap();
     assert_eq!(proposer.runtime_contract.execution_class, ExecutionClass::Async);
     assert_eq!(proposer.kind, drivingagent_schemas::ProfileKind::ExternalProfile);
+    let seg = loaded.profile("longtail-segmenter").unwrap();
+    assert_eq!(
+        (seg.activation_policy.signal.as_str(), seg.activation_policy.default_threshold),
+        ("longtail_proposal", 0.5)
+    );
+    assert_eq!(seg.inputs.required_cache_fields, ["bev", "longtail_proposal"]);
+    let enc = loaded.profile("instruction-encoder").unwrap();
+    assert_eq!(enc.validity[0].rule, drivingagent_schemas::Validity::UntilInputsChange);
     let planner = loaded.profile("henet-planner").unwrap();
     assert_eq!(planner.inputs.optional_cache_fields, ["henet_det_grid", "henet_occ_grid"]);
     assert_eq!(loaded.stack.value.scheduler.control_outputs, ["henet_trajectory", "diffdrive_trajectory"]);
