@@ -7,7 +7,6 @@ use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
 
 use crate::bank::{LongTerm, ShortTerm};
 use crate::graph::Graph;
-use crate::plan::predicted_frame_ms;
 
 /// What a policy reads when asked for a plan.
 pub struct PolicyContext<'a> {
@@ -238,9 +237,21 @@ impl ZeroShot {
             optional.remove(k);
         }
         for &t in &g.externals() {
-            let spare = budget - predicted_frame_ms(g, &actions);
+            // Only if what it needs runs too (a plan must not refresh a tool whose required
+            // input comes from a skipped one).
+            let fed = g.tools[t]
+                .inputs
+                .iter()
+                .filter(|i| !i.optional)
+                .all(|i| g.fields[i.field].producer.is_none_or(|p| actions[p] != Action::Skip));
+            if !fed {
+                continue;
+            }
+            let spare = budget - crate::plan::predicted_frame_ms_open(g, &actions, Some(cx.long));
             if spare > 0.0 {
-                let p = (g.tools[t].latency_ms / spare).ceil().max(1.0) as u32;
+                // A gated tool costs only when its signal lets it through.
+                let cost = g.tools[t].latency_ms * crate::plan::open_rate(g, cx.long, t);
+                let p = (cost / spare).ceil().max(1.0) as u32;
                 actions[t] = Action::Refresh { period_frames: p };
             }
         }

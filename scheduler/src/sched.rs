@@ -21,7 +21,7 @@ use drivingagent_schemas::profile::{ExecutionClass, Validity};
 use crate::bank::MemoryBank;
 use crate::exec::{Executor, Landed, Now};
 use crate::graph::Graph;
-use crate::plan::{ResolvedPlan, predicted_fps};
+use crate::plan::ResolvedPlan;
 use crate::policy::{PlanPolicy, PolicyContext, Reply};
 
 /// One frame of the stream, its fields in the graph's stream order.
@@ -500,7 +500,7 @@ impl Scheduler {
         // 7. The FPS calculator and the measured rate, into short-term memory.
         let bank = &mut self.state.bank;
         let (wt, wm) = bank.push_frame_latency(rec.theoretical_ms, rec.measured_ms);
-        let predicted = predicted_fps(&g, &bank.long.active);
+        let predicted = crate::plan::predicted_fps_open(&g, &bank.long.active, &bank.long);
         let s = &mut bank.short;
         s.predicted_fps = predicted;
         // Theoretical mode measures what the latency table charged; kernel mode the workers.

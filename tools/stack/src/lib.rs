@@ -436,10 +436,12 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
             Target { output, dims, data, weight }
         })
         .collect();
+    // The segmenter is trained on the ground-truth proposal (what a perfect proposer says).
     let mut available = vec![
         ("bev", (vec![BEV_CHANNELS, BEV_SIZE, BEV_SIZE], bev)),
         ("command", (vec![3], cmd)),
         ("speed", (vec![1], speed)),
+        ("proposal", (vec![PROPOSAL_LEN], prop)),
     ];
     let inputs = stack
         .graph

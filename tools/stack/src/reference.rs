@@ -41,7 +41,7 @@ impl Size {
     /// the same training cache.
     pub fn training(self) -> (usize, TrainConfig) {
         let (scenes, steps) = match self {
-            Size::Smoke => (2, 10),
+            Size::Smoke => (1, 3),
             Size::Quick => (20, 300),
             Size::Full => (80, 1000),
         };
