@@ -108,38 +108,40 @@ impl PlanPolicy for AllOn {
     }
 }
 
-/// Slow tools at one fixed period derived from the FPS requirement (DriveVLM-Dual /
-/// AsyncDriver style): the planner's essential chain every frame, every other tool of its
-/// family and every external at the period that fits the rest of the budget.
+/// Slow tools at fixed periods derived from the FPS requirement (DriveVLM-Dual / AsyncDriver
+/// style): the planner's essential chain every frame; every other tool of its family and every
+/// external gets an equal share of the budget left, so its period is `ceil(latency / share)`
+/// (skipped beyond `max_period`, or when what it needs is skipped). Blind to context, validity
+/// and which tools belong together.
 pub struct FixedRate;
 
-/// Periods from a budget: the essentials of `family` at 1, the others at one common period.
+/// Periods from a budget: the essentials of `family` at 1, each other tool at its share.
 pub fn fixed_rate_actions(g: &Graph, family: usize, budget_ms: f64, max_period: u32) -> Vec<Action> {
     let control = g.control[family];
     let essential = g.essential(control);
     let slow: Vec<usize> =
         g.families[family].iter().copied().filter(|t| !essential.contains(t)).chain(g.externals()).collect();
     let left = budget_ms - cost(g, &essential);
-    let slow_cost = cost(g, &slow);
-    let period = if slow_cost <= 0.0 {
-        Some(1)
-    } else if left <= 0.0 {
-        None
-    } else {
-        let p = (slow_cost / left).ceil().max(1.0) as u32;
-        (p <= max_period).then_some(p)
-    };
-    (0..g.tools.len())
-        .map(|t| {
-            if essential.contains(&t) {
-                Action::Refresh { period_frames: 1 }
-            } else if slow.contains(&t) {
-                period.map_or(Action::Skip, |p| Action::Refresh { period_frames: p })
-            } else {
-                Action::Skip
-            }
-        })
-        .collect()
+    let share = if slow.is_empty() { 0.0 } else { left / slow.len() as f64 };
+    let mut actions = vec![Action::Skip; g.tools.len()];
+    for &t in &essential {
+        actions[t] = Action::Refresh { period_frames: 1 };
+    }
+    for &t in &g.order {
+        if !slow.contains(&t) || share <= 0.0 {
+            continue;
+        }
+        let fed = g.tools[t]
+            .inputs
+            .iter()
+            .filter(|i| !i.optional)
+            .all(|i| g.fields[i.field].producer.is_none_or(|p| actions[p] != Action::Skip));
+        let p = (g.tools[t].latency_ms / share).ceil().max(1.0) as u32;
+        if fed && p <= max_period {
+            actions[t] = Action::Refresh { period_frames: p };
+        }
+    }
+    actions
 }
 
 impl PlanPolicy for FixedRate {
@@ -149,7 +151,7 @@ impl PlanPolicy for FixedRate {
     fn request(&mut self, cx: &PolicyContext) -> Reply {
         let budget = 1000.0 / cx.fps_requirement;
         let family = choose_family(cx.g, budget);
-        let actions = fixed_rate_actions(cx.g, family, budget, 8);
+        let actions = fixed_rate_actions(cx.g, family, budget, 16);
         Reply::Plan(plan_of(cx.g, cx, &actions, format!("fixed periods for {budget:.1} ms per frame")))
     }
     fn stats(&self) -> PolicyStats {
