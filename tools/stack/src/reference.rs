@@ -79,6 +79,12 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
     let mut out = Vec::new();
     for def in [stack_a(), stack_b(), longtail(), segmenter()] {
         let data = crate::dataset(&def, &frames);
+        // Quick: the external components (wide layers over the full BEV, read by no planner)
+        // get a third of the steps; the planners' sizes match the quality benchmark's.
+        let mut cfg = cfg.clone();
+        if size == Size::Quick && def.name == "longtail" {
+            cfg.steps /= 3;
+        }
         let (weights, report, cache_file) =
             train_cached(&def.graph, &data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
         out.push(TrainedStack { def, weights, report, cache_file });
