@@ -252,6 +252,7 @@ impl Kernel {
         avail: &[bool],
     ) -> Result<Ticket, CallError> {
         let t = &g.tools[tool];
+        // A fixed array (no allocation per call); only the first `t.inputs.len()` are sent.
         let placeholder = Input::Published { sequence: 0, tensor: 0 };
         let mut inputs = [placeholder; drivingagent_runtime::protocol::MAX_INPUTS];
         for (k, i) in t.inputs.iter().enumerate() {

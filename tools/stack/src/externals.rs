@@ -102,20 +102,7 @@ pub fn segmenter() -> StackDef {
 
 /// The 32 × 32 hazard mask target (ego frame).
 pub fn hazard_mask(boxes: &[FutureBox], out: &mut [f32]) {
-    for bx in boxes.iter().filter(|b| matches!(b.class, Class::Hazard(_))) {
-        for r in 0..MASK_SIDE {
-            for c in 0..MASK_SIDE {
-                let hit = (0..4).any(|k| {
-                    let x = -32.0 + r as f64 * 2.0 + 0.5 + (k / 2) as f64;
-                    let y = -32.0 + c as f64 * 2.0 + 0.5 + (k % 2) as f64;
-                    bx.bbox.contains(x, y)
-                });
-                if hit {
-                    out[r * MASK_SIDE + c] = 1.0;
-                }
-            }
-        }
-    }
+    crate::rasterize(boxes.iter().filter(|b| matches!(b.class, Class::Hazard(_))), 64 / MASK_SIDE, out);
 }
 
 /// Knowledge retrieval with its hand-set weights.

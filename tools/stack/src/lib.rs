@@ -321,16 +321,24 @@ pub fn longtail() -> StackDef {
 
 /// Coarse grid of long-tail hazards (ego frame), like [`coarse_grid`] for the closed set.
 pub fn hazard_grid(boxes: &[FutureBox], out: &mut [f32]) {
-    for bx in boxes.iter().filter(|b| matches!(b.class, Class::Hazard(_))) {
-        for r in 0..GRID {
-            for c in 0..GRID {
-                let hit = (0..16).any(|k| {
-                    let x = -32.0 + r as f64 * 4.0 + 0.5 + (k / 4) as f64;
-                    let y = -32.0 + c as f64 * 4.0 + 0.5 + (k % 4) as f64;
+    rasterize(boxes.iter().filter(|b| matches!(b.class, Class::Hazard(_))), 4, out);
+}
+
+/// Mark the cells of a square grid over ±32 m (ego frame) that any box covers: cells of
+/// `cell_m` metres, a cell is hit when any of its `cell_m × cell_m` sample points (1 m apart,
+/// 0.5 m in from its corner) lies in a box. `out` holds `(64 / cell_m)²` cells, row-major.
+pub fn rasterize<'a>(boxes: impl Iterator<Item = &'a FutureBox>, cell_m: usize, out: &mut [f32]) {
+    let side = 64 / cell_m;
+    for bx in boxes {
+        for r in 0..side {
+            for c in 0..side {
+                let hit = (0..cell_m * cell_m).any(|k| {
+                    let x = -32.0 + (r * cell_m) as f64 + 0.5 + (k / cell_m) as f64;
+                    let y = -32.0 + (c * cell_m) as f64 + 0.5 + (k % cell_m) as f64;
                     bx.bbox.contains(x, y)
                 });
                 if hit {
-                    out[r * GRID + c] = 1.0;
+                    out[r * side + c] = 1.0;
                 }
             }
         }
@@ -355,23 +363,11 @@ impl StackDef {
 /// Coarse occupancy of vehicle and pedestrian boxes (ego frame) on a 16 × 16 grid of 4 m cells:
 /// a cell is occupied when any of its 4 × 4 sample points lies in a box.
 pub fn coarse_grid(boxes: &[FutureBox], class: Option<Class>, out: &mut [f32]) {
-    for bx in boxes.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
-        if class.is_some_and(|c| c != bx.class) {
-            continue;
-        }
-        for r in 0..GRID {
-            for c in 0..GRID {
-                let hit = (0..16).any(|k| {
-                    let x = -32.0 + r as f64 * 4.0 + 0.5 + (k / 4) as f64;
-                    let y = -32.0 + c as f64 * 4.0 + 0.5 + (k % 4) as f64;
-                    bx.bbox.contains(x, y)
-                });
-                if hit {
-                    out[r * GRID + c] = 1.0;
-                }
-            }
-        }
-    }
+    let selected = boxes
+        .iter()
+        .filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian))
+        .filter(|b| class.is_none_or(|c| c == b.class));
+    rasterize(selected, 4, out);
 }
 
 /// The non-sensor inputs of a frame: command one-hot, speed in m/s (unscaled, so that the
