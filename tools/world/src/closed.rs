@@ -39,7 +39,7 @@ pub fn run_closed_loop(spec: &SceneSpec, planner: &mut dyn FnMut(&Frame) -> Vec<
             scene: spec.token(),
             index: i,
             event_time_ns: event_time_ns(spec.index, i),
-            bev: render_bev(spec, &snap, &mut rng),
+            bev: render_bev(spec, &snap, i.checked_sub(1).map(|p| &history[p]), &mut rng),
             instruction: tokenize(&text),
             instruction_text: text,
             ego_speed: snap.ego_v as f32,

@@ -108,8 +108,16 @@ fn paint_box(bev: &mut [f32], ch: usize, b: &Box2, value: impl Fn(usize, usize) 
     }
 }
 
+/// Intensity of an object's position one keyframe (0.5 s) earlier, in the ego frame of now.
+pub const TRAIL: f32 = 0.5;
+
 /// Render the BEV raster of a snapshot, with sensor noise and occlusion drawn from `rng`.
-pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, rng: &mut Rng) -> Vec<f32> {
+///
+/// Like the temporal fusion of a real BEV encoder, the raster carries motion: each vehicle and
+/// pedestrian is painted at 1.0 where it is and at [`TRAIL`] where it was at `prev` (the keyframe
+/// before, transformed into the ego frame of now, so the static world does not move). Without it
+/// the speed of other agents is invisible in one frame and no forecast can beat "they stay put".
+pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, prev: Option<&Snapshot>, rng: &mut Rng) -> Vec<f32> {
     let mut bev = vec![0.0f32; BEV_CHANNELS * BEV_SIZE * BEV_SIZE];
     let ego = snap.ego;
     // Road, route centre line, zones: sample the route around the ego.
@@ -153,6 +161,14 @@ pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, rng: &mut Rng) -> Vec<f32> 
                 bev[idx(channel::LIGHT, r, c)] = v;
             }
             d += BEV_RES / 2.0;
+        }
+    }
+    for o in prev.map_or(&[][..], |p| &p.objects[..]) {
+        let b = o.bbox.in_frame(&ego);
+        match o.class {
+            Class::Vehicle => paint_box(&mut bev, channel::VEHICLE, &b, |_, _| TRAIL),
+            Class::Pedestrian => paint_box(&mut bev, channel::PEDESTRIAN, &b, |_, _| TRAIL),
+            Class::Hazard(_) => {}
         }
     }
     for o in &snap.objects {
@@ -232,7 +248,7 @@ pub fn scene_frames(spec: &SceneSpec) -> Vec<Frame> {
                 scene: spec.token(),
                 index: i,
                 event_time_ns: event_time_ns(spec.index, i),
-                bev: render_bev(spec, &snaps[i], &mut rng),
+                bev: render_bev(spec, &snaps[i], i.checked_sub(1).map(|p| &snaps[p]), &mut rng),
                 instruction: tokenize(&text),
                 instruction_text: text,
                 ego_speed: snaps[i].ego_v as f32,

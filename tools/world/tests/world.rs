@@ -92,7 +92,7 @@ fn long_tail_hazards_are_in_the_sensor_but_not_in_the_closed_set_channels() {
             // walk over it in the full scene, so render it alone to check).
             let mut alone = f.gt.snapshot.clone();
             alone.objects.retain(|o| matches!(o.class, Class::Hazard(_)));
-            let bev = render_bev(&spec, &alone, &mut Rng::new(1));
+            let bev = render_bev(&spec, &alone, None, &mut Rng::new(1));
             let (v, p) = (at(&bev, channel::VEHICLE), at(&bev, channel::PEDESTRIAN));
             assert!(v < 0.3 && p < 0.3, "a hazard is drawn as a known class: vehicle {v}, pedestrian {p}");
         }
