@@ -222,6 +222,32 @@ pub struct TrainReport {
     pub initial_held_out_loss: f64,
 }
 
+/// candle allocates a fresh buffer for every intermediate tensor (AdamW alone makes about ten per
+/// parameter tensor and step). glibc serves buffers above its mmap threshold with `mmap` and
+/// returns them with `munmap`, so each step page-faults its whole working set in again: for
+/// stack A (2.8 M parameters) that was half the training time. Keep freed memory in the heap.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; it is safe to call at any time.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+/// The learning rate at `step`: a linear warm-up over the first 5 % of the steps, then a cosine
+/// decay to 2 % of `cfg.lr` at the last step. A constant rate leaves the weights wherever the
+/// last noisy batches put them; the decay lets the run settle.
+pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
+    let warm = (cfg.steps / 20).max(1);
+    if step < warm {
+        return cfg.lr * (step + 1) as f64 / warm as f64;
+    }
+    let p = (step - warm) as f64 / (cfg.steps - warm).max(1) as f64;
+    let floor = 0.02;
+    cfg.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
+}
+
 fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Result<Tensor, candle_core::Error> {
     let d = (pred - target)?.sqr()?;
     let per_sample = d.flatten_from(1)?.mean(1)?;
@@ -256,6 +282,7 @@ pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result
         Ok(total / rows.len() as f64)
     };
     let initial_held_out_loss = eval(model, held)?;
+    keep_freed_memory();
     let mut opt =
         AdamW::new(model.vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() }).map_err(&e)?;
     let bar =
@@ -268,6 +295,7 @@ pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result
     bar.set_prefix(name.clone());
     let mut last = f64::NAN;
     for step in 0..cfg.steps {
+        opt.set_learning_rate(learning_rate(cfg, step));
         let rows: Vec<usize> = (0..cfg.batch.min(train_rows.len()))
             .map(|_| train_rows[(rng.next() % train_rows.len() as u64) as usize])
             .collect();
@@ -294,10 +322,25 @@ pub fn train_cached(
     cfg: &TrainConfig,
     cache_dir: &Path,
 ) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
+    train_cached_from(def, &def.init_weights(cfg.seed), data, cfg, cache_dir)
+}
+
+/// [`train_cached`] from given initial weights (part of the cache key).
+pub fn train_cached_from(
+    def: &ModelDef,
+    init: &Weights,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    cache_dir: &Path,
+) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
     let mut h = Sha256::new();
     h.update(format!("{def:?}"));
+    for (k, v) in init {
+        h.update(k);
+        h.update(bytemuck_f32(v));
+    }
     h.update(data.fingerprint());
-    h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out)));
+    h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out, "warm-up + cosine")));
     let key = format!("{:x}", h.finalize());
     let path = cache_dir.join(format!("{}-{}.safetensors", def.name, &key[..16]));
     let e = cerr(&def.name);
@@ -317,7 +360,7 @@ pub fn train_cached(
             .collect::<Result<_, NnError>>()?;
         return Ok((weights, None, path));
     }
-    let mut model = Trainable::new(def.clone(), &def.init_weights(cfg.seed))?;
+    let mut model = Trainable::new(def.clone(), init)?;
     let report = train(&mut model, data, cfg)?;
     std::fs::create_dir_all(cache_dir)
         .map_err(|source| NnError::Write { path: cache_dir.display().to_string(), source })?;
