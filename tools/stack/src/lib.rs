@@ -74,8 +74,10 @@ fn bev_shape() -> Shape {
     sh(&[BEV_CHANNELS as u64, BEV_SIZE as u64, BEV_SIZE as u64])
 }
 
-/// Stack A, dense: a 4× pooled backbone, a detection head on its feature, a wide occupancy
-/// head predicting 6 future occupancy grids (the expensive tool), and a planner reading
+/// Stack A, dense: an 8× pooled backbone (the cheap per-frame summary), a detection head on its
+/// feature, an occupancy head that reads the BEV at 2 m resolution through a wide layer and
+/// forecasts 6 future occupancy grids (the expensive tool: the only one that sees the scene at
+/// that resolution, so what it adds the planner cannot get elsewhere), and a planner reading
 /// everything.
 pub fn stack_a() -> StackDef {
     let feat = 128u64;
@@ -87,11 +89,11 @@ pub fn stack_a() -> StackDef {
             ("speed".into(), DType::F32, sh(&[1])),
         ],
         nodes: vec![
-            node("backbone.pool", Op::AvgPool { k: 4 }, &["bev"], "backbone/pooled"),
+            node("backbone.pool", Op::AvgPool { k: 8 }, &["bev"], "backbone/pooled"),
             node("backbone.flat", Op::Flatten { axis: 1 }, &["backbone/pooled"], "backbone/flat"),
             node(
                 "backbone.fc",
-                Op::Linear { in_features: 2048, out_features: feat as usize },
+                Op::Linear { in_features: 512, out_features: feat as usize },
                 &["backbone/flat"],
                 "backbone/h",
             ),
@@ -110,18 +112,18 @@ pub fn stack_a() -> StackDef {
                 "detection/logits",
             ),
             node("detection.sig", Op::Sigmoid, &["detection/logits"], "det_grid"),
-            node("occupancy.pool", Op::AvgPool { k: 4 }, &["bev"], "occupancy/pooled"),
+            node("occupancy.pool", Op::AvgPool { k: 2 }, &["bev"], "occupancy/pooled"),
             node("occupancy.flat", Op::Flatten { axis: 1 }, &["occupancy/pooled"], "occupancy/flat"),
             node(
                 "occupancy.fc1",
-                Op::Linear { in_features: 2048, out_features: 512 },
+                Op::Linear { in_features: 8192, out_features: 256 },
                 &["occupancy/flat"],
                 "occupancy/h",
             ),
             node("occupancy.act", Op::Relu, &["occupancy/h"], "occupancy/a"),
             node(
                 "occupancy.fc2",
-                Op::Linear { in_features: 512, out_features: OCC_LEN },
+                Op::Linear { in_features: 256, out_features: OCC_LEN },
                 &["occupancy/a"],
                 "occupancy/logits",
             ),
@@ -346,6 +348,24 @@ pub fn rasterize<'a>(boxes: impl Iterator<Item = &'a FutureBox>, cell_m: usize, 
 }
 
 impl StackDef {
+    /// Initial weights: random, except that a planner starts as constant-velocity extrapolation
+    /// (its kinematic path maps the speed to `0.5 s × step` ahead, straight on) with a residual
+    /// a tenth of the random size. Training then spends its steps on what the scene adds to
+    /// that, not on rediscovering `x = v·t`.
+    pub fn init_weights(&self, seed: u64) -> Weights {
+        let mut w = self.graph.init_weights(seed);
+        if let Some(kin) = w.get_mut("planner.kin.weight") {
+            for (i, v) in kin.iter_mut().enumerate() {
+                *v = if i % 2 == 0 { 0.5 * (i / 2 + 1) as f32 } else { 0.0 };
+            }
+            w.get_mut("planner.kin.bias").into_iter().flatten().for_each(|b| *b = 0.0);
+            for name in ["planner.fc2.weight", "planner.fc2.bias"] {
+                w.get_mut(name).into_iter().flatten().for_each(|x| *x *= 0.1);
+            }
+        }
+        w
+    }
+
     /// The model of one tool: its part of the graph, with the graph's weights.
     pub fn tool_model(&self, part: &ToolPart, weights: &Weights) -> (ModelDef, Weights) {
         let def = ModelDef {

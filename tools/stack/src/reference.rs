@@ -12,7 +12,7 @@
 
 use std::path::{Path, PathBuf};
 
-use drivingagent_nn::train::{TrainConfig, TrainReport, train_cached};
+use drivingagent_nn::train::{TrainConfig, TrainReport, train_cached_from};
 use drivingagent_schemas::blueprint::{AttachmentPoint, Blueprint, CacheField, Module};
 use drivingagent_schemas::profile::*;
 use drivingagent_schemas::{
@@ -43,7 +43,7 @@ impl Size {
         let (scenes, steps) = match self {
             Size::Smoke => (1, 3),
             Size::Quick => (20, 300),
-            Size::Full => (80, 1000),
+            Size::Full => (300, 3000),
         };
         (scenes, TrainConfig { steps, batch: 32, lr: 3e-3, seed: 7, held_out: 0.1, progress: self != Size::Smoke })
     }
@@ -79,14 +79,15 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
     let mut out = Vec::new();
     for def in [stack_a(), stack_b(), longtail(), segmenter()] {
         let data = crate::dataset(&def, &frames);
-        // Quick: the external components (wide layers over the full BEV, read by no planner)
-        // get a third of the steps; the planners' sizes match the quality benchmark's.
+        // The external components (wide layers over the full BEV, read by no planner) get a
+        // third of the steps; the planners' sizes match the quality benchmark's.
         let mut cfg = cfg.clone();
-        if size == Size::Quick && def.name == "longtail" {
-            cfg.steps /= 3;
+        if def.name == "longtail" {
+            cfg.steps = (cfg.steps / 3).max(1);
         }
         let (weights, report, cache_file) =
-            train_cached(&def.graph, &data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
+            train_cached_from(&def.graph, &def.init_weights(cfg.seed), &data, &cfg, cache)
+                .map_err(|e| format!("training {}: {e}", def.name))?;
         out.push(TrainedStack { def, weights, report, cache_file });
     }
     // The analytic components: hand-set weights, nothing to train.
