@@ -45,6 +45,8 @@ fn iterations(bytes: usize, quick: bool) -> usize {
 enum Mode {
     Spin,
     Block,
+    /// The defaults: spin 50 µs; the client blocks until shortly before the expected reply.
+    Adaptive,
 }
 
 impl Mode {
@@ -52,6 +54,7 @@ impl Mode {
         match self {
             Mode::Spin => "spin",
             Mode::Block => "blocking",
+            Mode::Adaptive => "adaptive",
         }
     }
 }
@@ -140,7 +143,11 @@ struct Running {
 
 fn start(dir: &Path, name: &str, tools: &[ToolDef], mode: Mode, log: &mut String) -> Result<Running> {
     let (_, worker_cores) = cores();
-    let spin_us = if mode == Mode::Spin { 2_000_000 } else { 0 };
+    let spin_us = match mode {
+        Mode::Spin => 2_000_000,
+        Mode::Block => 0,
+        Mode::Adaptive => 50,
+    };
     let opts = StackOpts { spin_us, cpu_pin: worker_cores, ..Default::default() };
     let path = write_stack(dir, name, tools, &opts)?;
     let stack = load_stack(&path, None).map_err(|d| anyhow!("{d}"))?;
@@ -154,8 +161,12 @@ fn start(dir: &Path, name: &str, tools: &[ToolDef], mode: Mode, log: &mut String
     )
     .map_err(|e| anyhow!(e))?;
     sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
-    let spin = if mode == Mode::Spin { Duration::from_secs(2) } else { Duration::ZERO };
-    let mut client = Client::connect(&stack, ClientSettings { spin, max_in_flight: 8 })?;
+    let settings = match mode {
+        Mode::Spin => ClientSettings { spin: Duration::from_secs(2), ..Default::default() },
+        Mode::Block => ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() },
+        Mode::Adaptive => ClientSettings::default(),
+    };
+    let mut client = Client::connect(&stack, settings)?;
     client.wait_ready(Duration::from_secs(30))?;
     log.push_str(&lines.borrow());
     Ok(Running { sup, client, dir: dir.to_path_buf() })
@@ -337,7 +348,7 @@ pub fn run(opts: &Opts) -> Result<()> {
     let mut log = String::new();
     let mut rows = Vec::new();
     // Each phase runs alone, so that no spinning peer steals the core of the one measured.
-    for mode in [Mode::Spin, Mode::Block] {
+    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
         for kind in [Kind::ReduceSum, Kind::Relu] {
             eprintln!("transport: {} {}", mode.name(), kind.name());
             let dir = tmp.path().join(format!("{}-{}", mode.name(), kind.name()));
@@ -359,12 +370,14 @@ pub fn run(opts: &Opts) -> Result<()> {
             drop(run);
 
             let id = format!("{}-{}-{}", std::process::id(), mode.name(), kind.name());
-            let mut echo_args = vec!["echo", "--id", &id, "--mode", mode.name()];
+            // The bare peer only spins or blocks; the adaptive client waits in the blocking regime.
+            let bare_mode = if mode == Mode::Spin { "spin" } else { "blocking" };
+            let mut echo_args = vec!["echo", "--id", &id, "--mode", bare_mode];
             if kind == Kind::Relu {
                 echo_args.push("--full-reply");
             }
             let mut echo = spawn_peer(&echo_args, &worker_cores)?;
-            let mut bare = BareClient::connect(&id, mode == Mode::Block)?;
+            let mut bare = BareClient::connect(&id, mode != Mode::Spin)?;
             for (k, bytes) in SIZES.into_iter().enumerate() {
                 let delay = Duration::from_nanos((rows[first + k].inproc.p50 * 1e3) as u64);
                 let (b, bw, bd) = measure_bare(&mut bare, bytes, opts.quick, delay)?;
@@ -452,8 +465,9 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
 **in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call. \
 **bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up). \
 **socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
+**Modes**: *spin* = client and worker spin for every message; *blocking* = both block on iceoryx2 events at once (no spinning); *adaptive* = the stack's defaults: the worker spins 50 µs before it blocks, the client blocks until shortly before the reply it expects (from the tool's last service times and the measured lateness of a timed wake-up), then spins 50 µs plus an eighth of the expected time; its bare comparison is the blocking ping-pong. \
 **output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
-    for mode in [Mode::Spin, Mode::Block] {
+    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
         md += &format!("### {} mode\n\n", mode.name());
         md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, waiting | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows.iter().filter(|r| r.mode == mode) {
@@ -483,7 +497,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     // Targets, judged on this run's numbers.
     md += "### Targets (this run)\n\n| target | measured | verdict |\n|---|---|---|\n";
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
-    for mode in [Mode::Spin, Mode::Block] {
+    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
         let rs: Vec<&Row> = rows.iter().filter(|r| r.mode == mode && r.kind == Kind::ReduceSum).collect();
         for (what, f) in
             [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)]
@@ -575,7 +589,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
         md += "\n";
     }
     // Plot: round trip vs payload.
-    for mode in [Mode::Spin, Mode::Block] {
+    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
         let mut series = Vec::new();
         for kind in [Kind::ReduceSum, Kind::Relu] {
             let pts = |f: &dyn Fn(&Row) -> f64| -> Vec<(f64, f64)> {

@@ -225,8 +225,11 @@ impl Kernel {
     /// Connect to a running stack (`drivingagent up`). `timeout_factor` × the latency-table
     /// value (at least 200 ms) is each call's deadline.
     pub fn connect(stack: &LoadedStack, g: &Graph, spin: Duration) -> Result<Kernel, SchedError> {
-        let client = Client::connect(stack, drivingagent_runtime::ClientSettings { spin, max_in_flight: 2 })
-            .map_err(|e| SchedError::Transport(e.to_string()))?;
+        let client = Client::connect(
+            stack,
+            drivingagent_runtime::ClientSettings { spin, max_in_flight: 2, ..Default::default() },
+        )
+        .map_err(|e| SchedError::Transport(e.to_string()))?;
         let index = g
             .tools
             .iter()

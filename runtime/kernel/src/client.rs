@@ -88,11 +88,14 @@ pub struct ClientSettings {
     pub spin: Duration,
     /// Most calls in flight per tool.
     pub max_in_flight: usize,
+    /// Block only until shortly before the reply is expected (from the tool's last service
+    /// times), then spin for it (see [`Client::wait`]); off: spin `spin`, then block.
+    pub wake_before_reply: bool,
 }
 
 impl Default for ClientSettings {
     fn default() -> Self {
-        ClientSettings { spin: Duration::from_micros(50), max_in_flight: 8 }
+        ClientSettings { spin: Duration::from_micros(50), max_in_flight: 8, wake_before_reply: true }
     }
 }
 
@@ -113,6 +116,9 @@ struct ToolHandle {
     wake: Notifier<ipc::Svc>,
     health_sub: MsgSubscriber<Health>,
     health: Option<Health>,
+    /// Running estimate of the worker's service time (ns; 0 until the first reply): how long
+    /// `wait` may block before it starts to spin.
+    expected_ns: u64,
 }
 
 /// Counters a benchmark or the scheduler's log reads.
@@ -135,6 +141,8 @@ pub struct Client {
     pending: Vec<Pending>,
     next_request: u64,
     settings: ClientSettings,
+    /// Running estimate of how late a timed wake-up returns (ns), for `wait`.
+    wake_late_ns: u64,
     pub stats: ClientStats,
 }
 
@@ -165,6 +173,7 @@ impl Client {
                 wake: ipc::notifier(&node, &names.worker_wake(&prof.name)).map_err(terr)?,
                 health_sub: MsgSubscriber::open(&node, &names.health(&prof.name), 4, 1).map_err(terr)?,
                 health: None,
+                expected_ns: 0,
             });
         }
         let listener = ipc::listener(&node, &names.client_wake()).map_err(terr)?;
@@ -175,6 +184,7 @@ impl Client {
             pending: Vec::new(),
             next_request: 1,
             settings,
+            wake_late_ns: 0,
             stats: ClientStats::default(),
         })
     }
@@ -380,28 +390,54 @@ impl Client {
         Some(r)
     }
 
-    /// Wait for a call: spin for the configured time, then block on the wake-up event.
+    /// Wait for a call. A wake-up from a blocked wait costs tens of microseconds, a spin a
+    /// microsecond or two, and a call of a known tool takes about as long as its last ones: so
+    /// `wait` blocks (woken early if the reply comes) until shortly before the expected
+    /// completion, then spins until the expected time plus the configured spin and a margin of an
+    /// eighth of the expected time, then blocks again in 5 ms slices (deadlines and dead workers are noticed
+    /// between them). Short calls never block; long ones burn about `spin + expected/8` of CPU.
     pub fn wait(&mut self, ticket: &Ticket) -> Result<CallOutput, CallError> {
-        if !self.pending.iter().any(|p| p.ticket == *ticket) {
+        let Some(p) = self.pending.iter().find(|p| p.ticket == *ticket) else {
             return Err(CallError::BadCommand {
                 tool: self.tools[ticket.tool].name.clone(),
                 message: "unknown ticket".into(),
             });
-        }
+        };
+        let submitted = p.deadline - p.timeout;
+        let expected = if self.settings.wake_before_reply {
+            Duration::from_nanos(self.tools[ticket.tool].expected_ns)
+        } else {
+            Duration::ZERO
+        };
+        let spin = self.settings.spin + expected / 8;
+        let (ti, rid) = (ticket.tool, ticket.request_id);
+        let next = self.next_request;
+        // Wake up early by the spin window and twice the measured lateness of a timed wake-up
+        // (the scheduler's timer slack and the CPU's idle-state exit: ~50 µs to ~200 µs).
+        let early = expected.saturating_sub(spin + 2 * Duration::from_nanos(self.wake_late_ns));
         loop {
             self.poll();
             if let Some(r) = self.try_take(ticket) {
                 return r;
             }
-            let spin = self.settings.spin;
-            let (ti, rid) = (ticket.tool, ticket.request_id);
-            let next = self.next_request;
-            let Client { listener, tools, pending, stats, .. } = self;
-            // Block at most 5 ms at a time so deadlines and dead workers are noticed.
-            ipc::wait_for(listener, spin, Duration::from_millis(5), || {
+            let Client { listener, tools, pending, stats, wake_late_ns, settings, .. } = self;
+            let mut ready = || {
                 collect(&mut tools[ti], ti, pending, stats, next);
                 pending.iter().any(|p| p.ticket.request_id == rid && p.result.is_some())
-            });
+            };
+            let before = early.saturating_sub(submitted.elapsed());
+            if before.is_zero() {
+                // Spin until the expected reply plus the margin (however late the wake-up was),
+                // at least the configured time.
+                let spin_for = (expected + spin).saturating_sub(submitted.elapsed()).max(settings.spin);
+                ipc::wait_for(listener, spin_for, Duration::from_millis(5), &mut ready);
+            } else if !ipc::wait_for(listener, Duration::ZERO, before, &mut ready) {
+                // Woken early by another tool's reply, or by the timeout: then measure how late.
+                let late = submitted.elapsed().saturating_sub(early).as_nanos() as u64;
+                if late > 0 {
+                    *wake_late_ns = (3 * *wake_late_ns + late.min(500_000)) / 4;
+                }
+            }
         }
     }
 
@@ -460,6 +496,9 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
         }
         match pending.iter_mut().find(|p| p.ticket.request_id == h.request_id && p.ticket.tool == ti) {
             Some(p) if p.result.is_none() => {
+                // Exponential average over replies (weight 1/4): follows a model whose cost
+                // changes with its input size within a few calls.
+                t.expected_ns = if t.expected_ns == 0 { h.service_ns } else { (3 * t.expected_ns + h.service_ns) / 4 };
                 p.result = Some(Ok(CallOutput {
                     tool: ti,
                     out_sequence: h.sequence,
