@@ -550,17 +550,26 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             );
         }
     }
-    if let Some(r) = rows.iter().find(|r| r.mode == Mode::Block && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
-        && let Some(u) = r.uds_overhead()
-    {
-        let ratio = u / r.call_overhead();
-        md += &format!(
-            "| socket-copy overhead ≥ 50× our per-call overhead at 16 MiB (ReduceSum, blocking) | {} µs vs {} µs = {:.0}× | {} |\n",
-            us(u),
-            us(r.call_overhead()),
-            ratio,
-            verdict(ratio >= 50.0)
-        );
+    // The socket call always blocks in the kernel; compare it with our blocking mode and with
+    // the stack's default (adaptive) waiting.
+    let uds16 = rows
+        .iter()
+        .find(|r| r.mode == Mode::Block && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
+        .and_then(|r| r.uds_overhead());
+    for mode in [Mode::Block, Mode::Adaptive] {
+        if let Some(r) = rows.iter().find(|r| r.mode == mode && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
+            && let Some(u) = uds16
+        {
+            let ratio = u / r.call_overhead();
+            md += &format!(
+                "| socket-copy overhead ≥ 50× our per-call overhead at 16 MiB (ReduceSum, ours in {} mode) | {} µs vs {} µs = {:.0}× | {} |\n",
+                mode.name(),
+                us(u),
+                us(r.call_overhead()),
+                ratio,
+                verdict(ratio >= 50.0)
+            );
+        }
     }
     md += "\n";
     if !chain.is_empty() {
