@@ -43,7 +43,7 @@ impl Size {
         let (scenes, steps) = match self {
             Size::Smoke => (1, 3),
             Size::Quick => (20, 300),
-            Size::Full => (300, 3000),
+            Size::Full => (600, 3000),
         };
         (scenes, TrainConfig { steps, batch: 32, lr: 3e-3, seed: 7, held_out: 0.1, progress: self != Size::Smoke })
     }
