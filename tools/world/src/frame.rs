@@ -4,7 +4,7 @@
 use crate::geom::{Box2, Pose};
 use crate::rng::Rng;
 use crate::scene::*;
-use crate::sim::{Class, Snapshot, World};
+use crate::sim::{Class, Object, Snapshot, World};
 
 pub const BEV_CHANNELS: usize = 8;
 pub const BEV_SIZE: usize = 64;
@@ -87,7 +87,8 @@ fn idx(ch: usize, r: usize, c: usize) -> usize {
     (ch * BEV_SIZE + r) * BEV_SIZE + c
 }
 
-fn paint_box(bev: &mut [f32], ch: usize, b: &Box2, value: impl Fn(usize, usize) -> f32) {
+/// Paint the cells of `ch` whose centres lie in `b` (ego frame), keeping the larger value.
+pub(crate) fn paint_box(bev: &mut [f32], ch: usize, b: &Box2, value: impl Fn(usize, usize) -> f32) {
     let reach = b.length.max(b.width);
     let n = (reach / BEV_RES).ceil() as i64 + 1;
     let Some((r0, c0)) = cell(b.x.clamp(-31.99, 31.99), b.y.clamp(-31.99, 31.99)) else { return };
@@ -110,6 +111,19 @@ fn paint_box(bev: &mut [f32], ch: usize, b: &Box2, value: impl Fn(usize, usize) 
 
 /// Intensity of an object's position one keyframe (0.5 s) earlier, in the ego frame of now.
 pub const TRAIL: f32 = 0.5;
+
+/// The motion trail: the vehicles and pedestrians of the keyframe before (`objects`, world
+/// frame) at [`TRAIL`], in the ego frame of now. Hazards leave no trail (they do not move).
+pub(crate) fn paint_trail(bev: &mut [f32], objects: &[Object], ego: &Pose) {
+    for o in objects {
+        let b = o.bbox.in_frame(ego);
+        match o.class {
+            Class::Vehicle => paint_box(bev, channel::VEHICLE, &b, |_, _| TRAIL),
+            Class::Pedestrian => paint_box(bev, channel::PEDESTRIAN, &b, |_, _| TRAIL),
+            Class::Hazard(_) => {}
+        }
+    }
+}
 
 /// Render the BEV raster of a snapshot, with sensor noise and occlusion drawn from `rng`.
 ///
@@ -163,14 +177,7 @@ pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, prev: Option<&Snapshot>, rn
             d += BEV_RES / 2.0;
         }
     }
-    for o in prev.map_or(&[][..], |p| &p.objects[..]) {
-        let b = o.bbox.in_frame(&ego);
-        match o.class {
-            Class::Vehicle => paint_box(&mut bev, channel::VEHICLE, &b, |_, _| TRAIL),
-            Class::Pedestrian => paint_box(&mut bev, channel::PEDESTRIAN, &b, |_, _| TRAIL),
-            Class::Hazard(_) => {}
-        }
-    }
+    paint_trail(&mut bev, prev.map_or(&[][..], |p| &p.objects[..]), &ego);
     for o in &snap.objects {
         let b = o.bbox.in_frame(&ego);
         match o.class {

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
-use crate::frame::{BEV_CHANNELS, BEV_SIZE, Frame, TRAIL, channel, ground_truth, tokenize};
+use crate::frame::{BEV_CHANNELS, BEV_SIZE, Frame, channel, ground_truth, paint_box, paint_trail, tokenize};
 use crate::geom::{Box2, Pose};
 use crate::scene::{HazardKind, NavCommand};
 use crate::sim::{Class, Object, Snapshot};
@@ -222,28 +222,15 @@ fn frame_of(scene: &str, chain: &[Sample], snaps: &[Snapshot], i: usize) -> Fram
     let cur = &chain[i];
     let ego = cur.ego;
     let mut bev = vec![0.0f32; BEV_CHANNELS * BEV_SIZE * BEV_SIZE];
-    // The previous sample's objects at `TRAIL`, then the current ones at 1.0: the motion cue of
-    // the synthetic world's raster (`render_bev`).
-    let before = i.checked_sub(1).map_or(&[][..], |p| &chain[p].objects[..]);
-    for (objects, value) in [(before, TRAIL), (&cur.objects[..], 1.0)] {
-        for o in objects {
-            let b = o.bbox.in_frame(&ego);
-            let ch = match o.class {
-                Class::Vehicle => channel::VEHICLE,
-                Class::Pedestrian => channel::PEDESTRIAN,
-                Class::Hazard(_) if value < 1.0 => continue,
-                Class::Hazard(_) => channel::OTHER,
-            };
-            for r in 0..BEV_SIZE {
-                for c in 0..BEV_SIZE {
-                    let (x, y) = (r as f64 + 0.5 - 32.0, c as f64 + 0.5 - 32.0);
-                    if b.contains(x, y) {
-                        let slot = &mut bev[(ch * BEV_SIZE + r) * BEV_SIZE + c];
-                        *slot = slot.max(value);
-                    }
-                }
-            }
-        }
+    // The previous sample's agents as the motion trail, as in the synthetic world's raster.
+    paint_trail(&mut bev, i.checked_sub(1).map_or(&[][..], |p| &chain[p].objects[..]), &ego);
+    for o in &cur.objects {
+        let ch = match o.class {
+            Class::Vehicle => channel::VEHICLE,
+            Class::Pedestrian => channel::PEDESTRIAN,
+            Class::Hazard(_) => channel::OTHER,
+        };
+        paint_box(&mut bev, ch, &o.bbox.in_frame(&ego), |_, _| 1.0);
     }
     Frame {
         scene: scene.to_string(),
