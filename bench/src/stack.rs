@@ -6,7 +6,6 @@
 use std::path::PathBuf;
 
 use anyhow::{Result, anyhow};
-use drivingagent_nn::train::train_cached_from;
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
 use drivingagent_stack::reference::Size;
@@ -36,7 +35,7 @@ fn build(def: &StackDef, frames: &[Frame], opts: &Opts) -> Result<Trained> {
     let data = drivingagent_stack::dataset(def, frames);
     let (_, cfg) = size(opts).training();
     let t0 = std::time::Instant::now();
-    let (weights, report, path) = train_cached_from(&def.graph, &def.init_weights(cfg.seed), &data, &cfg, &opts.cache)?;
+    let (weights, report, path) = def.train_cached(&data, &cfg, &opts.cache)?;
     let report = match report {
         Some(r) => format!(
             "trained {} steps in {:.0} s on {} samples: held-out loss {:.3} → {:.3} (cached at `{}`)",

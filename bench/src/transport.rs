@@ -50,6 +50,8 @@ enum Mode {
 }
 
 impl Mode {
+    const ALL: [Mode; 3] = [Mode::Spin, Mode::Block, Mode::Adaptive];
+
     fn name(self) -> &'static str {
         match self {
             Mode::Spin => "spin",
@@ -348,7 +350,7 @@ pub fn run(opts: &Opts) -> Result<()> {
     let mut log = String::new();
     let mut rows = Vec::new();
     // Each phase runs alone, so that no spinning peer steals the core of the one measured.
-    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
+    for mode in Mode::ALL {
         for kind in [Kind::ReduceSum, Kind::Relu] {
             eprintln!("transport: {} {}", mode.name(), kind.name());
             let dir = tmp.path().join(format!("{}-{}", mode.name(), kind.name()));
@@ -467,7 +469,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
 **socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
 **Modes**: *spin* = client and worker spin for every message; *blocking* = both block on iceoryx2 events at once (no spinning); *adaptive* = the stack's defaults: the worker spins 50 µs before it blocks, the client blocks until shortly before the reply it expects (from the tool's last service times and the measured lateness of a timed wake-up), then spins 50 µs plus an eighth of the expected time; its bare comparison is the blocking ping-pong. \
 **output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
-    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
+    for mode in Mode::ALL {
         md += &format!("### {} mode\n\n", mode.name());
         md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, waiting | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows.iter().filter(|r| r.mode == mode) {
@@ -497,7 +499,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     // Targets, judged on this run's numbers.
     md += "### Targets (this run)\n\n| target | measured | verdict |\n|---|---|---|\n";
     let verdict = |ok: bool| if ok { "met" } else { "**not met**" };
-    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
+    for mode in Mode::ALL {
         let rs: Vec<&Row> = rows.iter().filter(|r| r.mode == mode && r.kind == Kind::ReduceSum).collect();
         for (what, f) in
             [("per-call overhead", &Row::call_overhead as &dyn Fn(&Row) -> f64), ("overhead", &Row::overhead)]
@@ -598,7 +600,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
         md += "\n";
     }
     // Plot: round trip vs payload.
-    for mode in [Mode::Spin, Mode::Block, Mode::Adaptive] {
+    for mode in Mode::ALL {
         let mut series = Vec::new();
         for kind in [Kind::ReduceSum, Kind::Relu] {
             let pts = |f: &dyn Fn(&Row) -> f64| -> Vec<(f64, f64)> {

@@ -366,6 +366,17 @@ impl StackDef {
         w
     }
 
+    /// Train the stack's graph from [`StackDef::init_weights`], or load it from the cache.
+    pub fn train_cached(
+        &self,
+        data: &Dataset,
+        cfg: &drivingagent_nn::train::TrainConfig,
+        cache: &std::path::Path,
+    ) -> Result<(Weights, Option<drivingagent_nn::train::TrainReport>, std::path::PathBuf), drivingagent_nn::NnError>
+    {
+        drivingagent_nn::train::train_cached_from(&self.graph, &self.init_weights(cfg.seed), data, cfg, cache)
+    }
+
     /// The model of one tool: its part of the graph, with the graph's weights.
     pub fn tool_model(&self, part: &ToolPart, weights: &Weights) -> (ModelDef, Weights) {
         let def = ModelDef {

@@ -12,7 +12,7 @@
 
 use std::path::{Path, PathBuf};
 
-use drivingagent_nn::train::{TrainConfig, TrainReport, train_cached_from};
+use drivingagent_nn::train::{TrainConfig, TrainReport};
 use drivingagent_schemas::blueprint::{AttachmentPoint, Blueprint, CacheField, Module};
 use drivingagent_schemas::profile::*;
 use drivingagent_schemas::{
@@ -86,8 +86,7 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
             cfg.steps = (cfg.steps / 3).max(1);
         }
         let (weights, report, cache_file) =
-            train_cached_from(&def.graph, &def.init_weights(cfg.seed), &data, &cfg, cache)
-                .map_err(|e| format!("training {}: {e}", def.name))?;
+            def.train_cached(&data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
         out.push(TrainedStack { def, weights, report, cache_file });
     }
     // The analytic components: hand-set weights, nothing to train.
