@@ -393,9 +393,10 @@ impl Client {
     /// Wait for a call. A wake-up from a blocked wait costs tens of microseconds, a spin a
     /// microsecond or two, and a call of a known tool takes about as long as its last ones: so
     /// `wait` blocks (woken early if the reply comes) until shortly before the expected
-    /// completion, then spins until the expected time plus the configured spin and a margin of an
-    /// eighth of the expected time, then blocks again in 5 ms slices (deadlines and dead workers are noticed
-    /// between them). Short calls never block; long ones burn about `spin + expected/8` of CPU.
+    /// completion, then spins until the expected time plus the configured spin and a margin of
+    /// an eighth of the expected time, then blocks again in 5 ms slices (deadlines and dead
+    /// workers are noticed between them). Short calls never block; long ones burn about
+    /// `spin + expected/8` of CPU.
     pub fn wait(&mut self, ticket: &Ticket) -> Result<CallOutput, CallError> {
         let Some(p) = self.pending.iter().find(|p| p.ticket == *ticket) else {
             return Err(CallError::BadCommand {
