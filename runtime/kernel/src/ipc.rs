@@ -7,7 +7,8 @@
 //! bank can reuse an output for later frames without a copy. iceoryx2 sizes each publisher's
 //! pool from the service settings (subscribers × (buffer + held) + history + loans), so a
 //! consumer that holds its full window never starves the publisher; the window is enforced
-//! here by releasing the oldest held sample before receiving a new one.
+//! here by releasing the oldest held sample as soon as a newer one has been received (the
+//! service allows one borrowed sample beyond the window for that moment).
 
 use std::collections::VecDeque;
 use std::mem::MaybeUninit;
@@ -294,9 +295,8 @@ impl TensorSubscriber {
         let mut n = 0;
         let mut bad = None;
         loop {
-            if self.held.len() >= self.hold {
-                self.held.pop_front();
-            }
+            // The service lets a subscriber borrow hold + 1 samples: with the window full, the
+            // next one can still be received before the oldest is released.
             match self.subscriber.receive() {
                 Ok(Some(sample)) => {
                     n += 1;
@@ -305,6 +305,9 @@ impl TensorSubscriber {
                         Ok(header) => {
                             seen(&header);
                             self.held.push_back(HeldSample { sample, header });
+                            if self.held.len() > self.hold {
+                                self.held.pop_front();
+                            }
                         }
                         Err(source) => bad = Some(source),
                     }
