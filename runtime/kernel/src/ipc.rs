@@ -464,7 +464,27 @@ pub fn wait_for(listener: &Listener<Svc>, spin: Duration, block: Duration, mut r
         return true;
     }
     if !block.is_zero() {
-        let _ = listener.timed_wait(|_| {}, block);
+        precise_timed_wait(listener, block);
     }
     ready()
+}
+
+/// Block until the listener has a wake-up pending or `timeout` has passed, then consume what
+/// is pending. iceoryx2's own `timed_wait` rounds its timeout up to the kernel's tick (a socket
+/// receive timeout, 1 ms or more here), so a client that meant to sleep 600 µs and spin just
+/// before the reply it expects slept past the reply instead; `ppoll` on the listener's socket
+/// keeps the timeout to a high-resolution timer (late by the thread's timer slack, ~50 µs).
+fn precise_timed_wait(listener: &Listener<Svc>, timeout: Duration) {
+    // SAFETY: the descriptor belongs to the listener, which outlives this call; it is only
+    // polled here, never read or closed (the listener consumes the wake-ups below).
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: one valid pollfd, a valid timespec, no signal mask. An error (EINTR) or a
+    // timeout just returns: the caller re-checks its condition either way.
+    unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+    let _ = listener.try_wait(|_| {});
 }
