@@ -94,30 +94,43 @@ impl Ends {
     }
 }
 
+/// Word-1 flag of a ping: the peer reads the whole ping before it answers.
+const READ: u64 = 1 << 63;
+
 /// The echo peer (run as `drivingagent-bench echo`): answers each ping with a 1-word pong, or
 /// with a pong as large as the ping, written once (`full_reply`). Word 1 of a ping asks it to
 /// busy-wait that many nanoseconds first, standing in for a model's compute time, so the caller
-/// waits as long as it waits for a real call.
+/// waits as long as it waits for a real call; or, with [`READ`], to read every word of the ping
+/// first (what a model does to its input, caches included), reporting the time it took.
 pub fn echo_server(id: &str, blocking: bool, full_reply: bool) -> Result<()> {
     let e = ends(id, "pong", "ping", 1 << 20)?;
     loop {
         let s = e.recv(blocking, Duration::from_secs(3600))?;
         let words = s.payload();
         let tag = words[0];
-        let delay = Duration::from_nanos(words.get(1).copied().unwrap_or(0));
-        let last = words[words.len() - 1];
-        std::hint::black_box(last);
+        let word1 = words.get(1).copied().unwrap_or(0);
         let n = words.len();
+        // READ: read every word of the ping in place (as a model reads its input) and report
+        // how long that took in word 1 of the pong.
+        let mut took = 0;
+        if word1 & READ != 0 {
+            let t0 = Instant::now();
+            std::hint::black_box(words.iter().fold(0u64, |a, &w| a.wrapping_add(w)));
+            took = t0.elapsed().as_nanos() as u64;
+        } else {
+            std::hint::black_box(words[n - 1]);
+        }
         drop(s);
         if tag == u64::MAX {
             return Ok(());
         }
+        let delay = Duration::from_nanos(word1 & !READ);
         let t0 = Instant::now();
         while t0.elapsed() < delay {
             std::hint::spin_loop();
         }
         let (reply, write) = if full_reply { (n, n) } else { (1, 1) };
-        e.send(reply, write, tag, 0, blocking)?;
+        e.send(reply, write, tag, took, blocking)?;
     }
 }
 
@@ -163,6 +176,22 @@ impl BareClient {
             return Err(anyhow!("pong {} for ping {}", s.payload()[0], self.tag));
         }
         Ok(dt)
+    }
+
+    /// One round trip in which the peer reads the whole `bytes` ping in place before it
+    /// answers: (round trip, the peer's reading time).
+    pub fn round_trip_reading(&mut self, bytes: usize) -> Result<(Duration, Duration)> {
+        let words = bytes.div_ceil(8).max(2);
+        self.tag += 1;
+        let t0 = Instant::now();
+        self.ends.send(words, 1, self.tag, READ, self.blocking)?;
+        let s = self.ends.recv(self.blocking, Duration::from_secs(10))?;
+        let dt = t0.elapsed();
+        let p = s.payload();
+        if p[0] != self.tag || p.len() < 2 {
+            return Err(anyhow!("pong {} for ping {}", p[0], self.tag));
+        }
+        Ok((dt, Duration::from_nanos(p[1])))
     }
 
     pub fn stop(&mut self) {

@@ -71,10 +71,20 @@ struct Row {
     copy_us: f64,
     /// Per call: round trip − the worker's own ORT time for that call.
     per_call_overhead: Summary,
+    /// Per call: the worker's service time (command received → reply header written) − its ORT
+    /// time: drain, checks, loaning and publishing the reply.
+    worker_side: Summary,
+    /// Per call: round trip − the worker's service time: the command's and the reply's trips
+    /// and the two sides' waiting.
+    wire: Summary,
     bare: Summary,
     bare_written: Summary,
     /// Bare round trip with the peer waiting the model's time, minus that time.
     bare_waiting: Summary,
+    /// Bare round trip with the peer reading the whole ping in place before it answers, minus
+    /// its reading time: the bare transport after the same walk through the payload (and the
+    /// same cache eviction) as the model's.
+    bare_reading: Summary,
     uds: Option<Summary>,
 }
 
@@ -204,6 +214,7 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
     // Payload written once: every call names the same input sample.
     let seq = c.publish(0, 0, 0, &[(DType::F32, &dims, bytemuck::cast_slice(&data))])?;
     let (mut ours, mut copies, mut per_call) = (Recorder::default(), Recorder::default(), Recorder::default());
+    let (mut worker_side, mut wire) = (Recorder::default(), Recorder::default());
     for i in 0..iters + warm {
         let t0 = Instant::now();
         let out = c.call(0, i as u64, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
@@ -212,6 +223,8 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
             ours.record_ns(dt);
             copies.record_ns(out.copy_ns);
             per_call.record_ns(dt.saturating_sub(out.compute_ns));
+            worker_side.record_ns(out.service_ns.saturating_sub(out.compute_ns));
+            wire.record_ns(dt.saturating_sub(out.service_ns));
         }
     }
     // Check the answer: the transport must not change what the model computes.
@@ -249,9 +262,12 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
         inproc,
         copy_us: copies.summary().p50,
         per_call_overhead: per_call.summary(),
+        worker_side: worker_side.summary(),
+        wire: wire.summary(),
         bare: Summary::default(),
         bare_written: Summary::default(),
         bare_waiting: Summary::default(),
+        bare_reading: Summary::default(),
         uds: None,
     })
 }
@@ -264,20 +280,23 @@ fn measure_bare(
     bytes: usize,
     quick: bool,
     delay: Duration,
-) -> Result<(Summary, Summary, Summary)> {
+) -> Result<(Summary, Summary, Summary, Summary)> {
     let iters = iterations(bytes, quick);
-    let (mut b, mut bw, mut bd) = (Recorder::default(), Recorder::default(), Recorder::default());
+    let (mut b, mut bw, mut bd, mut br) =
+        (Recorder::default(), Recorder::default(), Recorder::default(), Recorder::default());
     for i in 0..iters + warmup(iters) {
         let d = bare.round_trip(bytes, false, Duration::ZERO)?;
         let dw = bare.round_trip(bytes, true, Duration::ZERO)?;
         let dd = bare.round_trip(bytes, false, delay)?;
+        let (dr, read) = bare.round_trip_reading(bytes)?;
         if i >= warmup(iters) {
             b.record_ns(d.as_nanos() as u64);
             bw.record_ns(dw.as_nanos() as u64);
             bd.record_ns(dd.saturating_sub(delay).as_nanos() as u64);
+            br.record_ns(dr.saturating_sub(read).as_nanos() as u64);
         }
     }
-    Ok((b.summary(), bw.summary(), bd.summary()))
+    Ok((b.summary(), bw.summary(), bd.summary(), br.summary()))
 }
 
 /// The Unix-socket call at one size (no stack or echo peer runs).
@@ -382,10 +401,11 @@ pub fn run(opts: &Opts) -> Result<()> {
             let mut bare = BareClient::connect(&id, mode != Mode::Spin)?;
             for (k, bytes) in SIZES.into_iter().enumerate() {
                 let delay = Duration::from_nanos((rows[first + k].inproc.p50 * 1e3) as u64);
-                let (b, bw, bd) = measure_bare(&mut bare, bytes, opts.quick, delay)?;
+                let (b, bw, bd, br) = measure_bare(&mut bare, bytes, opts.quick, delay)?;
                 rows[first + k].bare = b;
                 rows[first + k].bare_written = bw;
                 rows[first + k].bare_waiting = bd;
+                rows[first + k].bare_reading = br;
             }
             bare.stop();
             let _ = echo.wait();
@@ -426,12 +446,12 @@ pub fn run(opts: &Opts) -> Result<()> {
 
 fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     let mut csv = String::from(
-        "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,bare_waiting_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
+        "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,per_call_overhead_p50_us,worker_side_p50_us,wire_p50_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,bare_waiting_p50_us,bare_reading_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
     );
     for r in rows {
         writeln!(
             csv,
-            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
+            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
             r.mode.name(),
             r.kind.name(),
             r.bytes,
@@ -443,11 +463,15 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             r.ours_written.p50,
             r.inproc.p50,
             r.overhead(),
+            r.call_overhead(),
+            r.worker_side.p50,
+            r.wire.p50,
             r.copy_us,
             r.bare.p50,
             r.bare.p99,
             r.bare_written.p50,
             r.bare_waiting.p50,
+            r.bare_reading.p50,
             r.uds.map_or(String::new(), |u| format!("{:.3}", u.p50)),
             r.uds.map_or(String::new(), |u| format!("{:.3}", u.p99)),
             r.uds_overhead().map_or(String::new(), |u| format!("{u:.3}")),
@@ -464,17 +488,17 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
     md += "One worker process runs a model on a `[1, N]` f32 tensor; the client (this process) and the worker are pinned to different cores. \
 **ours** = call round trip with the input written once into shared memory and named by each call (what a zero-copy producer does); \
 **ours, written** = the client also writes the payload into the loaned sample on every call. \
-**in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call. \
-**bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up). \
+**in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call, split into **worker side** (the worker's service time − its ORT time: draining, checking, loaning and publishing the reply) and **wire** (round trip − service time: both messages' trips and both sides' waiting; medians of each, so they need not add up exactly). \
+**bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up); **bare, reading** = the same ping-pong with the peer reading the whole ping in place before it answers, minus its reading time: the bare transport after the same walk through the payload as the model's, which evicts the peer's caches the same way. \
 **socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
 **Modes**: *spin* = client and worker spin for every message; *blocking* = both block on iceoryx2 events at once (no spinning); *adaptive* = the stack's defaults: the worker spins 50 µs before it blocks, the client blocks until shortly before the reply it expects (from the tool's last service times and the measured lateness of a timed wake-up), then spins 50 µs plus an eighth of the expected time; its bare comparison is the blocking ping-pong. \
 **output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
     for mode in Mode::ALL {
         md += &format!("### {} mode\n\n", mode.name());
-        md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | output copy | bare | bare, waiting | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | worker side | wire | output copy | bare | bare, waiting | bare, reading | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows.iter().filter(|r| r.mode == mode) {
             md += &format!(
-                "| {} | {} | {} | {} / {} | {}–{} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} / {} | {}–{} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 r.kind.name(),
                 human_bytes(r.bytes),
                 us(r.ours.p50),
@@ -485,9 +509,12 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 us(r.inproc.p50),
                 us(r.overhead()),
                 us(r.call_overhead()),
+                us(r.worker_side.p50),
+                us(r.wire.p50),
                 us(r.copy_us),
                 us(r.bare.p50),
                 us(r.bare_waiting.p50),
+                us(r.bare_reading.p50),
                 us(r.bare_written.p50),
                 us(r.ours_written.p50),
                 r.uds.map_or("–".into(), |u| us(u.p50)),
@@ -534,6 +561,15 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                     us(f(small)),
                     ratio,
                 );
+                if what == "per-call overhead" {
+                    md += &format!(
+                        "| {} mode, for comparison (not a target): the bare ping-pong with a reading peer, 16 MiB vs 8 B | {} µs vs {} µs = {:.2}× | – |\n",
+                        mode.name(),
+                        us(big.bare_reading.p50),
+                        us(small.bare_reading.p50),
+                        big.bare_reading.p50 / small.bare_reading.p50,
+                    );
+                }
             }
         }
         let relu16 = rows.iter().find(|r| r.mode == mode && r.kind == Kind::Relu && r.bytes == 16 << 20);
