@@ -94,7 +94,7 @@ fn a_trained_model_exports_what_it_learned() {
     let targets: Vec<f32> = (0..n * 8).map(|i| ((i % 8) as f32 - 3.5) / 4.0).collect();
     let data = Dataset {
         inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)],
-        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0 }],
+        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0, ..Default::default() }],
         weights: vec![],
     };
     let report = train(&mut m, &data, &TrainConfig { steps: 150, progress: false, ..Default::default() }).unwrap();
@@ -122,7 +122,7 @@ fn training_is_deterministic_and_cached() {
     let targets: Vec<f32> = (0..n * 8).map(|i| (i % 5) as f32 / 5.0).collect();
     let data = Dataset {
         inputs: vec![(vec![2, 4, 6], grid), (vec![5], v)],
-        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0 }],
+        targets: vec![Target { output: 0, dims: vec![8], data: targets, weight: 1.0, ..Default::default() }],
         weights: vec![],
     };
     let cfg = TrainConfig { steps: 30, progress: false, ..Default::default() };

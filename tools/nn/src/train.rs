@@ -118,14 +118,31 @@ impl Trainable {
     }
 }
 
-/// One supervised output: model output `output` is regressed onto `data` (`dims` per sample)
-/// with loss weight `weight`.
+/// One supervised output: model output `output` is scored against `data` (`dims` per sample)
+/// by `loss`, with loss weight `weight`.
 #[derive(Clone, Debug, Default)]
 pub struct Target {
     pub output: usize,
     pub dims: Vec<usize>,
     pub data: Vec<f32>,
     pub weight: f32,
+    pub loss: Loss,
+}
+
+/// How a target scores its output.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum Loss {
+    /// Mean squared error against the target values.
+    #[default]
+    Mse,
+    /// Clearance of a planned path from other agents. The output is a path of `(x, y)` waypoints
+    /// (`2 · steps` values); the target holds, per sample, `agents × steps` records
+    /// `(x, y, half_x, half_y, valid)`: an agent's centre at that step and the half-extents, along
+    /// x and y, of the ego box and the agent's together (the contact distances). With the ego
+    /// centre `ego_shift` ahead of the waypoint, `d = ‖((ex − x)/half_x, (ey − y)/half_y)‖` is 1
+    /// where the two boxes touch along an axis; the loss is the mean over samples of
+    /// `Σ valid · relu(margin − d)²` over agents and steps: zero when every agent is clear.
+    Clearance { steps: usize, ego_shift: f32, margin: f32 },
 }
 
 /// A supervised data set: per model input, samples of `dims` f32 values; one or more targets.
@@ -153,7 +170,7 @@ impl Dataset {
             h.update(bytemuck_f32(v));
         }
         for t in &self.targets {
-            h.update(format!("{} {:?} {}", t.output, t.dims, t.weight));
+            h.update(format!("{} {:?} {} {:?}", t.output, t.dims, t.weight, t.loss));
             h.update(bytemuck_f32(&t.data));
         }
         h.update(bytemuck_f32(&self.weights));
@@ -183,7 +200,13 @@ impl Dataset {
     fn loss(&self, outputs: &[Tensor], targets: &[Tensor], w: &Tensor) -> Result<Tensor, candle_core::Error> {
         let mut total: Option<Tensor> = None;
         for (t, y) in self.targets.iter().zip(targets) {
-            let l = (weighted_mse(&outputs[t.output], y, w)? * t.weight as f64)?;
+            let l = match t.loss {
+                Loss::Mse => weighted_mse(&outputs[t.output], y, w)?,
+                Loss::Clearance { steps, ego_shift, margin } => {
+                    weighted_clearance(&outputs[t.output], y, w, steps, ego_shift, margin)?
+                }
+            };
+            let l = (l * t.weight as f64)?;
             total = Some(match total {
                 None => l,
                 Some(acc) => (acc + l)?,
@@ -251,6 +274,27 @@ pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
 fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Result<Tensor, candle_core::Error> {
     let d = (pred - target)?.sqr()?;
     let per_sample = d.flatten_from(1)?.mean(1)?;
+    (per_sample * w)?.mean_all()
+}
+
+/// See [`Loss::Clearance`].
+fn weighted_clearance(
+    path: &Tensor,
+    agents: &Tensor,
+    w: &Tensor,
+    steps: usize,
+    ego_shift: f32,
+    margin: f32,
+) -> Result<Tensor, candle_core::Error> {
+    let b = path.dim(0)?;
+    let path = path.reshape((b, 1, steps, 2))?;
+    let agents = agents.reshape((b, (), steps, 5))?;
+    let field = |t: &Tensor, i: usize| t.narrow(3, i, 1);
+    let dx = ((field(&path, 0)? + ego_shift as f64)?.broadcast_sub(&field(&agents, 0)?)? / field(&agents, 2)?)?;
+    let dy = (field(&path, 1)?.broadcast_sub(&field(&agents, 1)?)? / field(&agents, 3)?)?;
+    let d = ((dx.sqr()? + dy.sqr()?)? + 1e-6)?.sqrt()?;
+    let gap = d.affine(-1.0, margin as f64)?.relu()?.sqr()?;
+    let per_sample = (gap * field(&agents, 4)?)?.flatten_from(1)?.sum(1)?;
     (per_sample * w)?.mean_all()
 }
 
