@@ -1,9 +1,9 @@
 //! Experiment harness for the quality gradient (not part of the product): train stack A and B
 //! with the configuration from the environment and score them on val in candle.
-//! TRAIN=80 VAL=40 STEPS=1000 LR=3e-3 BATCH=32 cargo run --release -p drivingagent-stack --example gradient
+//! TRAIN=80 VAL=40 STEPS=1000 LR=3e-3 BATCH=32 CLEAR=3 cargo run --release -p drivingagent-stack --example gradient
 use candle_core::{Device, Tensor};
 use drivingagent_nn::train::{TrainConfig, Trainable, train};
-use drivingagent_stack::{StackDef, dataset, stack_a, stack_b};
+use drivingagent_stack::{CLEARANCE_WEIGHT, StackDef, TargetKind, dataset, stack_a, stack_b};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::{Frame, scene_frames};
@@ -74,9 +74,15 @@ fn main() {
         progress: false,
     };
     let which = std::env::var("STACKS").unwrap_or("ab".into());
-    for (tag, def) in [("A", stack_a()), ("B", stack_b())] {
+    for (tag, mut def) in [("A", stack_a()), ("B", stack_b())] {
         if !which.contains(&tag.to_lowercase()) {
             continue;
+        }
+        // The clearance loss weight (0: imitation only).
+        let clear = env("CLEAR", CLEARANCE_WEIGHT as f64) as f32;
+        def.targets.retain(|t| t.1 != TargetKind::Clearance);
+        if clear > 0.0 {
+            def.targets.push((0, TargetKind::Clearance, clear));
         }
         let t = std::time::Instant::now();
         let data = dataset(&def, &train_frames);

@@ -12,11 +12,12 @@
 pub mod externals;
 pub mod reference;
 
-use drivingagent_nn::train::{Dataset, Target};
+use drivingagent_nn::train::{Dataset, Loss, Target};
 use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
 use drivingagent_schemas::{DType, Dim, Shape};
 use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, FUTURE_STEPS, Frame, FutureBox};
-use drivingagent_world::sim::Class;
+use drivingagent_world::metrics::EGO_SHIFT;
+use drivingagent_world::sim::{Class, EGO_LENGTH, EGO_WIDTH};
 
 /// Cells per side of the coarse detection / occupancy grids (4 m cells over ±32 m).
 pub const GRID: usize = 16;
@@ -68,7 +69,24 @@ pub enum TargetKind {
     Proposal,
     /// The long-tail segmenter's 32 × 32 hazard mask.
     Mask,
+    /// The planned path's clearance from the other vehicles and pedestrians
+    /// ([`Loss::Clearance`] over the [`CLEARANCE_AGENTS`] agents nearest the expert's path).
+    Clearance,
 }
+
+/// Agents per frame in the clearance target.
+pub const CLEARANCE_AGENTS: usize = 8;
+/// Clearance margin: the loss is zero beyond `MARGIN` × the contact distance.
+pub const CLEARANCE_MARGIN: f32 = 1.25;
+/// The planners' clearance loss weight beside the imitation loss (weight 1). With the
+/// imitation loss alone the planners learn the expert's average behaviour, which rarely comes
+/// near an agent, so the few frames where it matters weigh almost nothing. Trials with
+/// `examples/gradient.rs` (600 scenes, 1000 steps; val L2 in m / collision in %): weight 0:
+/// A 0.734 / 1.0, B 0.748 / 1.0; weight 3: A 0.735 / 0.7, B 0.752 / 0.7; weight 10: A 0.726 /
+/// 0.5, B 0.782 / 0.6 — the light stack, which cannot see where the agents are as well, pays
+/// for the same care with accuracy.
+pub const CLEARANCE_WEIGHT: f32 = 10.0;
+const CLEARANCE_LEN: usize = CLEARANCE_AGENTS * FUTURE_STEPS * 5;
 
 fn bev_shape() -> Shape {
     sh(&[BEV_CHANNELS as u64, BEV_SIZE as u64, BEV_SIZE as u64])
@@ -193,7 +211,12 @@ pub fn stack_a() -> StackDef {
                 outputs: vec![("trajectory", DType::F32, sh(&[PLAN_LEN as u64]))],
             },
         ],
-        targets: vec![(0, TargetKind::Plan, 1.0), (1, TargetKind::Detection, 5.0), (2, TargetKind::Occupancy, 5.0)],
+        targets: vec![
+            (0, TargetKind::Plan, 1.0),
+            (0, TargetKind::Clearance, CLEARANCE_WEIGHT),
+            (1, TargetKind::Detection, 5.0),
+            (2, TargetKind::Occupancy, 5.0),
+        ],
     }
 }
 
@@ -281,7 +304,11 @@ pub fn stack_b() -> StackDef {
                 outputs: vec![("trajectory", DType::F32, sh(&[PLAN_LEN as u64]))],
             },
         ],
-        targets: vec![(0, TargetKind::Plan, 1.0), (1, TargetKind::Detection, 5.0)],
+        targets: vec![
+            (0, TargetKind::Plan, 1.0),
+            (0, TargetKind::Clearance, CLEARANCE_WEIGHT),
+            (1, TargetKind::Detection, 5.0),
+        ],
     }
 }
 
@@ -409,6 +436,55 @@ pub fn meta_inputs(f: &Frame) -> ([f32; 3], [f32; 1]) {
     (cmd, [f.ego_speed])
 }
 
+/// The clearance target of a frame (see [`Loss::Clearance`]): per agent and future step its
+/// centre and the contact half-distances along x and y (ego and agent box, the agent's extent
+/// taken along the axes from its heading), for the [`CLEARANCE_AGENTS`] vehicles and pedestrians
+/// that come nearest the expert's path. An agent-step is invalid (weight 0) where the agent is
+/// absent or where the expert itself comes within the margin: the loss asks for no more care
+/// than the expert took. Padding records are far away and invalid.
+pub fn clearance(f: &Frame) -> Vec<f32> {
+    /// An agent at one step: centre x, y and contact half-distances along x, y.
+    type Contact = (f64, f64, f64, f64);
+    let gt = &f.gt.ego_future;
+    // (id, per step: where present)
+    let mut agents: Vec<(u32, [Option<Contact>; FUTURE_STEPS])> = Vec::new();
+    for (t, step) in f.gt.objects_future.iter().enumerate().take(FUTURE_STEPS) {
+        for b in step.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
+            let (c, s) = (b.bbox.yaw.cos().abs(), b.bbox.yaw.sin().abs());
+            let hx = (EGO_LENGTH + c * b.bbox.length + s * b.bbox.width) / 2.0;
+            let hy = (EGO_WIDTH + s * b.bbox.length + c * b.bbox.width) / 2.0;
+            let i = match agents.iter().position(|(id, _)| *id == b.id) {
+                Some(i) => i,
+                None => {
+                    agents.push((b.id, [None; FUTURE_STEPS]));
+                    agents.len() - 1
+                }
+            };
+            agents[i].1[t] = Some((b.bbox.x, b.bbox.y, hx, hy));
+        }
+    }
+    let dist = |t: usize, (x, y, hx, hy): Contact| {
+        let (ex, ey) = (gt[t].0 + EGO_SHIFT, gt[t].1);
+        ((ex - x) / hx).hypot((ey - y) / hy)
+    };
+    let nearest = |a: &[Option<Contact>; FUTURE_STEPS]| {
+        (0..FUTURE_STEPS.min(gt.len())).filter_map(|t| a[t].map(|r| dist(t, r))).fold(f64::MAX, f64::min)
+    };
+    agents.sort_by(|a, b| nearest(&a.1).total_cmp(&nearest(&b.1)));
+    let mut out = Vec::with_capacity(CLEARANCE_LEN);
+    for k in 0..CLEARANCE_AGENTS {
+        for t in 0..FUTURE_STEPS {
+            match agents.get(k).and_then(|a| a.1[t]) {
+                Some(r) if t < gt.len() && dist(t, r) >= CLEARANCE_MARGIN as f64 => {
+                    out.extend_from_slice(&[r.0 as f32, r.1 as f32, r.2 as f32, r.3 as f32, 1.0]);
+                }
+                _ => out.extend_from_slice(&[1e3, 1e3, 1.0, 1.0, 0.0]),
+            }
+        }
+    }
+    out
+}
+
 /// A stack's training set from frames with 6 future steps.
 pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
     let usable: Vec<&Frame> = frames
@@ -417,6 +493,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         .collect();
     let (mut bev, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new());
     let (mut plan, mut det, mut occ, mut prop, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut clear = Vec::new();
     for f in &usable {
         bev.extend_from_slice(&f.bev);
         let (c, s) = meta_inputs(f);
@@ -448,19 +525,27 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
             coarse_grid(step, None, &mut o[t * GRID * GRID..(t + 1) * GRID * GRID]);
         }
         occ.extend_from_slice(&o);
+        clear.extend_from_slice(&clearance(f));
     }
     let targets = stack
         .targets
         .iter()
         .map(|&(output, kind, weight)| {
+            let loss = match kind {
+                TargetKind::Clearance => {
+                    Loss::Clearance { steps: FUTURE_STEPS, ego_shift: EGO_SHIFT as f32, margin: CLEARANCE_MARGIN }
+                }
+                _ => Loss::Mse,
+            };
             let (dims, data) = match kind {
                 TargetKind::Plan => (vec![PLAN_LEN], plan.clone()),
                 TargetKind::Detection => (vec![DET_LEN], det.clone()),
                 TargetKind::Occupancy => (vec![OCC_LEN], occ.clone()),
                 TargetKind::Proposal => (vec![PROPOSAL_LEN], prop.clone()),
                 TargetKind::Mask => (vec![externals::MASK_LEN], mask.clone()),
+                TargetKind::Clearance => (vec![CLEARANCE_LEN], clear.clone()),
             };
-            Target { output, dims, data, weight }
+            Target { output, dims, data, weight, loss }
         })
         .collect();
     // The segmenter is trained on the ground-truth proposal (what a perfect proposer says).
