@@ -14,6 +14,8 @@ use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::scene::{Split, VAL_SCENES, scene};
 use drivingagent_world::{Frame, scene_frames};
 
+use crate::stats::{Diff, scene_bootstrap};
+
 pub struct Opts {
     pub out: PathBuf,
     pub data: PathBuf,
@@ -104,6 +106,9 @@ pub fn bench(opts: &Opts) -> Result<()> {
         ("A, all fresh".into(), Default::default(), Default::default()),
         ("B, all fresh".into(), Default::default(), Default::default()),
     ];
+    // Per configuration, per scored frame: (scene, long-tail, L2 avg, collision avg), in the same
+    // frame order for every configuration, for the paired differences.
+    let mut per: Vec<Vec<(usize, bool, f64, f64)>> = vec![Vec::new(); acc.len()];
     let bev_dims = [1u64, 8, 64, 64];
     let mut latency: Vec<(String, f64)> = Vec::new();
     for i in 0..n_val {
@@ -151,6 +156,8 @@ pub fn bench(opts: &Opts) -> Result<()> {
             let plans = [&fresh, &plan_b];
             for (j, p) in plans.iter().chain(stale.iter().collect::<Vec<_>>().iter()).enumerate() {
                 if let Some(s) = score_frame(p, &gt.ego_future, &gt.objects_future) {
+                    let (l2, col) = crate::stats::frame_vad(&s);
+                    per[j].push((i, gt.hazard_visible, l2, col));
                     acc[j].1.add(s.clone());
                     if j < 2 {
                         if gt.hazard_visible { tail[j].1.add(s) } else { tail[j].2.add(s) }
@@ -191,7 +198,16 @@ pub fn bench(opts: &Opts) -> Result<()> {
             }
         }
     }
-    write(opts, &a.report, &b.report, &acc, &tail, &latency, n_train, n_val)
+    write(opts, &a.report, &b.report, &acc, &tail, &per, &latency, n_train, n_val)
+}
+
+/// Paired per-frame differences of configuration `j` minus `base` (optionally long-tail frames
+/// only): (L2, collision in percentage points), each with its scene-bootstrap interval.
+fn paired(per: &[Vec<(usize, bool, f64, f64)>], j: usize, base: usize, tail_only: bool) -> (Diff, Diff, usize) {
+    let pairs: Vec<_> = per[j].iter().zip(&per[base]).filter(|(x, _)| !tail_only || x.1).collect();
+    let l2: Vec<(usize, f64)> = pairs.iter().map(|(x, y)| (x.0, x.2 - y.2)).collect();
+    let col: Vec<(usize, f64)> = pairs.iter().map(|(x, y)| (x.0, (x.3 - y.3) * 100.0)).collect();
+    (scene_bootstrap(&l2), scene_bootstrap(&col), pairs.len())
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -201,6 +217,7 @@ fn write(
     b_report: &str,
     acc: &[(String, OpenLoopAccumulator)],
     tail: &[(String, OpenLoopAccumulator, OpenLoopAccumulator)],
+    per: &[Vec<(usize, bool, f64, f64)>],
     latency: &[(String, f64)],
     n_train: usize,
     n_val: usize,
@@ -230,6 +247,33 @@ fn write(
             y.collision_avg() * 100.0
         );
     }
+    md += "\nPaired differences, per frame (same frames, same ground truth), with 95 % intervals from a bootstrap over whole `val` scenes (2000 resamples); *shown* = the interval excludes zero:\n\n| comparison | frames | ΔL2 avg (m) | 95 % interval | shown | ΔCol avg (pp) | 95 % interval | shown |\n|---|---|---|---|---|---|---|---|\n";
+    let mut diff_csv = String::from("comparison,frames,dl2,dl2_lo,dl2_hi,dcol_pp,dcol_lo,dcol_hi\n");
+    let mut comparisons: Vec<(String, usize, bool)> = vec![("B − A (both fresh)".into(), 1, false)];
+    for (j, (name, _)) in acc.iter().enumerate().skip(2) {
+        comparisons.push((format!("{} − A fresh", name.trim_start_matches("A, ")), j, false));
+    }
+    comparisons.push(("B − A, long-tail frames".into(), 1, true));
+    let yes = |d: &Diff| if d.significant() { "yes" } else { "no" };
+    for (label, j, tail_only) in comparisons {
+        let (l2, col, n) = paired(per, j, 0, tail_only);
+        md += &format!(
+            "| {label} | {n} | {:+.4} | [{:+.4}, {:+.4}] | {} | {:+.3} | [{:+.3}, {:+.3}] | {} |\n",
+            l2.mean,
+            l2.lo,
+            l2.hi,
+            yes(&l2),
+            col.mean,
+            col.lo,
+            col.hi,
+            yes(&col)
+        );
+        diff_csv += &format!(
+            "{label},{n},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}\n",
+            l2.mean, l2.lo, l2.hi, col.mean, col.lo, col.hi
+        );
+    }
+    std::fs::write(opts.data.join("stack-paired.csv"), diff_csv)?;
     md += "\nOne forward call per tool (ONNX Runtime, 1 intra-op thread, median of 50 after 10 warm-up, batch 1):\n\n| tool | ms |\n|---|---|\n";
     for (t, ms) in latency {
         md += &format!("| {t} | {ms:.4} |\n");
