@@ -192,12 +192,7 @@ impl OrtModel {
     pub fn run_f32(&mut self, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<NamedTensor>, OrtError> {
         let model = self.path.display().to_string();
         let rerr = |message: String| OrtError::Run { model: model.clone(), message };
-        let mut values = Vec::with_capacity(inputs.len());
-        for (name, dims, data) in inputs {
-            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
-            let t = TensorRef::from_array_view((shape, *data)).map_err(|e| rerr(format!("input `{name}`: {e}")))?;
-            values.push((name.to_string(), t));
-        }
+        let values = f32_views(inputs, &rerr)?;
         let outputs = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
         let mut result = Vec::new();
         for (name, value) in outputs.iter() {
@@ -214,12 +209,7 @@ impl OrtModel {
     pub fn run_into(&mut self, inputs: &[(&str, &[u64], &[f32])], outputs: &mut [&mut [f32]]) -> Result<(), OrtError> {
         let model = self.path.display().to_string();
         let rerr = |message: String| OrtError::Run { model: model.clone(), message };
-        let mut values = Vec::with_capacity(inputs.len());
-        for (name, dims, data) in inputs {
-            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
-            let t = TensorRef::from_array_view((shape, *data)).map_err(|e| rerr(format!("input `{name}`: {e}")))?;
-            values.push((name.to_string(), t));
-        }
+        let values = f32_views(inputs, &rerr)?;
         let result = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
         if result.len() != outputs.len() {
             return Err(rerr(format!("{} outputs, {} expected", result.len(), outputs.len())));
@@ -253,6 +243,21 @@ impl OrtModel {
         drop(out);
         Ok(dt)
     }
+}
+
+/// Zero-copy ONNX Runtime inputs over f32 slices given as (name, dims, data).
+fn f32_views<'a>(
+    inputs: &[(&str, &[u64], &'a [f32])],
+    rerr: &impl Fn(String) -> OrtError,
+) -> Result<Vec<(String, TensorRef<'a, f32>)>, OrtError> {
+    inputs
+        .iter()
+        .map(|(name, dims, data)| {
+            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            let t = TensorRef::from_array_view((shape, *data)).map_err(|e| rerr(format!("input `{name}`: {e}")))?;
+            Ok((name.to_string(), t))
+        })
+        .collect()
 }
 
 /// A zero-copy ONNX Runtime input over `bytes` (which must be aligned for `dtype`).
