@@ -166,32 +166,31 @@ impl BareClient {
     /// One round trip with a `bytes` ping; `rewrite` writes every byte of it, else only its
     /// first words (the payload is "not rewritten"); the peer waits `delay` before answering.
     pub fn round_trip(&mut self, bytes: usize, rewrite: bool, delay: Duration) -> Result<Duration> {
-        let words = bytes.div_ceil(8).max(1);
-        self.tag += 1;
-        let t0 = Instant::now();
-        self.ends.send(words, if rewrite { words } else { 1 }, self.tag, delay.as_nanos() as u64, self.blocking)?;
-        let s = self.ends.recv(self.blocking, Duration::from_secs(10))?;
-        let dt = t0.elapsed();
-        if s.payload()[0] != self.tag {
-            return Err(anyhow!("pong {} for ping {}", s.payload()[0], self.tag));
-        }
-        Ok(dt)
+        Ok(self.exchange(bytes, rewrite, delay.as_nanos() as u64)?.0)
     }
 
     /// One round trip in which the peer reads the whole `bytes` ping in place before it
     /// answers: (round trip, the peer's reading time).
     pub fn round_trip_reading(&mut self, bytes: usize) -> Result<(Duration, Duration)> {
-        let words = bytes.div_ceil(8).max(2);
+        let (dt, read_ns) = self.exchange(bytes, false, READ)?;
+        Ok((dt, Duration::from_nanos(read_ns)))
+    }
+
+    /// Send a ping carrying `word1` (a delay in ns, or [`READ`]) and wait for its pong:
+    /// (round trip, word 1 of the pong).
+    fn exchange(&mut self, bytes: usize, rewrite: bool, word1: u64) -> Result<(Duration, u64)> {
+        let words = bytes.div_ceil(8).max(1);
         self.tag += 1;
         let t0 = Instant::now();
-        self.ends.send(words, 1, self.tag, READ, self.blocking)?;
+        self.ends.send(words, if rewrite { words } else { 1 }, self.tag, word1, self.blocking)?;
         let s = self.ends.recv(self.blocking, Duration::from_secs(10))?;
         let dt = t0.elapsed();
+        // Every sample has at least 2 words (`Ends::send`).
         let p = s.payload();
-        if p[0] != self.tag || p.len() < 2 {
+        if p[0] != self.tag {
             return Err(anyhow!("pong {} for ping {}", p[0], self.tag));
         }
-        Ok((dt, Duration::from_nanos(p[1])))
+        Ok((dt, p[1]))
     }
 
     pub fn stop(&mut self) {
