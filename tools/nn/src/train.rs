@@ -298,7 +298,7 @@ fn weighted_clearance(
     (per_sample * w)?.mean_all()
 }
 
-/// Train `model` onto the data's targets (weighted MSE per target, summed) with AdamW.
+/// Train `model` onto the data's targets (each target's weighted loss, summed) with AdamW.
 pub fn train(model: &mut Trainable, data: &Dataset, cfg: &TrainConfig) -> Result<TrainReport, NnError> {
     let name = model.def.name.clone();
     let e = cerr(&name);

@@ -531,19 +531,18 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         .targets
         .iter()
         .map(|&(output, kind, weight)| {
-            let loss = match kind {
-                TargetKind::Clearance => {
-                    Loss::Clearance { steps: FUTURE_STEPS, ego_shift: EGO_SHIFT as f32, margin: CLEARANCE_MARGIN }
-                }
-                _ => Loss::Mse,
-            };
-            let (dims, data) = match kind {
-                TargetKind::Plan => (vec![PLAN_LEN], plan.clone()),
-                TargetKind::Detection => (vec![DET_LEN], det.clone()),
-                TargetKind::Occupancy => (vec![OCC_LEN], occ.clone()),
-                TargetKind::Proposal => (vec![PROPOSAL_LEN], prop.clone()),
-                TargetKind::Mask => (vec![externals::MASK_LEN], mask.clone()),
-                TargetKind::Clearance => (vec![CLEARANCE_LEN], clear.clone()),
+            let mse = |len: usize, data: &Vec<f32>| (vec![len], data.clone(), Loss::Mse);
+            let (dims, data, loss) = match kind {
+                TargetKind::Plan => mse(PLAN_LEN, &plan),
+                TargetKind::Detection => mse(DET_LEN, &det),
+                TargetKind::Occupancy => mse(OCC_LEN, &occ),
+                TargetKind::Proposal => mse(PROPOSAL_LEN, &prop),
+                TargetKind::Mask => mse(externals::MASK_LEN, &mask),
+                TargetKind::Clearance => (
+                    vec![CLEARANCE_LEN],
+                    clear.clone(),
+                    Loss::Clearance { steps: FUTURE_STEPS, ego_shift: EGO_SHIFT as f32, margin: CLEARANCE_MARGIN },
+                ),
             };
             Target { output, dims, data, weight, loss }
         })
