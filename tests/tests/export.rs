@@ -36,10 +36,13 @@ fn every_op() -> ModelDef {
             node("add", Op::Add, &["m", "a1"], "y"),
             node("id", Op::Identity, &["y"], "out"),
             node("sum", Op::ReduceSum { axes: vec![1], keepdims: false }, &["y"], "total"),
+            node("sumk", Op::ReduceSum { axes: vec![1], keepdims: true }, &["y"], "tk"),
+            node("wide", Op::Expand { shape: vec![1, 3] }, &["tk"], "spread"),
         ],
         outputs: vec![
             ("out".into(), DType::F32, Shape(vec![b(), Dim::Fixed(8)])),
             ("total".into(), DType::F32, Shape(vec![b()])),
+            ("spread".into(), DType::F32, Shape(vec![b(), Dim::Fixed(3)])),
         ],
     }
 }

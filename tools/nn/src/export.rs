@@ -66,6 +66,11 @@ pub enum Op {
     AvgPool {
         k: usize,
     },
+    /// Broadcast to `shape` (ONNX `Expand`: the output's shape is the input's and `shape`
+    /// broadcast together, so a 1 in `shape` keeps the input's dimension).
+    Expand {
+        shape: Vec<i64>,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -128,6 +133,7 @@ struct NodeNames {
     weight: String,
     bias: String,
     axes: String,
+    shape: String,
     mm_out: String,
     mm_name: String,
     add_name: String,
@@ -218,6 +224,7 @@ impl ModelDef {
                 weight: format!("{}.weight", n.name),
                 bias: format!("{}.bias", n.name),
                 axes: format!("{}.axes", n.name),
+                shape: format!("{}.shape", n.name),
                 mm_out: format!("{}/matmul_out", n.name),
                 mm_name: format!("{}/matmul", n.name),
                 add_name: format!("{}/bias_add", n.name),
@@ -283,6 +290,12 @@ impl ModelDef {
                         OpType::AveragePool,
                         vec![ints("kernel_shape", *k as i64), ints("strides", *k as i64)],
                     ));
+                }
+                Op::Expand { shape } => {
+                    initializer.push(TensorProto::from_i64(nm.shape.as_str(), vec![shape.len() as i64], shape.clone()));
+                    let mut node = simple(OpType::Expand, vec![]);
+                    node.input.push(nm.shape.as_str());
+                    nodes.push(node);
                 }
                 Op::ReduceSum { axes, keepdims } => {
                     initializer.push(TensorProto::from_i64(nm.axes.as_str(), vec![axes.len() as i64], axes.clone()));

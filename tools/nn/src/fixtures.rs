@@ -16,33 +16,59 @@ pub enum Kind {
     ReduceSum,
     /// Output as large as the input.
     Relu,
+    /// Sums the input, then writes and reads [`WALK_BYTES`] of its own (the sum expanded to a
+    /// wide row and summed again) and returns one number: the model's memory traffic is the
+    /// same at every payload size, so the payload's share of a call's cost can be told apart
+    /// from the cache eviction a large walk causes.
+    ReduceSumWalk,
 }
+
+/// Bytes the [`Kind::ReduceSumWalk`] model writes and reads back on every call.
+pub const WALK_BYTES: usize = 16 << 20;
 
 impl Kind {
     pub fn name(self) -> &'static str {
         match self {
             Kind::ReduceSum => "reducesum",
             Kind::Relu => "relu",
+            Kind::ReduceSumWalk => "reducesum-walk",
         }
     }
 
     pub fn model(self) -> ModelDef {
         let x = Shape(vec![Dim::Fixed(1), Dim::Symbol("N".into())]);
-        let (op, out) = match self {
-            Kind::ReduceSum => (Op::ReduceSum { axes: vec![1], keepdims: false }, Shape(vec![Dim::Fixed(1)])),
-            Kind::Relu => (Op::Relu, x.clone()),
+        let node = |name: &str, op, input: &str, output: &str| NodeDef {
+            name: name.into(),
+            op,
+            inputs: vec![input.into()],
+            output: output.into(),
+        };
+        let (nodes, out) = match self {
+            Kind::ReduceSum => (
+                vec![node("op", Op::ReduceSum { axes: vec![1], keepdims: false }, "x", "y")],
+                Shape(vec![Dim::Fixed(1)]),
+            ),
+            Kind::Relu => (vec![node("op", Op::Relu, "x", "y")], x.clone()),
+            Kind::ReduceSumWalk => (
+                vec![
+                    node("sum", Op::ReduceSum { axes: vec![1], keepdims: true }, "x", "s"),
+                    node("wide", Op::Expand { shape: vec![1, (WALK_BYTES / 4) as i64] }, "s", "w"),
+                    node("op", Op::ReduceSum { axes: vec![1], keepdims: false }, "w", "y"),
+                ],
+                Shape(vec![Dim::Fixed(1)]),
+            ),
         };
         ModelDef {
             name: self.name().into(),
             inputs: vec![("x".into(), DType::F32, x)],
-            nodes: vec![NodeDef { name: "op".into(), op, inputs: vec!["x".into()], output: "y".into() }],
+            nodes,
             outputs: vec![("y".into(), DType::F32, out)],
         }
     }
 
     fn out_shape(self) -> &'static str {
         match self {
-            Kind::ReduceSum => "[1]",
+            Kind::ReduceSum | Kind::ReduceSumWalk => "[1]",
             Kind::Relu => "[1, \"N\"]",
         }
     }

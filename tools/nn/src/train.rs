@@ -56,6 +56,14 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
                 let parts: Vec<&Tensor> = (0..n.inputs.len()).map(arg).collect::<Result<_, _>>()?;
                 Tensor::cat(&parts, *axis as usize).map_err(&e)?
             }
+            Op::Expand { shape } => {
+                let x = arg(0)?;
+                let to = expand_dims(x.dims(), shape).map_err(|m| NnError::Definition {
+                    model: def.name.clone(),
+                    message: format!("node `{}`: {m}", n.name),
+                })?;
+                x.broadcast_as(to).map_err(&e)?
+            }
             Op::ReduceSum { axes, keepdims } => {
                 let mut x = arg(0)?.clone();
                 let mut sorted = axes.clone();
@@ -75,6 +83,20 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
                 model: def.name.clone(),
                 message: format!("output `{o}` is produced by no node"),
             })
+        })
+        .collect()
+}
+
+/// The output shape of ONNX `Expand`: `dims` and `shape` broadcast together, right-aligned.
+fn expand_dims(dims: &[usize], shape: &[i64]) -> Result<Vec<usize>, String> {
+    let rank = dims.len().max(shape.len());
+    let at = |v: &[usize], i: usize| if i + v.len() >= rank { v[i + v.len() - rank] } else { 1 };
+    let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
+    (0..rank)
+        .map(|i| match (at(dims, i), at(&shape, i)) {
+            (a, b) if a == b || b == 1 => Ok(a),
+            (1, b) => Ok(b),
+            (a, b) => Err(format!("cannot expand dimension {i} of size {a} to {b}")),
         })
         .collect()
 }
@@ -413,4 +435,17 @@ pub fn train_cached_from(
     candle_core::safetensors::save(&tensors, &tmp).map_err(&e)?;
     std::fs::rename(&tmp, &path).map_err(|source| NnError::Write { path: path.display().to_string(), source })?;
     Ok((model.weights()?, Some(report), path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::expand_dims;
+
+    #[test]
+    fn expand_broadcasts_right_aligned_and_names_a_mismatch() {
+        assert_eq!(expand_dims(&[2, 1], &[1, 3]), Ok(vec![2, 3]));
+        assert_eq!(expand_dims(&[1, 1], &[4, 1, 5]), Ok(vec![4, 1, 5]));
+        assert_eq!(expand_dims(&[3], &[2, 1]), Ok(vec![2, 3]));
+        assert_eq!(expand_dims(&[2, 3], &[1, 4]), Err("cannot expand dimension 1 of size 3 to 4".to_string()));
+    }
 }
