@@ -89,6 +89,9 @@ enum Cmd {
         model: PathBuf,
         #[arg(long)]
         socket: PathBuf,
+        /// Busy-poll a non-blocking socket instead of blocking in the kernel.
+        #[arg(long)]
+        spin: bool,
     },
 }
 
@@ -100,6 +103,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),
-        Cmd::UdsServer { model, socket } => peers::uds_server(&model, &socket),
+        Cmd::UdsServer { model, socket, spin } => peers::uds_server(&model, &socket, spin),
     }
 }

@@ -198,29 +198,60 @@ impl BareClient {
     }
 }
 
+/// `read_exact`; on a non-blocking socket it busy-polls until every byte came.
+fn read_all(stream: &mut UnixStream, mut buf: &mut [u8]) -> std::io::Result<()> {
+    while !buf.is_empty() {
+        match stream.read(buf) {
+            Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            Ok(n) => buf = &mut buf[n..],
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+/// `write_all`; on a non-blocking socket it busy-polls while the socket buffer is full.
+fn write_all(stream: &mut UnixStream, mut buf: &[u8]) -> std::io::Result<()> {
+    while !buf.is_empty() {
+        match stream.write(buf) {
+            Ok(0) => return Err(std::io::ErrorKind::WriteZero.into()),
+            Ok(n) => buf = &buf[n..],
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
 /// The Unix-socket peer (run as `drivingagent-bench uds-server`): reads
 /// `[u64 byte length][f32 payload]`, runs the model on a `[1, N]` view of it, writes back
 /// `[u64 byte length][f32 outputs]`. Each direction copies the payload through the kernel.
-pub fn uds_server(model: &Path, socket: &Path) -> Result<()> {
+/// `spin`: the socket is non-blocking and every read and write busy-polls (the spin mode of
+/// the iceoryx2 comparison); otherwise both block in the kernel.
+pub fn uds_server(model: &Path, socket: &Path, spin: bool) -> Result<()> {
     let mut m = OrtModel::load(model, 1)?;
     let _ = std::fs::remove_file(socket);
     let listener = UnixListener::bind(socket).with_context(|| format!("bind {}", socket.display()))?;
     let (mut stream, _) = listener.accept()?;
+    stream.set_nonblocking(spin)?;
     let mut buf: Vec<f32> = Vec::new();
     loop {
         let mut len = [0u8; 8];
-        if stream.read_exact(&mut len).is_err() {
+        if read_all(&mut stream, &mut len).is_err() {
             return Ok(()); // client closed
         }
         let n = u64::from_le_bytes(len) as usize / 4;
         buf.resize(n, 0.0);
-        stream.read_exact(bytemuck::cast_slice_mut(&mut buf))?;
+        read_all(&mut stream, bytemuck::cast_slice_mut(&mut buf))?;
         let input = TensorRef::from_array_view(([1usize, n], &buf[..]))?;
         let outputs = m.session.run(ort::inputs!["x" => input])?;
         let (_, y) = outputs["y"].try_extract_tensor::<f32>()?;
         let bytes: &[u8] = bytemuck::cast_slice(y);
-        stream.write_all(&(bytes.len() as u64).to_le_bytes())?;
-        stream.write_all(bytes)?;
+        write_all(&mut stream, &(bytes.len() as u64).to_le_bytes())?;
+        write_all(&mut stream, bytes)?;
     }
 }
 
@@ -230,11 +261,15 @@ pub struct UdsClient {
 }
 
 impl UdsClient {
-    pub fn connect(socket: &Path) -> Result<UdsClient> {
+    /// `spin`: busy-poll a non-blocking socket (see [`uds_server`]).
+    pub fn connect(socket: &Path, spin: bool) -> Result<UdsClient> {
         let t0 = Instant::now();
         loop {
             match UnixStream::connect(socket) {
-                Ok(stream) => return Ok(UdsClient { stream, reply: Vec::new() }),
+                Ok(stream) => {
+                    stream.set_nonblocking(spin)?;
+                    return Ok(UdsClient { stream, reply: Vec::new() });
+                }
                 Err(_) if t0.elapsed() < Duration::from_secs(20) => std::thread::sleep(Duration::from_millis(10)),
                 Err(e) => return Err(anyhow!("cannot connect to {}: {e}", socket.display())),
             }
@@ -245,12 +280,12 @@ impl UdsClient {
     pub fn round_trip(&mut self, payload: &[f32]) -> Result<Duration> {
         let bytes: &[u8] = bytemuck::cast_slice(payload);
         let t0 = Instant::now();
-        self.stream.write_all(&(bytes.len() as u64).to_le_bytes())?;
-        self.stream.write_all(bytes)?;
+        write_all(&mut self.stream, &(bytes.len() as u64).to_le_bytes())?;
+        write_all(&mut self.stream, bytes)?;
         let mut len = [0u8; 8];
-        self.stream.read_exact(&mut len)?;
+        read_all(&mut self.stream, &mut len)?;
         self.reply.resize(u64::from_le_bytes(len) as usize, 0);
-        self.stream.read_exact(&mut self.reply)?;
+        read_all(&mut self.stream, &mut self.reply)?;
         Ok(t0.elapsed())
     }
 }

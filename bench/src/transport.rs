@@ -15,7 +15,7 @@ use ort::value::TensorRef;
 use crate::peers::{BareClient, UdsClient};
 use crate::stats::{Recorder, Summary, human_bytes, us};
 use crate::svg::{Series, loglog};
-use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
+use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, WALK_BYTES, write_stack};
 
 pub struct Opts {
     pub out: PathBuf,
@@ -68,6 +68,8 @@ struct Row {
     ours: Summary,
     ours_written: Summary,
     inproc: Summary,
+    /// The worker's ORT time per call.
+    compute: Summary,
     copy_us: f64,
     /// Per call: round trip − the worker's own ORT time for that call.
     per_call_overhead: Summary,
@@ -146,6 +148,14 @@ fn pattern(n: usize) -> Vec<f32> {
     (0..n).map(|i| ((i % 19) as f32) - 9.0).collect()
 }
 
+/// One tool of `kind` in its own stack, waiting in `mode`.
+fn start_single(tmp: &Path, mode: Mode, kind: Kind, log: &mut String) -> Result<Running> {
+    eprintln!("transport: {} {}", mode.name(), kind.name());
+    let dir = tmp.join(format!("{}-{}", mode.name(), kind.name()));
+    let tools = [ToolDef { name: kind.name().into(), kind, input_field: "x".into(), output_field: "y".into() }];
+    start(&dir, &format!("bench{}{}{}", std::process::id(), mode.name(), kind.name()), &tools, mode, log)
+}
+
 /// A running single-stack setup: supervisor (in this process), client.
 struct Running {
     sup: Supervisor,
@@ -203,18 +213,17 @@ fn inproc(model: &mut OrtModel, data: &[f32], iters: usize) -> Result<Summary> {
 }
 
 /// Our call at one payload size, with the in-process baseline (the stack is up, no peer runs).
-fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: bool) -> Result<Row> {
+fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, iters: usize) -> Result<Row> {
     let n = (bytes / 4).max(2);
     let data = pattern(n);
     let dims = [1u64, n as u64];
-    let iters = iterations(bytes, quick);
     let warm = warmup(iters);
     let c = &mut run.client;
 
     // Payload written once: every call names the same input sample.
     let seq = c.publish(0, 0, 0, &[(DType::F32, &dims, bytemuck::cast_slice(&data))])?;
     let (mut ours, mut copies, mut per_call) = (Recorder::default(), Recorder::default(), Recorder::default());
-    let (mut worker_side, mut wire) = (Recorder::default(), Recorder::default());
+    let (mut worker_side, mut wire, mut compute) = (Recorder::default(), Recorder::default(), Recorder::default());
     for i in 0..iters + warm {
         let t0 = Instant::now();
         let out = c.call(0, i as u64, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
@@ -222,6 +231,7 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
         if i >= warm {
             ours.record_ns(dt);
             copies.record_ns(out.copy_ns);
+            compute.record_ns(out.compute_ns);
             per_call.record_ns(dt.saturating_sub(out.compute_ns));
             worker_side.record_ns(out.service_ns.saturating_sub(out.compute_ns));
             wire.record_ns(dt.saturating_sub(out.service_ns));
@@ -233,6 +243,7 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
     let want: Vec<f32> = match kind {
         Kind::ReduceSum => vec![data.iter().sum()],
         Kind::Relu => data.iter().map(|v| v.max(0.0)).collect(),
+        Kind::ReduceSumWalk => vec![data.iter().sum::<f32>() * (WALK_BYTES / 4) as f32],
     };
     let close = got.len() == want.len() && got.iter().zip(&want).all(|(a, b)| (a - b).abs() <= 1e-3 * b.abs().max(1.0));
     if !close {
@@ -260,6 +271,7 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, quick: 
         ours: ours.summary(),
         ours_written: written.summary(),
         inproc,
+        compute: compute.summary(),
         copy_us: copies.summary().p50,
         per_call_overhead: per_call.summary(),
         worker_side: worker_side.summary(),
@@ -369,26 +381,38 @@ pub fn run(opts: &Opts) -> Result<()> {
     let mut log = String::new();
     let mut rows = Vec::new();
     // Each phase runs alone, so that no spinning peer steals the core of the one measured.
+    let mut walk = Vec::new();
     for mode in Mode::ALL {
         for kind in [Kind::ReduceSum, Kind::Relu] {
-            eprintln!("transport: {} {}", mode.name(), kind.name());
-            let dir = tmp.path().join(format!("{}-{}", mode.name(), kind.name()));
-            let tools = [ToolDef { name: kind.name().into(), kind, input_field: "x".into(), output_field: "y".into() }];
-            let mut run = start(
-                &dir,
-                &format!("bench{}{}{}", std::process::id(), mode.name(), kind.name()),
-                &tools,
-                mode,
-                &mut log,
-            )?;
+            let mut run = start_single(tmp.path(), mode, kind, &mut log)?;
+            let dir = run.dir.clone();
             let first = rows.len();
             for bytes in SIZES {
-                let row = measure_ours(&mut run, kind, mode, bytes, opts.quick)
+                let row = measure_ours(&mut run, kind, mode, bytes, iterations(bytes, opts.quick))
                     .with_context(|| format!("{} {} {}", mode.name(), kind.name(), human_bytes(bytes)))?;
                 rows.push(row);
             }
             run.sup.shutdown();
             drop(run);
+
+            if kind == Kind::ReduceSum {
+                // The same model traffic at both sizes: every call of this model walks
+                // WALK_BYTES, so it is timed as often at 8 B as the plain model at 16 MiB.
+                let kind = Kind::ReduceSumWalk;
+                let mut run = start_single(tmp.path(), mode, kind, &mut log)?;
+                for bytes in [8, 16 << 20] {
+                    let row = measure_ours(&mut run, kind, mode, bytes, iterations(WALK_BYTES, opts.quick))
+                        .with_context(|| format!("{} {} {}", mode.name(), kind.name(), human_bytes(bytes)))?;
+                    eprintln!(
+                        "  {:>8}: {} per-call overhead {} us",
+                        human_bytes(bytes),
+                        kind.name(),
+                        us(row.call_overhead())
+                    );
+                    walk.push(row);
+                }
+                run.sup.shutdown();
+            }
 
             let id = format!("{}-{}-{}", std::process::id(), mode.name(), kind.name());
             // The bare peer only spins or blocks; the adaptive client waits in the blocking regime.
@@ -410,14 +434,19 @@ pub fn run(opts: &Opts) -> Result<()> {
             bare.stop();
             let _ = echo.wait();
 
-            if mode == Mode::Block {
+            // The socket call spins or blocks like the mode; the adaptive stack is compared with
+            // the blocking socket (a socket has no "block until shortly before the reply").
+            if mode != Mode::Adaptive {
+                let spin = mode == Mode::Spin;
                 let socket = dir.join("uds.sock");
                 let model = dir.join(format!("models/{}.onnx", kind.name()));
-                let mut peer = spawn_peer(
-                    &["uds-server", "--model", model.to_str().unwrap(), "--socket", socket.to_str().unwrap()],
-                    &worker_cores,
-                )?;
-                let mut uds = UdsClient::connect(&socket)?;
+                let mut args =
+                    vec!["uds-server", "--model", model.to_str().unwrap(), "--socket", socket.to_str().unwrap()];
+                if spin {
+                    args.push("--spin");
+                }
+                let mut peer = spawn_peer(&args, &worker_cores)?;
+                let mut uds = UdsClient::connect(&socket, spin)?;
                 for (k, bytes) in SIZES.into_iter().enumerate() {
                     rows[first + k].uds = Some(measure_uds(&mut uds, bytes, opts.quick)?);
                 }
@@ -439,16 +468,16 @@ pub fn run(opts: &Opts) -> Result<()> {
     }
     eprintln!("transport: chain");
     let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
-    write_report(opts, &rows, &chain)?;
+    write_report(opts, &rows, &walk, &chain)?;
     std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
     Ok(())
 }
 
-fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
+fn write_report(opts: &Opts, rows: &[Row], walk: &[Row], chain: &[ChainRow]) -> Result<()> {
     let mut csv = String::from(
         "mode,model,bytes,ours_p50_us,ours_p99_us,ours_p999_us,ours_min_us,ours_max_us,ours_written_p50_us,inproc_p50_us,overhead_us,per_call_overhead_p50_us,worker_side_p50_us,wire_p50_us,output_copy_p50_us,bare_p50_us,bare_p99_us,bare_written_p50_us,bare_waiting_p50_us,bare_reading_p50_us,uds_p50_us,uds_p99_us,uds_overhead_us,samples\n",
     );
-    for r in rows {
+    for r in rows.iter().chain(walk) {
         writeln!(
             csv,
             "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
@@ -490,7 +519,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
 **ours, written** = the client also writes the payload into the loaned sample on every call. \
 **in-process** = the same model's `session.run` on the same input in this process. **overhead** = ours − in-process (p50s, the definition of the issue; noisy where the model's own time dominates); **per-call overhead** = p50 over calls of (round trip − the worker's ORT time for that call), the same quantity measured on each call, split into **worker side** (the worker's service time − its ORT time: draining, checking, loaning and publishing the reply) and **wire** (round trip − service time: both messages' trips and both sides' waiting; medians of each, so they need not add up exactly). \
 **bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up); **bare, reading** = the same ping-pong with the peer reading the whole ping in place before it answers, minus its reading time: the bare transport after the same walk through the payload as the model's, which evicts the peer's caches the same way. \
-**socket** = the same call over a Unix domain socket, which copies the payload both ways (blocking mode only: a socket read blocks in the kernel). \
+**socket** = the same call over a Unix domain socket, which copies the payload both ways; in spin mode both sides busy-poll a non-blocking socket, in blocking mode both block in the kernel (the adaptive stack is compared with the blocking socket). \
 **Modes**: *spin* = client and worker spin for every message; *blocking* = both block on iceoryx2 events at once (no spinning); *adaptive* = the stack's defaults: the worker spins 50 µs before it blocks, the client blocks until shortly before the reply it expects (from the tool's last service times and the measured lateness of a timed wake-up), then spins 50 µs plus an eighth of the expected time; its bare comparison is the blocking ping-pong. \
 **output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
     for mode in Mode::ALL {
@@ -519,6 +548,32 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                 us(r.ours_written.p50),
                 r.uds.map_or("–".into(), |u| us(u.p50)),
                 r.uds_overhead().map_or("–".into(), us),
+            );
+        }
+        md += "\n";
+    }
+    if !walk.is_empty() {
+        md += &format!(
+            "### The payload's own cost: the same model traffic at 8 B and 16 MiB\n\n\
+**{}** sums its input, then writes and reads {} of its own (the sum expanded to a row and summed again), so every call walks at least {} whatever the payload, and the worker's caches are evicted the same way at 8 B as at 16 MiB. \
+Here the growth of the per-call overhead from 8 B to 16 MiB is what the payload itself costs the transport; with the plain ReduceSum it also holds the eviction, which grows with the walk (see *bare, reading*). \
+A transport that copied the payload would add about one *bare, written* (a 16 MiB write) per copy.\n\n\
+| mode | payload | ours p50 | ORT time in the worker | per-call overhead | worker side | wire | ours, written |\n|---|---|---|---|---|---|---|---|\n",
+            Kind::ReduceSumWalk.name(),
+            human_bytes(WALK_BYTES),
+            human_bytes(WALK_BYTES),
+        );
+        for r in walk {
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                r.mode.name(),
+                human_bytes(r.bytes),
+                us(r.ours.p50),
+                us(r.compute.p50),
+                us(r.call_overhead()),
+                us(r.worker_side.p50),
+                us(r.wire.p50),
+                us(r.ours_written.p50),
             );
         }
         md += "\n";
@@ -569,6 +624,19 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
                         us(small.bare_reading.p50),
                         big.bare_reading.p50 / small.bare_reading.p50,
                     );
+                    let w = |b: usize| walk.iter().find(|r| r.mode == mode && r.bytes == b);
+                    if let (Some(small), Some(big)) = (w(8), w(16 << 20)) {
+                        let ratio = big.call_overhead() / small.call_overhead();
+                        md += &format!(
+                            "| {} mode, like for like (the target restated, not the issue's wording): per-call overhead at 16 MiB within 1.5× of 8 B with the model's memory traffic the same at both ({}) | {} µs vs {} µs = {:.2}× | {} |\n",
+                            mode.name(),
+                            Kind::ReduceSumWalk.name(),
+                            us(big.call_overhead()),
+                            us(small.call_overhead()),
+                            ratio,
+                            verdict(ratio <= 1.5),
+                        );
+                    }
                 }
             }
         }
@@ -588,20 +656,21 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             );
         }
     }
-    // The socket call always blocks in the kernel; compare it with our blocking mode and with
-    // the stack's default (adaptive) waiting.
-    let uds16 = rows
-        .iter()
-        .find(|r| r.mode == Mode::Block && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
-        .and_then(|r| r.uds_overhead());
-    for mode in [Mode::Block, Mode::Adaptive] {
+    // Each mode against the socket call waiting the same way (adaptive: the blocking socket).
+    let uds16 = |mode: Mode| {
+        rows.iter()
+            .find(|r| r.mode == mode && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
+            .and_then(|r| r.uds_overhead())
+    };
+    for (mode, socket_mode) in [(Mode::Spin, Mode::Spin), (Mode::Block, Mode::Block), (Mode::Adaptive, Mode::Block)] {
         if let Some(r) = rows.iter().find(|r| r.mode == mode && r.kind == Kind::ReduceSum && r.bytes == 16 << 20)
-            && let Some(u) = uds16
+            && let Some(u) = uds16(socket_mode)
         {
             let ratio = u / r.call_overhead();
             md += &format!(
-                "| socket-copy overhead ≥ 50× our per-call overhead at 16 MiB (ReduceSum, ours in {} mode) | {} µs vs {} µs = {:.0}× | {} |\n",
+                "| socket-copy overhead ≥ 50× our per-call overhead at 16 MiB (ReduceSum, ours in {} mode, socket {}) | {} µs vs {} µs = {:.0}× | {} |\n",
                 mode.name(),
+                socket_mode.name(),
                 us(u),
                 us(r.call_overhead()),
                 ratio,
@@ -644,7 +713,7 @@ fn write_report(opts: &Opts, rows: &[Row], chain: &[ChainRow]) -> Result<()> {
             };
             series.push(Series { name: format!("ours {}", kind.name()), points: pts(&|r| r.ours.p50) });
             series.push(Series { name: format!("bare {}", kind.name()), points: pts(&|r| r.bare.p50) });
-            if mode == Mode::Block {
+            if mode != Mode::Adaptive {
                 series.push(Series {
                     name: format!("socket {}", kind.name()),
                     points: pts(&|r| r.uds.map_or(0.0, |u| u.p50)),
