@@ -82,6 +82,23 @@ fn a_64_mib_call_goes_through() {
 }
 
 #[test]
+fn outputs_that_change_size_between_calls_each_come_back_whole() {
+    // The worker loans each reply's sample ahead, sized like the last one: a call whose
+    // outputs differ in size must get a sample of its own size, every value right.
+    let (_dir, path) = synthetic("resize", &[("relu", Kind::Relu)], &StackOpts::default());
+    let _up = up(&path);
+    let mut client = Client::connect(&load_stack(&path, None).unwrap(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
+    for (i, n) in [3usize, 1000, 1000, 3, 70_000, 5, 5].into_iter().enumerate() {
+        let x: Vec<f32> = (0..n).map(|k| k as f32 - (n / 2) as f32).collect();
+        let r = client.call(0, i as u64, 0, &[Input::f32(&[1, n as u64], &x)], T).unwrap();
+        let got = client.output(0, r.out_sequence).unwrap().f32s(0).unwrap();
+        let want: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+        assert_eq!(got, &want[..], "call {i} with {n} values");
+    }
+}
+
+#[test]
 fn a_late_reply_is_recognised_and_dropped() {
     let opts = StackOpts { latency_ms: 300.0, pad_to_latency_table: true, ..Default::default() };
     let (_dir, path) = synthetic("late", &[("slow", Kind::Relu)], &opts);

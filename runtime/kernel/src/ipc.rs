@@ -130,6 +130,10 @@ pub struct TensorPublisher {
     name: String,
     publisher: Publisher<Svc, [u64], ()>,
     sequence: u64,
+    /// A sample loaned ahead of need by [`TensorPublisher::prepare`], and the size of the
+    /// last one sent (words).
+    spare: Option<iceoryx2::sample_mut_uninit::SampleMutUninit<Svc, [MaybeUninit<u64>], ()>>,
+    last_words: usize,
 }
 
 /// The header fields of a sample to publish.
@@ -170,7 +174,19 @@ impl TensorPublisher {
             .max_loaned_samples(2)
             .create()
             .map_err(|e| svc_err("publisher", name, e))?;
-        Ok(TensorPublisher { name: name.to_string(), publisher, sequence: 0 })
+        Ok(TensorPublisher { name: name.to_string(), publisher, sequence: 0, spare: None, last_words: 0 })
+    }
+
+    /// Loan the next sample now, sized like the last one sent, so that the next `publish`
+    /// finds it ready. A worker calls this while it waits for its next command: after a model
+    /// has walked a large tensor the loan's bookkeeping in shared memory is cold (some
+    /// microseconds), and here it is off the call's path. A spare of another size than the
+    /// next outputs is released and a fitting one loaned then; failing to loan here is not an
+    /// error (`publish` loans and reports).
+    pub fn prepare(&mut self) {
+        if self.spare.is_none() && self.last_words > 0 {
+            self.spare = self.publisher.loan_slice_uninit(self.last_words).ok();
+        }
     }
 
     /// Loan one sample sized for `tensors` (dtype, dims), let `fill(i, bytes)` write tensor `i`
@@ -192,11 +208,17 @@ impl TensorPublisher {
         let total = drivingagent_schemas::wire::layout_into(tensors, &mut all);
         let descs = &all[..tensors.len()];
         let words = total.div_ceil(8);
-        let mut sample = self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
-            name: self.name.clone(),
-            bytes: total,
-            message: format!("{e:?}"),
-        })?;
+        // The spare serves if the outputs are the size of the last ones (a fixed-shape model).
+        let spare = self.spare.take().filter(|s| s.payload().len() == words);
+        let mut sample = match spare {
+            Some(s) => s,
+            None => self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
+                name: self.name.clone(),
+                bytes: total,
+                message: format!("{e:?}"),
+            })?,
+        };
+        self.last_words = words;
         self.sequence += 1;
         let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
         header.sequence = self.sequence;

@@ -388,6 +388,8 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
             }
             let _ = client_wake.notify();
         }
+        // The next reply's sample, loaned while there is nothing else to do.
+        serving.out.prepare();
     }
     health.state = WorkerState::Stopped as u32;
     let _ = health_pub.send(&health);
