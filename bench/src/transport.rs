@@ -326,19 +326,22 @@ fn measure_uds(uds: &mut UdsClient, bytes: usize, quick: bool) -> Result<Summary
 }
 
 struct ChainRow {
+    mode: Mode,
     bytes: usize,
     chain: Summary,
+    /// Per chain: round trip − the three calls' ORT time in their workers.
+    per_call: Summary,
     inproc_us: f64,
     copy_us: f64,
 }
 
-fn measure_chain(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<ChainRow>> {
+fn measure_chain(dir: &Path, mode: Mode, quick: bool, log: &mut String) -> Result<Vec<ChainRow>> {
     let tools = [
         ToolDef { name: "chain-a".into(), kind: Kind::Relu, input_field: "x".into(), output_field: "a".into() },
         ToolDef { name: "chain-b".into(), kind: Kind::Relu, input_field: "a".into(), output_field: "b".into() },
         ToolDef { name: "chain-c".into(), kind: Kind::ReduceSum, input_field: "b".into(), output_field: "c".into() },
     ];
-    let mut run = start(dir, &format!("bench{}chain", std::process::id()), &tools, Mode::Block, log)?;
+    let mut run = start(dir, &format!("bench{}chain{}", std::process::id(), mode.name()), &tools, mode, log)?;
     let mut rows = Vec::new();
     for bytes in [8usize, 4 << 20] {
         let n = (bytes / 4).max(2);
@@ -347,15 +350,16 @@ fn measure_chain(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<ChainR
         let iters = iterations(bytes, quick);
         let c = &mut run.client;
         let seq = c.publish(0, 0, 0, &[(DType::F32, &dims, bytemuck::cast_slice(&data))])?;
-        let (mut r, mut copies) = (Recorder::default(), Recorder::default());
+        let (mut r, mut copies, mut per_call) = (Recorder::default(), Recorder::default(), Recorder::default());
         for i in 0..iters + warmup(iters) {
             let t0 = Instant::now();
             let a = c.call(0, i as u64, 0, &[Input::Published { sequence: seq, tensor: 0 }], T)?;
             let b = c.call(1, i as u64, 0, &[Input::Output { tool: 0, sequence: a.out_sequence, tensor: 0 }], T)?;
-            let _ = c.call(2, i as u64, 0, &[Input::Output { tool: 1, sequence: b.out_sequence, tensor: 0 }], T)?;
-            let dt = t0.elapsed();
+            let z = c.call(2, i as u64, 0, &[Input::Output { tool: 1, sequence: b.out_sequence, tensor: 0 }], T)?;
+            let dt = t0.elapsed().as_nanos() as u64;
             if i >= warmup(iters) {
-                r.record_ns(dt.as_nanos() as u64);
+                r.record_ns(dt);
+                per_call.record_ns(dt.saturating_sub(a.compute_ns + b.compute_ns + z.compute_ns));
                 copies.record_ns(a.copy_ns + b.copy_ns);
             }
         }
@@ -365,7 +369,14 @@ fn measure_chain(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<ChainR
             let mut m = OrtModel::load(&run.dir.join(format!("models/{name}.onnx")), 1)?;
             inproc_us += inproc(&mut m, input, iters)?.p50;
         }
-        rows.push(ChainRow { bytes, chain: r.summary(), inproc_us, copy_us: copies.summary().p50 });
+        rows.push(ChainRow {
+            mode,
+            bytes,
+            chain: r.summary(),
+            per_call: per_call.summary(),
+            inproc_us,
+            copy_us: copies.summary().p50,
+        });
     }
     run.sup.shutdown();
     Ok(rows)
@@ -466,8 +477,11 @@ pub fn run(opts: &Opts) -> Result<()> {
             }
         }
     }
+    // Blocking only: on a 2-core machine the three workers share one core, and a worker that
+    // spins after its call (the adaptive default) holds that core while the next tool waits
+    // for it (one run here: 186 µs per 8 B chain in adaptive mode against 70 µs blocking).
     eprintln!("transport: chain");
-    let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
+    let chain = measure_chain(&tmp.path().join("chain"), Mode::Block, opts.quick, &mut log)?;
     write_report(opts, &rows, &walk, &chain)?;
     std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
     Ok(())
@@ -680,29 +694,33 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
     }
     md += "\n";
     if !chain.is_empty() {
-        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum, blocking mode)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process. The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| intermediate | chain p50 | p99 | in-process sum | overhead | output copies (A+B) |\n|---|---|---|---|---|---|\n";
+        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process; **per-call overhead** = chain round trip − the three calls' ORT time in their workers (p50 over chains). The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| mode | intermediate | chain p50 | p99 | in-process sum | overhead | per-call overhead | output copies (A+B) |\n|---|---|---|---|---|---|---|---|\n";
         for c in chain {
             md += &format!(
-                "| {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                c.mode.name(),
                 human_bytes(c.bytes),
                 us(c.chain.p50),
                 us(c.chain.p99),
                 us(c.inproc_us),
                 us(c.chain.p50 - c.inproc_us),
+                us(c.per_call.p50),
                 us(c.copy_us)
             );
         }
-        if let [small, big] = chain {
-            let o_s = small.chain.p50 - small.inproc_us;
-            let o_b = big.chain.p50 - big.inproc_us;
-            md += &format!(
-                "\nChain overhead at 4 MiB is {:.2}× the overhead at 8 B; {} µs of the {} µs difference are the two named output copies.\n",
-                o_b / o_s,
-                us(big.copy_us - small.copy_us),
-                us(o_b - o_s)
-            );
-        }
         md += "\n";
+        for mode in Mode::ALL {
+            let of = |b: usize| chain.iter().find(|c| c.mode == mode && c.bytes == b);
+            if let (Some(small), Some(big)) = (of(8), of(4 << 20)) {
+                md += &format!(
+                    "{} mode: the chain's per-call overhead at 4 MiB is {:.2}× that at 8 B; {} µs of the {} µs difference are the two named output copies.\n\n",
+                    mode.name(),
+                    big.per_call.p50 / small.per_call.p50,
+                    us(big.copy_us - small.copy_us),
+                    us(big.per_call.p50 - small.per_call.p50)
+                );
+            }
+        }
     }
     // Plot: round trip vs payload.
     for mode in Mode::ALL {
