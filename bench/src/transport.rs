@@ -284,6 +284,22 @@ fn measure_ours(run: &mut Running, kind: Kind, mode: Mode, bytes: usize, iters: 
     })
 }
 
+/// The same model traffic at both sizes: `reducesum-walk` at 8 B and 16 MiB. Every call of
+/// this model walks `WALK_BYTES`, so it is timed as often at 8 B as the plain model at 16 MiB.
+fn measure_walk(tmp: &Path, mode: Mode, quick: bool, log: &mut String) -> Result<Vec<Row>> {
+    let kind = Kind::ReduceSumWalk;
+    let mut run = start_single(tmp, mode, kind, log)?;
+    let mut rows = Vec::new();
+    for bytes in [8, 16 << 20] {
+        let row = measure_ours(&mut run, kind, mode, bytes, iterations(WALK_BYTES, quick))
+            .with_context(|| format!("{} {} {}", mode.name(), kind.name(), human_bytes(bytes)))?;
+        eprintln!("  {:>8}: {} per-call overhead {} us", human_bytes(bytes), kind.name(), us(row.call_overhead()));
+        rows.push(row);
+    }
+    run.sup.shutdown();
+    Ok(rows)
+}
+
 /// The bare iceoryx2 ping-pong at one size (no stack runs): as is, rewritten every time, and
 /// with the peer waiting `delay` (the model's time) before it answers — reported minus
 /// `delay`, the bare overhead in the same waiting regime as a real call.
@@ -391,9 +407,10 @@ pub fn run(opts: &Opts) -> Result<()> {
     }
     let mut log = String::new();
     let mut rows = Vec::new();
-    // Each phase runs alone, so that no spinning peer steals the core of the one measured.
     let mut walk = Vec::new();
+    // Each phase runs alone, so that no spinning peer steals the core of the one measured.
     for mode in Mode::ALL {
+        walk.extend(measure_walk(tmp.path(), mode, opts.quick, &mut log)?);
         for kind in [Kind::ReduceSum, Kind::Relu] {
             let mut run = start_single(tmp.path(), mode, kind, &mut log)?;
             let dir = run.dir.clone();
@@ -405,25 +422,6 @@ pub fn run(opts: &Opts) -> Result<()> {
             }
             run.sup.shutdown();
             drop(run);
-
-            if kind == Kind::ReduceSum {
-                // The same model traffic at both sizes: every call of this model walks
-                // WALK_BYTES, so it is timed as often at 8 B as the plain model at 16 MiB.
-                let kind = Kind::ReduceSumWalk;
-                let mut run = start_single(tmp.path(), mode, kind, &mut log)?;
-                for bytes in [8, 16 << 20] {
-                    let row = measure_ours(&mut run, kind, mode, bytes, iterations(WALK_BYTES, opts.quick))
-                        .with_context(|| format!("{} {} {}", mode.name(), kind.name(), human_bytes(bytes)))?;
-                    eprintln!(
-                        "  {:>8}: {} per-call overhead {} us",
-                        human_bytes(bytes),
-                        kind.name(),
-                        us(row.call_overhead())
-                    );
-                    walk.push(row);
-                }
-                run.sup.shutdown();
-            }
 
             let id = format!("{}-{}-{}", std::process::id(), mode.name(), kind.name());
             // The bare peer only spins or blocks; the adaptive client waits in the blocking regime.
