@@ -342,7 +342,6 @@ fn measure_uds(uds: &mut UdsClient, bytes: usize, quick: bool) -> Result<Summary
 }
 
 struct ChainRow {
-    mode: Mode,
     bytes: usize,
     chain: Summary,
     /// Per chain: round trip − the three calls' ORT time in their workers.
@@ -351,13 +350,16 @@ struct ChainRow {
     copy_us: f64,
 }
 
-fn measure_chain(dir: &Path, mode: Mode, quick: bool, log: &mut String) -> Result<Vec<ChainRow>> {
+/// The chain in blocking mode only: on a 2-core machine the three workers share one core, and a
+/// worker that spins after its call (the adaptive default) holds that core while the next tool
+/// waits for it (one run here: 186 µs per 8 B chain in adaptive mode against 70 µs blocking).
+fn measure_chain(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<ChainRow>> {
     let tools = [
         ToolDef { name: "chain-a".into(), kind: Kind::Relu, input_field: "x".into(), output_field: "a".into() },
         ToolDef { name: "chain-b".into(), kind: Kind::Relu, input_field: "a".into(), output_field: "b".into() },
         ToolDef { name: "chain-c".into(), kind: Kind::ReduceSum, input_field: "b".into(), output_field: "c".into() },
     ];
-    let mut run = start(dir, &format!("bench{}chain{}", std::process::id(), mode.name()), &tools, mode, log)?;
+    let mut run = start(dir, &format!("bench{}chain", std::process::id()), &tools, Mode::Block, log)?;
     let mut rows = Vec::new();
     for bytes in [8usize, 4 << 20] {
         let n = (bytes / 4).max(2);
@@ -386,7 +388,6 @@ fn measure_chain(dir: &Path, mode: Mode, quick: bool, log: &mut String) -> Resul
             inproc_us += inproc(&mut m, input, iters)?.p50;
         }
         rows.push(ChainRow {
-            mode,
             bytes,
             chain: r.summary(),
             per_call: per_call.summary(),
@@ -475,11 +476,8 @@ pub fn run(opts: &Opts) -> Result<()> {
             }
         }
     }
-    // Blocking only: on a 2-core machine the three workers share one core, and a worker that
-    // spins after its call (the adaptive default) holds that core while the next tool waits
-    // for it (one run here: 186 µs per 8 B chain in adaptive mode against 70 µs blocking).
     eprintln!("transport: chain");
-    let chain = measure_chain(&tmp.path().join("chain"), Mode::Block, opts.quick, &mut log)?;
+    let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
     write_report(opts, &rows, &walk, &chain)?;
     std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
     Ok(())
@@ -692,11 +690,10 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
     }
     md += "\n";
     if !chain.is_empty() {
-        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process; **per-call overhead** = chain round trip − the three calls' ORT time in their workers (p50 over chains). The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| mode | intermediate | chain p50 | p99 | in-process sum | overhead | per-call overhead | output copies (A+B) |\n|---|---|---|---|---|---|---|---|\n";
+        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum, blocking mode)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process; **per-call overhead** = chain round trip − the three calls' ORT time in their workers (p50 over chains). The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| intermediate | chain p50 | p99 | in-process sum | overhead | per-call overhead | output copies (A+B) |\n|---|---|---|---|---|---|---|\n";
         for c in chain {
             md += &format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
-                c.mode.name(),
+                "| {} | {} | {} | {} | {} | {} | {} |\n",
                 human_bytes(c.bytes),
                 us(c.chain.p50),
                 us(c.chain.p99),
@@ -706,19 +703,15 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
                 us(c.copy_us)
             );
         }
-        md += "\n";
-        for mode in Mode::ALL {
-            let of = |b: usize| chain.iter().find(|c| c.mode == mode && c.bytes == b);
-            if let (Some(small), Some(big)) = (of(8), of(4 << 20)) {
-                md += &format!(
-                    "{} mode: the chain's per-call overhead at 4 MiB is {:.2}× that at 8 B; {} µs of the {} µs difference are the two named output copies.\n\n",
-                    mode.name(),
-                    big.per_call.p50 / small.per_call.p50,
-                    us(big.copy_us - small.copy_us),
-                    us(big.per_call.p50 - small.per_call.p50)
-                );
-            }
+        if let [small, big] = chain {
+            md += &format!(
+                "\nThe chain's per-call overhead at 4 MiB is {:.2}× that at 8 B; {} µs of the {} µs difference are the two named output copies.\n",
+                big.per_call.p50 / small.per_call.p50,
+                us(big.copy_us - small.copy_us),
+                us(big.per_call.p50 - small.per_call.p50)
+            );
         }
+        md += "\n";
     }
     // Plot: round trip vs payload.
     for mode in Mode::ALL {
