@@ -41,16 +41,16 @@ pub struct Entry {
 }
 
 impl Entry {
-    /// Whether it may be used for a frame at event time `now`.
-    pub fn valid_at(&self, rule: &Validity, now_ns: u64, now_frame: u64) -> bool {
+    /// Whether the value itself may be used for a frame at event time `now` under `rule`
+    /// (present, not computed for a later frame, young enough). An `UntilInputsChange` rule
+    /// also needs the producer's inputs unchanged: [`LongTerm::outputs_valid`] checks that.
+    fn fresh_at(&self, rule: &Validity, now_ns: u64, now_frame: u64) -> bool {
         if !self.present || self.computed_for_ns > now_ns {
             return false;
         }
         match rule {
             Validity::CurrentFrame => self.frame == now_frame,
             Validity::MaxAgeMs(ms) => (now_ns - self.computed_for_ns) as f64 <= ms * 1e6,
-            // Valid here; the scheduler also checks that none of the producer's inputs changed
-            // since (`Scheduler::step`, which knows the producer).
             Validity::UntilInputsChange => true,
         }
     }
@@ -82,6 +82,24 @@ pub struct ToolRecord {
     pub in_flight: Option<InFlight>,
 }
 
+impl ToolRecord {
+    /// Fold a measured compute time (ms) into the running average, `gain` on the new value.
+    pub fn observe(&mut self, ms: f64, gain: f64) {
+        self.observed_ms = Some(match self.observed_ms {
+            Some(prev) => (1.0 - gain) * prev + gain * ms,
+            None => ms,
+        });
+    }
+
+    /// Count a failed call; the last error is kept (replaced only when it differs).
+    pub fn record_failure(&mut self, e: &str) {
+        self.failures += 1;
+        if self.last_error.as_deref() != Some(e) {
+            self.last_error = Some(e.to_string());
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct LongTerm {
     pub entries: Vec<Entry>,
@@ -95,6 +113,23 @@ pub struct LongTerm {
     pub plans_made: u64,
     pub plans_rejected: u64,
     pub last_rejection: Option<String>,
+}
+
+impl LongTerm {
+    /// Cache validity, decided here and nowhere else: whether every output of `tool` may be
+    /// reused for the frame `now_frame` at event time `now_ns` — each cached value fresh under
+    /// its field's validity rule, and for `UntilInputsChange` none of the tool's inputs changed
+    /// since the value was computed.
+    pub fn outputs_valid(&self, g: &Graph, tool: usize, now_ns: u64, now_frame: u64) -> bool {
+        let t = &g.tools[tool];
+        t.outputs.iter().all(|&f| {
+            let e = &self.entries[f];
+            let rule = &g.fields[f].validity;
+            e.fresh_at(rule, now_ns, now_frame)
+                && (*rule != Validity::UntilInputsChange
+                    || t.inputs.iter().all(|i| self.entries[i.field].changed_ns <= e.computed_for_ns))
+        })
+    }
 }
 
 #[derive(Clone, Debug, Default)]
@@ -135,39 +170,8 @@ pub struct MemoryBank {
     /// Every [`SCENE_STRIDE`]-th (large fields) value of the previous frame's largest stream field (for the
     /// scene-change signal).
     prev_stream: Vec<f32>,
-    /// Per-frame compute latencies of the last window (ms): theoretical and measured.
-    theoretical: Ring,
-    measured: Ring,
 }
 
-/// The last [`FPS_WINDOW`] per-frame latencies.
-#[derive(Clone, Debug)]
-struct Ring {
-    values: [f64; FPS_WINDOW],
-    pos: usize,
-    len: usize,
-}
-
-impl Ring {
-    fn new() -> Ring {
-        Ring { values: [0.0; FPS_WINDOW], pos: 0, len: 0 }
-    }
-
-    /// Push one latency (ms); the window's FPS (frames / summed seconds).
-    fn push(&mut self, ms: f64) -> f64 {
-        self.values[self.pos] = ms;
-        self.pos = (self.pos + 1) % FPS_WINDOW;
-        self.len = (self.len + 1).min(FPS_WINDOW);
-        fps_of(self.len, self.values[..self.len].iter().sum())
-    }
-}
-
-/// Frames per second of `frames` frames that took `ms` of compute in all.
-pub fn fps_of(frames: usize, ms: f64) -> f64 {
-    if ms > 0.0 { frames as f64 * 1000.0 / ms } else { f64::INFINITY }
-}
-
-pub const FPS_WINDOW: usize = 16;
 /// The scene-change signal samples every this many values of the largest stream field when it
 /// is large (at least 4096 values, e.g. a BEV raster); smaller fields are read whole.
 pub const SCENE_STRIDE: usize = 8;
@@ -206,8 +210,6 @@ impl MemoryBank {
             },
             short: ShortTerm::default(),
             prev_stream: vec![0.0; biggest.div_ceil(scene_stride(biggest))],
-            theoretical: Ring::new(),
-            measured: Ring::new(),
         }
     }
 
@@ -251,11 +253,5 @@ impl MemoryBank {
                 s.scene_novelty = if s.scene_baseline > 0.0 { change / s.scene_baseline - 1.0 } else { 0.0 };
             }
         }
-    }
-
-    /// Record one frame's theoretical (latency-table) and measured compute latency; returns
-    /// the windowed (theoretical, measured) FPS.
-    pub fn push_frame_latency(&mut self, theoretical_ms: f64, measured_ms: f64) -> (f64, f64) {
-        (self.theoretical.push(theoretical_ms), self.measured.push(measured_ms))
     }
 }

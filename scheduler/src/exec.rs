@@ -36,9 +36,32 @@ pub struct Now {
     pub event_time_ns: u64,
 }
 
+/// How tools are executed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExecMode {
+    /// In-process, each call charged its latency-table value in event time (deterministic).
+    Theoretical,
+    /// Through the microkernel's worker processes, measured.
+    Kernel,
+}
+
+impl ExecMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            ExecMode::Theoretical => "theoretical",
+            ExecMode::Kernel => "kernel",
+        }
+    }
+}
+
+impl std::fmt::Display for ExecMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 pub trait Executor {
-    /// `theoretical` or `kernel`.
-    fn mode(&self) -> &'static str;
+    fn mode(&self) -> ExecMode;
     /// Whether the tool can be called now (its worker is ready).
     fn available(&mut self, tool: usize) -> bool;
     /// Run an inline tool for the current frame: inputs from the bank (`avail[field]` false →
@@ -133,8 +156,8 @@ impl InProcess {
 }
 
 impl Executor for InProcess {
-    fn mode(&self) -> &'static str {
-        "theoretical"
+    fn mode(&self) -> ExecMode {
+        ExecMode::Theoretical
     }
 
     fn available(&mut self, _tool: usize) -> bool {
@@ -304,8 +327,8 @@ impl Kernel {
 }
 
 impl Executor for Kernel {
-    fn mode(&self) -> &'static str {
-        "kernel"
+    fn mode(&self) -> ExecMode {
+        ExecMode::Kernel
     }
 
     fn available(&mut self, tool: usize) -> bool {

@@ -4,7 +4,8 @@
 //!
 //! - [`graph`]: the stack as the scheduler sees it (fields, tools, dependency order).
 //! - [`bank`]: the memory bank (long-term and short-term).
-//! - [`plan`]: plans checked against the stack; the FPS calculator.
+//! - [`plan`]: plans checked against the stack.
+//! - [`fps`]: the FPS calculator (prediction, achieved rate, cost ratio, the window).
 //! - [`sched`]: the per-frame loop.
 //! - [`exec`]: in-process theoretical execution, or the microkernel's workers.
 //! - [`policy`], [`llm`], [`oracle`]: plan policies.
@@ -13,6 +14,7 @@
 
 pub mod bank;
 pub mod exec;
+pub mod fps;
 pub mod graph;
 pub mod io;
 pub mod llm;
@@ -22,9 +24,10 @@ pub mod plan;
 pub mod policy;
 pub mod sched;
 
-pub use exec::{Executor, InProcess, Kernel};
+pub use exec::{ExecMode, Executor, InProcess, Kernel};
+pub use fps::predicted_fps;
 pub use graph::Graph;
-pub use plan::{ResolvedPlan, predicted_fps};
+pub use plan::ResolvedPlan;
 pub use policy::{PlanPolicy, PolicyContext, Reply};
 pub use sched::{FrameRecord, Outcome, Scheduler, Settings, State, StreamFrame};
 

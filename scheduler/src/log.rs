@@ -15,8 +15,8 @@ use std::io::Write;
 use crate::graph::Graph;
 use crate::sched::FrameRecord;
 
-/// Frames per window for the windowed σ/μ.
-pub const WINDOW: usize = 16;
+/// Frames per window for the windowed σ/μ: the FPS calculator's window.
+pub const WINDOW: usize = crate::fps::FPS_WINDOW;
 
 /// Per-frame open-loop quality, filled by whoever knows the ground truth.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -1,4 +1,4 @@
-//! Schedule plans resolved against the stack, and the FPS calculator.
+//! Schedule plans resolved against the stack (the FPS calculator is [`crate::fps`]).
 
 use drivingagent_schemas::diag::Diagnostics;
 use drivingagent_schemas::{Action, SchedulePlan, ToolMode};
@@ -121,47 +121,4 @@ impl ResolvedPlan {
             };
         }
     }
-}
-
-/// The FPS calculator: predicted theoretical compute throughput of a plan from the fixed
-/// latency table — each refreshed tool costs its table latency once per `period_frames`.
-pub fn predicted_fps(g: &Graph, plan: &ResolvedPlan) -> f64 {
-    1000.0 / predicted_frame_ms(g, &plan.actions)
-}
-
-/// The FPS calculator with the bank's evidence of how often gated tools actually run.
-pub fn predicted_fps_open(g: &Graph, plan: &ResolvedPlan, long: &crate::bank::LongTerm) -> f64 {
-    1000.0 / predicted_frame_ms_open(g, &plan.actions, Some(long))
-}
-
-/// Expected compute (ms) per frame of a set of actions.
-pub fn predicted_frame_ms(g: &Graph, actions: &[Action]) -> f64 {
-    predicted_frame_ms_open(g, actions, None)
-}
-
-/// As [`predicted_frame_ms`], with each gated tool's cost scaled by the fraction of its due
-/// refreshes its activation signal let through so far (`open[t]`, from the memory bank).
-pub fn predicted_frame_ms_open(g: &Graph, actions: &[Action], open: Option<&crate::bank::LongTerm>) -> f64 {
-    g.tools
-        .iter()
-        .zip(actions)
-        .enumerate()
-        .map(|(i, (t, a))| match a {
-            Action::Refresh { period_frames } => {
-                t.latency_ms / (*period_frames).max(1) as f64 * open.map_or(1.0, |l| open_rate(g, l, i))
-            }
-            _ => 0.0,
-        })
-        .sum()
-}
-
-/// The fraction of a gated tool's due refreshes that ran (1 for an ungated tool, or before 8
-/// decisions were seen).
-pub fn open_rate(g: &Graph, long: &crate::bank::LongTerm, tool: usize) -> f64 {
-    if g.tools[tool].gate.is_none() {
-        return 1.0;
-    }
-    let r = &long.tools[tool];
-    let seen = r.invocations + r.gated;
-    if seen < 8 { 1.0 } else { r.invocations as f64 / seen as f64 }
 }

@@ -249,10 +249,10 @@ impl ZeroShot {
             if !fed {
                 continue;
             }
-            let spare = budget - crate::plan::predicted_frame_ms_open(g, &actions, Some(cx.long));
+            let spare = budget - crate::fps::predicted_frame_ms_with_evidence(g, &actions, Some(cx.long));
             if spare > 0.0 {
                 // A gated tool costs only when its signal lets it through.
-                let cost = g.tools[t].latency_ms * crate::plan::open_rate(g, cx.long, t);
+                let cost = g.tools[t].latency_ms * crate::fps::open_rate(g, cx.long, t);
                 let p = (cost / spare).ceil().max(1.0) as u32;
                 actions[t] = Action::Refresh { period_frames: p };
             }

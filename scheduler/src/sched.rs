@@ -1,14 +1,23 @@
 //! The event-time scheduler: one call of [`Scheduler::step`] per stream frame.
 //!
-//! Per frame (paper §3.2.1, "per-frame execution"): land finished background refreshes, store
-//! the frame's stream fields, activate a pending plan whose time has come, then route every
-//! tool in dependency order by the active plan — Refresh runs an inline tool now or queues an
-//! async one, Reuse reads the cached output while it is valid, Skip leaves it out — and when a
-//! rule is violated the action degrades to Reuse, then Skip. The control output is published
-//! (the first control field this frame has; else the last one, flagged as a fallback), then the
-//! queued refreshes are dispatched, the FPS calculator's prediction and the measured rate go to
-//! short-term memory, and the plan policy is asked for a new plan only when the plan is stale
-//! and the call budget allows.
+//! Per frame (paper §3.2.1), one method per phase:
+//! 1. [`land_refreshes`](Scheduler::land_refreshes): finished background refreshes land in
+//!    the memory bank;
+//! 2. [`store_stream_fields`](Scheduler::store_stream_fields): the frame's stream fields, and
+//!    short-term memory's ego motion and scene change;
+//! 3. [`activate_plan`](Scheduler::activate_plan): the initial plan, a late answer, a pending
+//!    plan whose time has come;
+//! 4. [`route_tools`](Scheduler::route_tools): per-frame execution — Refresh runs an inline
+//!    tool now or queues an async one, Reuse reads a cached output while it is valid, Skip
+//!    leaves it out; a violated rule degrades the action to Reuse, then Skip;
+//! 5. [`publish_control`](Scheduler::publish_control): the first control field this frame has,
+//!    else the last one, flagged as a fallback;
+//! 6. [`dispatch_refreshes`](Scheduler::dispatch_refreshes): the queued refreshes, after the
+//!    control output;
+//! 7. [`fps_feedback`](Scheduler::fps_feedback): the FPS calculator's prediction and the
+//!    achieved rate into short-term memory;
+//! 8. [`renew_plan_if_stale`](Scheduler::renew_plan_if_stale): the plan policy is asked only
+//!    when the plan is stale and the call budget allows.
 //!
 //! Nothing here allocates per frame after warm-up: every buffer is sized from the stack.
 
@@ -16,10 +25,11 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use drivingagent_schemas::Action;
-use drivingagent_schemas::profile::{ExecutionClass, Validity};
+use drivingagent_schemas::profile::ExecutionClass;
 
 use crate::bank::MemoryBank;
-use crate::exec::{Executor, Landed, Now};
+use crate::exec::{ExecMode, Executor, Landed, Now};
+use crate::fps::{self, FpsWindows};
 use crate::graph::Graph;
 use crate::plan::ResolvedPlan;
 use crate::policy::{PlanPolicy, PolicyContext, Reply};
@@ -93,15 +103,39 @@ pub struct FrameRecord {
     pub plan_code: String,
 }
 
-/// Scheduler settings (from the stack file's `scheduler` section, overridable).
+/// Scheduler settings (from the stack file's `scheduler` section, overridable). Every threshold
+/// the scheduler acts on is here, named, with the default it has from [`Settings::from_stack`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Settings {
+    /// The FPS instruction ("require N FPS"): the theoretical compute FPS policies aim for.
     pub fps_requirement: f64,
+    /// Call budget: the least event time between two plan-policy calls.
     pub min_plan_interval_ns: u64,
+    /// Most background refreshes in flight: a due async refresh beyond it degrades, and no new
+    /// plan is asked for while more than this many are in flight.
     pub max_background: u32,
+    /// Event time between two source frames (1 / the stream's input rate).
     pub frame_interval_ns: u64,
-    /// A plan is stale when measured FPS differs from its prediction by more than this.
+    /// Staleness: the plan is stale when, after it filled an FPS window, the measured rate
+    /// differs from its prediction by more than this fraction, or when the cost ratio moved by
+    /// more than this fraction since the plan was made. Default 0.15.
     pub fps_tolerance: f64,
+    /// Staleness: ego speed changed by more than this (m/s) since the plan was made. Default 3.
+    pub speed_change_mps: f32,
+    /// Staleness: the scene changes this much faster than its running baseline (novelty, see
+    /// [`crate::bank::ShortTerm::scene_novelty`]). Default 0.2.
+    pub scene_novelty: f32,
+    /// Staleness: a plan older than this many `min_plan_interval_ns` is renewed. Default 8.
+    pub max_plan_age_intervals: u64,
+    /// Weight of a new measurement in a tool's observed compute time (exponential average).
+    /// Default 0.2.
+    pub observed_latency_gain: f64,
+    /// Weight of a new frame in the cost ratio (measured over charged compute, kernel mode).
+    /// Default 0.1.
+    pub cost_ratio_gain: f64,
+    /// The short-term counts of recent degradations and fallbacks decay as a window of this
+    /// many frames (`count × (w − 1) / w + this frame's`). Default 8.
+    pub recent_window_frames: u32,
 }
 
 impl Settings {
@@ -112,6 +146,12 @@ impl Settings {
             max_background: s.max_background,
             frame_interval_ns: (1e9 / s.input_hz) as u64,
             fps_tolerance: 0.15,
+            speed_change_mps: 3.0,
+            scene_novelty: 0.2,
+            max_plan_age_intervals: 8,
+            observed_latency_gain: 0.2,
+            cost_ratio_gain: 0.1,
+            recent_window_frames: 8,
         }
     }
 }
@@ -122,13 +162,21 @@ pub struct State {
     pub bank: MemoryBank,
     /// Frames consumed (the stream position).
     pub frames: u64,
+    /// The FPS calculator's windows of achieved rate.
+    pub fps: FpsWindows,
+    /// The last control output published from a fresh or valid field (the held fallback).
     last_control: Vec<f32>,
+    /// A plan-policy call is waiting for its answer.
     policy_pending: bool,
     last_policy_ns: Option<u64>,
+    /// Ego speed and cost ratio when the pending or active plan was made (staleness triggers).
     plan_speed: f32,
     plan_cost_ratio: f64,
+    /// Per field: whether it has a usable value for this frame (scratch of the routing phase).
     avail: Vec<bool>,
+    /// Async refreshes to dispatch after the control output (scratch).
     dispatch: Vec<usize>,
+    /// Refreshes landed this frame (scratch).
     landed: Vec<Landed>,
     pub policy_calls: u64,
 }
@@ -148,6 +196,7 @@ impl Scheduler {
         let state = State {
             bank,
             frames: 0,
+            fps: FpsWindows::default(),
             last_control: vec![0.0; control_len],
             policy_pending: false,
             last_policy_ns: None,
@@ -190,59 +239,369 @@ impl Scheduler {
         self.state.last_policy_ns = None;
     }
 
-    /// Take a plan from the policy: check it, keep it pending until it takes effect, or reject
-    /// it naming why (the last valid plan stays).
-    fn accept(&mut self, plan: Result<drivingagent_schemas::SchedulePlan, String>, now_ns: u64, rec: &mut FrameRecord) {
-        let bank = &mut self.state.bank;
-        let resolved = plan.and_then(|mut p| {
-            // A plan never changes the frame it arrives on.
-            p.effective_from_ns = p.effective_from_ns.max(now_ns + 1);
-            ResolvedPlan::resolve(&self.g, &p, self.policy.name())
-        });
-        match resolved {
-            Ok(p) => {
-                bank.long.plans_made += 1;
-                bank.long.pending = Some(p);
-                self.state.plan_speed = bank.short.ego_speed;
-                self.state.plan_cost_ratio = bank.short.cost_ratio;
-            }
-            Err(why) => {
-                bank.long.plans_rejected += 1;
-                self.policy.rejected();
-                rec.plan_rejected = Some(why.clone());
-                bank.long.last_rejection = Some(why);
-            }
+    /// Run one frame; fills `rec` (made by [`Scheduler::record`]). The phases, in the paper's
+    /// words (§3.2.1), each its own method below.
+    pub fn step(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, rec: &mut FrameRecord) {
+        let t0 = Instant::now();
+        let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns };
+        self.begin_frame(frame, rec);
+        self.land_refreshes(exec, now, rec);
+        self.store_stream_fields(frame, now);
+        self.activate_plan(now, rec);
+        let mut call_ns = self.route_tools(exec, now, rec);
+        self.publish_control(rec);
+        rec.control_path_ns = t0.elapsed().as_nanos() as u64;
+        call_ns += self.dispatch_refreshes(exec, now, rec);
+        self.fps_feedback(exec.mode(), rec);
+        call_ns += self.renew_plan_if_stale(now, rec);
+        rec.plan_code.clear();
+        self.state.bank.long.active.code(&mut rec.plan_code);
+        self.state.frames += 1;
+        rec.overhead_ns = (t0.elapsed().as_nanos() as u64).saturating_sub(call_ns);
+    }
+
+    /// Reset the record; a new scene forgets every cached output.
+    fn begin_frame(&mut self, frame: &StreamFrame, rec: &mut FrameRecord) {
+        rec.frame_id = frame.frame_id;
+        rec.event_time_ns = frame.event_time_ns;
+        rec.theoretical_ms = 0.0;
+        rec.measured_ms = 0.0;
+        rec.policy_called = false;
+        rec.plan_activated = false;
+        rec.plan_rejected = None;
+        rec.failures = 0;
+        rec.outcome.iter_mut().for_each(|o| *o = (None, None));
+        if frame.first_of_scene {
+            self.state.bank.clear_cache();
         }
     }
 
-    fn should_call(&self, now_ns: u64) -> bool {
+    /// Asynchronous refresh: background refreshes that finished land in the memory bank
+    /// (long-term: completion records, observed latency). Collecting them is scheduler
+    /// overhead, not tool compute.
+    fn land_refreshes(&mut self, exec: &mut dyn Executor, now: Now, rec: &mut FrameRecord) {
+        let mut landed = std::mem::take(&mut self.state.landed);
+        landed.clear();
+        exec.land(&self.g, now.event_time_ns, &mut self.state.bank.long, &mut landed);
+        rec.landed = landed.len() as u32;
+        let gain = self.settings.observed_latency_gain;
+        for l in &landed {
+            let r = &mut self.state.bank.long.tools[l.tool];
+            match &l.result {
+                Ok(c) => {
+                    r.completions += 1;
+                    rec.measured_ms += c.measured_ms;
+                    r.observe(c.measured_ms, gain);
+                }
+                Err(e) => {
+                    rec.failures += 1;
+                    r.record_failure(e);
+                }
+            }
+        }
+        self.state.landed = landed;
+    }
+
+    /// The frame's stream fields into the memory bank, and short-term memory's ego motion and
+    /// scene change from them.
+    fn store_stream_fields(&mut self, frame: &StreamFrame, now: Now) {
+        let g = &*self.g;
+        let long = &mut self.state.bank.long;
+        for (k, &f) in g.stream.iter().enumerate() {
+            let e = &mut long.entries[f];
+            if !e.present || (g.watched[f] && e.data != frame.fields[k]) {
+                e.changed_ns = now.event_time_ns;
+            }
+            e.data.copy_from_slice(&frame.fields[k]);
+            e.present = true;
+            e.shm = None;
+            e.frame = now.frame;
+            e.computed_for_ns = now.event_time_ns;
+        }
+        self.state.bank.observe_stream(g, frame.first_of_scene);
+        self.state.bank.short.event_time_ns = now.event_time_ns;
+        self.state.bank.short.frame = now.frame;
+    }
+
+    /// Schedule plan initialisation (asked just before the first frame), a late policy answer
+    /// arriving, and a pending plan taking effect once its time has come.
+    fn activate_plan(&mut self, now: Now, rec: &mut FrameRecord) {
+        let now_ns = now.event_time_ns;
+        if self.state.frames == 0 && self.state.last_policy_ns.is_none() {
+            self.call_policy(now_ns.saturating_sub(1), now.frame, rec);
+            // The initial plan is made before the stream's first frame and governs it.
+            if let Some(p) = &mut self.state.bank.long.pending {
+                p.effective_from_ns = p.effective_from_ns.min(now_ns);
+            }
+        }
+        if self.state.policy_pending
+            && let Some(answer) = self.policy.poll()
+        {
+            self.state.policy_pending = false;
+            self.accept(answer, now_ns, rec);
+        }
+        let long = &mut self.state.bank.long;
+        if long.pending.as_ref().is_some_and(|p| p.effective_from_ns <= now_ns) {
+            long.active = long.pending.take().expect("checked");
+            rec.plan_activated = true;
+            self.state.bank.short.plan_age_frames = 0;
+        }
+    }
+
+    /// Per-frame execution: deterministic routing of every tool by the active plan, in
+    /// dependency order. Returns the time spent in inline calls (ns).
+    fn route_tools(&mut self, exec: &mut dyn Executor, now: Now, rec: &mut FrameRecord) -> u64 {
+        let g = self.g.clone();
+        let avail = &mut self.state.avail;
+        avail.iter_mut().for_each(|a| *a = false);
+        for &f in &g.stream {
+            avail[f] = true;
+        }
+        self.state.dispatch.clear();
+        let mut background = self.state.bank.long.tools.iter().filter(|t| t.in_flight.is_some()).count() as u32;
+        let mut call_ns = 0;
+        for &t in &g.order {
+            call_ns += self.route_tool(exec, &g, t, now, &mut background, rec);
+        }
+        call_ns
+    }
+
+    /// One tool: Skip leaves it out; a due Refresh runs an inline tool now or queues an async
+    /// one; otherwise (or when a rule is violated) the action degrades to Reuse of a valid
+    /// cached output, then to Skip. Returns the time spent in its inline call (ns).
+    fn route_tool(
+        &mut self,
+        exec: &mut dyn Executor,
+        g: &Graph,
+        t: usize,
+        now: Now,
+        background: &mut u32,
+        rec: &mut FrameRecord,
+    ) -> u64 {
+        let tool = &g.tools[t];
+        let long = &mut self.state.bank.long;
+        let avail = &mut self.state.avail;
+        let due = match &long.active.actions[t] {
+            Action::Skip => {
+                rec.outcome[t] = (Some(Outcome::Skipped), None);
+                return 0;
+            }
+            Action::Reuse => false,
+            Action::Refresh { period_frames } => {
+                long.tools[t].last_refresh_frame.is_none_or(|l| now.frame.saturating_sub(l) >= *period_frames as u64)
+            }
+        };
+        // The profile's activation policy: refresh only while the signal says so.
+        let gated = due
+            && tool.gate.is_some_and(|(f, threshold)| {
+                !(avail[f] && long.entries[f].data.first().is_some_and(|&v| v >= threshold))
+            });
+        if gated {
+            long.tools[t].gated += 1;
+        }
+        let due = due && !gated;
+        let mut degraded: Option<&'static str> = None;
+        let mut call_ns = 0;
+        if due {
+            let inputs_ok = tool.inputs.iter().all(|i| i.optional || avail[i.field]);
+            let busy = tool.class == ExecutionClass::Async
+                && (long.tools[t].in_flight.is_some() || *background >= self.settings.max_background);
+            let blocked = if !inputs_ok {
+                Some("required input missing")
+            } else if busy {
+                Some(if long.tools[t].in_flight.is_some() { "refresh in flight" } else { "background budget" })
+            } else if !exec.available(t) {
+                Some("worker unavailable")
+            } else {
+                None
+            };
+            match (blocked, tool.class) {
+                (Some(why), _) => degraded = Some(why),
+                (None, ExecutionClass::Inline) => {
+                    let c0 = Instant::now();
+                    let r = exec.run_inline(g, t, now, long, avail);
+                    call_ns = c0.elapsed().as_nanos() as u64;
+                    let rt = &mut long.tools[t];
+                    match r {
+                        Ok(c) => {
+                            rt.invocations += 1;
+                            rt.last_refresh_frame = Some(now.frame);
+                            rt.observe(c.measured_ms, self.settings.observed_latency_gain);
+                            rec.theoretical_ms += c.theoretical_ms;
+                            rec.measured_ms += c.measured_ms;
+                            for &f in &tool.outputs {
+                                avail[f] = true;
+                            }
+                            rec.outcome[t] = (Some(Outcome::Ran), None);
+                            return call_ns;
+                        }
+                        Err(e) => {
+                            rec.failures += 1;
+                            rt.record_failure(&e);
+                            degraded = Some("call failed");
+                        }
+                    }
+                }
+                (None, ExecutionClass::Async) => {
+                    self.state.dispatch.push(t);
+                    *background += 1;
+                }
+            }
+        }
+        if degraded.is_some() {
+            long.tools[t].degraded += 1;
+        }
+        // Reuse: only while every output is valid for this frame.
+        let valid = long.outputs_valid(g, t, now.event_time_ns, now.frame);
+        if valid {
+            for &f in &tool.outputs {
+                avail[f] = true;
+            }
+        }
+        let what = if self.state.dispatch.last() == Some(&t) {
+            Outcome::Dispatched
+        } else if valid {
+            Outcome::Reused
+        } else {
+            if !due && !gated && degraded.is_none() {
+                degraded = Some("cache invalid");
+                long.tools[t].degraded += 1;
+            }
+            Outcome::Skipped
+        };
+        rec.outcome[t] = (Some(what), degraded);
+        call_ns
+    }
+
+    /// The control output: the first control field this frame has; else the last one
+    /// published, flagged as a fallback (`control_field` None).
+    fn publish_control(&mut self, rec: &mut FrameRecord) {
+        let g = &*self.g;
+        let long = &self.state.bank.long;
+        rec.control_field = g.control.iter().copied().find(|&c| self.state.avail[c]);
+        match rec.control_field {
+            Some(c) => {
+                let data = &long.entries[c].data;
+                rec.control[..data.len()].copy_from_slice(data);
+                self.state.last_control[..data.len()].copy_from_slice(data);
+            }
+            None => rec.control.copy_from_slice(&self.state.last_control),
+        }
+    }
+
+    /// Refresh operations dispatched asynchronously after the control output. Returns the time
+    /// spent in the executor (ns).
+    fn dispatch_refreshes(&mut self, exec: &mut dyn Executor, now: Now, rec: &mut FrameRecord) -> u64 {
+        let g = &*self.g;
+        let long = &mut self.state.bank.long;
+        let mut call_ns = 0;
+        for &t in &self.state.dispatch {
+            let c0 = Instant::now();
+            let r = exec.dispatch(g, t, now, long, &self.state.avail);
+            call_ns += c0.elapsed().as_nanos() as u64;
+            let rt = &mut long.tools[t];
+            match r {
+                Ok(f) => {
+                    rt.in_flight = Some(f);
+                    rt.invocations += 1;
+                    rt.last_refresh_frame = Some(now.frame);
+                    rec.theoretical_ms += g.tools[t].latency_ms;
+                    if exec.mode() == ExecMode::Theoretical {
+                        rec.measured_ms += rt.observed_ms.unwrap_or(0.0);
+                    }
+                }
+                Err(e) => {
+                    rt.degraded += 1;
+                    rec.failures += 1;
+                    rt.record_failure(&e);
+                    rec.outcome[t].1 = Some("dispatch failed");
+                }
+            }
+        }
+        call_ns
+    }
+
+    /// FPS calculator for feedback: the prediction for the active plan, the achieved rate
+    /// (theoretical mode: what the latency table charged; kernel mode: the workers' measured
+    /// compute), their discrepancy and the cost ratio go to short-term memory.
+    fn fps_feedback(&mut self, mode: ExecMode, rec: &mut FrameRecord) {
+        let g = &*self.g;
+        let bank = &mut self.state.bank;
+        let window = self.state.fps.push(rec.theoretical_ms, rec.measured_ms);
+        let predicted = fps::predicted_fps_with_evidence(g, &bank.long.active, &bank.long);
+        let s = &mut bank.short;
+        s.predicted_fps = predicted;
+        s.measured_fps = match mode {
+            ExecMode::Theoretical => window.theoretical,
+            ExecMode::Kernel => window.measured,
+        };
+        s.discrepancy = fps::discrepancy(s.measured_fps, predicted);
+        // The latency table's estimation error; theoretical mode charges the table, so it is
+        // exactly 1 there.
+        if mode == ExecMode::Kernel {
+            s.cost_ratio =
+                fps::next_cost_ratio(s.cost_ratio, rec.measured_ms, rec.theoretical_ms, self.settings.cost_ratio_gain);
+        }
+        s.plan_age_frames += 1;
+        s.background_in_flight = bank.long.tools.iter().filter(|t| t.in_flight.is_some()).count() as u32;
+        let w = self.settings.recent_window_frames.max(1);
+        let degraded_now = rec.outcome.iter().filter(|o| o.1.is_some()).count() as u32;
+        s.recent_degraded = (s.recent_degraded * (w - 1) / w) + degraded_now;
+        s.recent_fallbacks = (s.recent_fallbacks * (w - 1) / w) + rec.control_field.is_none() as u32;
+        s.last_control_path_us = rec.control_path_ns as f64 / 1e3;
+        rec.predicted_fps = predicted;
+        rec.ego_speed = s.ego_speed;
+        rec.scene_change = s.scene_change;
+        rec.window_fps = window.theoretical;
+        rec.measured_window_fps = window.measured;
+    }
+
+    /// LLM call budget: ask the policy for a new plan only when the active one is stale and the
+    /// budget allows. Returns the time spent in the policy (ns).
+    fn renew_plan_if_stale(&mut self, now: Now, rec: &mut FrameRecord) -> u64 {
+        if !self.within_call_budget(now.event_time_ns) || !self.plan_is_stale(now.event_time_ns) {
+            return 0;
+        }
+        let c0 = Instant::now();
+        self.call_policy(now.event_time_ns, now.frame, rec);
+        c0.elapsed().as_nanos() as u64
+    }
+
+    /// No call pending, no plan waiting to take effect, enough event time since the last call,
+    /// background work bounded, and the control path keeping up with the stream (a call adds
+    /// work).
+    fn within_call_budget(&self, now_ns: u64) -> bool {
         let st = &self.state;
         if st.policy_pending || st.bank.long.pending.is_some() {
             return false;
         }
         let Some(last) = st.last_policy_ns else { return true };
+        let s = &st.bank.short;
+        let keeping_up = s.last_control_path_us * 1e3 <= self.settings.frame_interval_ns as f64;
+        now_ns.saturating_sub(last) >= self.settings.min_plan_interval_ns
+            && s.background_in_flight <= self.settings.max_background
+            && keeping_up
+    }
+
+    /// Whether the active plan is stale: its prediction is off the achieved rate once it filled
+    /// a window, the latency table is mis-costed since it was made, the ego moved on, the scene
+    /// changed, or it is old.
+    fn plan_is_stale(&self, now_ns: u64) -> bool {
+        let st = &self.state;
+        let set = &self.settings;
+        let Some(last) = st.last_policy_ns else { return true };
         let age = now_ns.saturating_sub(last);
         let s = &st.bank.short;
-        // The call budget: enough event time since the last call, background work bounded, and
-        // the control path keeping up with the stream (a call adds work).
-        let keeping_up = s.last_control_path_us * 1e3 <= self.settings.frame_interval_ns as f64;
-        if age < self.settings.min_plan_interval_ns
-            || s.background_in_flight > self.settings.max_background
-            || !keeping_up
-        {
-            return false;
-        }
-        // Once the plan has filled the FPS window, the achieved rate should match the prediction.
-        let settled = s.plan_age_frames >= crate::bank::FPS_WINDOW as u64;
+        let settled = s.plan_age_frames >= fps::FPS_WINDOW as u64;
         let off = settled
             && s.predicted_fps.is_finite()
             && s.measured_fps.is_finite()
             && s.predicted_fps > 0.0
-            && (s.measured_fps / s.predicted_fps - 1.0).abs() > self.settings.fps_tolerance;
-        let mis_costed = (s.cost_ratio - st.plan_cost_ratio).abs() > self.settings.fps_tolerance * st.plan_cost_ratio;
-        let moved = (s.ego_speed - st.plan_speed).abs() > 3.0;
-        let changed = s.scene_novelty > 0.2;
-        let old = age >= 8 * self.settings.min_plan_interval_ns.max(1);
+            && (s.measured_fps / s.predicted_fps - 1.0).abs() > set.fps_tolerance;
+        let mis_costed = (s.cost_ratio - st.plan_cost_ratio).abs() > set.fps_tolerance * st.plan_cost_ratio;
+        let moved = (s.ego_speed - st.plan_speed).abs() > set.speed_change_mps;
+        let changed = s.scene_novelty > set.scene_novelty;
+        let old = age >= set.max_plan_age_intervals * set.min_plan_interval_ns.max(1);
         off || mis_costed || moved || changed || old
     }
 
@@ -268,277 +627,28 @@ impl Scheduler {
         }
     }
 
-    /// Run one frame; fills `rec` (made by [`Scheduler::record`]).
-    pub fn step(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, rec: &mut FrameRecord) {
-        let t0 = Instant::now();
-        let g = self.g.clone();
-        let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns };
-        let now_ns = now.event_time_ns;
-        rec.frame_id = frame.frame_id;
-        rec.event_time_ns = now_ns;
-        rec.theoretical_ms = 0.0;
-        rec.measured_ms = 0.0;
-        rec.policy_called = false;
-        rec.plan_activated = false;
-        rec.plan_rejected = None;
-        rec.failures = 0;
-        rec.outcome.iter_mut().for_each(|o| *o = (None, None));
-        let mut call_ns = 0u64;
-
-        if frame.first_of_scene {
-            self.state.bank.clear_cache();
-        }
-        // 1. Background refreshes that finished land in memory.
-        let mut landed = std::mem::take(&mut self.state.landed);
-        landed.clear();
-        exec.land(&g, now_ns, &mut self.state.bank.long, &mut landed);
-        rec.landed = landed.len() as u32;
-        for l in &landed {
-            let r = &mut self.state.bank.long.tools[l.tool];
-            match &l.result {
-                Ok(c) => {
-                    r.completions += 1;
-                    rec.measured_ms += c.measured_ms;
-                    observe(r, c.measured_ms);
-                }
-                Err(e) => {
-                    r.failures += 1;
-                    rec.failures += 1;
-                    if r.last_error.as_deref() != Some(e.as_str()) {
-                        r.last_error = Some(e.clone());
-                    }
-                }
-            }
-        }
-        self.state.landed = landed;
-        // 2. The frame's stream fields.
-        {
-            let long = &mut self.state.bank.long;
-            for (k, &f) in g.stream.iter().enumerate() {
-                let e = &mut long.entries[f];
-                if !e.present || (g.watched[f] && e.data != frame.fields[k]) {
-                    e.changed_ns = now_ns;
-                }
-                e.data.copy_from_slice(&frame.fields[k]);
-                e.present = true;
-                e.shm = None;
-                e.frame = now.frame;
-                e.computed_for_ns = now_ns;
-            }
-        }
-        self.state.bank.observe_stream(&g, frame.first_of_scene);
-        self.state.bank.short.event_time_ns = now_ns;
-        self.state.bank.short.frame = now.frame;
-        // 3. Plans: the initial one (asked just before the first frame), arrivals, activation.
-        if self.state.frames == 0 && self.state.last_policy_ns.is_none() {
-            self.call_policy(now_ns.saturating_sub(1), now.frame, rec);
-            // The initial plan is made before the stream's first frame and governs it.
-            if let Some(p) = &mut self.state.bank.long.pending {
-                p.effective_from_ns = p.effective_from_ns.min(now_ns);
-            }
-        }
-        if self.state.policy_pending
-            && let Some(answer) = self.policy.poll()
-        {
-            self.state.policy_pending = false;
-            self.accept(answer, now_ns, rec);
-        }
-        let long = &mut self.state.bank.long;
-        if long.pending.as_ref().is_some_and(|p| p.effective_from_ns <= now_ns) {
-            long.active = long.pending.take().expect("checked");
-            rec.plan_activated = true;
-            self.state.bank.short.plan_age_frames = 0;
-        }
-        // 4. Route every tool by the active plan, in dependency order.
-        let avail = &mut self.state.avail;
-        avail.iter_mut().for_each(|a| *a = false);
-        for &f in &g.stream {
-            avail[f] = true;
-        }
-        self.state.dispatch.clear();
-        let mut background = long.tools.iter().filter(|t| t.in_flight.is_some()).count() as u32;
-        for &t in &g.order {
-            let tool = &g.tools[t];
-            let action = &long.active.actions[t];
-            let due = match action {
-                Action::Skip => {
-                    rec.outcome[t] = (Some(Outcome::Skipped), None);
-                    continue;
-                }
-                Action::Reuse => false,
-                Action::Refresh { period_frames } => long.tools[t]
-                    .last_refresh_frame
-                    .is_none_or(|l| now.frame.saturating_sub(l) >= *period_frames as u64),
-            };
-            let mut degraded: Option<&'static str> = None;
-            // The profile's activation policy: refresh only while the signal says so.
-            let gated = due
-                && tool.gate.is_some_and(|(f, threshold)| {
-                    !(avail[f] && long.entries[f].data.first().is_some_and(|&v| v >= threshold))
-                });
-            let due = due && !gated;
-            if gated {
-                long.tools[t].gated += 1;
-            }
-            if due {
-                let inputs_ok = tool.inputs.iter().all(|i| i.optional || avail[i.field]);
-                let busy = tool.class == ExecutionClass::Async
-                    && (long.tools[t].in_flight.is_some() || background >= self.settings.max_background);
-                let reason = if !inputs_ok {
-                    Some("required input missing")
-                } else if busy {
-                    Some(if long.tools[t].in_flight.is_some() { "refresh in flight" } else { "background budget" })
-                } else if !exec.available(t) {
-                    Some("worker unavailable")
-                } else {
-                    None
-                };
-                match (reason, tool.class) {
-                    (Some(r), _) => degraded = Some(r),
-                    (None, ExecutionClass::Inline) => {
-                        let c0 = Instant::now();
-                        let r = exec.run_inline(&g, t, now, long, avail);
-                        call_ns += c0.elapsed().as_nanos() as u64;
-                        let rt = &mut long.tools[t];
-                        match r {
-                            Ok(c) => {
-                                rt.invocations += 1;
-                                rt.last_refresh_frame = Some(now.frame);
-                                observe(rt, c.measured_ms);
-                                rec.theoretical_ms += c.theoretical_ms;
-                                rec.measured_ms += c.measured_ms;
-                                for &f in &tool.outputs {
-                                    avail[f] = true;
-                                }
-                                rec.outcome[t] = (Some(Outcome::Ran), None);
-                                continue;
-                            }
-                            Err(e) => {
-                                rt.failures += 1;
-                                rec.failures += 1;
-                                if rt.last_error.as_deref() != Some(e.as_str()) {
-                                    rt.last_error = Some(e);
-                                }
-                                degraded = Some("call failed");
-                            }
-                        }
-                    }
-                    (None, ExecutionClass::Async) => {
-                        self.state.dispatch.push(t);
-                        background += 1;
-                    }
-                }
-            }
-            if degraded.is_some() {
-                long.tools[t].degraded += 1;
-            }
-            // Reuse: only while every output is valid for this frame.
-            let valid = tool.outputs.iter().all(|&f| {
-                let e = &long.entries[f];
-                let rule = &g.fields[f].validity;
-                e.valid_at(rule, now_ns, now.frame)
-                    && (*rule != Validity::UntilInputsChange
-                        || tool.inputs.iter().all(|i| long.entries[i.field].changed_ns <= e.computed_for_ns))
-            });
-            if valid {
-                for &f in &tool.outputs {
-                    avail[f] = true;
-                }
-            }
-            let what = if self.state.dispatch.last() == Some(&t) {
-                Outcome::Dispatched
-            } else if valid {
-                Outcome::Reused
-            } else {
-                if !due && !gated && degraded.is_none() {
-                    degraded = Some("cache invalid");
-                    long.tools[t].degraded += 1;
-                }
-                Outcome::Skipped
-            };
-            rec.outcome[t] = (Some(what), degraded);
-        }
-        // 5. The control output.
-        rec.control_field = g.control.iter().copied().find(|&c| avail[c]);
-        match rec.control_field {
-            Some(c) => {
-                let data = &long.entries[c].data;
-                rec.control[..data.len()].copy_from_slice(data);
-                self.state.last_control[..data.len()].copy_from_slice(data);
-            }
-            None => rec.control.copy_from_slice(&self.state.last_control),
-        }
-        rec.control_path_ns = t0.elapsed().as_nanos() as u64;
-        // 6. Background refreshes, after the control output.
-        for k in 0..self.state.dispatch.len() {
-            let t = self.state.dispatch[k];
-            let c0 = Instant::now();
-            let r = exec.dispatch(&g, t, now, long, &self.state.avail);
-            call_ns += c0.elapsed().as_nanos() as u64;
-            let rt = &mut long.tools[t];
-            match r {
-                Ok(f) => {
-                    rt.in_flight = Some(f);
-                    rt.invocations += 1;
-                    rt.last_refresh_frame = Some(now.frame);
-                    rec.theoretical_ms += g.tools[t].latency_ms;
-                    if exec.mode() == "theoretical" {
-                        rec.measured_ms += rt.observed_ms.unwrap_or(0.0);
-                    }
-                }
-                Err(e) => {
-                    rt.failures += 1;
-                    rt.degraded += 1;
-                    rec.failures += 1;
-                    if rt.last_error.as_deref() != Some(e.as_str()) {
-                        rt.last_error = Some(e);
-                    }
-                    rec.outcome[t].1 = Some("dispatch failed");
-                }
-            }
-        }
-        // 7. The FPS calculator and the measured rate, into short-term memory.
+    /// Take a plan from the policy: check it, keep it pending until it takes effect, or reject
+    /// it naming why (the last valid plan stays).
+    fn accept(&mut self, plan: Result<drivingagent_schemas::SchedulePlan, String>, now_ns: u64, rec: &mut FrameRecord) {
         let bank = &mut self.state.bank;
-        let (wt, wm) = bank.push_frame_latency(rec.theoretical_ms, rec.measured_ms);
-        let predicted = crate::plan::predicted_fps_open(&g, &bank.long.active, &bank.long);
-        let s = &mut bank.short;
-        s.predicted_fps = predicted;
-        // Theoretical mode measures what the latency table charged; kernel mode the workers.
-        s.measured_fps = if exec.mode() == "theoretical" { wt } else { wm };
-        s.discrepancy = if predicted.is_finite() && predicted > 0.0 { s.measured_fps / predicted - 1.0 } else { 0.0 };
-        // The latency table's estimation error: measured over charged compute (kernel mode only;
-        // theoretical mode charges the table, so it is exactly 1 there).
-        if exec.mode() != "theoretical" && rec.theoretical_ms > 0.0 && rec.measured_ms > 0.0 {
-            let r = rec.measured_ms / rec.theoretical_ms;
-            s.cost_ratio = 0.9 * s.cost_ratio + 0.1 * r;
+        let resolved = plan.and_then(|mut p| {
+            // A plan never changes the frame it arrives on.
+            p.effective_from_ns = p.effective_from_ns.max(now_ns + 1);
+            ResolvedPlan::resolve(&self.g, &p, self.policy.name())
+        });
+        match resolved {
+            Ok(p) => {
+                bank.long.plans_made += 1;
+                bank.long.pending = Some(p);
+                self.state.plan_speed = bank.short.ego_speed;
+                self.state.plan_cost_ratio = bank.short.cost_ratio;
+            }
+            Err(why) => {
+                bank.long.plans_rejected += 1;
+                self.policy.rejected();
+                rec.plan_rejected = Some(why.clone());
+                bank.long.last_rejection = Some(why);
+            }
         }
-        s.plan_age_frames += 1;
-        s.background_in_flight = bank.long.tools.iter().filter(|t| t.in_flight.is_some()).count() as u32;
-        let degraded_now = rec.outcome.iter().filter(|o| o.1.is_some()).count() as u32;
-        s.recent_degraded = (s.recent_degraded * 7 / 8) + degraded_now;
-        s.recent_fallbacks = (s.recent_fallbacks * 7 / 8) + rec.control_field.is_none() as u32;
-        s.last_control_path_us = rec.control_path_ns as f64 / 1e3;
-        rec.predicted_fps = predicted;
-        rec.ego_speed = s.ego_speed;
-        rec.scene_change = s.scene_change;
-        rec.window_fps = wt;
-        rec.measured_window_fps = wm;
-        // 8. A new plan only when the active one is stale and the call budget allows.
-        if self.should_call(now_ns) {
-            let c0 = Instant::now();
-            self.call_policy(now_ns, now.frame, rec);
-            call_ns += c0.elapsed().as_nanos() as u64;
-        }
-        rec.plan_code.clear();
-        self.state.bank.long.active.code(&mut rec.plan_code);
-        self.state.frames += 1;
-        rec.overhead_ns = (t0.elapsed().as_nanos() as u64).saturating_sub(call_ns);
     }
-}
-
-fn observe(r: &mut crate::bank::ToolRecord, ms: f64) {
-    r.observed_ms = Some(match r.observed_ms {
-        Some(prev) => 0.8 * prev + 0.2 * ms,
-        None => ms,
-    });
 }

@@ -10,7 +10,7 @@ use common::{fixture, frames};
 use drivingagent_scheduler::bank::{InFlight, LongTerm};
 use drivingagent_scheduler::exec::{CallCost, Landed, Now};
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{Executor, Graph, Scheduler, Settings};
+use drivingagent_scheduler::{ExecMode, Executor, Graph, Scheduler, Settings};
 use drivingagent_schemas::Action;
 
 struct Counting;
@@ -47,8 +47,8 @@ fn put(g: &Graph, tool: usize, long: &mut LongTerm, frame: u64, ns: u64) {
 }
 
 impl Executor for Null {
-    fn mode(&self) -> &'static str {
-        "theoretical"
+    fn mode(&self) -> ExecMode {
+        ExecMode::Theoretical
     }
     fn available(&mut self, _: usize) -> bool {
         true
