@@ -89,6 +89,8 @@ pub enum WireError {
     OutOfBounds { index: usize, start: u64, end: u64, len: usize },
     #[error("tensor {index}: offset {offset} is not aligned to {align} bytes")]
     Misaligned { index: usize, offset: u64, align: usize },
+    #[error("tensor {index} is {found}, {expected} was asked for")]
+    WrongDType { index: usize, expected: DType, found: DType },
 }
 
 /// A validated view of one tensor's descriptor.

@@ -22,7 +22,7 @@ use crate::worker::{input_sizing, stack_sizing};
 /// Why a call did not produce outputs.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CallError {
-    #[error("tool `{tool}`: worker is gone (process {pid} exited); the call was lost")]
+    #[error("tool `{tool}`: worker is gone (the supervisor reports process {pid} ended); the call was lost")]
     WorkerGone { tool: String, pid: u32 },
     #[error("tool `{tool}`: worker is not ready ({state})")]
     NotReady { tool: String, state: String },
@@ -43,7 +43,7 @@ pub enum CallError {
     #[error("too many calls in flight for tool `{0}`")]
     Busy(String),
     #[error("transport: {0}")]
-    Transport(String),
+    Transport(#[from] ipc::TransportError),
 }
 
 /// One input of a call.
@@ -101,6 +101,8 @@ impl Default for ClientSettings {
 
 struct Pending {
     ticket: Ticket,
+    /// The worker process the call went to (from its last health report; 0: none yet).
+    pid: u32,
     deadline: Instant,
     timeout: Duration,
     result: Option<Result<CallOutput, CallError>>,
@@ -116,6 +118,12 @@ struct ToolHandle {
     wake: Notifier<ipc::Svc>,
     health_sub: MsgSubscriber<Health>,
     health: Option<Health>,
+    /// The supervisor's word on the worker's process (None: no supervisor has spoken).
+    status_sub: MsgSubscriber<WorkerStatus>,
+    status: Option<WorkerStatus>,
+    /// Calls that timed out and whose reply has not come (request id, worker pid): the worker
+    /// is still busy with them (or hung), so a new call would only wait out its deadline too.
+    overdue: Vec<(u64, u32)>,
     /// Running estimate of the worker's service time (ns; 0 until the first reply): how long
     /// `wait` may block before it starts to spin.
     expected_ns: u64,
@@ -146,14 +154,9 @@ pub struct Client {
     pub stats: ClientStats,
 }
 
-fn process_alive(pid: u32) -> bool {
-    // SAFETY: kill with signal 0 only checks that the process exists.
-    pid != 0 && unsafe { libc::kill(pid as i32, 0) } == 0
-}
-
 impl Client {
     pub fn connect(stack: &LoadedStack, settings: ClientSettings) -> Result<Client, CallError> {
-        let terr = |e: ipc::TransportError| CallError::Transport(e.to_string());
+        let terr = CallError::Transport;
         let names = Names::new(&stack.stack.value.name);
         let node = ipc::node(&format!("da-{}-client-{}", stack.stack.value.name, std::process::id())).map_err(terr)?;
         let sizing = stack_sizing(stack);
@@ -173,6 +176,9 @@ impl Client {
                 wake: ipc::notifier(&node, &names.worker_wake(&prof.name)).map_err(terr)?,
                 health_sub: MsgSubscriber::open(&node, &names.health(&prof.name), 4, 1).map_err(terr)?,
                 health: None,
+                status_sub: MsgSubscriber::open(&node, &names.status(&prof.name), 4, 1).map_err(terr)?,
+                status: None,
+                overdue: Vec::with_capacity(settings.max_in_flight),
                 expected_ns: 0,
             });
         }
@@ -203,17 +209,43 @@ impl Client {
         self.tools[tool].health
     }
 
+    /// The supervisor's latest report on a tool's worker process (None: no supervisor).
+    pub fn status(&mut self, tool: usize) -> Option<WorkerStatus> {
+        self.refresh_health(tool);
+        self.tools[tool].status
+    }
+
+    /// Take the latest worker and supervisor reports (two non-blocking receives; no system
+    /// call on the worker's PID).
     fn refresh_health(&mut self, tool: usize) {
         let t = &mut self.tools[tool];
         while let Ok(Some(h)) = t.health_sub.try_recv() {
             t.health = Some(h);
         }
+        while let Ok(Some(s)) = t.status_sub.try_recv() {
+            t.status = Some(s);
+        }
+        // A timed-out call to a process that has since ended will never be answered.
+        if let Some(s) = t.status {
+            t.overdue.retain(|&(_, pid)| s.is_running(pid));
+        }
     }
 
-    /// Whether the tool's worker reports Ready and its process is alive.
+    /// Calls to this tool that timed out and are still unanswered (the worker is busy with
+    /// them or hung). They clear when the late reply arrives or the process is reported ended.
+    pub fn overdue(&mut self, tool: usize) -> usize {
+        self.refresh_health(tool);
+        self.tools[tool].overdue.len()
+    }
+
+    /// Whether the tool's worker reports Ready and, where a supervisor watches the stack, the
+    /// supervisor knows that very process as running (a report left by a dead worker, or by a
+    /// process whose PID was reused, does not count). Without a supervisor the worker's own
+    /// report is all there is: a worker that died then shows as a call that times out.
     pub fn is_ready(&mut self, tool: usize) -> bool {
         self.refresh_health(tool);
-        self.tools[tool].health.is_some_and(|h| h.state == WorkerState::Ready as u32 && process_alive(h.pid))
+        let t = &self.tools[tool];
+        t.health.is_some_and(|h| h.state == WorkerState::Ready as u32 && t.status.is_none_or(|s| s.is_running(h.pid)))
     }
 
     /// Wait until every worker is ready, or fail after `timeout` naming those that are not.
@@ -295,11 +327,12 @@ impl Client {
             };
         }
         let t = &self.tools[tool];
-        t.cmd.send(&cmd).map_err(|e| CallError::Transport(e.to_string()))?;
+        t.cmd.send(&cmd)?;
         let _ = t.wake.notify();
         self.stats.submitted += 1;
         let ticket = Ticket { request_id, tool };
-        self.pending.push(Pending { ticket, deadline: Instant::now() + timeout, timeout, result: None });
+        let pid = self.tools[tool].health.map_or(0, |h| h.pid);
+        self.pending.push(Pending { ticket, pid, deadline: Instant::now() + timeout, timeout, result: None });
         Ok(ticket)
     }
 
@@ -345,10 +378,7 @@ impl Client {
             *s = (*d, *dims);
         }
         let meta = SampleMeta::request(request_id, frame_id, event_time_ns);
-        let seq = t
-            .input_pub
-            .publish(meta, &shapes[..tensors.len()], |k, dst| dst.copy_from_slice(tensors[k].2))
-            .map_err(|e| CallError::Transport(e.to_string()))?;
+        let seq = t.input_pub.publish(meta, &shapes[..tensors.len()], |k, dst| dst.copy_from_slice(tensors[k].2))?;
         Ok(seq)
     }
 
@@ -363,15 +393,19 @@ impl Client {
                 continue;
             }
             self.refresh_health(ti);
-            let gone = match self.tools[ti].health {
-                Some(h) if !process_alive(h.pid) => Some(h.pid),
-                _ => None,
-            };
+            let status = self.tools[ti].status;
             for p in self.pending.iter_mut().filter(|p| p.ticket.tool == ti && p.result.is_none()) {
-                if let Some(pid) = gone {
-                    p.result = Some(Err(CallError::WorkerGone { tool: self.tools[ti].name.clone(), pid }));
+                // The supervisor reported the process this call went to as ended (or a later
+                // incarnation in its place).
+                let gone = p.pid != 0 && status.is_some_and(|s| !s.is_running(p.pid));
+                if gone {
+                    p.result = Some(Err(CallError::WorkerGone { tool: self.tools[ti].name.clone(), pid: p.pid }));
                 } else if now >= p.deadline {
                     p.result = Some(Err(CallError::Timeout { tool: self.tools[ti].name.clone(), after: p.timeout }));
+                    let overdue = &mut self.tools[ti].overdue;
+                    if overdue.len() < overdue.capacity() {
+                        overdue.push((p.ticket.request_id, p.pid));
+                    }
                 }
             }
         }
@@ -488,7 +522,10 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
     while let Ok(Some(done)) = t.done.try_recv() {
         match pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
             Some(p) if p.result.is_none() => p.result = Some(Err(failure(&t.name, &done))),
-            _ => stats.dropped_replies += 1,
+            _ => {
+                t.overdue.retain(|&(id, _)| id != done.request_id);
+                stats.dropped_replies += 1
+            }
         }
     }
     let drained = t.out.drain_with(|h| {
@@ -509,11 +546,14 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
                     padded: h.flags & FLAG_PADDED != 0,
                 }))
             }
-            _ => stats.dropped_replies += 1,
+            _ => {
+                t.overdue.retain(|&(id, _)| id != h.request_id);
+                stats.dropped_replies += 1
+            }
         }
     });
     if let Err(e) = drained {
-        eprintln!("client: {e}");
+        tracing::warn!(tool = %t.name, "client: reading replies: {e}");
     }
 }
 

@@ -27,7 +27,7 @@ use iceoryx2::sample::Sample;
 
 pub type Svc = ipc::Service;
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TransportError {
     #[error("iceoryx2 {what} `{name}`: {message}")]
     Service { what: &'static str, name: String, message: String },
@@ -228,22 +228,29 @@ impl TensorPublisher {
         {
             let payload: &mut [MaybeUninit<u64>] = sample.payload_mut();
             // SAFETY: the payload is `words` u64s of shared memory we hold exclusively until
-            // `send`; viewing it as bytes is sound (u8 has no alignment or validity invariant),
-            // and every byte a reader may look at (header, tensors) is written below.
+            // `send`, 8-byte aligned, so `words * 8` bytes are valid for writes as `u8` (no
+            // alignment or validity invariant). The bytes may be uninitialised: `fill` only
+            // writes its slice (the callers copy into it or let ONNX Runtime write it), and
+            // every other byte is written below before anything reads the sample.
             let bytes: &mut [u8] =
                 unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), words * 8) };
             // Tensors first, then the header, so the header can carry the time the copy took.
             let t0 = std::time::Instant::now();
+            let mut end = HEADER_SIZE;
             for (i, d) in descs.iter().enumerate() {
                 let start = d.byte_offset as usize;
-                fill(i, &mut bytes[start..start + d.byte_len as usize]);
+                // The alignment gap before the tensor (at most 63 bytes).
+                bytes[end..start].fill(0);
+                end = start + d.byte_len as usize;
+                fill(i, &mut bytes[start..end]);
             }
+            bytes[end..].fill(0);
             header.copy_ns = t0.elapsed().as_nanos() as u64;
             header.service_ns = meta.started.map_or(0, |s| s.elapsed().as_nanos() as u64);
             bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
         }
-        // SAFETY: header and tensors were written above; padding bytes between tensors are
-        // never read as values (readers go through the header's offsets).
+        // SAFETY: every byte of the payload was written above: the header, each tensor (by
+        // `fill`), and the zeroed gaps between and after them.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| svc_err("send", &self.name, e))?;
         Ok(self.sequence)
@@ -280,10 +287,19 @@ impl HeldSample {
         Ok((view, &bytes[start..start + view.byte_len]))
     }
 
-    /// Tensor `i` as f32 values, in place.
+    /// Tensor `i` as f32 values, in place; a tensor of another dtype is an error, not a panic.
     pub fn f32s(&self, i: usize) -> Result<&[f32], WireError> {
-        let (_, bytes) = self.tensor(i)?;
-        Ok(bytemuck::cast_slice(bytes))
+        let (view, bytes) = self.tensor(i)?;
+        if view.dtype != DType::F32 {
+            return Err(WireError::WrongDType { index: i, expected: DType::F32, found: view.dtype });
+        }
+        // Offsets are 64-byte aligned in an 8-byte aligned sample and the length was checked
+        // against the shape, so this cast cannot fail; say so if it ever does.
+        bytemuck::try_cast_slice(bytes).map_err(|_| WireError::Misaligned {
+            index: i,
+            offset: view.byte_offset as u64,
+            align: 4,
+        })
     }
 }
 

@@ -171,9 +171,60 @@ impl Health {
     }
 }
 
+/// What the supervisor knows of one worker process (it is the process's parent, so an exit is
+/// certain and a reused PID cannot be mistaken for it).
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProcessState {
+    /// Spawned and not known to have exited.
+    Running = 1,
+    /// Exited, or killed by the supervisor as hung; a restart follows.
+    Exited = 2,
+    /// Could not start (bad model, profile mismatch); not restarted.
+    FailedStart = 3,
+    /// Stopped with the stack.
+    Stopped = 4,
+}
+
+impl ProcessState {
+    pub fn from_code(c: u32) -> Option<ProcessState> {
+        Some(match c {
+            1 => ProcessState::Running,
+            2 => ProcessState::Exited,
+            3 => ProcessState::FailedStart,
+            4 => ProcessState::Stopped,
+            _ => return None,
+        })
+    }
+}
+
+/// Supervisor → client, on every change of a worker process (history 1: a client that
+/// connects later sees the current state). The client's liveness check: no signal to a PID.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct WorkerStatus {
+    pub pid: u32,
+    /// A [`ProcessState`] code.
+    pub state: u32,
+    /// How many processes the supervisor has started for this tool (1 for the first).
+    pub incarnation: u32,
+    pub restarts: u32,
+}
+
+impl WorkerStatus {
+    pub fn state(&self) -> Option<ProcessState> {
+        ProcessState::from_code(self.state)
+    }
+    /// Whether process `pid` is this tool's live worker.
+    pub fn is_running(&self, pid: u32) -> bool {
+        self.pid == pid && self.state == ProcessState::Running as u32
+    }
+}
+
 const _: () = assert!(std::mem::size_of::<Command>().is_multiple_of(8));
 const _: () = assert!(std::mem::size_of::<Completion>().is_multiple_of(8));
 const _: () = assert!(std::mem::size_of::<Health>().is_multiple_of(8));
+const _: () = assert!(std::mem::size_of::<WorkerStatus>().is_multiple_of(8));
 
 /// The iceoryx2 service names of one stack. Everything is under `da/<stack>/`, so two stacks
 /// on one machine never share a service.
@@ -207,10 +258,14 @@ impl Names {
     pub fn worker_wake(&self, tool: &str) -> String {
         format!("{}/{tool}/wake", self.prefix)
     }
+    /// The worker's own reports: state, heartbeats, calls.
     pub fn health(&self, tool: &str) -> String {
         format!("{}/{tool}/health", self.prefix)
     }
-    /// Event: wakes the client (any tool completed).
+    /// The supervisor's reports on the worker's process ([`WorkerStatus`]).
+    pub fn status(&self, tool: &str) -> String {
+        format!("{}/{tool}/status", self.prefix)
+    }
     /// Frames an external process (a simulator) publishes into the scheduler.
     pub fn frames(&self) -> String {
         format!("{}/frames", self.prefix)
@@ -221,6 +276,7 @@ impl Names {
         format!("{}/control", self.prefix)
     }
 
+    /// Event: wakes the client (any tool completed).
     pub fn client_wake(&self) -> String {
         format!("{}/client/wake", self.prefix)
     }

@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use drivingagent_schemas::LoadedStack;
 
-use crate::ipc::{self, MsgSubscriber};
-use crate::protocol::{Health, Names, WorkerState};
+use crate::ipc::{self, MsgPublisher, MsgSubscriber};
+use crate::protocol::{Health, Names, ProcessState, WorkerState, WorkerStatus};
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -51,6 +51,9 @@ struct Worker {
     tool: String,
     child: Option<Child>,
     health: MsgSubscriber<Health>,
+    /// What this supervisor tells clients of the process (`WorkerStatus`).
+    status: MsgPublisher<WorkerStatus>,
+    incarnation: u32,
     state: ToolState,
     beats: u64,
     last_beat: Instant,
@@ -86,10 +89,13 @@ impl Supervisor {
         for (i, p) in stack.profiles.iter().enumerate() {
             let tool = p.value.name.clone();
             let health = MsgSubscriber::open(&node, &names.health(&tool), 4, 1).map_err(|e| e.to_string())?;
+            let status = MsgPublisher::open(&node, &names.status(&tool), 4, 1).map_err(|e| e.to_string())?;
             workers.push(Worker {
                 tool,
                 child: None,
                 health,
+                status,
+                incarnation: 0,
                 state: ToolState::Starting,
                 beats: 0,
                 last_beat: Instant::now(),
@@ -107,6 +113,15 @@ impl Supervisor {
         Ok(s)
     }
 
+    /// Tell clients what became of worker `i`'s process.
+    fn announce(&mut self, i: usize, pid: u32, state: ProcessState) {
+        let w = &self.workers[i];
+        let msg = WorkerStatus { pid, state: state as u32, incarnation: w.incarnation, restarts: w.restarts };
+        if let Err(e) = w.status.send(&msg) {
+            (self.report)(&format!("warning: cannot publish the status of {}: {e}", w.tool));
+        }
+    }
+
     fn spawn(&mut self, i: usize) {
         let w = &mut self.workers[i];
         let mut cmd = Command::new(&self.exe);
@@ -122,13 +137,17 @@ impl Supervisor {
         }
         match cmd.spawn() {
             Ok(child) => {
+                let pid = child.id();
                 w.child = Some(child);
                 w.state = ToolState::Starting;
                 w.started = Instant::now();
                 w.last_beat = Instant::now();
+                w.incarnation += 1;
+                self.announce(i, pid, ProcessState::Running);
             }
             Err(e) => {
                 w.state = ToolState::FailedStart(format!("cannot spawn `{}`: {e}", self.exe.display()));
+                self.announce(i, 0, ProcessState::FailedStart);
             }
         }
     }
@@ -172,6 +191,7 @@ impl Supervisor {
         for i in 0..self.workers.len() {
             let mut lines = Vec::new();
             let mut respawn = false;
+            let mut announce = None;
             {
                 let w = &mut self.workers[i];
                 while let Ok(Some(h)) = w.health.try_recv() {
@@ -192,6 +212,7 @@ impl Supervisor {
                         }
                         Some(WorkerState::Failed) => {
                             w.state = ToolState::FailedStart(h.message().to_string());
+                            announce = Some((h.pid, ProcessState::FailedStart));
                             lines.push(format!("error: worker {} failed to start: {}", w.tool, h.message()));
                         }
                         _ => {}
@@ -201,7 +222,11 @@ impl Supervisor {
                 if let Some(child) = w.child.as_mut()
                     && let Ok(Some(status)) = child.try_wait()
                 {
+                    let pid = child.id();
                     w.child = None;
+                    if !matches!(w.state, ToolState::FailedStart(_)) {
+                        announce = Some((pid, ProcessState::Exited));
+                    }
                     match &w.state {
                         ToolState::FailedStart(_) => {}
                         _ => {
@@ -220,6 +245,7 @@ impl Supervisor {
                         let _ = child.kill();
                         let _ = child.wait();
                     }
+                    announce = Some((pid, ProcessState::Exited));
                     w.state = ToolState::Restarting { at: now + w.backoff, reason: "hung".into() };
                 }
                 // Healthy for a while: forget the backoff.
@@ -237,6 +263,9 @@ impl Supervisor {
             }
             for l in lines {
                 (self.report)(&l);
+            }
+            if let Some((pid, state)) = announce {
+                self.announce(i, pid, state);
             }
             if respawn {
                 let cleaned = ipc::clean_dead_nodes();
@@ -279,6 +308,9 @@ impl Supervisor {
                     }
                 }
             }
+        }
+        for i in 0..self.workers.len() {
+            self.announce(i, 0, ProcessState::Stopped);
         }
         let cleaned = ipc::clean_dead_nodes();
         (self.report)(&format!("stopped {} worker(s); cleaned {cleaned} dead node(s)", self.workers.len()));

@@ -6,7 +6,8 @@
 //! Outputs are allocated by ONNX Runtime and copied once into the loaned output sample:
 //! ort 2.0.0-rc.15 cannot bind a borrowed output buffer without also binding inputs through
 //! `IoBinding`, and binding a borrowed input deadlocks in rc.15. That copy is timed per call
-//! (`Completion::copy_ns`) and reported by the transport benchmark.
+//! (the reply's wire header `copy_ns`, read by the client as `CallOutput::copy_ns`) and
+//! reported by the transport benchmark.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -151,13 +152,12 @@ fn fail(status: Status, message: String) -> Failure {
 }
 
 impl Serving<'_> {
-    /// Run one command; on success returns (out_sequence, compute_ns, copy_ns).
     /// Run one command and publish its outputs. `pad_to`: hold the outputs back until this
     /// long after `started` (latency padding). Returns the output sample's sequence.
     fn run(&mut self, cmd: &Command, started: Instant, pad_to: Option<Duration>) -> Result<u64, Failure> {
         for (_, sub) in &mut self.subs {
             if let Err(e) = sub.drain() {
-                eprintln!("worker {}: {e}", self.spec.tool);
+                tracing::warn!(tool = %self.spec.tool, "worker: draining an input service: {e}");
             }
         }
         let n = cmd.input_count as usize;
