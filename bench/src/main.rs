@@ -78,8 +78,8 @@ enum Cmd {
     Echo {
         #[arg(long)]
         id: String,
-        #[arg(long)]
-        mode: String,
+        #[arg(long, value_enum)]
+        mode: EchoMode,
         #[arg(long)]
         full_reply: bool,
     },
@@ -95,6 +95,15 @@ enum Cmd {
     },
 }
 
+/// How the bare echo peer waits for a request.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum EchoMode {
+    /// Busy-poll.
+    Spin,
+    /// Block on the wake-up event.
+    Blocking,
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
@@ -102,7 +111,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
         Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
-        Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == "blocking", full_reply),
+        Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == EchoMode::Blocking, full_reply),
         Cmd::UdsServer { model, socket, spin } => peers::uds_server(&model, &socket, spin),
     }
 }

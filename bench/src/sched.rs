@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use drivingagent_cli::run::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_nn::OnnxInspector;
-use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::policy::{Fixed, PolicyKind};
 use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
 use drivingagent_schemas::profile::ExecutionClass;
 use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
@@ -70,7 +70,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
         for f in REQUIRE {
             eprintln!("scheduler: {p} at {f} FPS");
             let mut o = RunOpts::new(opts.stack.clone(), Source::World { split: Split::Val, scenes: scenes.clone() });
-            o.policy = Some(p.into());
+            o.policy = Some(PolicyKind::from_name(p).map_err(|e| anyhow!(e))?);
             o.fps = Some(f);
             o.out = Some(opts.data.join("scheduler").join(format!("{p}-{f}")));
             o.llm = llm.clone();

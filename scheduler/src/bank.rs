@@ -11,6 +11,7 @@
 
 use drivingagent_schemas::profile::Validity;
 
+use crate::error::{ExecError, FailureCause, PlanError};
 use crate::graph::Graph;
 use crate::plan::ResolvedPlan;
 
@@ -76,7 +77,13 @@ pub struct ToolRecord {
     pub degraded: u64,
     /// Refreshes not run because the activation signal was below its threshold.
     pub gated: u64,
-    pub last_error: Option<String>,
+    pub last_error: Option<ExecError>,
+    /// Calls that timed out, and calls lost with their worker process.
+    pub timeouts: u64,
+    pub worker_losses: u64,
+    /// Set when the tool rejected what the stack sends it (or answered what the stack does not
+    /// expect): a stack or plan error; the tool is not offered again in this run.
+    pub disabled: Option<ExecError>,
     /// Exponential moving average of the measured compute time (ms), when measured.
     pub observed_ms: Option<f64>,
     pub in_flight: Option<InFlight>,
@@ -91,12 +98,23 @@ impl ToolRecord {
         });
     }
 
-    /// Count a failed call; the last error is kept (replaced only when it differs).
-    pub fn record_failure(&mut self, e: &str) {
+    /// Count a failed call by its cause and keep it as the last error. A rejection disables
+    /// the tool (named once in the log: it is a stack or plan error, and retrying it every
+    /// frame would only fail again).
+    pub fn record_failure(&mut self, tool: &str, e: &ExecError) -> FailureCause {
         self.failures += 1;
-        if self.last_error.as_deref() != Some(e) {
-            self.last_error = Some(e.to_string());
+        let cause = e.cause();
+        match cause {
+            FailureCause::Timeout => self.timeouts += 1,
+            FailureCause::WorkerGone => self.worker_losses += 1,
+            FailureCause::Rejected if self.disabled.is_none() => {
+                tracing::error!(tool, error = %e, "disabling tool `{tool}` for this run: {e}");
+                self.disabled = Some(e.clone());
+            }
+            FailureCause::Rejected | FailureCause::Other => {}
         }
+        self.last_error = Some(e.clone());
+        cause
     }
 }
 
@@ -112,7 +130,7 @@ pub struct LongTerm {
     /// Plans made and rejected so far.
     pub plans_made: u64,
     pub plans_rejected: u64,
-    pub last_rejection: Option<String>,
+    pub last_rejection: Option<PlanError>,
 }
 
 impl LongTerm {

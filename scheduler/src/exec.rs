@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 use drivingagent_runtime::{CallError, Client, Input, OrtModel, Ticket};
 use drivingagent_schemas::LoadedStack;
 
-use crate::SchedError;
 use crate::bank::{InFlight, LongTerm, ShmRef};
+use crate::error::{Availability, ExecError, GraphError, SchedError};
 use crate::graph::Graph;
 
 /// What one call cost.
@@ -22,11 +22,11 @@ pub struct CallCost {
 }
 
 /// A finished background refresh, landed (or failed) in the bank.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub struct Landed {
     pub tool: usize,
     pub frame: u64,
-    pub result: Result<CallCost, String>,
+    pub result: Result<CallCost, ExecError>,
 }
 
 /// Where a frame is in event time.
@@ -62,8 +62,9 @@ impl std::fmt::Display for ExecMode {
 
 pub trait Executor {
     fn mode(&self) -> ExecMode;
-    /// Whether the tool can be called now (its worker is ready).
-    fn available(&mut self, tool: usize) -> bool;
+    /// Whether the tool can be called now (its worker is ready and not stuck on an earlier
+    /// call).
+    fn availability(&mut self, tool: usize) -> Availability;
     /// Run an inline tool for the current frame: inputs from the bank (`avail[field]` false →
     /// zeros, only for optional inputs), outputs written into the bank.
     fn run_inline(
@@ -73,7 +74,7 @@ pub trait Executor {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<CallCost, String>;
+    ) -> Result<CallCost, ExecError>;
     /// Start a background refresh from this frame's inputs; never waits for the tool.
     fn dispatch(
         &mut self,
@@ -82,7 +83,7 @@ pub trait Executor {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<InFlight, String>;
+    ) -> Result<InFlight, ExecError>;
     /// Land finished refreshes into the bank (appending to `out`), judged at event time `now_ns`.
     fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>);
 }
@@ -109,9 +110,11 @@ impl InProcess {
     pub fn new(stack: &LoadedStack, g: &Graph) -> Result<InProcess, SchedError> {
         let mut models = Vec::new();
         for i in 0..stack.profiles.len() {
-            let path = stack.model_path(i).ok_or_else(|| SchedError::Stack("a tool names no model".into()))?;
-            models
-                .push(OrtModel::load(&path, 1).map_err(|e| SchedError::Tool(g.tools[i].name.clone(), e.to_string()))?);
+            let path = stack.model_path(i).ok_or_else(|| GraphError::NoModel(g.tools[i].name.clone()))?;
+            models.push(
+                OrtModel::load(&path, 1)
+                    .map_err(|source| SchedError::Model { tool: g.tools[i].name.clone(), source })?,
+            );
         }
         let biggest = g.fields.iter().map(|f| f.elements).max().unwrap_or(0);
         let dims = g.fields.iter().map(|f| f.dims.clone()).collect();
@@ -126,7 +129,7 @@ impl InProcess {
         long: &mut LongTerm,
         avail: &[bool],
         staged: bool,
-    ) -> Result<f64, String> {
+    ) -> Result<f64, ExecError> {
         let t = &g.tools[tool];
         let mut inputs: Vec<(&str, &[u64], &[f32])> = Vec::with_capacity(t.inputs.len());
         // Outputs are written after the inputs are read: split the borrow through a copy of
@@ -151,7 +154,7 @@ impl InProcess {
         for (&f, v) in t.outputs.iter().zip(outs) {
             if staged { long.staged[f] = v } else { long.entries[f].data = v }
         }
-        r.map(|_| ms).map_err(|e| e.to_string())
+        r.map(|_| ms).map_err(|source| ExecError::Model { tool: t.name.clone(), source })
     }
 }
 
@@ -160,8 +163,8 @@ impl Executor for InProcess {
         ExecMode::Theoretical
     }
 
-    fn available(&mut self, _tool: usize) -> bool {
-        true
+    fn availability(&mut self, _tool: usize) -> Availability {
+        Availability::Ready
     }
 
     fn run_inline(
@@ -171,7 +174,7 @@ impl Executor for InProcess {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<CallCost, String> {
+    ) -> Result<CallCost, ExecError> {
         let measured_ms = self.compute(g, tool, long, avail, false)?;
         for &f in &g.tools[tool].outputs {
             mark(long, f, now.frame, now.event_time_ns, None);
@@ -186,7 +189,7 @@ impl Executor for InProcess {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<InFlight, String> {
+    ) -> Result<InFlight, ExecError> {
         let measured_ms = self.compute(g, tool, long, avail, true)?;
         let rec = &mut long.tools[tool];
         rec.observed_ms = Some(measured_ms);
@@ -244,19 +247,42 @@ fn input_for<'a>(
     }
 }
 
+/// A call's deadline is this many times the tool's expected latency ...
+pub const DEADLINE_FACTOR: f64 = 10.0;
+/// ... and at least this: a wake-up after a sleep, a cold cache and a busy core on a small
+/// machine take milliseconds, and a call that misses its deadline costs its frame the tool.
+pub const MIN_DEADLINE: Duration = Duration::from_millis(20);
+
+/// The deadline of one call of tool `i`: the stack file's `worker.deadline_ms` if set, else
+/// [`DEADLINE_FACTOR`] × the expected latency (the profile's measured
+/// `model_profile.latency_ms`, else the latency table's value; the table's when the worker pads
+/// to it), at least [`MIN_DEADLINE`].
+pub fn call_deadline(stack: &LoadedStack, g: &Graph, i: usize) -> Duration {
+    let worker = &stack.stack.value.tools[i].worker;
+    if let Some(ms) = worker.deadline_ms {
+        return Duration::from_secs_f64(ms / 1e3);
+    }
+    let table = g.tools[i].latency_ms;
+    let expected = match stack.profiles[i].value.model_profile.latency_ms {
+        Some(measured) if !worker.pad_to_latency_table => measured,
+        _ => table,
+    };
+    Duration::from_secs_f64(expected * DEADLINE_FACTOR / 1e3).max(MIN_DEADLINE)
+}
+
 impl Kernel {
-    /// Connect to a running stack (`drivingagent up`). `timeout_factor` × the latency-table
-    /// value (at least 200 ms) is each call's deadline.
+    /// Connect to a running stack (`drivingagent up`); each call's deadline is
+    /// [`call_deadline`].
     pub fn connect(stack: &LoadedStack, g: &Graph, spin: Duration) -> Result<Kernel, SchedError> {
         let client = Client::connect(
             stack,
             drivingagent_runtime::ClientSettings { spin, max_in_flight: 2, ..Default::default() },
         )
-        .map_err(|e| SchedError::Transport(e.to_string()))?;
+        .map_err(SchedError::Connect)?;
         let index = g
             .tools
             .iter()
-            .map(|t| client.tool_index(&t.name).ok_or_else(|| SchedError::Stack(format!("no worker for `{}`", t.name))))
+            .map(|t| client.tool_index(&t.name).ok_or_else(|| GraphError::NoWorker(t.name.clone())))
             .collect::<Result<Vec<_>, _>>()?;
         let biggest = g.fields.iter().map(|f| f.elements).max().unwrap_or(0);
         Ok(Kernel {
@@ -265,7 +291,7 @@ impl Kernel {
             tickets: vec![None; g.tools.len()],
             zeros: vec![0.0; biggest],
             dims: g.fields.iter().map(|f| f.dims.clone()).collect(),
-            timeout: g.tools.iter().map(|t| Duration::from_secs_f64((t.latency_ms * 20.0 / 1e3).max(0.2))).collect(),
+            timeout: (0..g.tools.len()).map(|i| call_deadline(stack, g, i)).collect(),
         })
     }
 
@@ -303,20 +329,28 @@ impl Kernel {
         frame: u64,
         for_ns: u64,
         long: &mut LongTerm,
-    ) -> Result<(), String> {
+    ) -> Result<(), ExecError> {
         let ci = self.index[tool];
+        let name = &g.tools[tool].name;
         for (k, &field) in g.tools[tool].outputs.iter().enumerate() {
             if g.local[field] {
-                let sample = self.client.output(ci, out_sequence).ok_or("the reply's sample is not held")?;
-                let data = sample.f32s(k).map_err(|e| e.to_string())?;
+                let sample = self
+                    .client
+                    .output(ci, out_sequence)
+                    .ok_or_else(|| ExecError::ReplyNotHeld { tool: name.clone(), sequence: out_sequence })?;
+                let data = sample.f32s(k).map_err(|source| ExecError::BadOutput {
+                    tool: name.clone(),
+                    field: g.fields[field].name.clone(),
+                    source,
+                })?;
                 let dst = &mut long.entries[field].data;
                 if data.len() != dst.len() {
-                    return Err(format!(
-                        "output `{}` has {} values, {} expected",
-                        g.fields[field].name,
-                        data.len(),
-                        dst.len()
-                    ));
+                    return Err(ExecError::OutputSize {
+                        tool: name.clone(),
+                        field: g.fields[field].name.clone(),
+                        found: data.len(),
+                        expected: dst.len(),
+                    });
                 }
                 dst.copy_from_slice(data);
             }
@@ -331,8 +365,15 @@ impl Executor for Kernel {
         ExecMode::Kernel
     }
 
-    fn available(&mut self, tool: usize) -> bool {
-        self.client.is_ready(self.index[tool])
+    fn availability(&mut self, tool: usize) -> Availability {
+        let ci = self.index[tool];
+        if !self.client.is_ready(ci) {
+            Availability::NotReady
+        } else if self.client.overdue(ci) > 0 {
+            Availability::Overdue
+        } else {
+            Availability::Ready
+        }
     }
 
     fn run_inline(
@@ -342,9 +383,9 @@ impl Executor for Kernel {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<CallCost, String> {
-        let ticket = self.submit(g, tool, now, long, avail).map_err(|e| e.to_string())?;
-        let out = self.client.wait(&ticket).map_err(|e| e.to_string())?;
+    ) -> Result<CallCost, ExecError> {
+        let ticket = self.submit(g, tool, now, long, avail)?;
+        let out = self.client.wait(&ticket)?;
         self.store(g, tool, out.out_sequence, now.frame, now.event_time_ns, long)?;
         Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms: out.compute_ns as f64 / 1e6 })
     }
@@ -356,8 +397,8 @@ impl Executor for Kernel {
         now: Now,
         long: &mut LongTerm,
         avail: &[bool],
-    ) -> Result<InFlight, String> {
-        let ticket = self.submit(g, tool, now, long, avail).map_err(|e| e.to_string())?;
+    ) -> Result<InFlight, ExecError> {
+        let ticket = self.submit(g, tool, now, long, avail)?;
         let f = InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns: u64::MAX };
         self.tickets[tool] = Some((ticket, f));
         Ok(f)
@@ -375,7 +416,7 @@ impl Executor for Kernel {
                     theoretical_ms: g.tools[tool].latency_ms,
                     measured_ms: o.compute_ns as f64 / 1e6,
                 }),
-                Err(e) => Err(e.to_string()),
+                Err(e) => Err(e.into()),
             };
             out.push(Landed { tool, frame: f.frame, result });
         }

@@ -4,7 +4,7 @@
 use drivingagent_schemas::profile::{ExecutionClass, Validity};
 use drivingagent_schemas::{Dim, LatencyTable, LoadedStack, ToolMode};
 
-use crate::SchedError;
+use crate::error::{GraphError, SchedError};
 
 #[derive(Clone, Debug)]
 pub struct FieldInfo {
@@ -91,16 +91,14 @@ impl Graph {
         };
         let mut stream = Vec::new();
         for s in &bp.stream_fields {
-            let cf =
-                bp.cache_field(s).ok_or_else(|| SchedError::Stack(format!("stream field `{s}` has no cache field")))?;
+            let cf = bp.cache_field(s).ok_or_else(|| GraphError::StreamFieldWithoutCacheField(s.clone()))?;
             stream.push(field(&mut fields, s, dims_of(&cf.shape)));
         }
         let mut tools = Vec::new();
         let mut gates = Vec::new();
         for (ti, p) in stack.profiles.iter().enumerate() {
             let prof = &p.value;
-            let model =
-                prof.model.as_ref().ok_or_else(|| SchedError::Stack(format!("tool `{}` names no model", prof.name)))?;
+            let model = prof.model.as_ref().ok_or_else(|| GraphError::NoModel(prof.name.clone()))?;
             let inputs = model
                 .inputs
                 .iter()
@@ -114,18 +112,20 @@ impl Graph {
             for t in &model.outputs {
                 let f = field(&mut fields, &t.field, dims_of(&t.shape));
                 if let Some(other) = fields[f].producer {
-                    return Err(SchedError::Stack(format!(
-                        "field `{}` is written by both `{}` and `{}`",
-                        t.field, stack.profiles[other].value.name, prof.name
-                    )));
+                    return Err(GraphError::WrittenTwice {
+                        field: t.field.clone(),
+                        first: stack.profiles[other].value.name.clone(),
+                        second: prof.name.clone(),
+                    }
+                    .into());
                 }
                 fields[f].producer = Some(ti);
                 fields[f].validity = prof.validity_of(&t.field);
                 outputs.push(f);
             }
-            let latency_ms = table.latency_ms(&prof.name).ok_or_else(|| {
-                SchedError::Stack(format!("latency table `{}` has no entry for `{}`", table.device, prof.name))
-            })?;
+            let latency_ms = table
+                .latency_ms(&prof.name)
+                .ok_or_else(|| GraphError::NoLatency { device: table.device.clone(), tool: prof.name.clone() })?;
             tools.push(ToolInfo {
                 name: prof.name.clone(),
                 inputs,
@@ -148,10 +148,11 @@ impl Graph {
         for (ti, t) in tools.iter().enumerate() {
             for i in &t.inputs {
                 if fields[i.field].producer.is_none() && !stream.contains(&i.field) {
-                    return Err(SchedError::Stack(format!(
-                        "input `{}` of tool `{}` has no producer in the stack and is not a stream field",
-                        fields[i.field].name, tools[ti].name
-                    )));
+                    return Err(GraphError::NoProducer {
+                        input: fields[i.field].name.clone(),
+                        tool: tools[ti].name.clone(),
+                    }
+                    .into());
                 }
             }
         }
@@ -169,17 +170,14 @@ impl Graph {
                     order.push(t);
                 }
                 None => {
-                    let left: Vec<&str> =
-                        (0..tools.len()).filter(|&t| !placed[t]).map(|t| tools[t].name.as_str()).collect();
-                    return Err(SchedError::Stack(format!("the tools {left:?} depend on each other in a cycle")));
+                    let left: Vec<String> =
+                        (0..tools.len()).filter(|&t| !placed[t]).map(|t| tools[t].name.clone()).collect();
+                    return Err(GraphError::Cycle(left).into());
                 }
             }
         }
         if stack.stack.value.scheduler.control_outputs.is_empty() {
-            return Err(SchedError::Stack(format!(
-                "stack `{}` names no scheduler.control_outputs: the scheduler needs the field(s) that carry the control output",
-                stack.stack.value.name
-            )));
+            return Err(GraphError::NoControlOutputs(stack.stack.value.name.clone()).into());
         }
         let mut control = Vec::new();
         for c in &stack.stack.value.scheduler.control_outputs {
@@ -187,7 +185,7 @@ impl Graph {
                 .iter()
                 .position(|f| &f.name == c)
                 .filter(|&f| fields[f].producer.is_some())
-                .ok_or_else(|| SchedError::Stack(format!("control output `{c}` is produced by no tool")))?;
+                .ok_or_else(|| GraphError::ControlWithoutProducer(c.clone()))?;
             control.push(f);
         }
         let mut g = Graph {

@@ -1,6 +1,7 @@
 //! Frames in and control outputs out over iceoryx2, so that any process — a simulator written
 //! in Python with iceoryx2's bindings, a recorder, a vehicle's sensor bridge — can drive the
-//! scheduler. The wire format is the microkernel's (see `docs` in the README):
+//! scheduler. The wire format is the microkernel's (`schemas/src/wire.rs`; the README's
+//! "External simulators" paragraph says the same for users):
 //!
 //! - service `da/<stack>/frames`, publish-subscribe, payload a `[u64]` slice, no user header;
 //!   each sample is one frame: the 656-byte `WireHeader` (`schemas/src/wire.rs`, `#[repr(C)]`,
@@ -16,12 +17,12 @@ use drivingagent_runtime::protocol::{FLAG_END_OF_STREAM, FLAG_FALLBACK, FLAG_FIR
 use drivingagent_schemas::DType;
 use drivingagent_schemas::wire::WireKind;
 
-use crate::SchedError;
+use crate::error::SchedError;
 use crate::graph::Graph;
 use crate::sched::{FrameRecord, StreamFrame};
 
-fn terr(e: impl std::fmt::Display) -> SchedError {
-    SchedError::Transport(e.to_string())
+fn terr(e: ipc::TransportError) -> SchedError {
+    SchedError::Transport(e)
 }
 
 /// What a received sample was.

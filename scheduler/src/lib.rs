@@ -8,11 +8,13 @@
 //! - [`fps`]: the FPS calculator (prediction, achieved rate, cost ratio, the window).
 //! - [`sched`]: the per-frame loop.
 //! - [`exec`]: in-process theoretical execution, or the microkernel's workers.
+//! - [`error`]: one error enum per thing that can fail; what a failed call's cause means.
 //! - [`policy`], [`llm`], [`oracle`]: plan policies.
 //! - [`log`]: the per-frame log and the summary.
 //! - [`io`]: frames in and control outputs out over iceoryx2 (external simulators).
 
 pub mod bank;
+pub mod error;
 pub mod exec;
 pub mod fps;
 pub mod graph;
@@ -24,21 +26,10 @@ pub mod plan;
 pub mod policy;
 pub mod sched;
 
+pub use error::{Availability, Degradation, ExecError, FailureCause, GraphError, PlanError, PlanProblem, SchedError};
 pub use exec::{ExecMode, Executor, InProcess, Kernel};
 pub use fps::predicted_fps;
 pub use graph::Graph;
 pub use plan::ResolvedPlan;
 pub use policy::{PlanPolicy, PolicyContext, Reply};
 pub use sched::{FrameRecord, Outcome, Scheduler, Settings, State, StreamFrame};
-
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum SchedError {
-    #[error("stack: {0}")]
-    Stack(String),
-    #[error("tool `{0}`: {1}")]
-    Tool(String, String),
-    #[error("transport: {0}")]
-    Transport(String),
-    #[error("policy: {0}")]
-    Policy(String),
-}

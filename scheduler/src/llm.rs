@@ -92,7 +92,7 @@ pub fn prompt(cx: &PolicyContext) -> Value {
                 "invocations": rec.invocations,
                 "observed_ms": rec.observed_ms,
                 "in_flight": rec.in_flight.is_some(),
-                "last_error": rec.last_error,
+                "last_error": rec.last_error.as_ref().map(|e| e.to_string()),
             })
         })
         .collect();

@@ -68,7 +68,7 @@ impl FrameLog {
             r.failures,
             r.ego_speed,
             r.scene_change,
-            r.plan_rejected.as_deref().map(|s| s.replace([',', '\n'], ";")).unwrap_or_default()
+            r.plan_rejected.as_ref().map(|e| e.to_string().replace([',', '\n'], ";")).unwrap_or_default()
         );
         match metric {
             Some(m) => {

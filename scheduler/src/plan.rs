@@ -3,6 +3,7 @@
 use drivingagent_schemas::diag::Diagnostics;
 use drivingagent_schemas::{Action, SchedulePlan, ToolMode};
 
+use crate::error::{PlanError, PlanProblem};
 use crate::graph::Graph;
 
 /// A plan checked against the stack: one action per tool, by tool index.
@@ -40,7 +41,7 @@ impl ResolvedPlan {
 
     /// Check a policy's plan against the stack. Tools it does not name keep their profile's
     /// default mode. Every reason it is invalid is returned, named.
-    pub fn resolve(g: &Graph, plan: &SchedulePlan, source: &'static str) -> Result<ResolvedPlan, String> {
+    pub fn resolve(g: &Graph, plan: &SchedulePlan, source: &'static str) -> Result<ResolvedPlan, PlanError> {
         let mut problems = Vec::new();
         let mut found = Diagnostics::default();
         let loaded = drivingagent_schemas::Loaded {
@@ -49,7 +50,7 @@ impl ResolvedPlan {
             map: Default::default(),
         };
         plan.check(&mut loaded.checker(&mut found));
-        problems.extend(found.iter().map(|d| d.message.clone()));
+        problems.extend(found.iter().map(|d| PlanProblem::Schema(d.message.clone())));
         let mut out = ResolvedPlan::defaults(g);
         out.made_at_ns = plan.made_at_ns;
         out.effective_from_ns = plan.effective_from_ns;
@@ -59,11 +60,10 @@ impl ResolvedPlan {
         for tp in &plan.tools {
             match g.tool(&tp.tool) {
                 Some(t) => out.actions[t] = tp.action.clone(),
-                None => problems.push(format!(
-                    "unknown tool `{}` (the stack has: {})",
-                    tp.tool,
-                    g.tools.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
-                )),
+                None => problems.push(PlanProblem::UnknownTool {
+                    tool: tp.tool.clone(),
+                    known: g.tools.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", "),
+                }),
             }
         }
         for &t in &g.order {
@@ -74,21 +74,21 @@ impl ResolvedPlan {
                 if let Some(p) = g.fields[i.field].producer
                     && out.actions[p] == Action::Skip
                 {
-                    problems.push(format!(
-                        "tool `{}` is not skipped but its required input `{}` comes from skipped tool `{}`",
-                        g.tools[t].name, g.fields[i.field].name, g.tools[p].name
-                    ));
+                    problems.push(PlanProblem::SkippedRequiredInput {
+                        tool: g.tools[t].name.clone(),
+                        input: g.fields[i.field].name.clone(),
+                        producer: g.tools[p].name.clone(),
+                    });
                 }
             }
         }
         let drivable = g.control.iter().any(|&c| g.essential(c).iter().all(|&t| out.actions[t] != Action::Skip));
         if !drivable {
-            problems.push(format!(
-                "the plan skips a tool every control output needs ({}): no frame would get a control output",
-                g.control.iter().map(|&c| g.fields[c].name.as_str()).collect::<Vec<_>>().join(", ")
-            ));
+            problems.push(PlanProblem::NoControlOutput {
+                fields: g.control.iter().map(|&c| g.fields[c].name.as_str()).collect::<Vec<_>>().join(", "),
+            });
         }
-        if problems.is_empty() { Ok(out) } else { Err(problems.join("; ")) }
+        if problems.is_empty() { Ok(out) } else { Err(PlanError(problems)) }
     }
 
     /// As a schema plan (for logs, prompts and the LLM's examples).

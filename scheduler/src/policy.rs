@@ -58,6 +58,46 @@ pub trait PlanPolicy {
 
 pub const POLICIES: [&str; 5] = ["all-on", "fixed-rate", "zero-shot", "llm", "oracle"];
 
+/// The plan policies a run can use (the closed set behind `--policy` and the stack file's
+/// `scheduler.policy`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum PolicyKind {
+    /// Every tool refreshed every frame (the quality ceiling of the stack, the slowest).
+    AllOn,
+    /// One budget share per slow tool, blind to validity.
+    FixedRate,
+    /// The zero-shot scheduler: reads the profiles and short-term memory.
+    ZeroShot,
+    /// An LLM over an OpenAI-compatible endpoint.
+    Llm,
+    /// Chooses each window's plan with the ground truth (evaluation only).
+    Oracle,
+}
+
+impl PolicyKind {
+    pub const ALL: [PolicyKind; 5] =
+        [PolicyKind::AllOn, PolicyKind::FixedRate, PolicyKind::ZeroShot, PolicyKind::Llm, PolicyKind::Oracle];
+
+    pub fn name(self) -> &'static str {
+        POLICIES[self as usize]
+    }
+
+    /// From its name (`zero-shot`); the error lists the names.
+    pub fn from_name(name: &str) -> Result<PolicyKind, String> {
+        PolicyKind::ALL
+            .into_iter()
+            .find(|k| k.name() == name)
+            .ok_or_else(|| format!("unknown plan policy `{name}` (one of: {})", POLICIES.join(", ")))
+    }
+}
+
+impl std::fmt::Display for PolicyKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 fn plan_of(g: &Graph, cx: &PolicyContext, actions: &[Action], rationale: String) -> SchedulePlan {
     SchedulePlan {
         made_at_ns: cx.now_ns,

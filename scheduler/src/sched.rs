@@ -28,6 +28,7 @@ use drivingagent_schemas::Action;
 use drivingagent_schemas::profile::ExecutionClass;
 
 use crate::bank::MemoryBank;
+use crate::error::{Availability, Degradation, PlanError, PlanProblem};
 use crate::exec::{ExecMode, Executor, Landed, Now};
 use crate::fps::{self, FpsWindows};
 use crate::graph::Graph;
@@ -73,7 +74,7 @@ pub struct FrameRecord {
     pub frame_id: u64,
     pub event_time_ns: u64,
     /// Per tool: what it did, and why it degraded from what the plan asked, if it did.
-    pub outcome: Vec<(Option<Outcome>, Option<&'static str>)>,
+    pub outcome: Vec<(Option<Outcome>, Option<Degradation>)>,
     pub control: Vec<f32>,
     /// The field the control output came from (None: fallback to the last output).
     pub control_field: Option<usize>,
@@ -93,7 +94,7 @@ pub struct FrameRecord {
     pub measured_window_fps: f64,
     pub policy_called: bool,
     pub plan_activated: bool,
-    pub plan_rejected: Option<String>,
+    pub plan_rejected: Option<PlanError>,
     pub landed: u32,
     pub failures: u32,
     /// Short-term signals the policy saw: ego speed (m/s) and scene change.
@@ -295,7 +296,7 @@ impl Scheduler {
                 }
                 Err(e) => {
                     rec.failures += 1;
-                    r.record_failure(e);
+                    r.record_failure(&self.g.tools[l.tool].name, e);
                 }
             }
         }
@@ -400,20 +401,28 @@ impl Scheduler {
             long.tools[t].gated += 1;
         }
         let due = due && !gated;
-        let mut degraded: Option<&'static str> = None;
+        let mut degraded: Option<Degradation> = None;
         let mut call_ns = 0;
         if due {
             let inputs_ok = tool.inputs.iter().all(|i| i.optional || avail[i.field]);
             let busy = tool.class == ExecutionClass::Async
                 && (long.tools[t].in_flight.is_some() || *background >= self.settings.max_background);
-            let blocked = if !inputs_ok {
-                Some("required input missing")
+            let blocked = if long.tools[t].disabled.is_some() {
+                Some(Degradation::Rejected)
+            } else if !inputs_ok {
+                Some(Degradation::RequiredInputMissing)
             } else if busy {
-                Some(if long.tools[t].in_flight.is_some() { "refresh in flight" } else { "background budget" })
-            } else if !exec.available(t) {
-                Some("worker unavailable")
+                Some(if long.tools[t].in_flight.is_some() {
+                    Degradation::RefreshInFlight
+                } else {
+                    Degradation::BackgroundBudget
+                })
             } else {
-                None
+                match exec.availability(t) {
+                    Availability::Ready => None,
+                    Availability::NotReady => Some(Degradation::WorkerUnavailable),
+                    Availability::Overdue => Some(Degradation::Overdue),
+                }
             };
             match (blocked, tool.class) {
                 (Some(why), _) => degraded = Some(why),
@@ -437,8 +446,7 @@ impl Scheduler {
                         }
                         Err(e) => {
                             rec.failures += 1;
-                            rt.record_failure(&e);
-                            degraded = Some("call failed");
+                            degraded = Some(Degradation::of_failure(rt.record_failure(&tool.name, &e)));
                         }
                     }
                 }
@@ -464,7 +472,7 @@ impl Scheduler {
             Outcome::Reused
         } else {
             if !due && !gated && degraded.is_none() {
-                degraded = Some("cache invalid");
+                degraded = Some(Degradation::CacheInvalid);
                 long.tools[t].degraded += 1;
             }
             Outcome::Skipped
@@ -513,8 +521,8 @@ impl Scheduler {
                 Err(e) => {
                     rt.degraded += 1;
                     rec.failures += 1;
-                    rt.record_failure(&e);
-                    rec.outcome[t].1 = Some("dispatch failed");
+                    rt.record_failure(&g.tools[t].name, &e);
+                    rec.outcome[t].1 = Some(Degradation::DispatchFailed);
                 }
             }
         }
@@ -631,7 +639,7 @@ impl Scheduler {
     /// it naming why (the last valid plan stays).
     fn accept(&mut self, plan: Result<drivingagent_schemas::SchedulePlan, String>, now_ns: u64, rec: &mut FrameRecord) {
         let bank = &mut self.state.bank;
-        let resolved = plan.and_then(|mut p| {
+        let resolved = plan.map_err(|why| PlanError(vec![PlanProblem::Policy(why)])).and_then(|mut p| {
             // A plan never changes the frame it arrives on.
             p.effective_from_ns = p.effective_from_ns.max(now_ns + 1);
             ResolvedPlan::resolve(&self.g, &p, self.policy.name())

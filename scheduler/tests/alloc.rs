@@ -10,7 +10,7 @@ use common::{fixture, frames};
 use drivingagent_scheduler::bank::{InFlight, LongTerm};
 use drivingagent_scheduler::exec::{CallCost, Landed, Now};
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{ExecMode, Executor, Graph, Scheduler, Settings};
+use drivingagent_scheduler::{Availability, ExecError, ExecMode, Executor, Graph, Scheduler, Settings};
 use drivingagent_schemas::Action;
 
 struct Counting;
@@ -50,8 +50,8 @@ impl Executor for Null {
     fn mode(&self) -> ExecMode {
         ExecMode::Theoretical
     }
-    fn available(&mut self, _: usize) -> bool {
-        true
+    fn availability(&mut self, _: usize) -> Availability {
+        Availability::Ready
     }
     fn run_inline(
         &mut self,
@@ -60,11 +60,11 @@ impl Executor for Null {
         now: Now,
         long: &mut LongTerm,
         _: &[bool],
-    ) -> Result<CallCost, String> {
+    ) -> Result<CallCost, ExecError> {
         put(g, t, long, now.frame, now.event_time_ns);
         Ok(CallCost { theoretical_ms: g.tools[t].latency_ms, measured_ms: 0.0 })
     }
-    fn dispatch(&mut self, g: &Graph, t: usize, now: Now, _: &mut LongTerm, _: &[bool]) -> Result<InFlight, String> {
+    fn dispatch(&mut self, g: &Graph, t: usize, now: Now, _: &mut LongTerm, _: &[bool]) -> Result<InFlight, ExecError> {
         Ok(InFlight {
             frame: now.frame,
             for_ns: now.event_time_ns,

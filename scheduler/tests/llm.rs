@@ -87,7 +87,7 @@ fn the_llm_policy_uses_repairs_or_ignores_each_answer_and_keeps_the_last_valid_p
     let stats = s.policy.stats();
     assert_eq!(stats.repaired, 1, "{stats:?}");
     assert_eq!(stats.kept_last, 2, "{stats:?} (one not JSON, one late)");
-    let why = s.state.bank.long.last_rejection.clone().unwrap();
+    let why = s.state.bank.long.last_rejection.clone().unwrap().to_string();
     assert!(why.contains("late") || why.contains("reading from"), "{why}");
     let first = seen.lock().unwrap()[0].clone();
     assert!(first.starts_with("POST /v1/chat/completions HTTP/1.1"), "{first}");

@@ -8,7 +8,7 @@ use std::time::Duration;
 use common::{Shared, fixture, frames};
 use drivingagent_scheduler::log::{FrameLog, Summary};
 use drivingagent_scheduler::policy::{Fixed, PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
-use drivingagent_scheduler::{InProcess, Outcome, ResolvedPlan, Scheduler, Settings, predicted_fps};
+use drivingagent_scheduler::{Degradation, InProcess, Outcome, ResolvedPlan, Scheduler, Settings, predicted_fps};
 use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
 
 fn settings(f: &common::Fixture) -> Settings {
@@ -159,7 +159,7 @@ fn an_invalid_plan_is_rejected_with_its_reasons_and_the_last_valid_plan_stays() 
         s.step(&mut exec, &fr, &mut rec);
         assert!(rec.control_field.is_some());
         if let Some(why) = &rec.plan_rejected {
-            rejected = Some(why.clone());
+            rejected = Some(why.to_string());
         }
     }
     let why = rejected.expect("the second plan is rejected");
@@ -197,7 +197,7 @@ fn reuse_only_while_valid_then_the_tool_degrades_to_skip_and_its_consumer_reads_
     // det is valid for 1000 ms: reused at +0.5 s and +1.0 s, then skipped as invalid.
     assert_eq!(seen[0], (Some(Outcome::Reused), None));
     assert_eq!(seen[1], (Some(Outcome::Reused), None));
-    assert_eq!(seen[2], (Some(Outcome::Skipped), Some("cache invalid")));
+    assert_eq!(seen[2], (Some(Outcome::Skipped), Some(Degradation::CacheInvalid)));
     assert!(rec.control_field.is_some(), "the planner still runs, reading zeros for its optional input");
 }
 
@@ -221,8 +221,8 @@ fn a_background_refresh_lands_by_event_time_and_is_not_dispatched_twice() {
         log.push((rec.outcome[slow], rec.landed));
     }
     assert_eq!(log[0].0, (Some(Outcome::Dispatched), None));
-    assert_eq!(log[1].0, (Some(Outcome::Skipped), Some("refresh in flight")));
-    assert_eq!(log[2].0.1, Some("refresh in flight"));
+    assert_eq!(log[1].0, (Some(Outcome::Skipped), Some(Degradation::RefreshInFlight)));
+    assert_eq!(log[2].0.1, Some(Degradation::RefreshInFlight));
     // Dispatched at 0.0 s, 1.2 s later: lands at the frame of 1.5 s (frame 3), reused there.
     assert_eq!(log[3], ((Some(Outcome::Dispatched), None), 1));
     assert_eq!(log[6], ((Some(Outcome::Dispatched), None), 1));
@@ -307,7 +307,7 @@ fn an_output_valid_until_its_inputs_change_is_reused_until_they_do() {
     }
     // Landed at frame 1 (300 ms), reused through frame 7, invalid once x changed at frame 8.
     assert!(seen[..7].iter().all(|o| *o == (Some(Outcome::Reused), None)), "{seen:?}");
-    assert_eq!(seen[7], (Some(Outcome::Skipped), Some("cache invalid")));
+    assert_eq!(seen[7], (Some(Outcome::Skipped), Some(Degradation::CacheInvalid)));
 }
 
 #[test]

@@ -42,6 +42,11 @@ pub struct WorkerSettings {
     pub spin_us: u32,
     /// Heartbeat period; a worker silent for 3 periods is declared hung.
     pub heartbeat_ms: u32,
+    /// Deadline of one call to this tool (ms). Unset: 10 × the tool's expected latency (the
+    /// profile's measured `model_profile.latency_ms`, else the latency table's value), at
+    /// least 20 ms. A hung inline tool holds the control path for one deadline, once.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deadline_ms: Option<f64>,
 }
 
 impl Default for WorkerSettings {
@@ -52,6 +57,7 @@ impl Default for WorkerSettings {
             pad_to_latency_table: false,
             spin_us: 50,
             heartbeat_ms: 200,
+            deadline_ms: None,
         }
     }
 }
@@ -105,6 +111,14 @@ impl Stack {
             }
             if t.worker.heartbeat_ms == 0 {
                 cx.error(format!("tools[{i}].worker.heartbeat_ms"), "heartbeat_ms must be ≥ 1");
+            }
+            if let Some(d) = t.worker.deadline_ms
+                && !(d.is_finite() && d > 0.0)
+            {
+                cx.error(
+                    format!("tools[{i}].worker.deadline_ms"),
+                    format!("deadline_ms must be a number > 0, got {d}"),
+                );
             }
         }
         let s = &self.scheduler;

@@ -243,6 +243,19 @@ fn a_bad_stack_setting() {
 }
 
 #[test]
+fn a_call_deadline_that_is_not_a_positive_number() {
+    let demo = Demo::new();
+    demo.edit(
+        "stack.ron",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1))",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1, deadline_ms: Some(0.0)))",
+    );
+    let e = demo.stack_errors();
+    let d = find(&e, "deadline_ms must be a number > 0, got 0");
+    assert_eq!(d.field, "tools[1].worker.deadline_ms");
+}
+
+#[test]
 fn a_control_output_no_inline_tool_produces() {
     let demo = Demo::new();
     demo.edit("stack.ron", "control_outputs: [\"trajectory\"]", "control_outputs: [\"trajectory\", \"traj\"]");

@@ -56,9 +56,9 @@ enum Command {
         /// Training cache folder.
         #[arg(long, default_value = ".cache/models")]
         cache: PathBuf,
-        /// smoke (seconds, barely trained), quick or full.
-        #[arg(long, default_value = "full")]
-        size: String,
+        /// How much training.
+        #[arg(long, value_enum, default_value_t = drivingagent_stack::reference::Size::Full)]
+        size: drivingagent_stack::reference::Size,
     },
     /// Run the scheduling agent over a stream and publish one control output per frame.
     Run {
@@ -66,9 +66,9 @@ enum Command {
         /// world[:train|val[:A..B]], recording:PATH or nuscenes:DIR.
         #[arg(long, default_value = "world:val")]
         source: String,
-        /// all-on, fixed-rate, zero-shot, llm, oracle (default: the stack file's).
-        #[arg(long)]
-        policy: Option<String>,
+        /// The plan policy (default: the stack file's).
+        #[arg(long, value_enum)]
+        policy: Option<drivingagent_scheduler::policy::PolicyKind>,
         /// The FPS requirement ("require N FPS"; default: the stack file's).
         #[arg(long)]
         fps: Option<f64>,
@@ -111,6 +111,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Library diagnostics (a disabled tool, a transport hiccup) go to stderr through
+    // `tracing`; RUST_LOG chooses how much (default: warnings and errors).
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .init();
     match cli.command {
         Command::Validate { paths } => {
             let report = drivingagent_cli::validate::validate(&paths);
@@ -143,16 +149,7 @@ fn main() -> ExitCode {
             }
         }
         Command::Reference { out, cache, size } => {
-            use drivingagent_stack::reference::{Size, train_stacks, write_reference};
-            let size = match size.as_str() {
-                "smoke" => Size::Smoke,
-                "quick" => Size::Quick,
-                "full" => Size::Full,
-                other => {
-                    eprintln!("error: unknown size `{other}` (smoke, quick, full)");
-                    return ExitCode::from(2);
-                }
-            };
+            use drivingagent_stack::reference::{train_stacks, write_reference};
             match train_stacks(size, &cache).and_then(|s| write_reference(&out, &s)) {
                 Ok(path) => {
                     println!("wrote {}", path.display());

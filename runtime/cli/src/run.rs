@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::llm::{Llm, LlmSettings};
 use drivingagent_scheduler::log::{FrameLog, FrameMetric, Summary};
-use drivingagent_scheduler::policy::{AllOn, FixedRate, PlanPolicy, PolicyStats, ZeroShot};
+use drivingagent_scheduler::policy::{AllOn, FixedRate, PlanPolicy, PolicyKind, PolicyStats, ZeroShot};
 use drivingagent_scheduler::{
     Executor, FrameRecord, Graph, InProcess, Kernel, Scheduler, Settings, StreamFrame, oracle,
 };
@@ -161,7 +161,7 @@ pub struct RunOpts {
     pub stack: PathBuf,
     pub source: Source,
     /// Default: the stack file's.
-    pub policy: Option<String>,
+    pub policy: Option<PolicyKind>,
     pub fps: Option<f64>,
     pub mode: Mode,
     /// Charge this latency table instead of the stack's own.
@@ -201,7 +201,7 @@ impl RunOpts {
 pub struct RunReport {
     pub graph: Arc<Graph>,
     pub summary: Summary,
-    pub policy: String,
+    pub policy: PolicyKind,
     pub policy_stats: PolicyStats,
     pub fps_requirement: f64,
     pub mode: Mode,
@@ -213,17 +213,16 @@ pub struct RunReport {
     pub rejected_frames: u64,
 }
 
-pub fn make_policy(name: &str, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
-    Ok(match name {
-        "all-on" => Box::new(AllOn),
-        "fixed-rate" => Box::new(FixedRate),
-        "zero-shot" => Box::new(ZeroShot::default()),
-        "llm" => {
+pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
+    Ok(match kind {
+        PolicyKind::AllOn => Box::new(AllOn),
+        PolicyKind::FixedRate => Box::new(FixedRate),
+        PolicyKind::ZeroShot => Box::new(ZeroShot::default()),
+        PolicyKind::Llm => {
             let s = llm.ok_or("policy `llm` needs an endpoint (--llm-endpoint http://HOST:PORT/v1)")?;
             Box::new(Llm::new(s.clone(), g.tools.iter().map(|t| t.name.clone()).collect()))
         }
-        "oracle" => Box::new(AllOn), // replaced per window by the oracle's choice
-        other => return Err(format!("unknown plan policy `{other}` (all-on, fixed-rate, zero-shot, llm, oracle)")),
+        PolicyKind::Oracle => Box::new(AllOn), // replaced per window by the oracle's choice
     })
 }
 
@@ -270,13 +269,16 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         }
         settings.fps_requirement = f;
     }
-    let policy_name = opts.policy.clone().unwrap_or_else(|| stack.stack.value.scheduler.policy.clone());
-    let policy = make_policy(&policy_name, &g, opts.llm.as_ref())?;
-    if policy_name == "oracle" && opts.mode != Mode::Theoretical {
+    let policy_name = match opts.policy {
+        Some(k) => k,
+        None => PolicyKind::from_name(&stack.stack.value.scheduler.policy)?,
+    };
+    let policy = make_policy(policy_name, &g, opts.llm.as_ref())?;
+    if policy_name == PolicyKind::Oracle && opts.mode != Mode::Theoretical {
         return Err("the oracle runs in theoretical mode only (it forks the scheduler's state)".into());
     }
     let live = matches!(opts.source, Source::Iceoryx { .. });
-    if policy_name == "oracle" && live {
+    if policy_name == PolicyKind::Oracle && live {
         return Err("the oracle needs ground truth: it cannot run on an iceoryx source".into());
     }
     let mut control_out = if opts.publish_control || live {
@@ -320,8 +322,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     let (mut control_path_ns, mut overhead_ns) = (Vec::new(), Vec::new());
     let t_start = Instant::now();
     let mut frames_done = 0usize;
-    let window = if policy_name == "oracle" { opts.oracle_window.max(1) } else { 1 };
-    let cands = if policy_name == "oracle" { oracle::candidates(&sched) } else { Vec::new() };
+    let window = if policy_name == PolicyKind::Oracle { opts.oracle_window.max(1) } else { 1 };
+    let cands = if policy_name == PolicyKind::Oracle { oracle::candidates(&sched) } else { Vec::new() };
     let mut buf_frames: Vec<Frame> = Vec::with_capacity(window);
     let mut buf_stream: Vec<StreamFrame> = Vec::with_capacity(window);
     let mut pace: Option<(Instant, u64)> = None;
@@ -380,7 +382,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         for (f, s) in buf_frames.iter().zip(buf_stream.iter_mut()) {
             to_stream(&g, f, s)?;
         }
-        if policy_name == "oracle" {
+        if policy_name == PolicyKind::Oracle {
             let frames = &buf_frames;
             let best = oracle::choose(
                 &sched,

@@ -1,9 +1,9 @@
 //! The model toolchain: a small typed graph definition that writes ONNX files, and an ONNX
 //! reader that tells what a model file declares (inputs, outputs, parameter count).
 //!
-//! One definition serves deployment (ONNX export, here) and training (candle, to come with the
-//! reference stack), so a trained model and its exported file cannot drift apart. This crate
-//! never runs models: ONNX Runtime lives in the runtime crate.
+//! One definition serves deployment (its ONNX export) and training (candle, [`train`]),
+//! so a trained model and its exported file cannot drift apart. This crate never runs models
+//! for inference: ONNX Runtime lives in the runtime crate.
 
 pub mod demo;
 mod export;

@@ -29,10 +29,13 @@ pub const STREAM_FIELDS: [&str; 4] = ["bev", "command", "speed", "instruction_bo
 
 /// How much training: `quick` for CI and tests of the pipeline, full for the numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Size {
-    /// A handful of steps: exercises the pipeline, the models are barely trained.
+    /// A handful of steps: exercises the pipeline, the models are barely trained (seconds).
     Smoke,
+    /// 20 scenes, 300 steps: CI and the quick benchmark suite (about half a minute).
     Quick,
+    /// The whole train split, 3000 steps: the figures (about ten minutes, cached after).
     Full,
 }
 

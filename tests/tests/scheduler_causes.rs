@@ -1,0 +1,188 @@
+//! The scheduler acts on why a call failed, through real workers under a supervisor:
+//! - a timeout (a worker stopped with SIGSTOP) degrades that frame and is counted; the
+//!   control path waits out one deadline, once — later frames do not call the stuck tool
+//!   until its late reply came or its process was replaced;
+//! - a dead worker's tool is not offered until the supervisor reports a new process ready;
+//! - a rejected shape disables the tool for the run (a stack error, named), never retried.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use drivingagent_nn::OnnxInspector;
+use drivingagent_scheduler::exec::call_deadline;
+use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::{Degradation, FailureCause, Graph, Kernel, Outcome, Scheduler, Settings, StreamFrame};
+use drivingagent_schemas::{Action, LoadedStack, load_stack};
+use drivingagent_tests::{Up, unique_name, up_stack};
+
+fn frame(i: usize) -> StreamFrame {
+    StreamFrame {
+        frame_id: i as u64,
+        event_time_ns: i as u64 * 500_000_000,
+        first_of_scene: i == 0,
+        fields: vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
+    }
+}
+
+struct Running {
+    _dir: tempfile::TempDir,
+    stack: LoadedStack,
+    up: Up,
+}
+
+fn start(tag: &str) -> Running {
+    let dir = tempfile::tempdir().unwrap();
+    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name(tag)).unwrap();
+    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
+    let up = up_stack(&path);
+    Running { _dir: dir, stack, up }
+}
+
+fn scheduler(g: &Arc<Graph>, stack: &LoadedStack) -> Scheduler {
+    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    actions[g.tool("lite").unwrap()] = Action::Skip;
+    Scheduler::new(
+        g.clone(),
+        Settings::from_stack(&stack.stack.value.scheduler),
+        Box::new(Fixed { actions, label: "fixed" }),
+    )
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: signalling a worker process of our own stack.
+    unsafe { libc::kill(pid as i32, sig) };
+}
+
+#[test]
+fn a_timeout_degrades_its_frame_once_and_the_stuck_tool_is_not_called_again_until_it_answers() {
+    let r = start("cause-timeout");
+    let g = Arc::new(Graph::new(&r.stack, None).unwrap());
+    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
+    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let det = g.tool("det").unwrap();
+    let deadline = call_deadline(&r.stack, &g, det);
+    let worker = exec.client.tool_index("det").unwrap();
+    let pid = exec.client.health(worker).unwrap().pid;
+    let mut s = scheduler(&g, &r.stack);
+    let mut rec = s.record();
+    for i in 0..5 {
+        s.step(&mut exec, &frame(i), &mut rec);
+        assert_eq!(rec.outcome[det], (Some(Outcome::Ran), None), "frame {i}");
+    }
+    signal(pid, libc::SIGSTOP);
+    s.step(&mut exec, &frame(5), &mut rec);
+    assert_eq!(rec.outcome[det].1, Some(Degradation::TimedOut), "{:?}", rec.outcome);
+    assert!(rec.control_field.is_some(), "the planner still drives (det is optional for it)");
+    assert!(rec.control_path_ns >= deadline.as_nanos() as u64, "the frame waited its deadline {deadline:?}");
+    assert_eq!(s.state.bank.long.tools[det].timeouts, 1);
+    // While the call is unanswered, the stuck tool is not called: no frame waits again.
+    for i in 6..9 {
+        s.step(&mut exec, &frame(i), &mut rec);
+        assert_eq!(rec.outcome[det].1, Some(Degradation::Overdue), "frame {i}: {:?}", rec.outcome);
+        assert!(
+            rec.control_path_ns < deadline.as_nanos() as u64 / 2,
+            "frame {i} waited {} µs for a tool known to be stuck",
+            rec.control_path_ns / 1000
+        );
+    }
+    signal(pid, libc::SIGCONT);
+    let t0 = Instant::now();
+    let mut i = 9;
+    while rec.outcome[det] != (Some(Outcome::Ran), None) {
+        assert!(t0.elapsed() < Duration::from_secs(30), "det not used again:\n{}", r.up.log());
+        std::thread::sleep(Duration::from_millis(20));
+        s.step(&mut exec, &frame(i), &mut rec);
+        i += 1;
+    }
+    let t = &s.state.bank.long.tools[det];
+    assert_eq!(t.timeouts, 1, "one call timed out, none was retried into a second timeout");
+    assert!(t.disabled.is_none());
+    assert_eq!(t.last_error.as_ref().map(|e| e.cause()), Some(FailureCause::Timeout));
+}
+
+#[test]
+fn a_dead_workers_tool_is_not_offered_until_a_new_process_is_ready() {
+    let r = start("cause-gone");
+    let g = Arc::new(Graph::new(&r.stack, None).unwrap());
+    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
+    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let det = g.tool("det").unwrap();
+    let deadline = call_deadline(&r.stack, &g, det);
+    let worker = exec.client.tool_index("det").unwrap();
+    let old = exec.client.health(worker).unwrap().pid;
+    let mut s = scheduler(&g, &r.stack);
+    let mut rec = s.record();
+    for i in 0..3 {
+        s.step(&mut exec, &frame(i), &mut rec);
+    }
+    signal(old, libc::SIGKILL);
+    let t0 = Instant::now();
+    let mut reasons = Vec::new();
+    let mut i = 3;
+    loop {
+        s.step(&mut exec, &frame(i), &mut rec);
+        assert!(rec.control_field.is_some(), "frame {i}: no control output");
+        assert!(
+            rec.control_path_ns < deadline.as_nanos() as u64,
+            "frame {i} waited out a deadline for a dead worker ({} µs)",
+            rec.control_path_ns / 1000
+        );
+        match rec.outcome[det] {
+            (Some(Outcome::Ran), None) => break,
+            (_, why) => reasons.push(why),
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "det not used again:\n{}", r.up.log());
+        std::thread::sleep(Duration::from_millis(10));
+        i += 1;
+    }
+    let new = exec.client.health(worker).unwrap().pid;
+    assert_ne!(new, old, "it ran again only on a new process");
+    assert!(!reasons.is_empty(), "the kill was noticed");
+    assert!(
+        reasons.iter().all(|w| matches!(w, Some(Degradation::WorkerGone | Degradation::WorkerUnavailable))),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons.contains(&Some(Degradation::WorkerUnavailable)),
+        "it was not offered while restarting: {reasons:?}"
+    );
+    let st = exec.client.status(worker).expect("the supervisor reports on its workers");
+    assert!(st.is_running(new) && st.incarnation == 2, "{st:?}");
+    assert_eq!(s.state.bank.long.tools[det].timeouts, 0, "a dead worker is not a timeout");
+}
+
+#[test]
+fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
+    let r = start("cause-rejected");
+    let mut g = Graph::new(&r.stack, None).unwrap();
+    // The scheduler sends `x` as [2, 4] (same element count) where the model takes (B, 8):
+    // what a stack whose blueprint disagrees with its models would do.
+    let x = g.field("x").unwrap();
+    g.fields[x].dims = vec![2, 4];
+    let g = Arc::new(g);
+    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
+    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let enc = g.tool("enc").unwrap();
+    let mut s = scheduler(&g, &r.stack);
+    let mut rec = s.record();
+    s.step(&mut exec, &frame(0), &mut rec);
+    assert_eq!(rec.outcome[enc].1, Some(Degradation::Rejected), "{:?}", rec.outcome);
+    let submitted = exec.client.stats.submitted;
+    for i in 1..10 {
+        s.step(&mut exec, &frame(i), &mut rec);
+        assert_eq!(rec.outcome[enc].1, Some(Degradation::Rejected), "frame {i}");
+    }
+    let t = &s.state.bank.long.tools[enc];
+    assert_eq!(t.failures, 1, "rejected once, never retried");
+    let why = t.disabled.as_ref().expect("disabled").to_string();
+    assert!(why.contains("enc") && why.contains("rejected"), "{why}");
+    // The async `slow` reads `x` too: it was rejected once, in the background, and disabled.
+    let slow = g.tool("slow").unwrap();
+    let t0 = Instant::now();
+    while s.state.bank.long.tools[slow].disabled.is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "slow's rejection did not land");
+        std::thread::sleep(Duration::from_millis(20));
+        s.step(&mut exec, &frame(10), &mut rec);
+    }
+    assert_eq!(exec.client.stats.submitted, submitted, "no tool was called again after its rejection");
+}
