@@ -154,6 +154,10 @@ pub struct Health {
     pub calls: u64,
     /// Model load time (ms), measured by the worker.
     pub load_ms: f64,
+    /// When the worker sent this report: CLOCK_MONOTONIC in ns (one clock for every process
+    /// of the machine), so the supervisor knows when the last heartbeat was without reading
+    /// each one as it comes.
+    pub sent_ns: u64,
     pub message_len: u32,
     pub _pad: u32,
     pub message: [u8; MESSAGE_BYTES],
@@ -163,12 +167,25 @@ impl Health {
     pub fn new(pid: u32, state: WorkerState) -> Health {
         Health { pid, state: state as u32, ..Zeroable::zeroed() }
     }
+    /// Stamp the report with the time it is sent.
+    pub fn stamp(&mut self) {
+        self.sent_ns = monotonic_ns();
+    }
     pub fn message(&self) -> &str {
         text_of(&self.message, self.message_len)
     }
     pub fn set_message(&mut self, text: &str) {
         self.message_len = set_text(&mut self.message, text);
     }
+}
+
+/// CLOCK_MONOTONIC in nanoseconds: the same clock in every process of the machine (and the
+/// one `std::time::Instant` reads on Linux).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 /// What the supervisor knows of one worker process (it is the process's parent, so an exit is
@@ -276,6 +293,10 @@ impl Names {
         format!("{}/control", self.prefix)
     }
 
+    /// Event: wakes the supervisor (a worker's state changed: starting, ready, failed, stopped).
+    pub fn supervisor_wake(&self) -> String {
+        format!("{}/supervisor/wake", self.prefix)
+    }
     /// Event: wakes the client (any tool completed).
     pub fn client_wake(&self) -> String {
         format!("{}/client/wake", self.prefix)

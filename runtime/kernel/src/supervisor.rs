@@ -1,6 +1,11 @@
 //! The supervisor: spawns one worker process per tool, waits until each is ready, restarts a
 //! crashed or hung worker with backoff after cleaning its stale shared memory, and on SIGINT /
 //! SIGTERM stops everything, leaving no worker process and none of the stack's services.
+//!
+//! It blocks on events, never polls: a worker's exit (a `pidfd` per child), a worker's state
+//! change (the `supervisor/wake` event workers notify), a signal, or the next deadline it owns
+//! (a restart that is due, the moment a silent worker counts as hung — computed from the
+//! heartbeats' own time stamps, so heartbeats need not wake it).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -9,8 +14,11 @@ use std::time::{Duration, Instant};
 
 use drivingagent_schemas::LoadedStack;
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::FileDescriptorBased;
+
 use crate::ipc::{self, MsgPublisher, MsgSubscriber};
-use crate::protocol::{Health, Names, ProcessState, WorkerState, WorkerStatus};
+use crate::protocol::{Health, Names, ProcessState, WorkerState, WorkerStatus, monotonic_ns};
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -50,6 +58,8 @@ pub enum ToolState {
 struct Worker {
     tool: String,
     child: Option<Child>,
+    /// A descriptor that becomes readable when the child exits (-1: none).
+    pidfd: i32,
     health: MsgSubscriber<Health>,
     /// What this supervisor tells clients of the process (`WorkerStatus`).
     status: MsgPublisher<WorkerStatus>,
@@ -71,11 +81,39 @@ pub struct Supervisor {
     stack_name: String,
     exe: PathBuf,
     workers: Vec<Worker>,
+    /// Woken by workers on every state change.
+    wake: Listener<ipc::Svc>,
     _node: iceoryx2::node::Node<ipc::Svc>,
     report: Report,
 }
 
+/// A pidfd for `pid` (Linux ≥ 5.3), or -1 where the kernel has none: the supervisor then
+/// notices an exit at its next deadline (at most [`IDLE_WAKE`] later).
+fn pidfd_open(pid: u32) -> i32 {
+    // SAFETY: the syscall takes a pid and flags and returns a new descriptor or -1.
+    unsafe { libc::syscall(libc::SYS_pidfd_open, pid as libc::c_int, 0) as i32 }
+}
+
+fn close_fd(fd: &mut i32) {
+    if *fd >= 0 {
+        // SAFETY: closing a descriptor this supervisor opened and owns.
+        unsafe { libc::close(*fd) };
+        *fd = -1;
+    }
+}
+
+/// The longest the supervisor sleeps with nothing due (a kernel without pidfds is noticed
+/// this late).
+const IDLE_WAKE: Duration = Duration::from_secs(1);
+
 const FIRST_BACKOFF: Duration = Duration::from_millis(100);
+
+impl Worker {
+    /// Silent this long while ready: hung (3 heartbeats, plus slack for a long call).
+    fn hang_after(&self) -> Duration {
+        self.heartbeat * 3 + Duration::from_millis(500)
+    }
+}
 const MAX_BACKOFF: Duration = Duration::from_secs(5);
 
 impl Supervisor {
@@ -93,6 +131,7 @@ impl Supervisor {
             workers.push(Worker {
                 tool,
                 child: None,
+                pidfd: -1,
                 health,
                 status,
                 incarnation: 0,
@@ -105,8 +144,16 @@ impl Supervisor {
                 heartbeat: Duration::from_millis(stack.stack.value.tools[i].worker.heartbeat_ms.max(1) as u64),
             });
         }
-        let mut s =
-            Supervisor { stack_path: stack_path.to_path_buf(), stack_name: name, exe, workers, _node: node, report };
+        let wake = ipc::listener(&node, &names.supervisor_wake()).map_err(|e| e.to_string())?;
+        let mut s = Supervisor {
+            stack_path: stack_path.to_path_buf(),
+            stack_name: name,
+            exe,
+            workers,
+            wake,
+            _node: node,
+            report,
+        };
         if cleaned > 0 {
             (s.report)(&format!("cleaned {cleaned} dead iceoryx2 node(s) left by earlier runs"));
         }
@@ -138,6 +185,8 @@ impl Supervisor {
         match cmd.spawn() {
             Ok(child) => {
                 let pid = child.id();
+                close_fd(&mut w.pidfd);
+                w.pidfd = pidfd_open(pid);
                 w.child = Some(child);
                 w.state = ToolState::Starting;
                 w.started = Instant::now();
@@ -194,6 +243,7 @@ impl Supervisor {
             let mut announce = None;
             {
                 let w = &mut self.workers[i];
+                let mono_now = monotonic_ns();
                 while let Ok(Some(h)) = w.health.try_recv() {
                     let alive_pid = w.child.as_ref().map(|c| c.id());
                     if Some(h.pid) != alive_pid {
@@ -201,7 +251,9 @@ impl Supervisor {
                     }
                     if h.beats != w.beats {
                         w.beats = h.beats;
-                        w.last_beat = now;
+                        // When it was sent, not when it was read.
+                        let age = Duration::from_nanos(mono_now.saturating_sub(h.sent_ns));
+                        w.last_beat = now.checked_sub(age).unwrap_or(now);
                     }
                     match WorkerState::from_code(h.state) {
                         Some(WorkerState::Ready) if w.state == ToolState::Starting => {
@@ -224,6 +276,7 @@ impl Supervisor {
                 {
                     let pid = child.id();
                     w.child = None;
+                    close_fd(&mut w.pidfd);
                     if !matches!(w.state, ToolState::FailedStart(_)) {
                         announce = Some((pid, ProcessState::Exited));
                     }
@@ -238,13 +291,14 @@ impl Supervisor {
                 }
                 // Hung? Ready but silent for 3 heartbeats (plus slack for a long call).
                 if let ToolState::Ready { pid, .. } = w.state
-                    && now.duration_since(w.last_beat) > w.heartbeat * 3 + Duration::from_millis(500)
+                    && now.duration_since(w.last_beat) > w.hang_after()
                 {
                     lines.push(format!("worker {} (pid {pid}) missed its heartbeats; killing it", w.tool));
                     if let Some(mut child) = w.child.take() {
                         let _ = child.kill();
                         let _ = child.wait();
                     }
+                    close_fd(&mut w.pidfd);
                     announce = Some((pid, ProcessState::Exited));
                     w.state = ToolState::Restarting { at: now + w.backoff, reason: "hung".into() };
                 }
@@ -276,13 +330,61 @@ impl Supervisor {
         }
     }
 
-    /// Watch until SIGINT/SIGTERM (or `until` returns true), then stop everything.
+    /// Watch until SIGINT/SIGTERM (or `until` returns true), then stop everything. Between
+    /// rounds it blocks until something happens or something is due ([`Supervisor::wait`]).
     pub fn run(&mut self, mut until: impl FnMut() -> bool) {
         while !STOP.load(Ordering::SeqCst) && !until() {
             self.tick();
-            std::thread::sleep(Duration::from_millis(10));
+            self.wait();
         }
         self.shutdown();
+    }
+
+    /// The next moment a round of [`Supervisor::tick`] has work without an event: a restart
+    /// that is due, a silent worker that then counts as hung, a backoff to forget.
+    fn next_due(&self) -> Instant {
+        let now = Instant::now();
+        let mut due = now + IDLE_WAKE;
+        for w in &self.workers {
+            let at = match &w.state {
+                ToolState::Ready { .. } => {
+                    let hang = w.last_beat + w.hang_after() + Duration::from_millis(1);
+                    let settled = w.started + Duration::from_secs(10);
+                    if w.backoff > FIRST_BACKOFF && settled > now { hang.min(settled) } else { hang }
+                }
+                ToolState::Restarting { at, .. } => *at,
+                ToolState::Starting | ToolState::FailedStart(_) => continue,
+            };
+            due = due.min(at);
+        }
+        due
+    }
+
+    /// Block until a worker exits (its pidfd), a worker's state changes (the wake event), a
+    /// signal arrives, or [`Supervisor::next_due`].
+    pub fn wait(&mut self) {
+        let timeout = self.next_due().saturating_duration_since(Instant::now());
+        let mut fds = Vec::with_capacity(self.workers.len() + 1);
+        // SAFETY: the listener's descriptor lives as long as the listener (this call); it is
+        // only polled, the listener consumes the wake-ups below.
+        fds.push(libc::pollfd {
+            fd: unsafe { self.wake.file_descriptor().native_handle() },
+            events: libc::POLLIN,
+            revents: 0,
+        });
+        for w in &self.workers {
+            if w.pidfd >= 0 {
+                fds.push(libc::pollfd { fd: w.pidfd, events: libc::POLLIN, revents: 0 });
+            }
+        }
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+            tv_nsec: timeout.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: valid pollfds and timespec, no signal mask. EINTR (SIGINT/SIGTERM) returns
+        // early, which is what the caller wants.
+        unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, &ts, std::ptr::null()) };
+        let _ = self.wake.try_wait(|_| {});
     }
 
     /// SIGTERM every worker, wait up to 3 s, SIGKILL the rest, clean up their resources.
@@ -311,6 +413,7 @@ impl Supervisor {
         }
         for i in 0..self.workers.len() {
             self.announce(i, 0, ProcessState::Stopped);
+            close_fd(&mut self.workers[i].pidfd);
         }
         let cleaned = ipc::clean_dead_nodes();
         (self.report)(&format!("stopped {} worker(s); cleaned {cleaned} dead node(s)", self.workers.len()));

@@ -299,13 +299,22 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     let names = Names::new(&spec.stack);
     let node = ipc::node(&format!("da-{}-{}", spec.stack, spec.tool))?;
     let health_pub = MsgPublisher::<Health>::open(&node, &names.health(&spec.tool), 4, 1)?;
+    // State changes wake the supervisor; heartbeats do not (it reads them when it checks for
+    // a hang, from their time stamps).
+    let supervisor = ipc::notifier(&node, &names.supervisor_wake())?;
+    let announce = |health: &mut Health| -> Result<(), WorkerError> {
+        health.stamp();
+        health_pub.send(health)?;
+        let _ = supervisor.notify();
+        Ok(())
+    };
     let pid = std::process::id();
     let mut health = Health::new(pid, WorkerState::Starting);
-    health_pub.send(&health)?;
+    announce(&mut health)?;
     let start_failed = |health: &mut Health, message: String| -> WorkerError {
         health.state = WorkerState::Failed as u32;
         health.set_message(&message);
-        let _ = health_pub.send(health);
+        let _ = announce(health);
         WorkerError::Start { tool: spec.tool.clone(), message }
     };
 
@@ -343,7 +352,7 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     let mut serving = Serving { spec, model, out, subs, bindings: Vec::new() };
     health.state = WorkerState::Ready as u32;
     health.load_ms = load_ms;
-    health_pub.send(&health)?;
+    announce(&mut health)?;
 
     let spin = Duration::from_micros(spec.settings.spin_us as u64);
     let beat = Duration::from_millis(spec.settings.heartbeat_ms.max(1) as u64);
@@ -360,13 +369,14 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         });
         if last_beat.elapsed() >= beat {
             health.beats += 1;
+            health.stamp();
             health_pub.send(&health)?;
             last_beat = Instant::now();
         }
         while let Some(cmd) = queue.pop_front() {
             if cmd.kind == CommandKind::Stop as u32 {
                 health.state = WorkerState::Stopped as u32;
-                health_pub.send(&health)?;
+                announce(&mut health)?;
                 return Ok(());
             }
             let started = Instant::now();
@@ -392,6 +402,6 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         serving.out.prepare();
     }
     health.state = WorkerState::Stopped as u32;
-    let _ = health_pub.send(&health);
+    let _ = announce(&mut health);
     Ok(())
 }
