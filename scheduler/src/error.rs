@@ -30,6 +30,8 @@ pub enum GraphError {
     ControlWithoutProducer(String),
     #[error("no worker for `{0}`")]
     NoWorker(String),
+    #[error("tool `{tool}` has {count} {side}s; a call carries at most {max}")]
+    TooManyTensors { tool: String, side: &'static str, count: usize, max: usize },
 }
 
 /// Why the scheduler could not be set up or could not go on.

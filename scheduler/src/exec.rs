@@ -131,27 +131,33 @@ impl InProcess {
         staged: bool,
     ) -> Result<f64, ExecError> {
         let t = &g.tools[tool];
-        let mut inputs: Vec<(&str, &[u64], &[f32])> = Vec::with_capacity(t.inputs.len());
-        // Outputs are written after the inputs are read: split the borrow through a copy of
-        // the output buffers' ownership (take, run, put back).
-        let mut outs: Vec<Vec<f32>> = t
-            .outputs
-            .iter()
-            .map(|&f| std::mem::take(if staged { &mut long.staged[f] } else { &mut long.entries[f].data }))
-            .collect();
-        for i in &t.inputs {
+        // Fixed arrays: nothing here allocates per call (a model has at most MAX_TENSORS
+        // inputs and outputs, the wire's limit, checked when the graph was built).
+        const N: usize = drivingagent_schemas::wire::MAX_TENSORS;
+        let (n_in, n_out) = (t.inputs.len().min(N), t.outputs.len().min(N));
+        // Outputs are written after the inputs are read: split the borrow by taking the output
+        // buffers out of the bank for the call (take, run, put back; no copy).
+        let mut outs: [Vec<f32>; N] = Default::default();
+        for (o, &f) in outs.iter_mut().zip(&t.outputs) {
+            *o = std::mem::take(if staged { &mut long.staged[f] } else { &mut long.entries[f].data });
+        }
+        let mut inputs: [(&str, &[u64], &[f32]); N] = [("", &[], &[]); N];
+        for (slot, i) in inputs.iter_mut().zip(&t.inputs) {
             let f = &g.fields[i.field];
             let data: &[f32] = if avail[i.field] { &long.entries[i.field].data } else { &self.zeros[..f.elements] };
-            inputs.push((i.tensor.as_str(), &self.dims[i.field], data));
+            *slot = (i.tensor.as_str(), &self.dims[i.field], data);
         }
         let t0 = Instant::now();
         let r = {
-            let mut views: Vec<&mut [f32]> = outs.iter_mut().map(|v| v.as_mut_slice()).collect();
-            self.models[tool].run_into(&inputs, &mut views)
+            let mut views: [&mut [f32]; N] = Default::default();
+            for (v, o) in views.iter_mut().zip(outs.iter_mut()) {
+                *v = o.as_mut_slice();
+            }
+            self.models[tool].run_into(&inputs[..n_in], &mut views[..n_out])
         };
         let ms = t0.elapsed().as_secs_f64() * 1e3;
-        drop(inputs);
-        for (&f, v) in t.outputs.iter().zip(outs) {
+        for (&f, v) in t.outputs.iter().zip(outs.iter_mut()) {
+            let v = std::mem::take(v);
             if staged { long.staged[f] = v } else { long.entries[f].data = v }
         }
         r.map(|_| ms).map_err(|source| ExecError::Model { tool: t.name.clone(), source })

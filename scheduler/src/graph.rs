@@ -123,6 +123,12 @@ impl Graph {
                 fields[f].validity = prof.validity_of(&t.field);
                 outputs.push(f);
             }
+            let max = drivingagent_schemas::wire::MAX_TENSORS;
+            for (side, count) in [("input", model.inputs.len()), ("output", model.outputs.len())] {
+                if count > max {
+                    return Err(GraphError::TooManyTensors { tool: prof.name.clone(), side, count, max }.into());
+                }
+            }
             let latency_ms = table
                 .latency_ms(&prof.name)
                 .ok_or_else(|| GraphError::NoLatency { device: table.device.clone(), tool: prof.name.clone() })?;

@@ -15,17 +15,31 @@ use drivingagent_schemas::Action;
 
 struct Counting;
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
+/// One test at a time: the count is process-wide.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+static TRACE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+thread_local! {
+    static INSIDE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    ALLOCS.fetch_add(1, Ordering::Relaxed);
+    if TRACE.load(Ordering::Relaxed) && !INSIDE.with(|c| c.replace(true)) {
+        eprintln!("{}", std::backtrace::Backtrace::force_capture());
+        INSIDE.with(|c| c.set(false));
+    }
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(p, l, n) }
     }
 }
@@ -84,6 +98,7 @@ impl Executor for Null {
 
 #[test]
 fn a_frame_allocates_nothing_after_warm_up() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let f = fixture();
     let g = f.graph.clone();
     let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
@@ -109,6 +124,46 @@ fn a_frame_allocates_nothing_after_warm_up() {
         if rec.policy_called || rec.plan_activated || fr.first_of_scene {
             continue;
         }
+        assert_eq!(n, 0, "frame {} allocated {n} times (outcomes {:?})", fr.frame_id, rec.outcome);
+        counted += 1;
+    }
+    assert!(counted > 100, "{counted}");
+}
+
+/// The same through the in-process executor of theoretical mode: ONNX Runtime is called on
+/// the bank's buffers in place (`direct.rs`), so a frame's tool calls allocate nothing on the
+/// Rust side either (ONNX Runtime's C++ allocations are not Rust's allocator's).
+#[test]
+fn a_frame_through_onnx_runtime_in_process_allocates_nothing_after_warm_up() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let f = fixture();
+    let g = f.graph.clone();
+    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    actions[g.tool("slow").unwrap()] = Action::Refresh { period_frames: 3 };
+    let mut s = Scheduler::new(
+        g.clone(),
+        Settings::from_stack(&f.stack.stack.value.scheduler),
+        Box::new(Fixed { actions, label: "fixed" }),
+    );
+    let stream = frames(300, 100);
+    let mut rec = s.record();
+    let mut exec = drivingagent_scheduler::InProcess::new(&f.stack, &g).unwrap();
+    for fr in &stream[..20] {
+        s.step(&mut exec, fr, &mut rec);
+    }
+    let mut counted = 0;
+    // DA_TRACE_ALLOC=<frame> prints the backtrace of every allocation of that frame.
+    let trace: Option<u64> = std::env::var("DA_TRACE_ALLOC").ok().and_then(|v| v.parse().ok());
+    for fr in &stream[20..] {
+        let before = ALLOCS.load(Ordering::Relaxed);
+        TRACE.store(trace == Some(fr.frame_id), Ordering::Relaxed);
+        s.step(&mut exec, fr, &mut rec);
+        TRACE.store(false, Ordering::Relaxed);
+        let n = ALLOCS.load(Ordering::Relaxed) - before;
+        if rec.policy_called || rec.plan_activated || fr.first_of_scene {
+            continue;
+        }
+        assert!(rec.outcome.iter().any(|o| o.0 == Some(drivingagent_scheduler::Outcome::Ran)), "tools ran");
         assert_eq!(n, 0, "frame {} allocated {n} times (outcomes {:?})", fr.frame_id, rec.outcome);
         counted += 1;
     }

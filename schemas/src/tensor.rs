@@ -172,18 +172,27 @@ impl Shape {
         if dims.len() != self.rank() {
             return Err(format!("rank {} given, rank {} expected {}", dims.len(), self.rank(), self));
         }
-        let mut bound: Vec<(&str, u64)> = Vec::new();
+        // Bindings in a fixed array (a shape has at most a handful of dimensions): checking a
+        // tensor on a call path allocates nothing.
+        let mut bound: [(&str, u64); crate::wire::MAX_RANK] = [("", 0); crate::wire::MAX_RANK];
+        let mut bound_len = 0;
         for (i, (d, &n)) in self.0.iter().zip(dims).enumerate() {
             match d {
                 Dim::Fixed(m) if *m != n => {
                     return Err(format!("dimension {i} is {n}, expected {m}"));
                 }
-                Dim::Symbol(s) => match bound.iter().find(|(name, _)| name == s) {
+                Dim::Symbol(s) => match bound[..bound_len].iter().find(|(name, _)| name == s) {
                     Some((_, prev)) if *prev != n => {
                         return Err(format!("dimension {i} is {n} but `{s}` was already bound to {prev}"));
                     }
                     Some(_) => {}
-                    None => bound.push((s, n)),
+                    None if bound_len < bound.len() => {
+                        bound[bound_len] = (s, n);
+                        bound_len += 1;
+                    }
+                    // More symbols than the wire carries dimensions: unchecked beyond (the
+                    // wire's rank limit rejects such a tensor anyway).
+                    None => {}
                 },
                 _ => {}
             }

@@ -7,6 +7,7 @@
 //! says so and the transport benchmark measures it.
 
 pub mod client;
+pub mod direct;
 pub mod ipc;
 pub mod onnx;
 pub mod protocol;

@@ -7,8 +7,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use drivingagent_schemas::wire::{MAX_RANK, MAX_TENSORS};
 use drivingagent_schemas::{DType, Dim, ModelInspector, ModelSignature, ModelTensor, Shape};
 use ort::environment::Environment;
+
+use crate::direct::{DirectInput, DirectOutputs, DirectRun};
 use ort::session::Session;
 use ort::session::SessionInputValue;
 use ort::session::builder::GraphOptimizationLevel;
@@ -156,6 +159,8 @@ pub type NamedTensor = (String, Vec<u64>, Vec<f32>);
 pub struct OrtModel {
     pub path: PathBuf,
     pub session: Session,
+    /// The session's allocation-free call (see [`crate::direct`]).
+    direct: DirectRun,
 }
 
 impl OrtModel {
@@ -174,7 +179,20 @@ impl OrtModel {
             .map_err(|e| merr(e.to_string()))?
             .commit_from_file(path)
             .map_err(|e| merr(e.to_string()))?;
-        Ok(OrtModel { path: path.to_path_buf(), session })
+        let direct = DirectRun::new(&session).map_err(merr)?;
+        Ok(OrtModel { path: path.to_path_buf(), session, direct })
+    }
+
+    /// The model's output names, in the order [`OrtModel::run_direct`]'s outputs come.
+    pub fn output_names(&self) -> &[String] {
+        self.direct.output_names()
+    }
+
+    /// Run on inputs in the model's input order, read in place; outputs stay in ONNX
+    /// Runtime's memory while the result lives. Allocates nothing on the Rust side.
+    pub fn run_direct(&mut self, inputs: &[DirectInput<'_>]) -> Result<DirectOutputs<'_>, OrtError> {
+        let OrtModel { path, session, direct } = self;
+        direct.run(session, inputs).map_err(|message| OrtError::Run { model: path.display().to_string(), message })
     }
 
     /// What the loaded session says the model's inputs and outputs are.
@@ -205,21 +223,36 @@ impl OrtModel {
 
 impl OrtModel {
     /// Run on f32 inputs and copy output `k` into `outputs[k]` (which must have its exact
-    /// length). The in-process path of the scheduler's theoretical mode; inputs are views.
+    /// length). The in-process path of the scheduler's theoretical mode; inputs are read in
+    /// place and nothing is allocated on the Rust side (an error allocates its message).
     pub fn run_into(&mut self, inputs: &[(&str, &[u64], &[f32])], outputs: &mut [&mut [f32]]) -> Result<(), OrtError> {
-        let model = self.path.display().to_string();
-        let rerr = |message: String| OrtError::Run { model: model.clone(), message };
-        let values = f32_views(inputs, &rerr)?;
-        let result = self.session.run(values).map_err(|e| rerr(e.to_string()))?;
-        if result.len() != outputs.len() {
-            return Err(rerr(format!("{} outputs, {} expected", result.len(), outputs.len())));
+        let rerr = |path: &Path, message: String| OrtError::Run { model: path.display().to_string(), message };
+        let n = self.direct.input_count();
+        if inputs.len() != n || n > MAX_TENSORS {
+            return Err(rerr(&self.path, format!("{} inputs given, the model takes {n}", inputs.len())));
         }
-        for (k, (name, value)) in result.iter().enumerate() {
-            let (_, data) = value.try_extract_tensor::<f32>().map_err(|e| rerr(format!("output `{name}`: {e}")))?;
-            if data.len() != outputs[k].len() {
-                return Err(rerr(format!("output `{name}` has {} values, {} expected", data.len(), outputs[k].len())));
+        let empty: DirectInput<'_> = (DType::F32, &[], &[]);
+        let mut ordered = [empty; MAX_TENSORS];
+        for (k, m) in self.session.inputs().iter().enumerate() {
+            let Some((_, dims, data)) = inputs.iter().find(|(name, _, _)| *name == m.name()) else {
+                return Err(rerr(&self.path, format!("no input `{}` given", m.name())));
+            };
+            ordered[k] = (DType::F32, dims, bytemuck::cast_slice(data));
+        }
+        let OrtModel { path, session, direct } = self;
+        let result = direct.run(session, &ordered[..n]).map_err(|e| rerr(path, e))?;
+        if result.len() != outputs.len() {
+            return Err(rerr(path, format!("{} outputs, {} expected", result.len(), outputs.len())));
+        }
+        for (k, out) in outputs.iter_mut().enumerate() {
+            let (dtype, _, _, bytes) = result.tensor(k).map_err(|e| rerr(path, e))?;
+            if dtype != DType::F32 || bytes.len() != out.len() * 4 {
+                return Err(rerr(
+                    path,
+                    format!("output {k} is {} bytes of {dtype}, {} f32 values expected", bytes.len(), out.len()),
+                ));
             }
-            outputs[k].copy_from_slice(data);
+            bytemuck::cast_slice_mut::<f32, u8>(out).copy_from_slice(bytes);
         }
         Ok(())
     }
@@ -231,10 +264,9 @@ impl OrtModel {
         let rerr = |message: String| OrtError::Run { model: model.clone(), message };
         let mut values = Vec::with_capacity(inputs.len());
         for (name, dtype, dims, bytes) in inputs {
-            let shape: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
             values.push((
                 name.to_string(),
-                input_view(*dtype, shape, bytes).map_err(|e| rerr(format!("input `{name}`: {e}")))?,
+                input_view(*dtype, dims, bytes).map_err(|e| rerr(format!("input `{name}`: {e}")))?,
             ));
         }
         let t0 = std::time::Instant::now();
@@ -261,9 +293,11 @@ fn f32_views<'a>(
 }
 
 /// A zero-copy ONNX Runtime input over `bytes` (which must be aligned for `dtype`).
-pub fn input_view<'a>(dtype: DType, shape: Vec<i64>, bytes: &'a [u8]) -> Result<SessionInputValue<'a>, String> {
+pub fn input_view<'a>(dtype: DType, dims: &[u64], bytes: &'a [u8]) -> Result<SessionInputValue<'a>, String> {
+    // ort's own shape type keeps up to 4 dimensions inline: no allocation for the usual ranks.
+    let shape = ort::value::Shape::new(dims.iter().map(|&d| d as i64));
     fn view<'a, T: ort::value::PrimitiveTensorElementType + bytemuck::Pod + std::fmt::Debug>(
-        shape: Vec<i64>,
+        shape: ort::value::Shape,
         bytes: &'a [u8],
     ) -> Result<SessionInputValue<'a>, String> {
         let data: &[T] = bytemuck::try_cast_slice(bytes).map_err(|e| format!("{e:?}"))?;
@@ -280,13 +314,21 @@ pub fn input_view<'a>(dtype: DType, shape: Vec<i64>, bytes: &'a [u8]) -> Result<
     }
 }
 
-/// An output's dims and bytes, read in place from ONNX Runtime's buffer.
-pub fn output_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<(Vec<u64>, &[u8]), String> {
+/// An output's dims (a fixed array and the rank: no allocation) and bytes, read in place from
+/// ONNX Runtime's buffer.
+pub fn output_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<([u64; MAX_RANK], usize, &[u8]), String> {
     fn get<T: ort::value::PrimitiveTensorElementType + bytemuck::Pod>(
         value: &ort::value::DynValue,
-    ) -> Result<(Vec<u64>, &[u8]), String> {
+    ) -> Result<([u64; MAX_RANK], usize, &[u8]), String> {
         let (shape, data) = value.try_extract_tensor::<T>().map_err(|e| e.to_string())?;
-        Ok((shape.iter().map(|&d| d as u64).collect(), bytemuck::cast_slice(data)))
+        if shape.len() > MAX_RANK {
+            return Err(format!("rank {} exceeds the wire's maximum of {MAX_RANK}", shape.len()));
+        }
+        let mut dims = [0u64; MAX_RANK];
+        for (d, &n) in dims.iter_mut().zip(shape.iter()) {
+            *d = n as u64;
+        }
+        Ok((dims, shape.len(), bytemuck::cast_slice(data)))
     }
     match dtype {
         DType::F32 => get::<f32>(value),

@@ -13,11 +13,12 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use crate::direct::DirectInput;
 use bytemuck::Zeroable;
 use drivingagent_schemas::tensor::compare_signature;
-use drivingagent_schemas::wire::WireKind;
+use drivingagent_schemas::wire::{MAX_RANK, MAX_TENSORS, WireKind};
 use drivingagent_schemas::{DType, Dim, LoadedStack, TensorSpec, WorkerSettings};
-use ort::session::SessionInputValue;
+use smallvec::SmallVec;
 
 use crate::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, Sizing, TensorPublisher, TensorSubscriber};
 use crate::onnx::OrtModel;
@@ -139,8 +140,17 @@ struct Serving<'s> {
     model: OrtModel,
     out: TensorPublisher,
     subs: Vec<(u32, TensorSubscriber)>,
-    bindings: Vec<(String, u64)>,
+    /// Symbol bindings of the current call (capacity reserved: no allocation per call).
+    bindings: Vec<(&'s str, u64)>,
+    /// For the model's k-th input (ONNX Runtime's order), the index of the command's input
+    /// (the profile's order).
+    model_order: Vec<usize>,
+    /// For the profile's k-th output, its index among the model's outputs.
+    output_order: Vec<usize>,
 }
+
+/// (dtype, dims, rank, bytes) of each output, on the stack.
+type Outputs<'o> = SmallVec<[(DType, [u64; MAX_RANK], usize, &'o [u8]); MAX_TENSORS]>;
 
 struct Failure {
     status: Status,
@@ -168,9 +178,13 @@ impl Serving<'_> {
             ));
         }
         self.bindings.clear();
-        // ORT's share of the call: input views, the run, output extraction.
+        // ORT's share of the call: input views, the run, output extraction. Nothing here
+        // allocates on our side after warm-up (fixed arrays and reserved vectors; the test
+        // `worker_alloc` counts); what ONNX Runtime and its Rust wrapper allocate inside
+        // `Session::run` is theirs (see that test for the number).
         let t0 = Instant::now();
-        let mut values: Vec<(String, SessionInputValue<'_>)> = Vec::with_capacity(n);
+        let empty: DirectInput<'_> = (DType::F32, &[], &[]);
+        let mut given = [empty; MAX_INPUTS];
         for (i, spec) in self.spec.inputs.iter().enumerate() {
             let r = cmd.inputs[i];
             let Some((_, sub)) = self.subs.iter().find(|(s, _)| *s == r.source) else {
@@ -218,33 +232,40 @@ impl Serving<'_> {
                     ),
                 ));
             }
-            let shape: Vec<i64> = view.dims.iter().map(|&d| d as i64).collect();
-            let value = crate::onnx::input_view(view.dtype, shape, bytes)
-                .map_err(|e| fail(Status::ModelError, format!("input `{}`: {e}", spec.name)))?;
-            values.push((spec.name.clone(), value));
+            given[i] = (view.dtype, view.dims, bytes);
         }
-        let outputs = self.model.session.run(values).map_err(|e| fail(Status::ModelError, e.to_string()))?;
+        let mut ordered = [empty; MAX_INPUTS];
+        for (k, &i) in self.model_order.iter().enumerate() {
+            ordered[k] = given[i];
+        }
+        let outputs = self
+            .model
+            .run_direct(&ordered[..self.model_order.len()])
+            .map_err(|e| fail(Status::ModelError, e.to_string()))?;
 
-        let mut results: Vec<(DType, Vec<u64>, &[u8])> = Vec::with_capacity(self.spec.outputs.len());
-        for spec in &self.spec.outputs {
-            let value = outputs
-                .get(spec.name.as_str())
-                .ok_or_else(|| fail(Status::ModelError, format!("the model produced no output `{}`", spec.name)))?;
-            let (dims, bytes) = crate::onnx::output_bytes(spec.dtype, value)
-                .map_err(|e| fail(Status::ModelError, format!("output `{}`: {e}", spec.name)))?;
-            if let Err(why) = spec.shape.accepts(&dims) {
+        let mut results: Outputs<'_> = SmallVec::new();
+        for (spec, &k) in self.spec.outputs.iter().zip(&self.output_order) {
+            let (dtype, dims, rank, bytes) =
+                outputs.tensor(k).map_err(|e| fail(Status::ModelError, format!("output `{}`: {e}", spec.name)))?;
+            if dtype != spec.dtype {
+                return Err(fail(
+                    Status::ModelError,
+                    format!("output `{}` is {dtype} but the profile says {}", spec.name, spec.dtype),
+                ));
+            }
+            if let Err(why) = spec.shape.accepts(&dims[..rank]) {
                 return Err(fail(
                     Status::ModelError,
                     format!(
                         "output `{}` is {} but the profile says {} {}: {why}",
                         spec.name,
-                        describe(spec.dtype, &dims),
+                        describe(spec.dtype, &dims[..rank]),
                         spec.dtype,
                         spec.shape
                     ),
                 ));
             }
-            results.push((spec.dtype, dims, bytes));
+            results.push((spec.dtype, dims, rank, bytes));
         }
         let compute_ns = t0.elapsed().as_nanos() as u64;
         let mut flags = 0;
@@ -254,7 +275,11 @@ impl Serving<'_> {
             }
             flags |= FLAG_PADDED;
         }
-        let shapes: Vec<(DType, &[u64])> = results.iter().map(|(d, dims, _)| (*d, dims.as_slice())).collect();
+        let mut shapes: [(DType, &[u64]); MAX_TENSORS] = [(DType::F32, &[]); MAX_TENSORS];
+        for (s, (d, dims, rank, _)) in shapes.iter_mut().zip(&results) {
+            *s = (*d, &dims[..*rank]);
+        }
+        let shapes = &shapes[..results.len()];
         let meta = SampleMeta {
             kind: WireKind::Response,
             request_id: cmd.request_id,
@@ -267,13 +292,13 @@ impl Serving<'_> {
         // The output-side copy (see the module doc): ORT's buffer -> the loaned sample. The
         // sample's header is the completion: request id, status 0, timings.
         self.out
-            .publish(meta, &shapes, |i, dst| dst.copy_from_slice(results[i].2))
+            .publish(meta, shapes, |i, dst| dst.copy_from_slice(results[i].3))
             .map_err(|e| fail(Status::OutputExhausted, e.to_string()))
     }
 }
 
 /// Check dims against a shape, binding symbols consistently across all inputs of one call.
-fn accepts_with(shape: &[Dim], dims: &[u64], bound: &mut Vec<(String, u64)>) -> Result<(), String> {
+fn accepts_with<'s>(shape: &'s [Dim], dims: &[u64], bound: &mut Vec<(&'s str, u64)>) -> Result<(), String> {
     if shape.len() != dims.len() {
         return Err(format!("rank {} given, rank {} expected", dims.len(), shape.len()));
     }
@@ -285,7 +310,7 @@ fn accepts_with(shape: &[Dim], dims: &[u64], bound: &mut Vec<(String, u64)>) -> 
                     return Err(format!("dimension {i} is {n} but `{s}` is {prev} in another input"));
                 }
                 Some(_) => {}
-                None => bound.push((s.clone(), n)),
+                None => bound.push((s.as_str(), n)),
             },
             _ => {}
         }
@@ -349,7 +374,21 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     let wake = ipc::listener(&node, &names.worker_wake(&spec.tool))?;
     let client_wake = ipc::notifier(&node, &names.client_wake())?;
 
-    let mut serving = Serving { spec, model, out, subs, bindings: Vec::new() };
+    // ONNX Runtime takes inputs in the model's order; commands give them in the profile's.
+    let model_order: Vec<usize> = model
+        .session
+        .inputs()
+        .iter()
+        .map(|m| spec.inputs.iter().position(|s| s.name == m.name()).expect("checked against the profile above"))
+        .collect();
+    let symbols = spec.inputs.iter().flat_map(|s| &s.shape.0).filter(|d| matches!(d, Dim::Symbol(_))).count();
+    let output_order: Vec<usize> = spec
+        .outputs
+        .iter()
+        .map(|o| model.output_names().iter().position(|m| *m == o.name).expect("checked against the profile above"))
+        .collect();
+    let mut serving =
+        Serving { spec, model, out, subs, bindings: Vec::with_capacity(symbols), model_order, output_order };
     health.state = WorkerState::Ready as u32;
     health.load_ms = load_ms;
     announce(&mut health)?;
