@@ -20,9 +20,15 @@ use crate::plan::ResolvedPlan;
 /// never the bytes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ShmRef {
+    /// The client's tool index whose output service holds it, or [`ShmRef::FRAMES`].
     pub tool: usize,
     pub sequence: u64,
     pub tensor: u32,
+}
+
+impl ShmRef {
+    /// `tool` of a stream field: the stack's frames service, where each frame is published once.
+    pub const FRAMES: usize = usize::MAX;
 }
 
 /// One field of the memory bank.

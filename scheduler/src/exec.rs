@@ -4,8 +4,10 @@
 
 use std::time::{Duration, Instant};
 
+use drivingagent_runtime::ipc::{self, Sizing, TensorPublisher};
+use drivingagent_runtime::worker::{frames_sizing, stream_readers};
 use drivingagent_runtime::{CallError, Client, Input, OrtModel, Ticket};
-use drivingagent_schemas::LoadedStack;
+use drivingagent_schemas::{DType, LoadedStack};
 
 use crate::bank::{InFlight, LongTerm, ShmRef};
 use crate::error::{Availability, ExecError, GraphError, SchedError};
@@ -86,6 +88,13 @@ pub trait Executor {
     ) -> Result<InFlight, ExecError>;
     /// Land finished refreshes into the bank (appending to `out`), judged at event time `now_ns`.
     fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>);
+    /// Make this frame's stream fields readable by the tools where they run (kernel mode:
+    /// publish the frame once on the stack's frames service, or adopt the sample it arrived
+    /// in, and point the bank's stream entries at it). In-process: nothing to do.
+    fn publish_stream(&mut self, _g: &Graph, _now: Now, _fields: &[Vec<f32>], _long: &mut LongTerm) {}
+    /// The next frame arrived as sample `sequence` of the stack's frames service (from an
+    /// external process): it is handed on by reference, not published again.
+    fn frame_arrived_as(&mut self, _sequence: u64) {}
 }
 
 /// Store a landed or inline output as the field's cached value for `(frame, for_ns)`.
@@ -229,6 +238,16 @@ impl Executor for InProcess {
 /// next call by reference, never copied.
 pub struct Kernel {
     pub client: Client,
+    /// The stack's frames service, publishing side (opened on the first frame that did not
+    /// arrive on it), and the node it lives on.
+    frames: Option<TensorPublisher>,
+    frames_node: Option<iceoryx2::node::Node<ipc::Svc>>,
+    frames_sizing: Sizing,
+    /// The next frame's sample on the frames service, when it arrived there.
+    arrived: Option<u64>,
+    /// Frames published on the frames service, and frames handed on as they arrived.
+    pub frames_published: u64,
+    pub frames_adopted: u64,
     /// Client tool index per graph tool.
     index: Vec<usize>,
     tickets: Vec<Option<(Ticket, InFlight)>>,
@@ -237,6 +256,12 @@ pub struct Kernel {
     timeout: Vec<Duration>,
 }
 
+/// How a call gets one input. A stream field is named on the frames service for an inline
+/// call (served within the frame, while its sample is among the newest); an async refresh gets
+/// its own copy (`frames_by_reference` false): its worker may pick the command up only after
+/// the frames window moved on — in a replay faster than real time the scheduler publishes
+/// more than the window's 8 frames within the worker's wake-up — and a frame that left the
+/// window would fail the refresh.
 fn input_for<'a>(
     g: &Graph,
     field: usize,
@@ -244,9 +269,14 @@ fn input_for<'a>(
     avail: &[bool],
     zeros: &'a [f32],
     dims: &'a [u64],
+    frames_by_reference: bool,
 ) -> Input<'a> {
     let e = &long.entries[field];
     match (avail[field], e.shm) {
+        (true, Some(r)) if r.tool == ShmRef::FRAMES && frames_by_reference => {
+            Input::Frame { sequence: r.sequence, tensor: r.tensor }
+        }
+        (true, Some(r)) if r.tool == ShmRef::FRAMES => Input::f32(dims, &e.data),
         (true, Some(r)) => Input::Output { tool: r.tool, sequence: r.sequence, tensor: r.tensor },
         (true, None) => Input::f32(dims, &e.data),
         (false, _) => Input::f32(dims, &zeros[..g.fields[field].elements]),
@@ -293,12 +323,41 @@ impl Kernel {
         let biggest = g.fields.iter().map(|f| f.elements).max().unwrap_or(0);
         Ok(Kernel {
             client,
+            frames: None,
+            frames_node: None,
+            frames_sizing: frames_sizing(stream_readers(stack)),
+            arrived: None,
+            frames_published: 0,
+            frames_adopted: 0,
             index,
             tickets: vec![None; g.tools.len()],
             zeros: vec![0.0; biggest],
             dims: g.fields.iter().map(|f| f.dims.clone()).collect(),
             timeout: (0..g.tools.len()).map(|i| call_deadline(stack, g, i)).collect(),
         })
+    }
+
+    /// Write the frame's stream fields once into a sample of the stack's frames service.
+    fn publish_frame(&mut self, g: &Graph, now: Now, fields: &[Vec<f32>]) -> Result<u64, ipc::TransportError> {
+        const N: usize = drivingagent_schemas::wire::MAX_TENSORS;
+        if self.frames.is_none() {
+            let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
+            let bytes: usize = g.stream.iter().map(|&f| g.fields[f].elements * 4).sum();
+            let name = drivingagent_runtime::protocol::Names::new(&g.stack).frames();
+            self.frames = Some(TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?);
+            self.frames_node = Some(node);
+        }
+        let publisher = self.frames.as_mut().expect("opened above");
+        let mut shapes: [(DType, &[u64]); N] = [(DType::F32, &[]); N];
+        for (s, &f) in shapes.iter_mut().zip(&g.stream) {
+            *s = (DType::F32, &self.dims[f]);
+        }
+        let meta = ipc::SampleMeta::request(0, now.frame, now.event_time_ns);
+        let seq = publisher.publish(meta, &shapes[..g.stream.len().min(N)], |k, dst| {
+            dst.copy_from_slice(bytemuck::cast_slice(&fields[k]))
+        })?;
+        self.frames_published += 1;
+        Ok(seq)
     }
 
     fn submit(
@@ -310,11 +369,12 @@ impl Kernel {
         avail: &[bool],
     ) -> Result<Ticket, CallError> {
         let t = &g.tools[tool];
+        let inline = t.class == drivingagent_schemas::profile::ExecutionClass::Inline;
         // A fixed array (no allocation per call); only the first `t.inputs.len()` are sent.
         let placeholder = Input::Published { sequence: 0, tensor: 0 };
         let mut inputs = [placeholder; drivingagent_runtime::protocol::MAX_INPUTS];
         for (k, i) in t.inputs.iter().enumerate() {
-            inputs[k] = input_for(g, i.field, long, avail, &self.zeros, &self.dims[i.field]);
+            inputs[k] = input_for(g, i.field, long, avail, &self.zeros, &self.dims[i.field], inline);
         }
         self.client.submit(
             self.index[tool],
@@ -408,6 +468,30 @@ impl Executor for Kernel {
         let f = InFlight { frame: now.frame, for_ns: now.event_time_ns, lands_ns: u64::MAX };
         self.tickets[tool] = Some((ticket, f));
         Ok(f)
+    }
+
+    fn publish_stream(&mut self, g: &Graph, now: Now, fields: &[Vec<f32>], long: &mut LongTerm) {
+        let sequence = match self.arrived.take() {
+            Some(seq) => {
+                self.frames_adopted += 1;
+                seq
+            }
+            None => match self.publish_frame(g, now, fields) {
+                Ok(seq) => seq,
+                Err(e) => {
+                    // The frame still reaches the tools: each call writes it (the copy path).
+                    tracing::warn!("frames service: {e}; this frame is written into each reader's sample");
+                    return;
+                }
+            },
+        };
+        for (k, &f) in g.stream.iter().enumerate() {
+            long.entries[f].shm = Some(ShmRef { tool: ShmRef::FRAMES, sequence, tensor: k as u32 });
+        }
+    }
+
+    fn frame_arrived_as(&mut self, sequence: u64) {
+        self.arrived = Some(sequence);
     }
 
     fn land(&mut self, g: &Graph, _now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>) {

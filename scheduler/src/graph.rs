@@ -221,6 +221,12 @@ impl Graph {
         Ok(g)
     }
 
+    /// How many tools read at least one stream field (the frames service's readers; the same
+    /// count as `drivingagent_runtime::worker::stream_readers` from the stack).
+    pub fn stream_readers(&self) -> usize {
+        self.tools.iter().filter(|t| t.inputs.iter().any(|i| self.stream.contains(&i.field))).count()
+    }
+
     pub fn tool(&self, name: &str) -> Option<usize> {
         self.tools.iter().position(|t| t.name == name)
     }

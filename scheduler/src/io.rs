@@ -14,6 +14,7 @@
 
 use drivingagent_runtime::ipc::{self, SampleMeta, Sizing, TensorPublisher, TensorSubscriber};
 use drivingagent_runtime::protocol::{FLAG_END_OF_STREAM, FLAG_FALLBACK, FLAG_FIRST_OF_SCENE, Names};
+use drivingagent_runtime::worker::frames_sizing;
 use drivingagent_schemas::DType;
 use drivingagent_schemas::wire::WireKind;
 
@@ -41,14 +42,17 @@ pub struct FrameInput {
     /// Samples received but not yet handed out (sequence numbers, oldest first).
     queue: std::collections::VecDeque<u64>,
     pub rejected: u64,
+    /// The sample sequence of the last frame handed out: the workers read that sample in place
+    /// (the same service), so the scheduler names it instead of writing the frame again.
+    pub last_sequence: u64,
 }
 
 impl FrameInput {
     pub fn open(g: &Graph) -> Result<FrameInput, SchedError> {
         let node = ipc::node(&format!("da-{}-frames-in-{}", g.stack, std::process::id())).map_err(terr)?;
-        let sizing = Sizing { max_subscribers: 2, hold: 8, buffer: 8, history: 0 };
+        let sizing = frames_sizing(g.stream_readers());
         let sub = TensorSubscriber::open(&node, &Names::new(&g.stack).frames(), sizing).map_err(terr)?;
-        Ok(FrameInput { _node: node, sub, queue: Default::default(), rejected: 0 })
+        Ok(FrameInput { _node: node, sub, queue: Default::default(), rejected: 0, last_sequence: 0 })
     }
 
     /// The next frame, if one has arrived: filled into `out` after checking every tensor
@@ -98,7 +102,9 @@ impl FrameInput {
                     return reject(format!("tensor {k} (`{}`): {e}", info.name));
                 }
             };
-            if view.dtype != DType::F32 || view.byte_len != info.elements * 4 {
+            // Exact dims, not only the element count: the workers read this very sample and
+            // check its shape against their profiles (a transposed raster is not a raster).
+            if view.dtype != DType::F32 || view.dims != info.dims.as_slice() {
                 self.rejected += 1;
                 return reject(format!(
                     "tensor {k} (`{}`) is {} {:?}, expected f32 {:?}",
@@ -109,6 +115,7 @@ impl FrameInput {
             dst.clear();
             dst.extend_from_slice(bytemuck::cast_slice(bytes));
         }
+        self.last_sequence = seq;
         Ok(Some(Received::Frame))
     }
 }
@@ -120,9 +127,10 @@ pub struct FramePublisher {
 }
 
 impl FramePublisher {
-    pub fn open(stack: &str, bytes_per_frame: usize) -> Result<FramePublisher, SchedError> {
+    pub fn open(g: &Graph, bytes_per_frame: usize) -> Result<FramePublisher, SchedError> {
+        let stack = &g.stack;
         let node = ipc::node(&format!("da-{stack}-frames-out-{}", std::process::id())).map_err(terr)?;
-        let sizing = Sizing { max_subscribers: 2, hold: 8, buffer: 8, history: 0 };
+        let sizing = frames_sizing(g.stream_readers());
         let publisher =
             TensorPublisher::open(&node, &Names::new(stack).frames(), sizing, bytes_per_frame + 4096).map_err(terr)?;
         Ok(FramePublisher { _node: node, publisher })

@@ -247,7 +247,7 @@ impl Scheduler {
         let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns };
         self.begin_frame(frame, rec);
         self.land_refreshes(exec, now, rec);
-        self.store_stream_fields(frame, now);
+        self.store_stream_fields(exec, frame, now);
         self.activate_plan(now, rec);
         let mut call_ns = self.route_tools(exec, now, rec);
         self.publish_control(rec);
@@ -303,9 +303,10 @@ impl Scheduler {
         self.state.landed = landed;
     }
 
-    /// The frame's stream fields into the memory bank, and short-term memory's ego motion and
-    /// scene change from them.
-    fn store_stream_fields(&mut self, frame: &StreamFrame, now: Now) {
+    /// The frame's stream fields into the memory bank (kernel mode: published once on the
+    /// stack's frames service, the bank keeping references to that sample), and short-term
+    /// memory's ego motion and scene change from them.
+    fn store_stream_fields(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, now: Now) {
         let g = &*self.g;
         let long = &mut self.state.bank.long;
         for (k, &f) in g.stream.iter().enumerate() {
@@ -319,6 +320,7 @@ impl Scheduler {
             e.frame = now.frame;
             e.computed_for_ns = now.event_time_ns;
         }
+        exec.publish_stream(g, now, &frame.fields, long);
         self.state.bank.observe_stream(g, frame.first_of_scene);
         self.state.bank.short.event_time_ns = now.event_time_ns;
         self.state.bank.short.frame = now.frame;

@@ -34,7 +34,7 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
         assert!(t0.elapsed() < Duration::from_secs(60));
     }
     let mut controls = ControlReader::open(&name).unwrap();
-    let mut publisher = FramePublisher::open(&name, 1024).unwrap();
+    let mut publisher = FramePublisher::open(&g, 1024).unwrap();
     let mut got = Vec::new();
     for i in 0..12u64 {
         let bad = i == 5;

@@ -184,5 +184,16 @@ fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
         std::thread::sleep(Duration::from_millis(20));
         s.step(&mut exec, &frame(10), &mut rec);
     }
-    assert_eq!(exec.client.stats.submitted, submitted, "no tool was called again after its rejection");
+    assert_eq!(
+        exec.client.stats.submitted,
+        submitted,
+        "no tool was called again after its rejection: {:?}",
+        s.state
+            .bank
+            .long
+            .tools
+            .iter()
+            .map(|t| (t.failures, t.last_error.as_ref().map(|e| e.to_string())))
+            .collect::<Vec<_>>()
+    );
 }

@@ -73,3 +73,39 @@ fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
         assert_eq!(rec.outcome[det], (Some(Outcome::Ran), None));
     }
 }
+
+/// The frame crosses no process boundary by copy: each frame is published once on the stack's
+/// frames service and every inline tool that reads a stream field reads that sample in place
+/// (the client writes no tensor at all); an async refresh gets its own copy (its worker may
+/// pick the command up after the frames window moved on; see `exec.rs`). The outputs equal
+/// the in-process run's, frame by frame.
+#[test]
+fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("fanout")).unwrap();
+    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
+    let g = Arc::new(Graph::new(&stack, None).unwrap());
+    let up = up_stack(&path);
+    let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(100)).unwrap();
+    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
+    // enc and lite (inline) both read the stream field `x`; slow (async) reads it too.
+    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    actions[g.tool("slow").unwrap()] = Action::Skip;
+    let settings = Settings::from_stack(&stack.stack.value.scheduler);
+    let mut k = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
+    let mut t = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "f" }));
+    let (mut rk, mut rt) = (k.record(), t.record());
+    let frames = 40;
+    for i in 0..frames {
+        k.step(&mut exec, &frame(i), &mut rk);
+        t.step(&mut inproc, &frame(i), &mut rt);
+        assert_eq!(rk.outcome, rt.outcome, "frame {i}");
+        for (a, b) in rk.control.iter().zip(&rt.control) {
+            assert!((a - b).abs() < 1e-5, "frame {i}: {:?} vs {:?}", rk.control, rt.control);
+        }
+    }
+    assert_eq!(exec.frames_published, frames as u64);
+    assert_eq!(exec.client.stats.tensors_written, 0, "no input tensor was written: every input came by reference");
+    assert!(exec.client.stats.submitted >= 3 * frames as u64, "enc, lite, det and plan ran");
+}

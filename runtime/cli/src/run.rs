@@ -337,6 +337,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             use drivingagent_scheduler::io::Received;
             match input.try_next(&g, &mut sf).map_err(|e| e.to_string())? {
                 Some(Received::Frame) => {
+                    // The workers read this very sample: name it, do not publish it again.
+                    exec.frame_arrived_as(input.last_sequence);
                     sched.step(exec.as_mut(), &sf, &mut rec);
                     if let Some(c) = &mut control_out {
                         c.publish(&rec).map_err(|e| e.to_string())?;

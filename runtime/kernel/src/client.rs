@@ -56,6 +56,9 @@ pub enum Input<'a> {
     Output { tool: usize, sequence: u64, tensor: u32 },
     /// Tensor `tensor` of an input sample this client already published for this tool.
     Published { sequence: u64, tensor: u32 },
+    /// Tensor `tensor` of frame sample `sequence` on the stack's frames service (a stream
+    /// field, published once per frame and read in place by every tool that needs it).
+    Frame { sequence: u64, tensor: u32 },
 }
 
 impl<'a> Input<'a> {
@@ -133,6 +136,11 @@ struct ToolHandle {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ClientStats {
     pub submitted: u64,
+    /// Tensors written into input samples, and their bytes: each is a write of a payload the
+    /// workers could not read where it already was (0 for a stack whose inputs all come from
+    /// shared memory: the frames service and other tools' outputs).
+    pub tensors_written: u64,
+    pub bytes_written: u64,
     pub completed: u64,
     pub failed: u64,
     pub timed_out: u64,
@@ -324,6 +332,7 @@ impl Client {
                     InputRef { source: source_of_tool(src), tensor, sequence }
                 }
                 Input::Published { sequence, tensor } => InputRef { source: SOURCE_CLIENT, tensor, sequence },
+                Input::Frame { sequence, tensor } => InputRef { source: SOURCE_FRAMES, tensor, sequence },
             };
         }
         let t = &self.tools[tool];
@@ -377,7 +386,10 @@ impl Client {
         for (s, (d, dims, _)) in shapes.iter_mut().zip(tensors) {
             *s = (*d, *dims);
         }
+        self.stats.tensors_written += tensors.len() as u64;
+        self.stats.bytes_written += tensors.iter().map(|t| t.2.len() as u64).sum::<u64>();
         let meta = SampleMeta::request(request_id, frame_id, event_time_ns);
+        let Some(t) = self.tools.get_mut(tool) else { return Err(CallError::UnknownTool(format!("#{tool}"))) };
         let seq = t.input_pub.publish(meta, &shapes[..tensors.len()], |k, dst| dst.copy_from_slice(tensors[k].2))?;
         Ok(seq)
     }

@@ -12,6 +12,9 @@ pub const MESSAGE_BYTES: usize = 240;
 
 /// Which tensor service an input comes from.
 pub const SOURCE_CLIENT: u32 = 0;
+/// The stack's frames service (`da/<stack>/frames`): each frame's stream fields, published once
+/// and read in place by every tool that reads a stream field.
+pub const SOURCE_FRAMES: u32 = u32::MAX;
 /// Source `1 + i` is the output service of the stack's tool `i`.
 pub fn source_of_tool(index: usize) -> u32 {
     index as u32 + 1

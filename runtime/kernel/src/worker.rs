@@ -48,6 +48,8 @@ pub struct WorkerSpec {
     /// (source id, service name) of every tensor service an input may come from.
     pub sources: Vec<(u32, String)>,
     pub sizing: Sizing,
+    /// The frames service's sizing ([`frames_sizing`]).
+    pub frames_sizing: Sizing,
 }
 
 /// How the tensor services of a stack are sized; every side of a service must agree, so this is
@@ -58,17 +60,42 @@ pub fn stack_sizing(stack: &LoadedStack) -> Sizing {
     Sizing { max_subscribers: stack.profiles.len() + 2, hold: 4, buffer: 2, history: 4 }
 }
 
+/// How the stack's frames service is sized: every tool that reads a stream field subscribes,
+/// and so does the scheduler (frames from an external process) and one more reader (a
+/// recorder, a live view). Each holds the newest 8 frames — a refresh dispatched from a frame
+/// names it while up to 7 newer frames arrive — and iceoryx2 sizes the publisher's pool for
+/// every subscriber's buffer and holds, so holding never starves the publisher: the oldest
+/// held frame is released when a newer one is taken, and a command naming a frame that left
+/// the window is answered with a typed `InputMissing`.
+pub fn frames_sizing(stream_readers: usize) -> Sizing {
+    Sizing { max_subscribers: stream_readers + 2, hold: 8, buffer: 8, history: 0 }
+}
+
+/// How many tools of a stack read at least one stream field (the frames service's readers).
+pub fn stream_readers(stack: &LoadedStack) -> usize {
+    (0..stack.profiles.len()).filter(|&i| reads_stream(stack, i)).count()
+}
+
+fn reads_stream(stack: &LoadedStack, tool_index: usize) -> bool {
+    let stream = &stack.blueprint.value.stream_fields;
+    stack.profiles[tool_index].value.model.as_ref().is_some_and(|m| m.inputs.iter().any(|i| stream.contains(&i.field)))
+}
+
 /// Sizing of a tool's input service (see [`stack_sizing`]).
 pub fn input_sizing(stack_sizing: Sizing) -> Sizing {
     Sizing { history: 0, ..stack_sizing }
 }
 
-/// The sources a tool's inputs may come from: its own input service (written by the client)
-/// and the output service of every other tool producing a field it reads.
+/// The sources a tool's inputs may come from: its own input service (written by the client),
+/// the stack's frames service if it reads a stream field, and the output service of every
+/// other tool producing a field it reads.
 pub fn input_sources(stack: &LoadedStack, tool_index: usize) -> Vec<(u32, String)> {
     let names = Names::new(&stack.stack.value.name);
     let me = &stack.profiles[tool_index].value;
     let mut sources = vec![(SOURCE_CLIENT, names.input(&me.name))];
+    if reads_stream(stack, tool_index) {
+        sources.push((SOURCE_FRAMES, names.frames()));
+    }
     let Some(model) = &me.model else { return sources };
     for (j, other) in stack.profiles.iter().enumerate() {
         if j == tool_index {
@@ -108,6 +135,7 @@ impl WorkerSpec {
             latency_ms: stack.latency.value.latency_ms(tool),
             sources: input_sources(stack, index),
             sizing: stack_sizing(stack),
+            frames_sizing: frames_sizing(stream_readers(stack)),
         })
     }
 }
@@ -366,7 +394,11 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     let out = TensorPublisher::open(&node, &names.output(&spec.tool), spec.sizing, initial + 4096)?;
     let mut subs = Vec::new();
     for (source, name) in &spec.sources {
-        let sizing = if *source == SOURCE_CLIENT { input_sizing(spec.sizing) } else { spec.sizing };
+        let sizing = match *source {
+            SOURCE_CLIENT => input_sizing(spec.sizing),
+            SOURCE_FRAMES => spec.frames_sizing,
+            _ => spec.sizing,
+        };
         subs.push((*source, TensorSubscriber::open(&node, name, sizing)?));
     }
     let cmd_sub = MsgSubscriber::<Command>::open(&node, &names.command(&spec.tool), 16, 0)?;
