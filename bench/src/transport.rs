@@ -135,7 +135,7 @@ fn spawn_peer(args: &[&str], pin: &[usize]) -> Result<Child> {
     Ok(cmd.spawn()?)
 }
 
-fn drivingagent_exe() -> Result<PathBuf> {
+pub(crate) fn drivingagent_exe() -> Result<PathBuf> {
     let exe = std::env::current_exe()?.with_file_name("drivingagent");
     if exe.is_file() {
         Ok(exe)
@@ -478,7 +478,15 @@ pub fn run(opts: &Opts) -> Result<()> {
     }
     eprintln!("transport: chain");
     let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
+    eprintln!("transport: one frame, N readers");
+    let fanout = crate::fanout::measure(&tmp.path().join("fanout"), opts.quick, &mut log)?;
     write_report(opts, &rows, &walk, &chain)?;
+    let (md, csv) = crate::fanout::report(&fanout);
+    std::fs::write(opts.data.join("transport_fanout.csv"), csv)?;
+    let report = opts.out.join("transport.md");
+    let mut text = std::fs::read_to_string(&report)?;
+    text += &md;
+    std::fs::write(report, text)?;
     std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
     Ok(())
 }
