@@ -3,6 +3,7 @@
 
 mod fanout;
 mod idle;
+mod monolith;
 mod peers;
 mod sched;
 mod stack;

@@ -195,6 +195,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
     );
 
     md += &control_path(opts)?;
+    md += &crate::monolith::section(&opts.stack, opts.quick)?;
     std::fs::write(opts.out.join("scheduler.md"), md)?;
     Ok(())
 }

@@ -310,11 +310,18 @@ impl Kernel {
     /// Connect to a running stack (`drivingagent up`); each call's deadline is
     /// [`call_deadline`].
     pub fn connect(stack: &LoadedStack, g: &Graph, spin: Duration) -> Result<Kernel, SchedError> {
-        let client = Client::connect(
-            stack,
-            drivingagent_runtime::ClientSettings { spin, max_in_flight: 2, ..Default::default() },
-        )
-        .map_err(SchedError::Connect)?;
+        Kernel::connect_with(stack, g, drivingagent_runtime::ClientSettings { spin, ..Default::default() })
+    }
+
+    /// As [`Kernel::connect`], with the client's waiting given in full (spin, blocking,
+    /// adaptive); at most two calls per tool are in flight (one after a timeout).
+    pub fn connect_with(
+        stack: &LoadedStack,
+        g: &Graph,
+        settings: drivingagent_runtime::ClientSettings,
+    ) -> Result<Kernel, SchedError> {
+        let client = Client::connect(stack, drivingagent_runtime::ClientSettings { max_in_flight: 2, ..settings })
+            .map_err(SchedError::Connect)?;
         let index = g
             .tools
             .iter()

@@ -1,0 +1,160 @@
+//! The runtime's cost over a monolith: stack A's inline chain per frame through the workers
+//! (kernel mode) against the same ONNX models chained in one process (theoretical mode's
+//! executor, its wall time measured), on the same frames, in the same run, in every waiting
+//! mode. The scheduler thread runs on core 0 in both; the workers on core 1 (where there is
+//! one), so a spinning worker never holds the core the scheduler needs.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use drivingagent_cli::run::{Workers, to_stream};
+use drivingagent_nn::OnnxInspector;
+use drivingagent_runtime::ClientSettings;
+use drivingagent_scheduler::policy::Fixed;
+use drivingagent_scheduler::{Graph, InProcess, Kernel, Scheduler, Settings, StreamFrame};
+use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
+use drivingagent_world::scene::Split;
+use drivingagent_world::stream::{FrameSource, WorldSource};
+
+use crate::stats::{Recorder, Summary};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Wait {
+    Spin,
+    Blocking,
+    Adaptive,
+}
+
+impl Wait {
+    const ALL: [Wait; 3] = [Wait::Adaptive, Wait::Spin, Wait::Blocking];
+    fn name(self) -> &'static str {
+        match self {
+            Wait::Spin => "client spins",
+            Wait::Blocking => "blocking",
+            Wait::Adaptive => "adaptive (default)",
+        }
+    }
+    /// The worker's spin before it blocks (µs), and the client's settings. In `Spin` only the
+    /// client busy-polls: the four workers share one core here, and a worker spinning after
+    /// its reply would hold the core the next tool of the chain needs.
+    fn settings(self) -> (u32, ClientSettings) {
+        match self {
+            Wait::Spin => {
+                (0, ClientSettings { spin: Duration::from_secs(2), wake_before_reply: false, ..Default::default() })
+            }
+            Wait::Blocking => {
+                (0, ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() })
+            }
+            Wait::Adaptive => (50, ClientSettings::default()),
+        }
+    }
+}
+
+struct Row {
+    wait: Wait,
+    kernel: Summary,
+    inproc: Summary,
+    /// Σ of the inline tools' profiled compute: the kernel-mode workers' reported ORT time.
+    compute: Summary,
+}
+
+/// Markdown section for the scheduler report.
+pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
+    let frames = if quick { 300 } else { 2000 };
+    let mut rows = Vec::new();
+    for wait in Wait::ALL {
+        eprintln!("scheduler: monolith comparison, {} waiting", wait.name());
+        rows.push(measure(stack_path, wait, frames)?);
+    }
+    let mut md = format!(
+        "### The runtime's cost over a monolith\n\nStack A's inline chain (its four tools, every frame) on the same {frames} val frames: **through the workers** (kernel mode: a worker process per tool, tensors over iceoryx2) against **in one process** (the same ONNX models chained by theoretical mode's executor, its wall time measured). Control path = frame arrival → control output. The scheduler thread on core 0 in both runs; the workers on core 1 (sharing it: *client spins* has the client busy-poll while the workers block, since a worker spinning after its reply would hold the core the next tool needs). *compute* = the workers' own ORT time for the chain.\n\n| waiting | through workers p50 (µs) | p99 | in one process p50 | p99 | ratio p50 | ratio p99 | workers' compute p50 |\n|---|---|---|---|---|---|---|---|\n"
+    );
+    for r in &rows {
+        md += &format!(
+            "| {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {:.0} |\n",
+            r.wait.name(),
+            r.kernel.p50,
+            r.kernel.p99,
+            r.inproc.p50,
+            r.inproc.p99,
+            r.kernel.p50 / r.inproc.p50,
+            r.kernel.p99 / r.inproc.p99,
+            r.compute.p50
+        );
+    }
+    let default = &rows[0];
+    let (p50, p99) = (default.kernel.p50 / default.inproc.p50, default.kernel.p99 / default.inproc.p99);
+    md += &format!(
+        "\nTarget (default waiting): ≤ 1.25× at p50 — {}; ≤ 1.5× at p99 — {}.\n\n",
+        if p50 <= 1.25 { format!("met ({p50:.2}×)") } else { format!("**not met** ({p50:.2}×)") },
+        if p99 <= 1.5 { format!("met ({p99:.2}×)") } else { format!("**not met** ({p99:.2}×)") },
+    );
+    Ok(md)
+}
+
+fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (worker_spin, client) = wait.settings();
+    let base = load::<Stack>(stack_path).map_err(|d| anyhow!("{d}"))?;
+    let mut stack = base.value.clone();
+    stack.name = format!("bench-mono-{}-{}", std::process::id(), wait as u8);
+    let loaded = load_stack(stack_path, None).map_err(|d| anyhow!("{d}"))?;
+    let family = Graph::new(&loaded, None).map_err(|e| anyhow!("{e}"))?.families[0].clone();
+    for (i, t) in stack.tools.iter_mut().enumerate() {
+        t.worker.cpu_pin = if cores >= 2 { vec![1] } else { vec![0] };
+        // Tools outside the chain are idle here: they never spin.
+        t.worker.spin_us = if family.contains(&i) { worker_spin } else { 0 };
+    }
+    let dir = stack_path.parent().unwrap_or(Path::new("."));
+    let path = dir.join(format!("{}.ron", stack.name));
+    std::fs::write(&path, to_ron(&stack)?)?;
+    let result = measure_on(&path, client, frames);
+    let _ = std::fs::remove_file(&path);
+    result.map(|(kernel, inproc, compute)| Row { wait, kernel, inproc, compute })
+}
+
+fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Summary, Summary, Summary)> {
+    let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
+    let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
+    let exe = std::env::current_exe()?.parent().map(|d| d.join("drivingagent")).context("no executable folder")?;
+    let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
+    let mut kernel = Kernel::connect_with(&stack, &g, client).map_err(|e| anyhow!("{e}"))?;
+    kernel.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
+    let mut inproc = InProcess::new(&stack, &g).map_err(|e| anyhow!("{e}"))?;
+    drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
+    let family = g.families[0].clone();
+    let actions: Vec<Action> = (0..g.tools.len())
+        .map(|t| if family.contains(&t) { Action::Refresh { period_frames: 1 } } else { Action::Skip })
+        .collect();
+    let settings = Settings::from_stack(&stack.stack.value.scheduler);
+    let mut sk = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "a" }));
+    let mut si = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "a" }));
+    let (mut rk, mut ri) = (sk.record(), si.record());
+    let (mut k, mut i, mut c) = (Recorder::default(), Recorder::default(), Recorder::default());
+    let mut src = WorldSource::new(Split::Val, 0..150);
+    let mut sf = StreamFrame::default();
+    for n in 0..frames {
+        let Some(f) = src.next_frame()? else { break };
+        to_stream(&g, &f, &mut sf).map_err(|e| anyhow!(e))?;
+        // Alternate which goes first, so neither always finds the caches the other warmed.
+        let order = if n % 2 == 0 { [true, false] } else { [false, true] };
+        for through_workers in order {
+            if through_workers {
+                sk.step(&mut kernel, &sf, &mut rk);
+            } else {
+                si.step(&mut inproc, &sf, &mut ri);
+            }
+        }
+        if rk.control_field.is_none() || ri.control_field.is_none() {
+            return Err(anyhow!("frame {n}: no control output ({:?} / {:?})", rk.outcome, ri.outcome));
+        }
+        if n >= 20 {
+            k.record_ns(rk.control_path_ns);
+            i.record_ns(ri.control_path_ns);
+            c.record_ns((rk.measured_ms * 1e6) as u64);
+        }
+    }
+    Ok((k.summary(), i.summary(), c.summary()))
+}
