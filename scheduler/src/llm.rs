@@ -5,10 +5,9 @@
 //! tools dropped, a missing or zero period set to 1) and otherwise, like a late or failed
 //! answer, counted and ignored — the last valid plan stays active.
 //!
-//! Plain `http://` only (a local or on-vehicle endpoint); no TLS.
+//! Plain `http://` only (a local or on-vehicle endpoint); no TLS. The HTTP client is `ureq`, the
+//! answer's schema generated from [`Answer`] with `schemars`.
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::sync::mpsc::{Receiver, TryRecvError, channel};
 use std::time::{Duration, Instant};
 
@@ -48,27 +47,54 @@ Choose for each tool one action: refresh (recompute every period_frames frames),
 Meet the FPS requirement (theoretical compute FPS = 1000 / expected ms per frame) while keeping planning quality. \
 A tool whose required input comes from a skipped tool cannot run; at least one planner must run. Answer with JSON only.";
 
-/// The JSON schema of an answer.
+// An answer as the model must give it. The JSON schema sent with each request is generated from
+// this type (`answer_schema`), then narrowed to the stack's tool names; every field is required
+// and nothing else is allowed (what strict structured-output modes ask for); the `///` lines
+// below are the schema's descriptions, so they speak to the model. `parse_answer` stays
+// lenient: it repairs what it can of an answer that ignored the schema.
+/// A schedule plan for the upcoming frames.
+#[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Answer {
+    /// One entry per tool the plan sets; tools not named keep their profile's default mode.
+    pub tools: Vec<AnswerTool>,
+    /// Why, in a sentence (kept with the plan and in the log).
+    pub rationale: String,
+}
+
+#[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AnswerTool {
+    /// The tool's name in the stack.
+    pub tool: String,
+    pub action: AnswerAction,
+    /// With `refresh`: recompute every this many frames (at least 1). Ignored otherwise.
+    #[schemars(range(min = 1))]
+    pub period_frames: u32,
+}
+
+#[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+/// refresh: recompute (inline now, or in the background for later frames); reuse: use the
+/// cached output while it is valid; skip: leave the tool out.
+pub enum AnswerAction {
+    Refresh,
+    Reuse,
+    Skip,
+}
+
+/// The JSON schema of an answer: generated from [`Answer`], every subschema inlined, the tool
+/// name narrowed to this stack's tools.
 pub fn answer_schema(tools: &[String]) -> Value {
-    json!({
-        "type": "object",
-        "properties": {
-            "tools": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "tool": {"type": "string", "enum": tools},
-                        "action": {"type": "string", "enum": ["refresh", "reuse", "skip"]},
-                        "period_frames": {"type": "integer", "minimum": 1}
-                    },
-                    "required": ["tool", "action"]
-                }
-            },
-            "rationale": {"type": "string"}
-        },
-        "required": ["tools"]
-    })
+    let settings = schemars::generate::SchemaSettings::draft2020_12().with(|s| {
+        s.inline_subschemas = true;
+        s.meta_schema = None;
+    });
+    let mut schema = settings.into_generator().into_root_schema_for::<Answer>().to_value();
+    if let Some(tool) = schema.pointer_mut("/properties/tools/items/properties/tool") {
+        tool["enum"] = json!(tools);
+    }
+    schema
 }
 
 /// The structured prompt: profiles (through the graph) and short-term memory.
@@ -121,43 +147,39 @@ fn finite(v: f64) -> Value {
     if v.is_finite() { json!(v) } else { Value::Null }
 }
 
-/// POST a JSON body to `url` (http only); the response body.
-pub fn post_json(url: &str, body: &str, timeout: Duration) -> Result<String, String> {
-    let rest = url.strip_prefix("http://").ok_or_else(|| format!("endpoint `{url}`: only http:// is supported"))?;
-    let (host, path) = rest.split_once('/').map_or((rest, "/".to_string()), |(h, p)| (h, format!("/{p}")));
-    let mut s = TcpStream::connect(host).map_err(|e| format!("cannot connect to `{host}`: {e}"))?;
-    s.set_read_timeout(Some(timeout)).ok();
-    s.set_write_timeout(Some(timeout)).ok();
-    let req = format!(
-        "POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).map_err(|e| format!("sending to `{host}`: {e}"))?;
-    let mut raw = Vec::new();
-    s.read_to_end(&mut raw).map_err(|e| format!("reading from `{host}`: {e}"))?;
-    let text = String::from_utf8_lossy(&raw);
-    let (head, body) = text.split_once("\r\n\r\n").ok_or("malformed HTTP response (no header end)")?;
-    let status = head.lines().next().unwrap_or("");
-    if !status.split_whitespace().nth(1).is_some_and(|c| c.starts_with('2')) {
-        return Err(format!("endpoint answered `{status}`"));
-    }
-    if head.to_ascii_lowercase().contains("transfer-encoding: chunked") {
-        return dechunk(body);
-    }
-    Ok(body.to_string())
-}
+/// The most of an answer that is read (a plan is a few hundred bytes).
+const MAX_ANSWER_BYTES: u64 = 4 << 20;
 
-fn dechunk(mut body: &str) -> Result<String, String> {
-    let mut out = String::new();
-    loop {
-        let (len, rest) = body.split_once("\r\n").ok_or("malformed chunked body")?;
-        let n = usize::from_str_radix(len.trim(), 16).map_err(|_| "malformed chunk length")?;
-        if n == 0 {
-            return Ok(out);
-        }
-        out.push_str(rest.get(..n).ok_or("truncated chunk")?);
-        body = rest.get(n + 2..).unwrap_or("");
+/// POST a JSON body to `url` (`http://` only: a local or on-vehicle endpoint) with `ureq`:
+/// connect and whole-call timeouts, chunked and multi-byte UTF-8 replies decoded whole (a
+/// character split across chunks is not corrupted), a non-2xx status named with the start of
+/// its body. The response body.
+pub fn post_json(url: &str, body: &str, timeout: Duration) -> Result<String, String> {
+    if !url.starts_with("http://") {
+        return Err(format!("endpoint `{url}`: only http:// is supported (no TLS in this build)"));
     }
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_connect(Some(timeout.min(Duration::from_secs(5))))
+        .timeout_global(Some(timeout))
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let mut response = agent.post(url).header("Content-Type", "application/json").send(body).map_err(|e| match e {
+        ureq::Error::Timeout(t) => format!("reading from `{url}`: no answer within {timeout:?} ({t})"),
+        other => format!("cannot reach `{url}`: {other}"),
+    })?;
+    let status = response.status();
+    let text = response
+        .body_mut()
+        .with_config()
+        .limit(MAX_ANSWER_BYTES)
+        .read_to_string()
+        .map_err(|e| format!("reading from `{url}`: {e}"))?;
+    if !status.is_success() {
+        let start: String = text.chars().take(200).collect();
+        return Err(format!("endpoint answered `{status}`: {start}"));
+    }
+    Ok(text)
 }
 
 /// Turn the model's message into a plan, repairing what can be repaired. Returns the plan and

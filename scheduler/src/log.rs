@@ -27,74 +27,105 @@ pub struct FrameMetric {
 }
 
 pub struct FrameLog {
-    frames: Box<dyn Write>,
-    timing: Box<dyn Write>,
-    line: String,
+    frames: csv::Writer<Box<dyn Write>>,
+    timing: csv::Writer<Box<dyn Write>>,
+    /// One field, formatted (reused: no allocation per frame after the first).
+    field: String,
+}
+
+/// Format one field into `buf` and write it (the `csv` crate quotes it if it must).
+fn put(w: &mut csv::Writer<Box<dyn Write>>, buf: &mut String, args: std::fmt::Arguments) -> csv::Result<()> {
+    buf.clear();
+    let _ = buf.write_fmt(args);
+    w.write_field(buf.as_bytes())
 }
 
 impl FrameLog {
-    pub fn new(g: &Graph, mut frames: Box<dyn Write>, mut timing: Box<dyn Write>) -> std::io::Result<FrameLog> {
-        let tools: Vec<String> = g.tools.iter().map(|t| t.name.clone()).collect();
-        writeln!(
-            frames,
-            "frame,event_time_ns,plan,{},control_from,theoretical_ms,predicted_fps,window_fps,policy_called,plan_activated,landed,failures,ego_speed,scene_change,plan_rejected,l2_1s,l2_2s,l2_3s,col_1s,col_2s,col_3s,control",
-            tools.join(",")
-        )?;
-        writeln!(timing, "frame,control_path_us,overhead_us,measured_ms,measured_window_fps")?;
-        Ok(FrameLog { frames, timing, line: String::with_capacity(512) })
+    pub fn new(g: &Graph, frames: Box<dyn Write>, timing: Box<dyn Write>) -> std::io::Result<FrameLog> {
+        let (mut frames, mut timing) = (csv::Writer::from_writer(frames), csv::Writer::from_writer(timing));
+        let mut header = vec!["frame", "event_time_ns", "plan"];
+        header.extend(g.tools.iter().map(|t| t.name.as_str()));
+        header.extend([
+            "control_from",
+            "theoretical_ms",
+            "predicted_fps",
+            "window_fps",
+            "policy_called",
+            "plan_activated",
+            "landed",
+            "failures",
+            "ego_speed",
+            "scene_change",
+            "plan_rejected",
+            "l2_1s",
+            "l2_2s",
+            "l2_3s",
+            "col_1s",
+            "col_2s",
+            "col_3s",
+            "control",
+        ]);
+        frames.write_record(&header)?;
+        timing.write_record(["frame", "control_path_us", "overhead_us", "measured_ms", "measured_window_fps"])?;
+        Ok(FrameLog { frames, timing, field: String::with_capacity(512) })
     }
 
     pub fn write(&mut self, g: &Graph, r: &FrameRecord, metric: Option<&FrameMetric>) -> std::io::Result<()> {
-        let l = &mut self.line;
-        l.clear();
-        let _ = write!(l, "{},{},{}", r.frame_id, r.event_time_ns, r.plan_code);
+        let (w, b) = (&mut self.frames, &mut self.field);
+        put(w, b, format_args!("{}", r.frame_id))?;
+        put(w, b, format_args!("{}", r.event_time_ns))?;
+        put(w, b, format_args!("{}", r.plan_code))?;
         for (o, why) in &r.outcome {
-            l.push(',');
-            l.push(o.map_or('-', |o| o.code()));
-            if let Some(w) = why {
-                let _ = write!(l, " ({w})");
+            let code = o.map_or('-', |o| o.code());
+            match why {
+                Some(w2) => put(w, b, format_args!("{code} ({w2})"))?,
+                None => put(w, b, format_args!("{code}"))?,
             }
         }
-        let from = r.control_field.map_or("fallback", |c| g.fields[c].name.as_str());
-        let _ = write!(
-            l,
-            ",{from},{:.3},{:.4},{:.4},{},{},{},{},{:.2},{:.4},{}",
-            r.theoretical_ms,
-            r.predicted_fps,
-            r.window_fps,
-            r.policy_called as u8,
-            r.plan_activated as u8,
-            r.landed,
-            r.failures,
-            r.ego_speed,
-            r.scene_change,
-            r.plan_rejected.as_ref().map(|e| e.to_string().replace([',', '\n'], ";")).unwrap_or_default()
-        );
+        put(w, b, format_args!("{}", r.control_field.map_or("fallback", |c| g.fields[c].name.as_str())))?;
+        put(w, b, format_args!("{:.3}", r.theoretical_ms))?;
+        put(w, b, format_args!("{:.4}", r.predicted_fps))?;
+        put(w, b, format_args!("{:.4}", r.window_fps))?;
+        put(w, b, format_args!("{}", r.policy_called as u8))?;
+        put(w, b, format_args!("{}", r.plan_activated as u8))?;
+        put(w, b, format_args!("{}", r.landed))?;
+        put(w, b, format_args!("{}", r.failures))?;
+        put(w, b, format_args!("{:.2}", r.ego_speed))?;
+        put(w, b, format_args!("{:.4}", r.scene_change))?;
+        // The reasons verbatim: the csv crate quotes what needs quoting, nothing is lost.
+        match &r.plan_rejected {
+            Some(e) => put(w, b, format_args!("{e}"))?,
+            None => w.write_field("")?,
+        }
         match metric {
             Some(m) => {
                 for v in m.l2.iter().chain(&m.collision) {
-                    let _ = write!(l, ",{v:.4}");
+                    put(w, b, format_args!("{v:.4}"))?;
                 }
             }
-            None => l.push_str(",,,,,,"),
+            None => {
+                for _ in 0..6 {
+                    w.write_field("")?;
+                }
+            }
         }
-        l.push(',');
+        b.clear();
         for (i, v) in r.control.iter().enumerate() {
             if i > 0 {
-                l.push(' ');
+                b.push(' ');
             }
-            let _ = write!(l, "{v:.4}");
+            let _ = write!(b, "{v:.4}");
         }
-        writeln!(self.frames, "{l}")?;
-        writeln!(
-            self.timing,
-            "{},{:.2},{:.2},{:.4},{:.4}",
-            r.frame_id,
-            r.control_path_ns as f64 / 1e3,
-            r.overhead_ns as f64 / 1e3,
-            r.measured_ms,
-            r.measured_window_fps
-        )
+        w.write_field(b.as_bytes())?;
+        w.write_record(None::<&[u8]>)?;
+        let t = &mut self.timing;
+        put(t, b, format_args!("{}", r.frame_id))?;
+        put(t, b, format_args!("{:.2}", r.control_path_ns as f64 / 1e3))?;
+        put(t, b, format_args!("{:.2}", r.overhead_ns as f64 / 1e3))?;
+        put(t, b, format_args!("{:.4}", r.measured_ms))?;
+        put(t, b, format_args!("{:.4}", r.measured_window_fps))?;
+        t.write_record(None::<&[u8]>)?;
+        Ok(())
     }
 
     pub fn flush(&mut self) -> std::io::Result<()> {

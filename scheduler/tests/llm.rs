@@ -111,3 +111,83 @@ fn answers_are_parsed_strictly_and_repairs_are_named() {
     let e = drivingagent_scheduler::llm::post_json("https://x/v1", "{}", Duration::from_millis(10)).unwrap_err();
     assert!(e.contains("only http://"), "{e}");
 }
+
+/// One raw HTTP reply per connection (the test writes the bytes itself).
+fn serve_raw(reply: Vec<u8>, delay: Duration) -> String {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/v1/chat/completions", listener.local_addr().unwrap());
+    std::thread::spawn(move || {
+        let Ok((mut s, _)) = listener.accept() else { return };
+        let mut r = BufReader::new(s.try_clone().unwrap());
+        let mut len = 0usize;
+        loop {
+            let mut line = String::new();
+            if r.read_line(&mut line).unwrap_or(0) == 0 {
+                return;
+            }
+            if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                len = v.trim().parse().unwrap();
+            }
+            if line == "\r\n" {
+                break;
+            }
+        }
+        let mut body = vec![0u8; len];
+        let _ = r.read_exact(&mut body);
+        std::thread::sleep(delay);
+        let _ = s.write_all(&reply);
+    });
+    url
+}
+
+#[test]
+fn a_chunked_reply_with_a_character_split_across_chunks_is_read_whole() {
+    // "é" is two bytes (C3 A9): the first chunk ends after C3, the second starts with A9.
+    let text = "{\"content\":\"vérifié\"}".as_bytes().to_vec();
+    let cut = text.iter().position(|&b| b == 0xC3).unwrap() + 1;
+    let (a, b) = text.split_at(cut);
+    let mut reply = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n".to_vec();
+    for part in [a, b] {
+        reply.extend(format!("{:x}\r\n", part.len()).as_bytes());
+        reply.extend(part);
+        reply.extend(b"\r\n");
+    }
+    reply.extend(b"0\r\n\r\n");
+    let url = serve_raw(reply, Duration::ZERO);
+    let got = drivingagent_scheduler::llm::post_json(&url, "{}", Duration::from_secs(5)).unwrap();
+    assert_eq!(got, "{\"content\":\"vérifié\"}");
+}
+
+#[test]
+fn a_silent_endpoint_times_out_and_a_bad_status_is_named() {
+    let url = serve_raw(b"HTTP/1.1 200 OK\r\nContent-Length: 2\r\n\r\n{}".to_vec(), Duration::from_secs(3));
+    let t0 = std::time::Instant::now();
+    let e = drivingagent_scheduler::llm::post_json(&url, "{}", Duration::from_millis(300)).unwrap_err();
+    assert!(t0.elapsed() < Duration::from_secs(2), "the timeout held: {:?}", t0.elapsed());
+    assert!(e.contains("no answer within"), "{e}");
+    let url =
+        serve_raw(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 7\r\n\r\nloading".to_vec(), Duration::ZERO);
+    let e = drivingagent_scheduler::llm::post_json(&url, "{}", Duration::from_secs(5)).unwrap_err();
+    assert!(e.contains("503") && e.contains("loading"), "{e}");
+    // Nothing listens there: named, not a hang.
+    let free = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let e =
+        drivingagent_scheduler::llm::post_json(&format!("http://{free}/v1"), "{}", Duration::from_secs(5)).unwrap_err();
+    assert!(e.contains("cannot reach"), "{e}");
+}
+
+#[test]
+fn the_answer_schema_is_generated_from_the_plan_types_and_admits_only_the_stacks_tools() {
+    let tools = vec!["det".to_string(), "plan".to_string()];
+    let s = drivingagent_scheduler::llm::answer_schema(&tools);
+    let item = s.pointer("/properties/tools/items").expect("tools is an array of objects");
+    assert_eq!(item["properties"]["tool"]["enum"], serde_json::json!(["det", "plan"]), "{s}");
+    assert_eq!(item["properties"]["action"]["enum"], serde_json::json!(["refresh", "reuse", "skip"]), "{s}");
+    assert_eq!(item["properties"]["period_frames"]["minimum"], serde_json::json!(1), "{s}");
+    assert_eq!(item["additionalProperties"], serde_json::json!(false), "{s}");
+    assert_eq!(s["additionalProperties"], serde_json::json!(false), "{s}");
+    let mut required: Vec<&str> = item["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    required.sort();
+    assert_eq!(required, ["action", "period_frames", "tool"], "{s}");
+    assert!(!s.to_string().contains("$ref"), "inlined: {s}");
+}

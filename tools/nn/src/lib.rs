@@ -7,6 +7,7 @@
 
 pub mod demo;
 mod export;
+#[cfg(feature = "fixtures")]
 pub mod fixtures;
 mod inspect;
 pub mod train;
