@@ -77,6 +77,8 @@ load_start=$(cut -d' ' -f1 /proc/loadavg)
 failed=()
 sections=()
 
+# Each bench_* runs inside `if`, where bash ignores `set -e`: every step that can fail ends in
+# `|| return` so a failed step fails its benchmark instead of being skipped over.
 run_bench() { # name
   local name="$1" frag="$report/$1.md" log="$report/data/$1.log"
   local t0=$SECONDS
@@ -102,7 +104,7 @@ run_bench() { # name
 bench_contracts() {
   local frag="$report/contracts.md"
   local out
-  out=$("$bin/drivingagent" validate schemas/examples 2>&1)
+  out=$("$bin/drivingagent" validate schemas/examples 2>&1) || { echo "$out"; return 1; }
   {
     echo "## Contracts"
     echo
@@ -137,13 +139,13 @@ bench_scheduler() {
   local size=full dir="$root/.cache/reference"
   [[ $quick -eq 1 ]] && size=quick && dir="$root/.cache/reference-quick"
   echo "building the reference stack ($size) into $dir"
-  "$bin/drivingagent" reference --out "$dir" --cache "$root/.cache/models" --size "$size"
-  "$bin/drivingagent" validate "$dir"
+  "$bin/drivingagent" reference --out "$dir" --cache "$root/.cache/models" --size "$size" || return
+  "$bin/drivingagent" validate "$dir" || return
   echo "measuring this machine's latency table"
-  "$bin/drivingagent" profile "$dir/stack.ron" --out "$report/data/latency_cpu.ron" --runs 30
+  "$bin/drivingagent" profile "$dir/stack.ron" --out "$report/data/latency_cpu.ron" --runs 30 || return
   local args=(--out "$report" --data "$report/data" --stack "$dir/stack.ron")
   [[ $quick -eq 1 ]] && args+=(--quick)
-  "$bin/drivingagent-bench" scheduler "${args[@]}"
+  "$bin/drivingagent-bench" scheduler "${args[@]}" || return
   {
     echo
     echo "### This machine's latency table"

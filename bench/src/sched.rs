@@ -255,6 +255,9 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     let (mut raw_a, mut raw_b) = (Vec::new(), Vec::new());
     let mut landed_bg = 0u64;
     let mut over = Vec::new();
+    // Frames whose control output was the held fallback (a call failed): counted and named in
+    // the report, not a reason to stop measuring.
+    let mut fallbacks: Vec<String> = Vec::new();
     let mut sf = StreamFrame::default();
     for i in 0..frames_total {
         let Some(f) = src.next_frame()? else { break };
@@ -265,7 +268,18 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         }
         s.step(&mut exec, &sf, &mut rec);
         if rec.control_field.is_none() {
-            return Err(anyhow!("frame {i}: no control output (outcomes {:?})", rec.outcome));
+            let why: Vec<String> = s
+                .state
+                .bank
+                .long
+                .tools
+                .iter()
+                .enumerate()
+                .filter(|(t, _)| rec.outcome[*t].1.is_some())
+                .filter_map(|(t, r)| r.last_error.as_ref().map(|e| format!("{}: {e}", g.tools[t].name)))
+                .collect();
+            eprintln!("control path: frame {i} fell back: {why:?}");
+            fallbacks.push(format!("frame {i}: {}", why.join("; ")));
         }
         if i % 50 >= 5 {
             // skip the first frames of a block (the switch)
@@ -287,9 +301,11 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         "one core only: nothing could be pinned apart"
     };
     let mut md = format!(
-        "### Control-path latency, with and without a background refresh\n\nKernel mode: stack A's four tools as worker processes, called inline every frame; in alternate blocks of 50 frames the long-tail proposer (the slowest tool) is also refreshed in the background every frame it is not already running ({pinned}). Control path = frame arrival → control output published. {} frames without / {} with the background tool; {landed_bg} background refreshes landed.\n\n| | p50 (µs) | p99 (µs) | p99.9 (µs) | max (µs) |\n|---|---|---|---|---|\n| without background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| with background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio | {:.2} | {:.2} | {:.2} | |\n\n",
+        "### Control-path latency, with and without a background refresh\n\nKernel mode: stack A's four tools as worker processes, called inline every frame; in alternate blocks of 50 frames the long-tail proposer (the slowest tool) is also refreshed in the background every frame it is not already running ({pinned}). Control path = frame arrival → control output published. {} frames without / {} with the background tool; {landed_bg} background refreshes landed; {} frame(s) got the held fallback instead of a fresh control output{}.\n\n| | p50 (µs) | p99 (µs) | p99.9 (µs) | max (µs) |\n|---|---|---|---|---|\n| without background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| with background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio | {:.2} | {:.2} | {:.2} | |\n\n",
         qa.n,
         qb.n,
+        fallbacks.len(),
+        if fallbacks.is_empty() { String::new() } else { format!(" ({})", fallbacks.join(" | ")) },
         qa.p50,
         qa.p99,
         qa.p999,
