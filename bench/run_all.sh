@@ -7,7 +7,9 @@
 #   bench/run_all.sh --list
 #
 # Builds (release), provisions ONNX Runtime, runs each benchmark and writes bench/report/:
-# README.md (tables, plots, the command behind each figure) and the raw data behind them.
+# README.md (tables, plots, the command behind each figure) and the raw data behind them; then
+# rewrites the README's generated figures block from it. --quick writes .cache/report-quick/,
+# --only .cache/report-partial/ (the committed report stays the last full run's).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -68,7 +70,14 @@ echo "== provision ONNX Runtime"
 runtime/provision-ort.sh
 bin="$root/target/release"
 
+# A full run of every benchmark writes bench/report/ (committed, except its raw data/); a quick or
+# partial run writes elsewhere, so it never replaces the committed report.
 report="$root/bench/report"
+if [[ $quick -eq 1 ]]; then
+  report="$root/.cache/report-quick"
+elif [[ -n "$only" ]]; then
+  report="$root/.cache/report-partial"
+fi
 rm -rf "$report"
 mkdir -p "$report/data"
 
@@ -202,7 +211,10 @@ busy=$(awk -v a="$load_start" -v b="$load_end" -v c="$cores" 'BEGIN { m = (a > b
   for f in "${sections[@]}"; do cat "$f"; echo; done
 } >"$report/README.md"
 
-echo "report: bench/report/README.md"
+echo "report: ${report#"$root"/}/README.md"
+if [[ $quick -eq 0 && -z "$only" && ${#failed[@]} -eq 0 ]]; then
+  bench/readme_figures.sh "$report" "$root/README.md"
+fi
 if [[ ${#failed[@]} -gt 0 ]]; then
   echo "error: benchmark(s) failed: ${failed[*]} (their figures are marked missing in the report)" >&2
   exit 1
