@@ -183,7 +183,8 @@ cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//' || true
 governor=$(cat /sys/devices/system/cpu/cpu0/cpufreq/scaling_governor 2>/dev/null || echo "not readable")
 ort=$("$bin/drivingagent" info --ort-version 2>/dev/null || echo "unknown")
 commit=$(git rev-parse --short HEAD 2>/dev/null || echo "unknown")
-dirty=$([[ -n "$(git status --porcelain 2>/dev/null)" ]] && echo " (with uncommitted changes)" || true)
+# The report itself (written into bench/report/) and the README's generated block do not count.
+dirty=$([[ -n "$(git status --porcelain -- . ':!bench/report' ':!README.md' 2>/dev/null)" ]] && echo " (with uncommitted changes)" || true)
 busy=$(awk -v a="$load_start" -v b="$load_end" -v c="$cores" 'BEGIN { m = (a > b ? a : b); print (m > 0.5 * c ? "yes" : "no") }')
 
 {

@@ -180,6 +180,10 @@ struct Serving<'s> {
 /// (dtype, dims, rank, bytes) of each output, on the stack.
 type Outputs<'o> = SmallVec<[(DType, [u64; MAX_RANK], usize, &'o [u8]); MAX_TENSORS]>;
 
+/// How long a worker waits for a named input sample that is newer than any it holds (still
+/// being delivered) before answering `InputMissing`.
+const DELIVERY_GRACE: Duration = Duration::from_millis(2);
+
 struct Failure {
     status: Status,
     message: String,
@@ -199,6 +203,20 @@ impl Serving<'_> {
             }
         }
         let n = cmd.input_count as usize;
+        // A named sample newer than every sample held is still being delivered: the producer's
+        // send puts it into its subscribers' queues one after another, and the client (first in
+        // line) may have named it before it reached ours. Wait for it, briefly; a sample older
+        // than the window has left it and is a typed InputMissing below.
+        for r in cmd.inputs.iter().take(n.min(MAX_INPUTS)) {
+            let Some((_, sub)) = self.subs.iter_mut().find(|(s, _)| *s == r.source) else { continue };
+            let in_flight =
+                |sub: &TensorSubscriber| sub.find(r.sequence).is_none() && sub.held_sequences().all(|s| s < r.sequence);
+            let t0 = Instant::now();
+            while in_flight(sub) && t0.elapsed() < DELIVERY_GRACE {
+                std::hint::spin_loop();
+                let _ = sub.drain();
+            }
+        }
         if n != self.spec.inputs.len() || n > MAX_INPUTS {
             return Err(fail(
                 Status::BadCommand,
