@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use drivingagent_schemas::wire::{MAX_RANK, MAX_TENSORS};
+use drivingagent_schemas::wire::MAX_TENSORS;
 use drivingagent_schemas::{DType, Dim, ModelInspector, ModelSignature, ModelTensor, Shape};
 use ort::environment::Environment;
 
@@ -310,33 +310,6 @@ pub fn input_view<'a>(dtype: DType, dims: &[u64], bytes: &'a [u8]) -> Result<Ses
         DType::I32 => view::<i32>(shape, bytes),
         DType::I8 => view::<i8>(shape, bytes),
         DType::U8 => view::<u8>(shape, bytes),
-        DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
-    }
-}
-
-/// An output's dims (a fixed array and the rank: no allocation) and bytes, read in place from
-/// ONNX Runtime's buffer.
-pub fn output_bytes(dtype: DType, value: &ort::value::DynValue) -> Result<([u64; MAX_RANK], usize, &[u8]), String> {
-    fn get<T: ort::value::PrimitiveTensorElementType + bytemuck::Pod>(
-        value: &ort::value::DynValue,
-    ) -> Result<([u64; MAX_RANK], usize, &[u8]), String> {
-        let (shape, data) = value.try_extract_tensor::<T>().map_err(|e| e.to_string())?;
-        if shape.len() > MAX_RANK {
-            return Err(format!("rank {} exceeds the wire's maximum of {MAX_RANK}", shape.len()));
-        }
-        let mut dims = [0u64; MAX_RANK];
-        for (d, &n) in dims.iter_mut().zip(shape.iter()) {
-            *d = n as u64;
-        }
-        Ok((dims, shape.len(), bytemuck::cast_slice(data)))
-    }
-    match dtype {
-        DType::F32 => get::<f32>(value),
-        DType::F64 => get::<f64>(value),
-        DType::I64 => get::<i64>(value),
-        DType::I32 => get::<i32>(value),
-        DType::I8 => get::<i8>(value),
-        DType::U8 => get::<u8>(value),
         DType::F16 | DType::Bool => Err(format!("the worker does not carry {dtype} tensors yet")),
     }
 }
