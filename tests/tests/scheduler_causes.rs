@@ -5,24 +5,18 @@
 //! - a dead worker's tool is not offered until the supervisor reports a new process ready;
 //! - a rejected shape disables the tool for the run (a stack error, named), never retried.
 
+mod common;
+
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::exec::call_deadline;
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{Degradation, FailureCause, Graph, Kernel, Outcome, Scheduler, Settings, StreamFrame};
+use drivingagent_scheduler::{Degradation, FailureCause, Graph, Outcome, Scheduler, Settings};
 use drivingagent_schemas::{Action, LoadedStack, load_stack};
 use drivingagent_tests::{Up, unique_name, up_stack};
-
-fn frame(i: usize) -> StreamFrame {
-    StreamFrame {
-        frame_id: i as u64,
-        event_time_ns: i as u64 * 500_000_000,
-        first_of_scene: i == 0,
-        fields: vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
-    }
-}
 
 struct Running {
     _dir: tempfile::TempDir,
@@ -57,8 +51,7 @@ fn signal(pid: u32, sig: i32) {
 fn a_timeout_degrades_its_frame_once_and_the_stuck_tool_is_not_called_again_until_it_answers() {
     let r = start("cause-timeout");
     let g = Arc::new(Graph::new(&r.stack, None).unwrap());
-    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
-    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let mut exec = connect(&r.stack, &g, &r.up);
     let det = g.tool("det").unwrap();
     let deadline = call_deadline(&r.stack, &g, det);
     let worker = exec.client.tool_index("det").unwrap();
@@ -104,8 +97,7 @@ fn a_timeout_degrades_its_frame_once_and_the_stuck_tool_is_not_called_again_unti
 fn a_dead_workers_tool_is_not_offered_until_a_new_process_is_ready() {
     let r = start("cause-gone");
     let g = Arc::new(Graph::new(&r.stack, None).unwrap());
-    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
-    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let mut exec = connect(&r.stack, &g, &r.up);
     let det = g.tool("det").unwrap();
     let deadline = call_deadline(&r.stack, &g, det);
     let worker = exec.client.tool_index("det").unwrap();
@@ -160,8 +152,7 @@ fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
     let x = g.field("x").unwrap();
     g.fields[x].dims = vec![2, 4];
     let g = Arc::new(g);
-    let mut exec = Kernel::connect(&r.stack, &g, Duration::from_micros(100)).unwrap();
-    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", r.up.log()));
+    let mut exec = connect(&r.stack, &g, &r.up);
     let enc = g.tool("enc").unwrap();
     let mut s = scheduler(&g, &r.stack);
     let mut rec = s.record();

@@ -2,23 +2,17 @@
 //! killed mid-run: every frame still gets its control output, the tool degrades (reuse, then
 //! skip), the supervisor restarts it and the scheduler uses it again.
 
+mod common;
+
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{Graph, Kernel, Outcome, Scheduler, Settings, StreamFrame};
+use drivingagent_scheduler::{Graph, Outcome, Scheduler, Settings};
 use drivingagent_schemas::{Action, load_stack};
 use drivingagent_tests::{unique_name, up_stack};
-
-fn frame(i: usize) -> StreamFrame {
-    StreamFrame {
-        frame_id: i as u64,
-        event_time_ns: i as u64 * 500_000_000,
-        first_of_scene: i == 0,
-        fields: vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
-    }
-}
 
 #[test]
 fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
@@ -27,8 +21,7 @@ fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
     let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
     let g = Arc::new(Graph::new(&stack, None).unwrap());
     let up = up_stack(&path);
-    let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(100)).unwrap();
-    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let mut exec = connect(&stack, &g, &up);
     let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
     actions[g.tool("lite").unwrap()] = Action::Skip;
     let mut s = Scheduler::new(
@@ -86,8 +79,7 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
     let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
     let g = Arc::new(Graph::new(&stack, None).unwrap());
     let up = up_stack(&path);
-    let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(100)).unwrap();
-    exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let mut exec = connect(&stack, &g, &up);
     let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
     // enc and lite (inline) both read the stream field `x`; slow (async) reads it too.
     let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
