@@ -8,9 +8,9 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow};
-use drivingagent_cli::run::{Workers, to_stream};
+use anyhow::{Result, anyhow};
 use drivingagent_nn::OnnxInspector;
+use drivingagent_runner::{Workers, to_stream};
 use drivingagent_runtime::ClientSettings;
 use drivingagent_scheduler::policy::Fixed;
 use drivingagent_scheduler::{Graph, InProcess, Kernel, Scheduler, Settings, StreamFrame};
@@ -118,7 +118,7 @@ fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
 fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Summary, Summary, Summary)> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
-    let exe = std::env::current_exe()?.parent().map(|d| d.join("drivingagent")).context("no executable folder")?;
+    let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
     let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
     let mut kernel = Kernel::connect_with(&stack, &g, client).map_err(|e| anyhow!("{e}"))?;
     kernel.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;

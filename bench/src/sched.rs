@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow};
-use drivingagent_cli::run::{RunOpts, RunReport, Source, Workers, run, to_stream};
+use anyhow::{Result, anyhow};
 use drivingagent_nn::OnnxInspector;
+use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_scheduler::policy::{Fixed, PolicyKind};
 use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
 use drivingagent_schemas::profile::ExecutionClass;
@@ -224,7 +224,7 @@ fn control_path(opts: &Opts) -> Result<String> {
 fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
-    let exe = std::env::current_exe()?.parent().map(|d| d.join("drivingagent")).context("no executable folder")?;
+    let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
     let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
     let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(20)).map_err(|e| anyhow!("{e}"))?;
     exec.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;

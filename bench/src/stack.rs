@@ -9,7 +9,7 @@ use anyhow::{Result, anyhow};
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
 use drivingagent_stack::reference::Size;
-use drivingagent_stack::{StackDef, meta_inputs, stack_a, stack_b};
+use drivingagent_stack::{StackDef, stack_a, stack_b, stream_field_vec};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::scene::{Split, VAL_SCENES, scene};
 use drivingagent_world::{Frame, scene_frames};
@@ -122,7 +122,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             feats.push(feat);
         }
         for (t, f) in frames.iter().enumerate() {
-            let (cmd, speed) = meta_inputs(f);
+            let (cmd, speed) = (stream_field_vec("command", f)?, stream_field_vec("speed", f)?);
             let gt = &f.gt;
             let mut plan_a = |det: &[f32], occ: &[f32]| -> Result<Vec<(f64, f64)>> {
                 Ok(plan_of(&run(

@@ -18,6 +18,7 @@ pub mod profile;
 pub mod source;
 pub mod stack;
 pub mod tensor;
+pub mod validate;
 pub mod wire;
 
 pub use blueprint::{AttachmentPoint, Blueprint, CacheField, MetaField, Module};

@@ -25,7 +25,7 @@ pub fn drivingagent_bin() -> PathBuf {
         }
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.args(["build", "-q", "-p", "drivingagent-cli", "--bin", "drivingagent"]);
+        cmd.args(["build", "-q", "-p", "drivingagent-runner", "--bin", "drivingagent"]);
         if release {
             cmd.arg("--release");
         }

@@ -428,12 +428,45 @@ pub fn coarse_grid(boxes: &[FutureBox], class: Option<Class>, out: &mut [f32]) {
     rasterize(selected, 4, out);
 }
 
-/// The non-sensor inputs of a frame: command one-hot, speed in m/s (unscaled, so that the
-/// planner's kinematic path needs weights of order 0.5 s × step).
-pub fn meta_inputs(f: &Frame) -> ([f32; 3], [f32; 1]) {
-    let mut cmd = [0.0; 3];
-    cmd[f.command.index()] = 1.0;
-    (cmd, [f.ego_speed])
+/// The stream fields a world frame offers, by the tensor names a stack's tools read them as.
+pub const FRAME_FIELDS: [&str; 5] = ["bev", "command", "speed", "instruction", "instruction_bow"];
+
+/// A stack reads a stream field that a world frame does not offer.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("the stream has no field `{0}` (a world frame offers bev, command, speed, instruction, instruction_bow)")]
+pub struct UnknownField(pub String);
+
+/// Append stream field `name` of frame `f` to `out`: the one mapping from a world frame to
+/// the tensors a stack reads, used to build training sets ([`dataset`]) and to run a stack
+/// (the runner). `bev` is the 8 × 64 × 64 raster; `command` the one-hot of
+/// [left, straight, right]; `speed` m/s, unscaled (so the planner's kinematic path needs
+/// weights of order 0.5 s × step); `instruction` the token ids as f32;
+/// `instruction_bow` their bag of words ([`externals::BOW_LEN`] values).
+pub fn stream_field(name: &str, f: &Frame, out: &mut Vec<f32>) -> Result<(), UnknownField> {
+    match name {
+        "bev" => out.extend_from_slice(&f.bev),
+        "command" => {
+            let mut cmd = [0.0; 3];
+            cmd[f.command.index()] = 1.0;
+            out.extend_from_slice(&cmd);
+        }
+        "speed" => out.push(f.ego_speed),
+        "instruction" => out.extend(f.instruction.iter().map(|&t| t as f32)),
+        "instruction_bow" => {
+            let start = out.len();
+            out.resize(start + externals::BOW_LEN, 0.0);
+            externals::bag_of_words(&f.instruction, &mut out[start..]);
+        }
+        other => return Err(UnknownField(other.to_string())),
+    }
+    Ok(())
+}
+
+/// Stream field `name` of frame `f` as a new vector (see [`stream_field`]).
+pub fn stream_field_vec(name: &str, f: &Frame) -> Result<Vec<f32>, UnknownField> {
+    let mut v = Vec::new();
+    stream_field(name, f, &mut v)?;
+    Ok(v)
 }
 
 /// The clearance target of a frame (see [`Loss::Clearance`]): per agent and future step its
@@ -495,10 +528,9 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
     let (mut plan, mut det, mut occ, mut prop, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut clear = Vec::new();
     for f in &usable {
-        bev.extend_from_slice(&f.bev);
-        let (c, s) = meta_inputs(f);
-        cmd.extend_from_slice(&c);
-        speed.extend_from_slice(&s);
+        for (name, buf) in [("bev", &mut bev), ("command", &mut cmd), ("speed", &mut speed)] {
+            stream_field(name, f, buf).expect("a world frame offers bev, command and speed");
+        }
         for (x, y) in &f.gt.ego_future {
             plan.push(*x as f32);
             plan.push(*y as f32);

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use drivingagent_runtime::OrtModel;
+use crate::OrtModel;
 use drivingagent_schemas::{DType, LatencyEntry, LatencyTable, load_stack, resolve, to_ron};
 
 pub struct Opts {
@@ -95,10 +95,10 @@ pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
         }
         times.sort_by(f64::total_cmp);
         let median = times[times.len() / 2];
-        eprintln!("  {:<32} {median:>10.4} ms", prof.name);
+        tracing::info!(tool = %prof.name, median_ms = median, "profiled");
         entries.push(LatencyEntry { tool: prof.name.clone(), latency_ms: median, samples: Some(opts.runs as u32) });
     }
-    let version = drivingagent_runtime::onnx::loaded_version().unwrap_or_else(|_| "?".into());
+    let version = crate::onnx::loaded_version().unwrap_or_else(|_| "?".into());
     let table = LatencyTable {
         device: machine(),
         date: today(),

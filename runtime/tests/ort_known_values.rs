@@ -105,7 +105,7 @@ fn a_missing_library_says_which_command_fixes_it() {
 
 #[test]
 fn the_provisioning_script_pins_the_version_the_runtime_looks_for() {
-    let script = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../provision-ort.sh")).unwrap();
+    let script = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/provision-ort.sh")).unwrap();
     let pinned = format!("ORT_VERSION=\"${{ORT_VERSION:-{}}}\"", drivingagent_runtime::onnx::ORT_VERSION);
     assert!(script.contains(&pinned), "script must pin {pinned}");
 }

@@ -10,8 +10,10 @@ pub mod client;
 pub mod direct;
 pub mod ipc;
 pub mod onnx;
+pub mod profile;
 pub mod protocol;
 pub mod supervisor;
+pub mod up;
 pub mod worker;
 
 pub use client::{CallError, CallOutput, Client, ClientSettings, Input, Ticket};

@@ -119,7 +119,7 @@ fn main() -> ExitCode {
         .init();
     match cli.command {
         Command::Validate { paths } => {
-            let report = drivingagent_cli::validate::validate(&paths);
+            let report = drivingagent_schemas::validate::validate(&paths, &drivingagent_nn::OnnxInspector);
             for (file, kind) in &report.ok {
                 println!("ok    {} ({})", file.display(), kind.struct_name());
             }
@@ -129,16 +129,21 @@ fn main() -> ExitCode {
             println!("{} file(s) ok, {} problem(s)", report.ok.len(), report.problems.len());
             if report.problems.is_empty() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
         }
-        Command::Up { stack, ready_timeout } => drivingagent_cli::up::up(&stack, ready_timeout),
-        Command::Worker { stack, tool } => drivingagent_cli::up::worker(&stack, &tool),
+        Command::Up { stack, ready_timeout } => {
+            drivingagent_runtime::up::up(&stack, ready_timeout, &drivingagent_nn::OnnxInspector)
+        }
+        Command::Worker { stack, tool } => drivingagent_runtime::up::worker(&stack, &tool),
         Command::Profile { stack, runs, warmup, out } => {
-            match drivingagent_cli::profile::profile(&drivingagent_cli::profile::Opts {
+            match drivingagent_runtime::profile::profile(&drivingagent_runtime::profile::Opts {
                 stack,
                 runs: runs.max(1),
                 warmup,
                 out,
             }) {
                 Ok((table, path)) => {
+                    for e in &table.entries {
+                        eprintln!("  {:<32} {:>10.4} ms", e.tool, e.latency_ms);
+                    }
                     println!("wrote {} ({} tools, {})", path.display(), table.entries.len(), table.device);
                     ExitCode::SUCCESS
                 }
@@ -177,7 +182,7 @@ fn main() -> ExitCode {
             publish_control,
             idle_s,
         } => {
-            use drivingagent_cli::run::{Mode, RunOpts, Source, run, summary_md};
+            use drivingagent_runner::{Mode, RunOpts, Source, run, summary_md};
             let source = match Source::parse(&source) {
                 Ok(Source::Iceoryx { .. }) => {
                     Source::Iceoryx { idle: std::time::Duration::from_secs_f64(idle_s.max(0.0)) }

@@ -1,17 +1,21 @@
-//! `drivingagent up` (the supervisor) and `drivingagent worker` (one tool's process).
+//! The two process entry points of the runtime, as the `drivingagent` binary runs them:
+//! `up` (the supervisor of a stack, until SIGINT/SIGTERM) and `worker` (one tool's process,
+//! spawned by `up`). They print what a user at the console needs and return the exit code.
 
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use drivingagent_nn::OnnxInspector;
-use drivingagent_runtime::supervisor::{self, Supervisor};
-use drivingagent_runtime::{WorkerSpec, serve};
-use drivingagent_schemas::load_stack;
+use drivingagent_schemas::{ModelInspector, load_stack};
 
-pub fn up(stack_path: &Path, ready_timeout: u64) -> ExitCode {
+use crate::supervisor::{self, Supervisor};
+use crate::{WorkerSpec, serve};
+
+/// Validate the stack (each profile against its model through `inspector`), spawn one worker
+/// per tool, wait up to `ready_timeout` s for them, then supervise until stopped.
+pub fn up(stack_path: &Path, ready_timeout: u64, inspector: &dyn ModelInspector) -> ExitCode {
     supervisor::install_stop_handler();
-    let stack = match load_stack(stack_path, Some(&OnnxInspector)) {
+    let stack = match load_stack(stack_path, Some(inspector)) {
         Ok(s) => s,
         Err(d) => {
             eprintln!("{d}");
@@ -46,6 +50,7 @@ pub fn up(stack_path: &Path, ready_timeout: u64) -> ExitCode {
     if started.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
 }
 
+/// Serve one tool of a stack until SIGTERM or a Stop command (exit code 2 on a bad stack).
 pub fn worker(stack_path: &Path, tool: &str) -> ExitCode {
     supervisor::install_stop_handler();
     let stack = match load_stack(stack_path, None) {

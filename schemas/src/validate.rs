@@ -1,12 +1,12 @@
 //! `drivingagent validate <file|dir>...`: check contract files and report every problem.
+//! Profiles are checked against their models through a [`ModelInspector`] (the binary passes
+//! the ONNX one from `drivingagent-nn`), so this crate stays free of any model format.
 
 use std::path::{Path, PathBuf};
 
-use drivingagent_nn::OnnxInspector;
-use drivingagent_schemas::check::check_profile_model;
-use drivingagent_schemas::{
+use crate::check::{ModelInspector, check_profile_model, load_stack};
+use crate::{
     AgentToolProfile, Blueprint, Diagnostic, Diagnostics, FileKind, LatencyTable, SchedulePlan, detect_kind, load,
-    load_stack,
 };
 
 /// What validation found: the files that passed (with their kind) and every problem.
@@ -33,7 +33,7 @@ fn ron_files(path: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     Ok(())
 }
 
-fn check_file(path: &Path) -> Result<FileKind, Diagnostics> {
+fn check_file(path: &Path, inspector: &dyn ModelInspector) -> Result<FileKind, Diagnostics> {
     let text = std::fs::read_to_string(path).map_err(|e| {
         Diagnostics(vec![Diagnostic {
             file: path.to_path_buf(),
@@ -44,11 +44,11 @@ fn check_file(path: &Path) -> Result<FileKind, Diagnostics> {
     })?;
     let kind = detect_kind(path, &text)?;
     match kind {
-        FileKind::Stack => load_stack(path, Some(&OnnxInspector)).map(drop)?,
+        FileKind::Stack => load_stack(path, Some(inspector)).map(drop)?,
         FileKind::Profile => {
             let p = load::<AgentToolProfile>(path)?;
             let mut found = Diagnostics::default();
-            check_profile_model(&p, &OnnxInspector, &mut found);
+            check_profile_model(&p, inspector, &mut found);
             found.into_result(())?
         }
         FileKind::Blueprint => load::<Blueprint>(path).map(drop)?,
@@ -61,7 +61,7 @@ fn check_file(path: &Path) -> Result<FileKind, Diagnostics> {
 /// Validate files and folders (recursively, `.ron` files). A stack is checked with every file
 /// it names, and each profile against its ONNX model. A problem found twice (a profile on its
 /// own and through its stack) is reported once.
-pub fn validate(paths: &[PathBuf]) -> Report {
+pub fn validate(paths: &[PathBuf], inspector: &dyn ModelInspector) -> Report {
     let mut report = Report::default();
     for root in paths {
         let mut files = Vec::new();
@@ -83,7 +83,7 @@ pub fn validate(paths: &[PathBuf]) -> Report {
             });
         }
         for f in files {
-            match check_file(&f) {
+            match check_file(&f, inspector) {
                 Ok(kind) => report.ok.push((f, kind)),
                 Err(d) => {
                     for p in d.0 {

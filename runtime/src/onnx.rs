@@ -56,7 +56,7 @@ pub fn find_library() -> Result<PathBuf, OrtError> {
     for start in [std::env::current_exe().ok(), std::env::current_dir().ok()].into_iter().flatten() {
         roots.extend(start.ancestors().map(Path::to_path_buf));
     }
-    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../.."));
+    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."));
     find_library_in(std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from), &roots)
 }
 

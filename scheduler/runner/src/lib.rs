@@ -1,0 +1,15 @@
+//! The runner: what glues a stream, a stack and the scheduling agent into a run. The
+//! `drivingagent` binary (`main.rs`, argument parsing only) and the benchmarks both call it.
+//!
+//! - [`source`]: where frames come from (`--source` text → [`Source`]);
+//! - [`workers`]: the supervisor a kernel-mode run starts;
+//! - [`run`]: the run itself — executor, live or replay loop (with the oracle's windows),
+//!   scoring, logs and the summary.
+
+pub mod run;
+pub mod source;
+pub mod workers;
+
+pub use run::{Mode, RunOpts, RunReport, metric, run, summary_md, to_stream};
+pub use source::Source;
+pub use workers::Workers;

@@ -1,0 +1,432 @@
+//! `drivingagent run <stack> --source …`: the scheduling agent over a stream, in theoretical
+//! mode (tools in-process, charged the latency table) or kernel mode (the stack's workers,
+//! measured). Glue between the world's streams and metrics and the scheduler: frames become
+//! [`StreamFrame`]s field by field, control outputs are scored against the frame's ground
+//! truth. The pieces, in the order a run uses them: `executor` (and the supervisor for
+//! kernel mode), `live_loop` or `replay_loop` (which runs the oracle's windows), `Sinks`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use drivingagent_nn::OnnxInspector;
+use drivingagent_scheduler::llm::{Llm, LlmSettings};
+use drivingagent_scheduler::log::{FrameLog, FrameMetric, Summary};
+use drivingagent_scheduler::policy::{AllOn, FixedRate, PlanPolicy, PolicyKind, PolicyStats, ZeroShot};
+use drivingagent_scheduler::{
+    Executor, FrameRecord, Graph, InProcess, Kernel, Scheduler, Settings, StreamFrame, oracle,
+};
+use drivingagent_schemas::{LatencyTable, LoadedStack, load, load_stack};
+use drivingagent_world::Frame;
+use drivingagent_world::frame::FUTURE_STEPS;
+use drivingagent_world::metrics::score_frame;
+use drivingagent_world::stream::FrameSource;
+
+use crate::source::Source;
+use crate::workers::Workers;
+
+/// Fill a stream frame from a world frame, each field as the stack declares it (the values
+/// from [`drivingagent_stack::stream_field`], their count checked against the declared shape).
+pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), String> {
+    out.frame_id = f.index as u64;
+    out.event_time_ns = f.event_time_ns;
+    out.first_of_scene = f.index == 0;
+    out.fields.resize_with(g.stream.len(), Vec::new);
+    for (k, &field) in g.stream.iter().enumerate() {
+        let info = &g.fields[field];
+        let dst = &mut out.fields[k];
+        dst.clear();
+        drivingagent_stack::stream_field(&info.name, f, dst).map_err(|e| e.to_string())?;
+        if dst.len() != info.elements {
+            return Err(format!(
+                "stream field `{}`: the stack declares {:?} ({} values) but the source gives {} values",
+                info.name,
+                info.dims,
+                info.elements,
+                dst.len()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// VAD-protocol L2 and collision at 1/2/3 s of a control output (6 waypoints) on one frame.
+pub fn metric(f: &Frame, control: &[f32]) -> Option<FrameMetric> {
+    if control.len() < 2 * FUTURE_STEPS {
+        return None;
+    }
+    let plan: Vec<(f64, f64)> = control.chunks(2).take(FUTURE_STEPS).map(|c| (c[0] as f64, c[1] as f64)).collect();
+    let s = score_frame(&plan, &f.gt.ego_future, &f.gt.objects_future)?;
+    let mut m = FrameMetric::default();
+    for (h, steps) in [2usize, 4, 6].into_iter().enumerate() {
+        m.l2[h] = s.l2[..steps].iter().sum::<f64>() / steps as f64;
+        m.collision[h] = s.collision[..steps].iter().filter(|&&c| c).count() as f64 / steps as f64;
+    }
+    Some(m)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Tools in-process, charged the latency table; deterministic.
+    Theoretical,
+    /// Through the stack's workers (started here under a supervisor), measured.
+    Kernel,
+}
+
+#[derive(Clone, Debug)]
+pub struct RunOpts {
+    pub stack: PathBuf,
+    pub source: Source,
+    /// Default: the stack file's.
+    pub policy: Option<PolicyKind>,
+    pub fps: Option<f64>,
+    pub mode: Mode,
+    /// Charge this latency table instead of the stack's own.
+    pub latency: Option<PathBuf>,
+    /// Where to write frames.csv, timing.csv and summary.md.
+    pub out: Option<PathBuf>,
+    /// Pace the replay to event time (else as fast as possible).
+    pub realtime: bool,
+    pub llm: Option<LlmSettings>,
+    /// Oracle window (frames).
+    pub oracle_window: usize,
+    pub max_frames: Option<usize>,
+    /// Publish each frame's control output on `da/<stack>/control` (always with an iceoryx
+    /// source).
+    pub publish_control: bool,
+}
+
+impl RunOpts {
+    pub fn new(stack: PathBuf, source: Source) -> RunOpts {
+        RunOpts {
+            stack,
+            source,
+            policy: None,
+            fps: None,
+            mode: Mode::Theoretical,
+            latency: None,
+            out: None,
+            realtime: false,
+            llm: None,
+            oracle_window: 8,
+            max_frames: None,
+            publish_control: false,
+        }
+    }
+}
+
+pub struct RunReport {
+    pub graph: Arc<Graph>,
+    pub summary: Summary,
+    pub policy: PolicyKind,
+    pub policy_stats: PolicyStats,
+    pub fps_requirement: f64,
+    pub mode: Mode,
+    /// Control-path wall latency (ns) and scheduler overhead (ns) per frame.
+    pub control_path_ns: Vec<u64>,
+    pub overhead_ns: Vec<u64>,
+    pub elapsed: Duration,
+    /// Input frames rejected (malformed), each reported on stderr.
+    pub rejected_frames: u64,
+}
+
+pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
+    Ok(match kind {
+        PolicyKind::AllOn => Box::new(AllOn),
+        PolicyKind::FixedRate => Box::new(FixedRate),
+        PolicyKind::ZeroShot => Box::new(ZeroShot::default()),
+        PolicyKind::Llm => {
+            let s = llm.ok_or("policy `llm` needs an endpoint (--llm-endpoint http://HOST:PORT/v1)")?;
+            Box::new(Llm::new(s.clone(), g.tools.iter().map(|t| t.name.clone()).collect()))
+        }
+        PolicyKind::Oracle => Box::new(AllOn), // replaced per window by the oracle's choice
+    })
+}
+
+pub fn load_latency(path: &Path) -> Result<LatencyTable, String> {
+    load::<LatencyTable>(path).map(|l| l.value).map_err(|d| d.to_string())
+}
+
+/// What every frame of a run goes through once the scheduler has stepped: the control
+/// output published (when asked), the summary, the per-frame timings and the logs.
+struct Sinks {
+    control_out: Option<drivingagent_scheduler::io::ControlOutput>,
+    log: Option<FrameLog>,
+    summary: Summary,
+    control_path_ns: Vec<u64>,
+    overhead_ns: Vec<u64>,
+    frames_done: usize,
+}
+
+impl Sinks {
+    fn frame(&mut self, g: &Graph, rec: &FrameRecord, m: Option<&FrameMetric>) -> Result<(), String> {
+        if let Some(c) = &mut self.control_out {
+            c.publish(rec).map_err(|e| e.to_string())?;
+        }
+        self.summary.add(rec, m);
+        self.control_path_ns.push(rec.control_path_ns);
+        self.overhead_ns.push(rec.overhead_ns);
+        if let Some(log) = &mut self.log {
+            log.write(g, rec, m).map_err(|e| e.to_string())?;
+        }
+        self.frames_done += 1;
+        Ok(())
+    }
+}
+
+/// The executor a mode runs tools with; in kernel mode the supervisor (and through it the
+/// workers) is started here and kept alive by the returned [`Workers`].
+fn executor(
+    mode: Mode,
+    stack: &LoadedStack,
+    stack_path: &Path,
+    g: &Arc<Graph>,
+) -> Result<(Box<dyn Executor>, Option<Workers>), String> {
+    Ok(match mode {
+        Mode::Theoretical => (Box::new(InProcess::new(stack, g).map_err(|e| e.to_string())?), None),
+        Mode::Kernel => {
+            let workers = Workers::start(&Workers::drivingagent_exe()?, stack_path)?;
+            let mut k = Kernel::connect(stack, g, Duration::from_micros(200)).map_err(|e| e.to_string())?;
+            k.client.wait_ready(Duration::from_secs(60)).map_err(|e| e.to_string())?;
+            (Box::new(k), Some(workers))
+        }
+    })
+}
+
+fn open_logs(g: &Graph, dir: &Path) -> Result<FrameLog, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("cannot create `{}`: {e}", dir.display()))?;
+    let open = |name: &str| -> Result<Box<dyn std::io::Write>, String> {
+        let p = dir.join(name);
+        let f = std::fs::File::create(&p).map_err(|e| format!("cannot write `{}`: {e}", p.display()))?;
+        Ok(Box::new(std::io::BufWriter::new(f)))
+    };
+    FrameLog::new(g, open("frames.csv")?, open("timing.csv")?).map_err(|e| e.to_string())
+}
+
+/// Run the scheduler over the source; writes the logs when `out` is set.
+pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
+    let stack: LoadedStack = load_stack(&opts.stack, Some(&OnnxInspector)).map_err(|d| d.to_string())?;
+    let latency = opts.latency.as_deref().map(load_latency).transpose()?;
+    let g = Arc::new(Graph::new(&stack, latency.as_ref()).map_err(|e| e.to_string())?);
+    let mut settings = Settings::from_stack(&stack.stack.value.scheduler);
+    if let Some(f) = opts.fps {
+        if !(f.is_finite() && f > 0.0) {
+            return Err(format!("--fps must be > 0, got {f}"));
+        }
+        settings.fps_requirement = f;
+    }
+    let policy_name = match opts.policy {
+        Some(k) => k,
+        None => PolicyKind::from_name(&stack.stack.value.scheduler.policy)?,
+    };
+    let policy = make_policy(policy_name, &g, opts.llm.as_ref())?;
+    if policy_name == PolicyKind::Oracle && opts.mode != Mode::Theoretical {
+        return Err("the oracle runs in theoretical mode only (it forks the scheduler's state)".into());
+    }
+    let live = matches!(opts.source, Source::Iceoryx { .. });
+    if policy_name == PolicyKind::Oracle && live {
+        return Err("the oracle needs ground truth: it cannot run on an iceoryx source".into());
+    }
+    let control_out = if opts.publish_control || live {
+        Some(drivingagent_scheduler::io::ControlOutput::open(&g).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let (mut exec, _workers) = executor(opts.mode, &stack, &opts.stack, &g)?;
+    // The scheduler thread (this one) on its cores, apart from background workers.
+    drivingagent_runtime::worker::pin_to_cores(&stack.stack.value.scheduler.cpu_pin)?;
+    let mut sched = Scheduler::new(g.clone(), settings.clone(), policy);
+    let log = opts.out.as_deref().map(|dir| open_logs(&g, dir)).transpose()?;
+    let mut sinks = Sinks {
+        control_out,
+        log,
+        summary: Summary::new(&g),
+        control_path_ns: Vec::new(),
+        overhead_ns: Vec::new(),
+        frames_done: 0,
+    };
+    let t_start = Instant::now();
+    let mut rejected_frames = 0;
+    match &opts.source {
+        Source::Iceoryx { idle } => {
+            rejected_frames = live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
+        }
+        source => {
+            let mut frames = source.open()?;
+            let window = if policy_name == PolicyKind::Oracle { Some(opts.oracle_window.max(1)) } else { None };
+            replay_loop(&g, &mut sched, exec.as_mut(), &mut sinks, frames.as_mut(), window, opts)?;
+        }
+    }
+    if let Some(log) = &mut sinks.log {
+        log.flush().map_err(|e| e.to_string())?;
+    }
+    let report = RunReport {
+        graph: g.clone(),
+        policy_stats: sched.policy.stats(),
+        summary: sinks.summary,
+        policy: policy_name,
+        fps_requirement: settings.fps_requirement,
+        mode: opts.mode,
+        control_path_ns: sinks.control_path_ns,
+        overhead_ns: sinks.overhead_ns,
+        elapsed: t_start.elapsed(),
+        rejected_frames,
+    };
+    if let Some(dir) = &opts.out {
+        let p = dir.join("summary.md");
+        std::fs::write(&p, summary_md(&report)).map_err(|e| format!("cannot write `{}`: {e}", p.display()))?;
+    }
+    Ok(report)
+}
+
+/// Frames published by another process on `da/<stack>/frames`, until an end-of-stream
+/// sample, `idle` without a frame, or `max_frames`. No ground truth, so no metric. Returns
+/// how many input frames were rejected (each reported on stderr).
+fn live_loop(
+    g: &Graph,
+    sched: &mut Scheduler,
+    exec: &mut dyn Executor,
+    sinks: &mut Sinks,
+    idle: Duration,
+    max_frames: Option<usize>,
+) -> Result<u64, String> {
+    use drivingagent_scheduler::io::{FrameInput, Received};
+    let mut input = FrameInput::open(g).map_err(|e| e.to_string())?;
+    eprintln!("waiting for frames on da/{}/frames (control outputs on da/{}/control)", g.stack, g.stack);
+    let mut rec = sched.record();
+    let mut sf = StreamFrame::default();
+    let mut last = Instant::now();
+    let mut rejected = 0;
+    loop {
+        match input.try_next(g, &mut sf).map_err(|e| e.to_string())? {
+            Some(Received::Frame) => {
+                // The workers read this very sample: name it, do not publish it again.
+                exec.frame_arrived_as(input.last_sequence);
+                sched.step(exec, &sf, &mut rec);
+                sinks.frame(g, &rec, None)?;
+                last = Instant::now();
+                if max_frames.is_some_and(|m| sinks.frames_done >= m) {
+                    break;
+                }
+            }
+            Some(Received::End) => break,
+            Some(Received::Rejected(why)) => {
+                rejected += 1;
+                eprintln!("rejected input: {why}");
+            }
+            None if last.elapsed() > idle => break,
+            None => std::thread::sleep(Duration::from_micros(100)),
+        }
+    }
+    Ok(rejected)
+}
+
+/// Frames of a world, recording or nuScenes source, scored against their ground truth. With
+/// `oracle_window` the oracle first rolls every candidate plan out over each window of that
+/// many frames (on forks of the scheduler) and installs the best before the window is run.
+fn replay_loop(
+    g: &Graph,
+    sched: &mut Scheduler,
+    exec: &mut dyn Executor,
+    sinks: &mut Sinks,
+    source: &mut dyn FrameSource,
+    oracle_window: Option<usize>,
+    opts: &RunOpts,
+) -> Result<(), String> {
+    let window = oracle_window.unwrap_or(1);
+    let cands = if oracle_window.is_some() { oracle::candidates(sched) } else { Vec::new() };
+    let fps_requirement = sched.settings.fps_requirement;
+    let mut rec = sched.record();
+    let mut buf_frames: Vec<Frame> = Vec::with_capacity(window);
+    let mut buf_stream: Vec<StreamFrame> = Vec::with_capacity(window);
+    let mut pace: Option<(Instant, u64)> = None;
+    loop {
+        buf_frames.clear();
+        while buf_frames.len() < window {
+            if opts.max_frames.is_some_and(|m| sinks.frames_done + buf_frames.len() >= m) {
+                break;
+            }
+            match source.next_frame().map_err(|e| e.to_string())? {
+                Some(f) => buf_frames.push(f),
+                None => break,
+            }
+        }
+        if buf_frames.is_empty() {
+            return Ok(());
+        }
+        buf_stream.resize_with(buf_frames.len(), StreamFrame::default);
+        for (f, s) in buf_frames.iter().zip(buf_stream.iter_mut()) {
+            to_stream(g, f, s)?;
+        }
+        if oracle_window.is_some() {
+            let frames = &buf_frames;
+            let best =
+                oracle::choose(sched, exec, &buf_stream[..frames.len()], fps_requirement, &cands, &mut |i, c| {
+                    metric(&frames[i], c)
+                });
+            oracle::install(sched, &cands[best], buf_stream[0].event_time_ns);
+        }
+        for (f, s) in buf_frames.iter().zip(&buf_stream) {
+            if opts.realtime {
+                pace_to_event_time(&mut pace, s);
+            }
+            sched.step(exec, s, &mut rec);
+            let m = metric(f, &rec.control);
+            sinks.frame(g, &rec, m.as_ref())?;
+        }
+    }
+}
+
+/// Sleep until frame `s` is due in event time; a new scene restarts the clock.
+fn pace_to_event_time(pace: &mut Option<(Instant, u64)>, s: &StreamFrame) {
+    match *pace {
+        Some((t0, e0)) if !s.first_of_scene => {
+            let due = t0 + Duration::from_nanos(s.event_time_ns.saturating_sub(e0));
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+        _ => *pace = Some((Instant::now(), s.event_time_ns)),
+    }
+}
+
+/// The run's summary: the paper's appendix table for this run, FPS and its stability, quality.
+pub fn summary_md(r: &RunReport) -> String {
+    let s = &r.summary;
+    let g = &r.graph;
+    let (l2, col) = s.open_loop();
+    let mut md = format!(
+        "Policy `{}`, require {} FPS, {} mode, latency table: {}.\n\n| tool | latency (ms) | invoked | reused | skipped | degraded |\n|---|---|---|---|---|---|\n",
+        r.policy,
+        r.fps_requirement,
+        if r.mode == Mode::Theoretical { "theoretical" } else { "kernel" },
+        g.latency_device
+    );
+    md += &s.tool_rows(g);
+    md += &format!(
+        "\n| total frames | avg FPS | FPS error | σ/μ per frame | σ/μ per {}-frame window | policy calls | plans rejected | fallbacks | failures |\n|---|---|---|---|---|---|---|---|---|\n| {} | {:.3} | {:+.1} % | {:.3} | {:.3} | {} | {} | {} | {} |\n",
+        drivingagent_scheduler::log::WINDOW,
+        s.frames,
+        s.avg_fps(),
+        (s.avg_fps() / r.fps_requirement - 1.0) * 100.0,
+        s.cv_per_frame(),
+        s.cv_windowed(),
+        s.policy_calls,
+        s.plans_rejected,
+        s.fallbacks,
+        s.failures
+    );
+    md += &format!(
+        "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}), collision {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
+        s.metric_frames,
+        l2[0],
+        l2[1],
+        l2[2],
+        l2.iter().sum::<f64>() / 3.0,
+        col[0],
+        col[1],
+        col[2],
+        col.iter().sum::<f64>() / 3.0
+    );
+    md
+}

@@ -1,0 +1,41 @@
+//! The stack's workers for a kernel-mode run: `drivingagent up <stack>` started as a child
+//! process (the supervisor spawns and watches the workers), stopped when dropped.
+
+use std::path::Path;
+
+/// A running supervisor for kernel mode, stopped on drop.
+pub struct Workers {
+    child: std::process::Child,
+}
+
+impl Workers {
+    /// The `drivingagent` executable: this process when it is that binary, else the one beside
+    /// it (a benchmark or test binary in the same target folder).
+    pub fn drivingagent_exe() -> Result<std::path::PathBuf, String> {
+        let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
+        if exe.file_stem().is_some_and(|s| s == "drivingagent") {
+            return Ok(exe);
+        }
+        exe.parent().map(|d| d.join("drivingagent")).ok_or_else(|| "cannot find the drivingagent executable".into())
+    }
+
+    /// Start `drivingagent up <stack>` (`exe` is the drivingagent executable). Readiness is
+    /// the client's to wait for ([`drivingagent_runtime::Client::wait_ready`]).
+    pub fn start(exe: &Path, stack: &Path) -> Result<Workers, String> {
+        let child = std::process::Command::new(exe)
+            .arg("up")
+            .arg(stack)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .map_err(|e| format!("cannot start `{} up`: {e}", exe.display()))?;
+        Ok(Workers { child })
+    }
+}
+
+impl Drop for Workers {
+    fn drop(&mut self) {
+        // SAFETY: signalling our own child process.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let _ = self.child.wait();
+    }
+}
