@@ -34,7 +34,7 @@ trap 'rm -f "$block"' EXIT
   echo "From the report of one run of \`bench/run_all.sh\` ($(meta mode)) on $(meta CPU), $(meta cores) cores, commit $(meta commit), $(meta date): [bench/report/README.md](bench/report/README.md) has every table, the plots and the command behind each figure."
   echo
   if [[ -f "$report/world.md" ]]; then
-    echo "**The reference world's baselines** (val split, VAD-style protocol of this project; L2 in m, collision in %):"
+    echo "**The reference world's baselines** (val split, VAD protocol; L2 in m, collision in %, under VAD's collision rule and the exact-geometry rule):"
     echo
     table_after "$report/world.md" "### Open loop, VAD"
     echo

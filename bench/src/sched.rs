@@ -78,17 +78,18 @@ pub fn bench(opts: &Opts) -> Result<()> {
             reports.push((p.to_string(), f, r));
         }
     }
-    md += "### Speed–accuracy (the paper's Figure 3 and Table 3)\n\n| policy | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 1/2/3 s (m) | L2 avg | Col 1/2/3 s (%) | Col avg | policy calls |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "### Speed–accuracy (the paper's Figure 3 and Table 3)\n\n| policy | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 1/2/3 s (m) | L2 avg | Col 1/2/3 s (%) | Col avg | Col avg, exact rule | policy calls |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     let mut csv = String::from(
-        "policy,require_fps,frames,avg_fps,fps_error,cv_frame,cv_window,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,policy_calls\n",
+        "policy,require_fps,frames,avg_fps,fps_error,cv_frame,cv_window,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,col_exact_avg,policy_calls\n",
     );
     for (p, f, r) in &reports {
         let s = &r.summary;
         let (l2, col) = s.open_loop();
         let (l2a, cola) = (l2.iter().sum::<f64>() / 3.0, col.iter().sum::<f64>() / 3.0);
+        let exacta = s.collision_exact().iter().sum::<f64>() / 3.0;
         let err = s.avg_fps() / f - 1.0;
         md += &format!(
-            "| {p} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {l2a:.3} | {:.3} / {:.3} / {:.3} | {cola:.3} | {} |\n",
+            "| {p} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {l2a:.3} | {:.3} / {:.3} / {:.3} | {cola:.3} | {exacta:.3} | {} |\n",
             s.avg_fps(),
             err * 100.0,
             s.cv_per_frame(),
@@ -102,7 +103,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             s.policy_calls
         );
         csv += &format!(
-            "{p},{f},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{:.4},{:.4},{:.4},{cola:.4},{}\n",
+            "{p},{f},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{:.4},{:.4},{:.4},{cola:.4},{exacta:.4},{}\n",
             s.frames,
             s.avg_fps(),
             err,

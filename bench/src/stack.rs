@@ -227,8 +227,11 @@ fn write(
         "Command: `drivingagent-bench stack{}`. Stacks A (dense: backbone → detection, occupancy → planner) and B (light: backbone → perception → planner) are each trained as one graph on {n_train} `train` scenes, split into one ONNX model per tool, and run through ONNX Runtime on {n_val} `val` scenes. Stack A: {a_report}. Stack B: {b_report}.\n\n",
         if opts.quick { " --quick" } else { "" }
     );
-    md += "Open loop, VAD protocol (L2 in m, collision in %):\n\n| configuration | frames | L2 1 s | L2 2 s | L2 3 s | L2 avg | Col 1 s | Col 2 s | Col 3 s | Col avg |\n|---|---|---|---|---|---|---|---|---|---|\n";
-    let mut csv = String::from("configuration,frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg\n");
+    md += &format!(
+        "Open loop, VAD protocol (L2 in m, collision in %; *Col* under VAD's collision rule, its reference code bit for bit, and under the exact-geometry rule):\n\n| configuration {}|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        crate::stats::OPEN_LOOP_MD_HEADER
+    );
+    let mut csv = format!("configuration,{}\n", crate::stats::OPEN_LOOP_CSV_HEADER);
     for (name, a) in acc {
         let r = a.result(Protocol::Vad);
         md += &crate::stats::open_loop_md_row(name, &r);
@@ -247,7 +250,7 @@ fn write(
             y.collision_avg() * 100.0
         );
     }
-    md += "\nPaired differences, per frame (same frames, same ground truth), with 95 % intervals from a bootstrap over whole `val` scenes (2000 resamples); *shown* = the interval excludes zero:\n\n| comparison | frames | ΔL2 avg (m) | 95 % interval | shown | ΔCol avg (pp) | 95 % interval | shown |\n|---|---|---|---|---|---|---|---|\n";
+    md += "\nPaired differences (collision under VAD's rule), per frame (same frames, same ground truth), with 95 % intervals from a bootstrap over whole `val` scenes (2000 resamples); *shown* = the interval excludes zero:\n\n| comparison | frames | ΔL2 avg (m) | 95 % interval | shown | ΔCol avg (pp) | 95 % interval | shown |\n|---|---|---|---|---|---|---|---|\n";
     let mut diff_csv = String::from("comparison,frames,dl2,dl2_lo,dl2_hi,dcol_pp,dcol_lo,dcol_hi\n");
     let mut comparisons: Vec<(String, usize, bool)> = vec![("B − A (both fresh)".into(), 1, false)];
     for (j, (name, _)) in acc.iter().enumerate().skip(2) {

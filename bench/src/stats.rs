@@ -59,11 +59,15 @@ pub fn human_bytes(b: usize) -> String {
     }
 }
 
+/// The header of [`open_loop_md_row`]'s table, after the label column.
+pub const OPEN_LOOP_MD_HEADER: &str = "| frames | L2 1 s | L2 2 s | L2 3 s | L2 avg | Col 1 s | Col 2 s | Col 3 s | Col avg | Col 1/2/3 s, exact rule | Col avg, exact |\n";
+
 /// A Markdown table row of an open-loop result: frames, L2 at 1/2/3 s and average (m),
-/// collision at 1/2/3 s and average (%).
+/// collision at 1/2/3 s and average (%) under VAD's collision rule, then under the exact rule.
 pub fn open_loop_md_row(label: &str, r: &drivingagent_world::OpenLoop) -> String {
+    let exact_avg = r.collision_exact.iter().sum::<f64>() / 3.0;
     format!(
-        "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+        "| {label} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {:.3} |\n",
         r.frames,
         r.l2[0],
         r.l2[1],
@@ -72,14 +76,22 @@ pub fn open_loop_md_row(label: &str, r: &drivingagent_world::OpenLoop) -> String
         r.collision[0] * 100.0,
         r.collision[1] * 100.0,
         r.collision[2] * 100.0,
-        r.collision_avg() * 100.0
+        r.collision_avg() * 100.0,
+        r.collision_exact[0] * 100.0,
+        r.collision_exact[1] * 100.0,
+        r.collision_exact[2] * 100.0,
+        exact_avg * 100.0
     )
 }
+
+/// The CSV header of [`open_loop_csv_fields`].
+pub const OPEN_LOOP_CSV_HEADER: &str =
+    "frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,col_exact_1s,col_exact_2s,col_exact_3s";
 
 /// The same result as CSV fields (collision as a fraction), without a trailing newline.
 pub fn open_loop_csv_fields(r: &drivingagent_world::OpenLoop) -> String {
     format!(
-        "{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{}",
         r.frames,
         r.l2[0],
         r.l2[1],
@@ -88,7 +100,10 @@ pub fn open_loop_csv_fields(r: &drivingagent_world::OpenLoop) -> String {
         r.collision[0],
         r.collision[1],
         r.collision[2],
-        r.collision_avg()
+        r.collision_avg(),
+        r.collision_exact[0],
+        r.collision_exact[1],
+        r.collision_exact[2]
     )
 }
 
@@ -168,6 +183,7 @@ mod tests {
             let s = FrameScore {
                 l2: std::array::from_fn(|t| (k * 6 + t) as f64 * 0.1),
                 collision: std::array::from_fn(|t| (k + t) % 3 == 0),
+                collision_exact: std::array::from_fn(|t| (k + t) % 4 == 0),
             };
             let (a, b) = frame_vad(&s);
             l2 += a / 7.0;

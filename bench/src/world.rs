@@ -76,12 +76,13 @@ pub fn run(opts: &Opts) -> Result<()> {
         fast as f64 / frames as f64 * 100.0,
         hazard_frames
     );
-    let mut csv = String::from("planner,protocol,frames,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg\n");
+    let mut csv = format!("planner,protocol,{}\n", crate::stats::OPEN_LOOP_CSV_HEADER);
     for (protocol, name) in
         [(Protocol::Vad, "VAD / ST-P3 (prefix average)"), (Protocol::UniAd, "UniAD (value at the step)")]
     {
         md += &format!(
-            "### Open loop, {name}\n\nL2 in metres, collision in % of steps; frames with 6 valid future steps only.\n\n| planner | frames | L2 1 s | L2 2 s | L2 3 s | L2 avg | Col 1 s | Col 2 s | Col 3 s | Col avg |\n|---|---|---|---|---|---|---|---|---|---|\n"
+            "### Open loop, {name}\n\nL2 in metres, collision in % of steps; frames with 6 valid future steps only. *Col* is VAD's collision rule (its reference code bit for bit: boxes rounded to the 0.5 m grid and painted with OpenCV's `fillPoly`, a fixed 8 × 4-cell ego block); *exact rule* is box geometry on cell centres without rounding.\n\n| planner {}|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+            crate::stats::OPEN_LOOP_MD_HEADER
         );
         for (label, a) in &acc {
             let r = a.result(protocol);
@@ -90,10 +91,16 @@ pub fn run(opts: &Opts) -> Result<()> {
         }
         md += "\n";
     }
-    md += "Long-tail frames only (VAD protocol):\n\n| planner | frames | L2 avg | Col avg |\n|---|---|---|---|\n";
+    md += "Long-tail frames only (VAD protocol):\n\n| planner | frames | L2 avg | Col avg | Col avg, exact |\n|---|---|---|---|---|\n";
     for (label, a) in &long_tail {
         let r = a.result(Protocol::Vad);
-        md += &format!("| {label} | {} | {:.3} | {:.3} |\n", r.frames, r.l2_avg(), r.collision_avg() * 100.0);
+        md += &format!(
+            "| {label} | {} | {:.3} | {:.3} | {:.3} |\n",
+            r.frames,
+            r.l2_avg(),
+            r.collision_avg() * 100.0,
+            r.collision_exact.iter().sum::<f64>() / 3.0 * 100.0
+        );
     }
     md += "\n### Closed loop (Bench2Drive driving score)\n\nThe expert's own rollout defines each route (90 % of its distance), so the expert scores 100 by construction and is not listed.\n\n| planner | routes | driving score | success rate % | collisions (ped / veh / static) | red lights | yields | timeouts |\n|---|---|---|---|---|---|---|---|\n";
     for (label, routes) in &closed {

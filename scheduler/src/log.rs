@@ -21,9 +21,12 @@ pub const WINDOW: usize = crate::fps::FPS_WINDOW;
 /// Per-frame open-loop quality, filled by whoever knows the ground truth.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct FrameMetric {
-    /// L2 (m) at 1, 2, 3 s and collision (0/1) at 1, 2, 3 s, VAD protocol.
+    /// L2 (m) at 1, 2, 3 s and the collision rate of the steps up to 1, 2, 3 s (VAD protocol:
+    /// prefix means), `collision` under VAD's own collision rule, `collision_exact` under the
+    /// exact-geometry rule (see `drivingagent_world::metrics`).
     pub l2: [f64; 3],
     pub collision: [f64; 3],
+    pub collision_exact: [f64; 3],
 }
 
 pub struct FrameLog {
@@ -63,6 +66,9 @@ impl FrameLog {
             "col_1s",
             "col_2s",
             "col_3s",
+            "col_exact_1s",
+            "col_exact_2s",
+            "col_exact_3s",
             "control",
         ]);
         frames.write_record(&header)?;
@@ -99,12 +105,12 @@ impl FrameLog {
         }
         match metric {
             Some(m) => {
-                for v in m.l2.iter().chain(&m.collision) {
+                for v in m.l2.iter().chain(&m.collision).chain(&m.collision_exact) {
                     put(w, b, format_args!("{v:.4}"))?;
                 }
             }
             None => {
-                for _ in 0..6 {
+                for _ in 0..9 {
                     w.write_field("")?;
                 }
             }
@@ -151,6 +157,7 @@ pub struct Summary {
     pub metric_frames: u64,
     pub l2: [f64; 3],
     pub collision: [f64; 3],
+    pub collision_exact: [f64; 3],
 }
 
 /// Mean and σ/μ of a list of values.
@@ -200,6 +207,7 @@ impl Summary {
             for k in 0..3 {
                 self.l2[k] += m.l2[k];
                 self.collision[k] += m.collision[k];
+                self.collision_exact[k] += m.collision_exact[k];
             }
         }
     }
@@ -228,10 +236,16 @@ impl Summary {
         cv(&fps).1
     }
 
-    /// Mean L2 (m) and collision rate (%) at 1/2/3 s over the frames with a metric.
+    /// Mean L2 (m) and collision rate (%, VAD's rule) at 1/2/3 s over the frames with a metric.
     pub fn open_loop(&self) -> ([f64; 3], [f64; 3]) {
         let n = self.metric_frames.max(1) as f64;
         (self.l2.map(|v| v / n), self.collision.map(|v| v / n * 100.0))
+    }
+
+    /// Mean collision rate (%) at 1/2/3 s under the exact-geometry rule.
+    pub fn collision_exact(&self) -> [f64; 3] {
+        let n = self.metric_frames.max(1) as f64;
+        self.collision_exact.map(|v| v / n * 100.0)
     }
 
     /// The paper's appendix table for this run, as Markdown rows: tool, latency, invocations.

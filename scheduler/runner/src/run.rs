@@ -50,7 +50,8 @@ pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), Stri
     Ok(())
 }
 
-/// VAD-protocol L2 and collision at 1/2/3 s of a control output (6 waypoints) on one frame.
+/// VAD-protocol L2 and collision at 1/2/3 s of a control output (6 waypoints) on one frame,
+/// collisions under VAD's own rule and under the exact one.
 pub fn metric(f: &Frame, control: &[f32]) -> Option<FrameMetric> {
     if control.len() < 2 * FUTURE_STEPS {
         return None;
@@ -61,6 +62,7 @@ pub fn metric(f: &Frame, control: &[f32]) -> Option<FrameMetric> {
     for (h, steps) in [2usize, 4, 6].into_iter().enumerate() {
         m.l2[h] = s.l2[..steps].iter().sum::<f64>() / steps as f64;
         m.collision[h] = s.collision[..steps].iter().filter(|&&c| c).count() as f64 / steps as f64;
+        m.collision_exact[h] = s.collision_exact[..steps].iter().filter(|&&c| c).count() as f64 / steps as f64;
     }
     Some(m)
 }
@@ -416,8 +418,9 @@ pub fn summary_md(r: &RunReport) -> String {
         s.fallbacks,
         s.failures
     );
+    let exact = s.collision_exact();
     md += &format!(
-        "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}), collision {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
+        "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}); collision, VAD's rule, {:.3} / {:.3} / {:.3} % (avg {:.3}); collision, exact rule, {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
         s.metric_frames,
         l2[0],
         l2[1],
@@ -426,7 +429,11 @@ pub fn summary_md(r: &RunReport) -> String {
         col[0],
         col[1],
         col[2],
-        col.iter().sum::<f64>() / 3.0
+        col.iter().sum::<f64>() / 3.0,
+        exact[0],
+        exact[1],
+        exact[2],
+        exact.iter().sum::<f64>() / 3.0
     );
     md
 }

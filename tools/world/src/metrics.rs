@@ -1,13 +1,21 @@
 //! The benchmarks' metrics, as their protocols define them.
 //!
 //! **Open loop (VAD / ST-P3 protocol).** 6 future steps at 0.5 s. L2 at 1/2/3 s is the mean of
-//! the per-step Euclidean errors over the first 2/4/6 steps (a prefix average). A step collides
-//! when the ego box (width 1.85 m, length 4.084 m, shifted 0.5 m forward, heading ignored),
-//! rasterised at the planned waypoint on a 200 × 200 grid of 0.5 m cells over [−50, 50) m, covers
-//! any cell occupied by a vehicle or pedestrian box at that step; collision at 1/2/3 s is the
-//! fraction of colliding steps in the prefix. Steps where the ground-truth trajectory itself
-//! collides are zeroed but stay in the denominator. Only frames with 6 valid future steps count.
-//! The **UniAD variant** takes the value at the step instead of the prefix average.
+//! the per-step Euclidean errors over the first 2/4/6 steps (a prefix average). Collision at
+//! 1/2/3 s is the fraction of colliding steps in the prefix; steps where the ground-truth
+//! trajectory itself collides are zeroed but stay in the denominator; only frames with 6 valid
+//! future steps count. The **UniAD variant** takes the value at the step instead of the prefix
+//! average. Whether a step collides is decided by one of two rules ([`CollisionRule`]):
+//!
+//! - **VAD** ([`crate::vad`]): VAD's reference code bit for bit — boxes rounded to its 0.5 m
+//!   grid and painted with OpenCV's `fillPoly` (edges included), a fixed 8 × 4-cell ego block
+//!   translated with truncation, float32 waypoints, footprint cells clipped onto the grid's
+//!   border. This is the figure that can be put beside VAD's tables.
+//! - **exact**: the ego box (width 1.85 m, length 4.084 m, shifted 0.5 m forward, heading
+//!   ignored) at the planned waypoint covers the centre of a 0.5 m cell of
+//!   [−50, 50) m whose centre lies inside a vehicle or pedestrian box at that step; cells
+//!   outside the grid do not count. Geometry without rounding, kept as the project's second
+//!   protocol (it does not grow boxes by half a cell, so it counts fewer near misses).
 //!
 //! **Closed loop (Bench2Drive).** Driving score = route completion × the product of the
 //! infraction penalties (pedestrian collision 0.5, vehicle 0.6, static/layout 0.65, red light 0.7,
@@ -17,6 +25,7 @@
 
 use crate::frame::{FUTURE_STEPS, FutureBox};
 use crate::sim::{Class, EGO_LENGTH, EGO_WIDTH};
+use crate::vad::VadOccupancy;
 
 pub const GRID: usize = 200;
 pub const GRID_RES: f64 = 0.5;
@@ -41,7 +50,7 @@ fn rect_cells(x0: f64, x1: f64, y0: f64, y1: f64) -> impl Iterator<Item = (usize
     (i0 as i64..=i1).flat_map(move |i| (j0 as i64..=j1).map(move |j| (i as usize, j as usize)))
 }
 
-/// Occupancy of vehicle and pedestrian boxes (cell centres inside a box).
+/// Occupancy of vehicle and pedestrian boxes under the exact rule (cell centres inside a box).
 pub struct Occupancy(Vec<bool>);
 
 impl Occupancy {
@@ -70,11 +79,33 @@ impl Occupancy {
     }
 }
 
-/// Per-step L2 errors and collision flags of one frame, GT collisions already zeroed.
+/// Which rule decides that the ego collides at a step (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CollisionRule {
+    /// VAD's reference code, bit for bit ([`crate::vad`]).
+    Vad,
+    /// Exact box geometry on cell centres.
+    Exact,
+}
+
+/// Per-step L2 errors and collision flags of one frame under both rules, GT collisions
+/// already zeroed.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FrameScore {
     pub l2: [f64; FUTURE_STEPS],
+    /// [`CollisionRule::Vad`].
     pub collision: [bool; FUTURE_STEPS],
+    /// [`CollisionRule::Exact`].
+    pub collision_exact: [bool; FUTURE_STEPS],
+}
+
+impl FrameScore {
+    pub fn collisions(&self, rule: CollisionRule) -> &[bool; FUTURE_STEPS] {
+        match rule {
+            CollisionRule::Vad => &self.collision,
+            CollisionRule::Exact => &self.collision_exact,
+        }
+    }
 }
 
 /// Score one frame; `None` when it does not count (fewer than 6 GT or planned steps).
@@ -84,21 +115,25 @@ pub fn score_frame(plan: &[(f64, f64)], gt: &[(f64, f64)], objects: &[Vec<Future
     }
     let mut l2 = [0.0; FUTURE_STEPS];
     let mut collision = [false; FUTURE_STEPS];
+    let mut collision_exact = [false; FUTURE_STEPS];
     for t in 0..FUTURE_STEPS {
         l2[t] = (plan[t].0 - gt[t].0).hypot(plan[t].1 - gt[t].1);
         let occ = Occupancy::of(&objects[t]);
-        let gt_collides = occ.ego_collides(gt[t].0, gt[t].1);
-        collision[t] = !gt_collides && occ.ego_collides(plan[t].0, plan[t].1);
+        collision_exact[t] = !occ.ego_collides(gt[t].0, gt[t].1) && occ.ego_collides(plan[t].0, plan[t].1);
+        let vad = VadOccupancy::of(&objects[t]);
+        collision[t] = !vad.ego_collides(gt[t].0, gt[t].1) && vad.ego_collides(plan[t].0, plan[t].1);
     }
-    Some(FrameScore { l2, collision })
+    Some(FrameScore { l2, collision, collision_exact })
 }
 
-/// L2 (m) and collision rate at 1, 2 and 3 s.
+/// L2 (m) and collision rate at 1, 2 and 3 s (`collision` under the VAD rule,
+/// `collision_exact` under the exact one).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct OpenLoop {
     pub frames: usize,
     pub l2: [f64; 3],
     pub collision: [f64; 3],
+    pub collision_exact: [f64; 3],
 }
 
 impl OpenLoop {
@@ -136,22 +171,23 @@ impl OpenLoopAccumulator {
         if n == 0 {
             return out;
         }
+        let rate = |flags: &[bool; FUTURE_STEPS], steps: usize| match protocol {
+            Protocol::Vad => flags[..steps].iter().filter(|c| **c).count() as f64 / steps as f64,
+            Protocol::UniAd => flags[steps - 1] as u8 as f64,
+        };
         for (h, steps) in [2usize, 4, 6].into_iter().enumerate() {
-            let (mut l2, mut col) = (0.0, 0.0);
+            let (mut l2, mut col, mut exact) = (0.0, 0.0, 0.0);
             for s in &self.scores {
-                match protocol {
-                    Protocol::Vad => {
-                        l2 += s.l2[..steps].iter().sum::<f64>() / steps as f64;
-                        col += s.collision[..steps].iter().filter(|c| **c).count() as f64 / steps as f64;
-                    }
-                    Protocol::UniAd => {
-                        l2 += s.l2[steps - 1];
-                        col += s.collision[steps - 1] as u8 as f64;
-                    }
-                }
+                l2 += match protocol {
+                    Protocol::Vad => s.l2[..steps].iter().sum::<f64>() / steps as f64,
+                    Protocol::UniAd => s.l2[steps - 1],
+                };
+                col += rate(&s.collision, steps);
+                exact += rate(&s.collision_exact, steps);
             }
             out.l2[h] = l2 / n as f64;
             out.collision[h] = col / n as f64;
+            out.collision_exact[h] = exact / n as f64;
         }
         out
     }
@@ -266,21 +302,28 @@ mod tests {
         let mut objects: Vec<Vec<FutureBox>> = vec![vec![]; 6];
         objects[1] = vec![ped(4.75, 0.75)];
         let s = score_frame(&plan, &gt, &objects).unwrap();
-        assert!(!s.collision[1], "steps where the GT collides are zeroed");
+        assert!(!s.collision_exact[1], "steps where the GT collides are zeroed");
+        assert!(!s.collision[1], "(the VAD rule agrees here)");
 
         // A pedestrian on the cell centred (10.75, 1.25) at step index 4: the plan there is at
         // y = 0.5, its box reaches y = 1.425 ≥ 1.25 (collision); the GT box reaches 0.925 (none).
         let mut objects: Vec<Vec<FutureBox>> = vec![vec![]; 6];
         objects[4] = vec![ped(10.75, 1.25)];
         let s = score_frame(&plan, &gt, &objects).unwrap();
-        assert_eq!(s.collision, [false, false, false, false, true, false]);
+        assert_eq!(s.collision_exact, [false, false, false, false, true, false]);
+        // Under VAD's rule the GT's ego block (columns 98..=101, y from 1.0 down to −0.5: a
+        // half-cell offset to the left) already reaches the painted cells at y 1.0 and 1.5
+        // (rows 78–79, columns 97–98), so the step is zeroed.
+        assert_eq!(s.collision, [false; 6]);
         for t in 0..6 {
             assert!((s.l2[t] - 0.1 * (t + 1) as f64).abs() < 1e-12);
         }
 
+        // The reductions, on the exact rule's flags.
+        let s = FrameScore { collision: s.collision_exact, ..s };
         let mut acc = OpenLoopAccumulator::default();
         acc.add(s);
-        acc.add(FrameScore { l2: [0.0; 6], collision: [false; 6] });
+        acc.add(FrameScore { l2: [0.0; 6], collision: [false; 6], collision_exact: [false; 6] });
         let vad = acc.result(Protocol::Vad);
         assert_eq!(vad.frames, 2);
         // L2@1s: frame 1 mean(0.1, 0.2) = 0.15, frame 2: 0 → 0.075.
