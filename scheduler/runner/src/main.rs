@@ -101,12 +101,31 @@ enum Command {
         #[arg(long, default_value_t = 10.0)]
         idle_s: f64,
     },
+    /// Write world scenes as a nuScenes dataset that the official devkit loads unchanged:
+    /// `NuScenes(version="v1.0-drivingagent", dataroot=OUT)`.
+    ExportNuscenes {
+        /// The world split.
+        #[arg(long, value_enum, default_value_t = SplitArg::Val)]
+        split: SplitArg,
+        /// Scenes A..B of the split (default: all).
+        #[arg(long)]
+        scenes: Option<String>,
+        /// The dataroot to write (tables under OUT/v1.0-drivingagent/).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
         /// Print only the ONNX Runtime version.
         #[arg(long)]
         ort_version: bool,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SplitArg {
+    Train,
+    Val,
 }
 
 fn main() -> ExitCode {
@@ -217,6 +236,49 @@ fn main() -> ExitCode {
                 }
                 Err(e) => {
                     eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::ExportNuscenes { split, scenes, out } => {
+            let split = match split {
+                SplitArg::Train => drivingagent_world::scene::Split::Train,
+                SplitArg::Val => drivingagent_world::scene::Split::Val,
+            };
+            let spec = format!(
+                "world:{}{}",
+                if matches!(split, drivingagent_world::scene::Split::Train) { "train" } else { "val" },
+                scenes.map(|r| format!(":{r}")).unwrap_or_default()
+            );
+            let range = match drivingagent_runner::Source::parse(&spec) {
+                Ok(drivingagent_runner::Source::World { scenes, .. })
+                    if scenes.end <= split.scenes() && scenes.start < scenes.end =>
+                {
+                    scenes
+                }
+                Ok(_) => {
+                    eprintln!("error: --scenes must be A..B with A < B <= {}", split.scenes());
+                    return ExitCode::from(2);
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            let specs: Vec<_> = range.map(|i| drivingagent_world::scene::scene(split, i)).collect();
+            match drivingagent_world::nuscenes::write_dataset(&out, &specs) {
+                Ok(tables) => {
+                    println!(
+                        "wrote {} scene(s) to {} (load with NuScenes(version=\"{}\", dataroot=\"{}\"))",
+                        specs.len(),
+                        tables.display(),
+                        drivingagent_world::nuscenes::VERSION,
+                        out.display()
+                    );
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: cannot write `{}`: {e}", out.display());
                     ExitCode::FAILURE
                 }
             }

@@ -2,6 +2,16 @@
 
 use nalgebra::{Rotation2, Vector2};
 
+/// `a` in (−π, π]; an angle already there is returned unchanged (bit for bit).
+pub fn wrap_angle(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if a > -PI && a <= PI {
+        return a;
+    }
+    let r = a.rem_euclid(TAU);
+    if r > PI { r - TAU } else { r }
+}
+
 /// A planar pose: position (m) and heading (rad, counter-clockwise from +x).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Pose {
@@ -71,10 +81,11 @@ impl Box2 {
         u.abs() <= self.length / 2.0 && v.abs() <= self.width / 2.0
     }
 
-    /// The same box seen from `frame` (its centre and heading in that frame).
+    /// The same box seen from `frame` (its centre and heading in that frame, the heading in
+    /// (−π, π]).
     pub fn in_frame(&self, frame: &Pose) -> Box2 {
         let (x, y) = frame.to_local(self.x, self.y);
-        Box2 { x, y, yaw: self.yaw - frame.yaw, ..*self }
+        Box2 { x, y, yaw: wrap_angle(self.yaw - frame.yaw), ..*self }
     }
 }
 

@@ -1,9 +1,8 @@
-//! Streams: recordings replay byte-identically; nuScenes tables load to the same ground truth;
-//! bad input names the file and the token.
+//! Streams: recordings replay byte-identically; bad input names the file; closed loop scores
+//! (nuScenes: `nuscenes.rs` and `nuscenes_devkit.rs`).
 
 use drivingagent_world::closed::run_closed_loop;
 use drivingagent_world::metrics::closed_loop_summary;
-use drivingagent_world::nuscenes::{NuScenesSource, write_fixture};
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::stream::{FrameSource, RecordedSource, StreamError, WorldSource, encode, record};
 use drivingagent_world::{Frame, scene_frames};
@@ -55,75 +54,6 @@ fn a_truncated_recording_reports_the_last_whole_frame_and_replays_up_to_it() {
     assert!(src.next_frame().unwrap().is_none());
     std::fs::write(&path, b"not a recording").unwrap();
     assert!(matches!(RecordedSource::open(&path), Err(StreamError::BadMagic { .. })));
-}
-
-#[test]
-fn nuscenes_tables_give_the_same_ground_truth_as_the_world() {
-    let dir = tempfile::tempdir().unwrap();
-    let specs: Vec<_> = (0..3).map(|i| scene(Split::Val, i)).collect();
-    write_fixture(dir.path(), &specs).unwrap();
-    let loaded = drain(&mut NuScenesSource::open(dir.path()).unwrap());
-    assert_eq!(loaded.len(), 120);
-    let world: Vec<Frame> = specs.iter().flat_map(scene_frames).collect();
-    for (a, b) in loaded.iter().zip(&world) {
-        assert_eq!(a.scene, b.scene);
-        assert_eq!(a.gt.ego_future.len(), b.gt.ego_future.len());
-        for (p, q) in a.gt.ego_future.iter().zip(&b.gt.ego_future) {
-            assert!((p.0 - q.0).abs() < 1e-6 && (p.1 - q.1).abs() < 1e-6, "{p:?} vs {q:?}");
-        }
-        let count = |f: &Frame| f.gt.objects_future.iter().map(Vec::len).sum::<usize>();
-        assert_eq!(count(a), count(b));
-    }
-    // Annotated objects are drawn into the BEV's object channels.
-    assert!(loaded.iter().any(|f| f.bev.iter().any(|v| *v > 0.5)));
-}
-
-fn edit_table(dir: &std::path::Path, table: &str, f: impl FnOnce(&mut serde_json::Value)) {
-    let p = dir.join(format!("{table}.json"));
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    f(&mut v);
-    std::fs::write(p, serde_json::to_string(&v).unwrap()).unwrap();
-}
-
-#[test]
-fn bad_nuscenes_input_names_the_file_and_the_token() {
-    let fixture = || {
-        let dir = tempfile::tempdir().unwrap();
-        write_fixture(dir.path(), &[scene(Split::Val, 0)]).unwrap();
-        dir
-    };
-    let open_err = |d: &tempfile::TempDir| NuScenesSource::open(d.path()).err().expect("must fail").to_string();
-
-    let d = fixture();
-    std::fs::remove_file(d.path().join("ego_pose.json")).unwrap();
-    let e = open_err(&d);
-    assert!(e.contains("missing table `ego_pose.json`"), "{e}");
-
-    let d = fixture();
-    edit_table(d.path(), "sample_annotation", |v| v[0]["instance_token"] = "no-such-instance".into());
-    let e = open_err(&d);
-    assert!(
-        e.contains("dangling token `no-such-instance` (sample_annotation `ann-0-0-0`.instance_token)")
-            && e.contains("instance.json"),
-        "{e}"
-    );
-
-    let d = fixture();
-    edit_table(d.path(), "sample", |v| {
-        v[3].as_object_mut().unwrap().remove("timestamp");
-    });
-    let e = open_err(&d);
-    assert!(e.contains("`sample.json`: record `s0-3` has no field `timestamp`"), "{e}");
-
-    let d = fixture();
-    edit_table(d.path(), "ego_pose", |v| v[2]["rotation"] = serde_json::json!([1.0, 0.0]));
-    let e = open_err(&d);
-    assert!(e.contains("`ego_pose.json`: record `pose-0-2`: field `rotation` must be an array of 4 numbers"), "{e}");
-
-    let d = fixture();
-    std::fs::write(d.path().join("category.json"), "{ not json").unwrap();
-    let e = open_err(&d);
-    assert!(e.contains("category.json`: not valid JSON"), "{e}");
 }
 
 #[test]
