@@ -1,6 +1,7 @@
 //! `drivingagent-bench`: the benchmark programs behind `bench/run_all.sh`. Each subcommand
 //! writes its report section (Markdown + SVG) into `--out` and its raw data into `--data`.
 
+mod closed;
 mod fanout;
 mod idle;
 mod monolith;

@@ -71,10 +71,8 @@ pub fn choose(
     score: &mut dyn FnMut(usize, &[f32]) -> Option<FrameMetric>,
 ) -> usize {
     let mut rec: FrameRecord = sched.record();
-    let mut best: Option<(bool, f64, f64, usize)> = None; // (meets, cost, fps, index)
-    for (ci, actions) in cands.iter().enumerate() {
-        let Some(mut f) = sched.fork() else { return 0 };
-        install(&mut f, actions, window.first().map_or(0, |w| w.event_time_ns));
+    let now_ns = window.first().map_or(0, |w| w.event_time_ns);
+    choose_by(sched, exec, now_ns, fps_requirement, cands, &mut |f, exec| {
         let (mut total_ms, mut total_cost, mut n) = (0.0, 0.0, 0usize);
         for (i, frame) in window.iter().enumerate() {
             f.step(exec, frame, &mut rec);
@@ -84,8 +82,39 @@ pub fn choose(
                 n += 1;
             }
         }
-        let fps = if total_ms > 0.0 { window.len() as f64 * 1000.0 / total_ms } else { f64::INFINITY };
-        let c = if n > 0 { total_cost / n as f64 } else { 0.0 };
+        Rollout { frames: window.len(), total_ms, cost: if n > 0 { total_cost / n as f64 } else { 0.0 } }
+    })
+}
+
+/// What rolling one candidate out over a window gave.
+#[derive(Clone, Copy, Debug)]
+pub struct Rollout {
+    pub frames: usize,
+    /// Σ of the frames' theoretical latency (ms).
+    pub total_ms: f64,
+    /// The window's cost (lower is better).
+    pub cost: f64,
+}
+
+/// The oracle's choice with the rollout left to the caller (open loop over recorded frames, or
+/// closed loop on a fork of the world): each candidate is installed on a fork of the scheduler,
+/// `rollout` steps it and scores the window; the best candidate that meets the FPS requirement
+/// wins (ties: the faster), else the fastest.
+pub fn choose_by(
+    sched: &Scheduler,
+    exec: &mut dyn Executor,
+    now_ns: u64,
+    fps_requirement: f64,
+    cands: &[Vec<Action>],
+    rollout: &mut dyn FnMut(&mut Scheduler, &mut dyn Executor) -> Rollout,
+) -> usize {
+    let mut best: Option<(bool, f64, f64, usize)> = None; // (meets, cost, fps, index)
+    for (ci, actions) in cands.iter().enumerate() {
+        let Some(mut f) = sched.fork() else { return 0 };
+        install(&mut f, actions, now_ns);
+        let r = rollout(&mut f, exec);
+        let fps = if r.total_ms > 0.0 { r.frames as f64 * 1000.0 / r.total_ms } else { f64::INFINITY };
+        let c = r.cost;
         let meets = fps >= fps_requirement;
         let better = match best {
             None => true,

@@ -3,9 +3,11 @@
 //!
 //! - [`source`]: where frames come from (`--source` text → [`Source`]);
 //! - [`workers`]: the supervisor a kernel-mode run starts;
+//! - [`closed`]: closed loop — the world's ego driven by the control output;
 //! - [`run`]: the run itself — executor, live or replay loop (with the oracle's windows),
 //!   scoring, logs and the summary.
 
+pub mod closed;
 pub mod run;
 pub mod source;
 pub mod workers;

@@ -97,6 +97,10 @@ enum Command {
         /// Publish each frame's control output on da/<stack>/control (always with --source iceoryx).
         #[arg(long)]
         publish_control: bool,
+        /// Drive the world's ego with the control output (Bench2Drive closed loop; world
+        /// sources only): per route driving score, completion and every infraction.
+        #[arg(long)]
+        closed_loop: bool,
         /// With --source iceoryx: end after this many seconds without a frame.
         #[arg(long, default_value_t = 10.0)]
         idle_s: f64,
@@ -199,6 +203,7 @@ fn main() -> ExitCode {
             llm_timeout_ms,
             max_frames,
             publish_control,
+            closed_loop,
             idle_s,
         } => {
             use drivingagent_runner::{Mode, RunOpts, Source, run, summary_md};
@@ -221,6 +226,7 @@ fn main() -> ExitCode {
             opts.realtime = realtime;
             opts.max_frames = max_frames;
             opts.publish_control = publish_control;
+            opts.closed_loop = closed_loop;
             opts.llm = llm_endpoint.map(|endpoint| drivingagent_scheduler::llm::LlmSettings {
                 endpoint,
                 model: llm_model,

@@ -96,6 +96,10 @@ pub struct RunOpts {
     /// Publish each frame's control output on `da/<stack>/control` (always with an iceoryx
     /// source).
     pub publish_control: bool,
+    /// Drive the world's ego with the control output (world sources only; see `closed`).
+    pub closed_loop: bool,
+    /// Run this fixed plan instead of a policy (the base planners alone, for reference).
+    pub fixed_plan: Option<(&'static str, Vec<drivingagent_schemas::Action>)>,
 }
 
 impl RunOpts {
@@ -113,6 +117,8 @@ impl RunOpts {
             oracle_window: 8,
             max_frames: None,
             publish_control: false,
+            closed_loop: false,
+            fixed_plan: None,
         }
     }
 }
@@ -130,6 +136,8 @@ pub struct RunReport {
     pub elapsed: Duration,
     /// Input frames rejected (malformed), each reported on stderr.
     pub rejected_frames: u64,
+    /// The closed-loop routes, when the run drove the world.
+    pub closed: Option<crate::closed::ClosedLoopReport>,
 }
 
 pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
@@ -151,17 +159,17 @@ pub fn load_latency(path: &Path) -> Result<LatencyTable, String> {
 
 /// What every frame of a run goes through once the scheduler has stepped: the control
 /// output published (when asked), the summary, the per-frame timings and the logs.
-struct Sinks {
+pub(crate) struct Sinks {
     control_out: Option<drivingagent_scheduler::io::ControlOutput>,
     log: Option<FrameLog>,
     summary: Summary,
     control_path_ns: Vec<u64>,
     overhead_ns: Vec<u64>,
-    frames_done: usize,
+    pub(crate) frames_done: usize,
 }
 
 impl Sinks {
-    fn frame(&mut self, g: &Graph, rec: &FrameRecord, m: Option<&FrameMetric>) -> Result<(), String> {
+    pub(crate) fn frame(&mut self, g: &Graph, rec: &FrameRecord, m: Option<&FrameMetric>) -> Result<(), String> {
         if let Some(c) = &mut self.control_out {
             c.publish(rec).map_err(|e| e.to_string())?;
         }
@@ -221,7 +229,15 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         Some(k) => k,
         None => PolicyKind::from_name(&stack.stack.value.scheduler.policy)?,
     };
-    let policy = make_policy(policy_name, &g, opts.llm.as_ref())?;
+    let policy: Box<dyn PlanPolicy> = match &opts.fixed_plan {
+        Some((label, actions)) => {
+            if actions.len() != g.tools.len() {
+                return Err(format!("the fixed plan has {} actions for {} tools", actions.len(), g.tools.len()));
+            }
+            Box::new(drivingagent_scheduler::policy::Fixed { actions: actions.clone(), label })
+        }
+        None => make_policy(policy_name, &g, opts.llm.as_ref())?,
+    };
     if policy_name == PolicyKind::Oracle && opts.mode != Mode::Theoretical {
         return Err("the oracle runs in theoretical mode only (it forks the scheduler's state)".into());
     }
@@ -249,14 +265,33 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     };
     let t_start = Instant::now();
     let mut rejected_frames = 0;
+    let mut closed = None;
+    let oracle_window =
+        (policy_name == PolicyKind::Oracle && opts.fixed_plan.is_none()).then_some(opts.oracle_window.max(1));
     match &opts.source {
+        Source::World { split, scenes } if opts.closed_loop => {
+            closed = Some(crate::closed::closed_loop(
+                &g,
+                &mut sched,
+                exec.as_mut(),
+                &mut sinks,
+                *split,
+                scenes.clone(),
+                oracle_window,
+                opts,
+            )?);
+        }
+        _ if opts.closed_loop => {
+            return Err(
+                "--closed-loop drives the world's ego: it needs a world source (world[:train|val[:A..B]])".into()
+            );
+        }
         Source::Iceoryx { idle } => {
             rejected_frames = live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
         }
         source => {
             let mut frames = source.open()?;
-            let window = if policy_name == PolicyKind::Oracle { Some(opts.oracle_window.max(1)) } else { None };
-            replay_loop(&g, &mut sched, exec.as_mut(), &mut sinks, frames.as_mut(), window, opts)?;
+            replay_loop(&g, &mut sched, exec.as_mut(), &mut sinks, frames.as_mut(), oracle_window, opts)?;
         }
     }
     if let Some(log) = &mut sinks.log {
@@ -273,8 +308,12 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         overhead_ns: sinks.overhead_ns,
         elapsed: t_start.elapsed(),
         rejected_frames,
+        closed,
     };
     if let Some(dir) = &opts.out {
+        if let Some(c) = &report.closed {
+            c.write(dir)?;
+        }
         let p = dir.join("summary.md");
         std::fs::write(&p, summary_md(&report)).map_err(|e| format!("cannot write `{}`: {e}", p.display()))?;
     }
@@ -380,7 +419,7 @@ fn replay_loop(
 }
 
 /// Sleep until frame `s` is due in event time; a new scene restarts the clock.
-fn pace_to_event_time(pace: &mut Option<(Instant, u64)>, s: &StreamFrame) {
+pub(crate) fn pace_to_event_time(pace: &mut Option<(Instant, u64)>, s: &StreamFrame) {
     match *pace {
         Some((t0, e0)) if !s.first_of_scene => {
             let due = t0 + Duration::from_nanos(s.event_time_ns.saturating_sub(e0));
@@ -419,21 +458,26 @@ pub fn summary_md(r: &RunReport) -> String {
         s.failures
     );
     let exact = s.collision_exact();
-    md += &format!(
-        "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}); collision, VAD's rule, {:.3} / {:.3} / {:.3} % (avg {:.3}); collision, exact rule, {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
-        s.metric_frames,
-        l2[0],
-        l2[1],
-        l2[2],
-        l2.iter().sum::<f64>() / 3.0,
-        col[0],
-        col[1],
-        col[2],
-        col.iter().sum::<f64>() / 3.0,
-        exact[0],
-        exact[1],
-        exact[2],
-        exact.iter().sum::<f64>() / 3.0
-    );
+    if r.closed.is_none() {
+        md += &format!(
+            "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}); collision, VAD's rule, {:.3} / {:.3} / {:.3} % (avg {:.3}); collision, exact rule, {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
+            s.metric_frames,
+            l2[0],
+            l2[1],
+            l2[2],
+            l2.iter().sum::<f64>() / 3.0,
+            col[0],
+            col[1],
+            col[2],
+            col.iter().sum::<f64>() / 3.0,
+            exact[0],
+            exact[1],
+            exact[2],
+            exact.iter().sum::<f64>() / 3.0
+        );
+    }
+    if let Some(c) = &r.closed {
+        md += &c.md();
+    }
     md
 }

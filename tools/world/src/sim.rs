@@ -57,6 +57,7 @@ pub struct Snapshot {
     pub light: Option<LightState>,
 }
 
+#[derive(Clone)]
 pub struct World<'a> {
     pub spec: &'a SceneSpec,
     pub t: f64,

@@ -81,3 +81,30 @@ fn closed_loop_scores_the_expert_high_and_stopping_zero() {
     // A planner that ignores the world gets infractions somewhere in 12 scenes.
     assert!(follow.iter().any(|r| r.infractions.any()), "{follow:?}");
 }
+
+#[test]
+fn a_forked_closed_loop_leaves_the_original_untouched() {
+    use drivingagent_world::closed::ClosedLoop;
+    let spec = scene(Split::Val, 3);
+    let cruise = |f: &Frame| -> Vec<(f64, f64)> {
+        let v = (f.ego_speed as f64 + 1.0).min(12.0);
+        (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect()
+    };
+    let mut a = ClosedLoop::new(&spec);
+    for _ in 0..10 {
+        let f = a.frame();
+        a.step(&cruise(&f));
+    }
+    // The fork brakes for the rest of the route; the original keeps cruising.
+    let mut fork = a.clone();
+    while !fork.done() {
+        fork.step(&[]);
+    }
+    while !a.done() {
+        let f = a.frame();
+        a.step(&cruise(&f));
+    }
+    let direct = drivingagent_world::closed::run_closed_loop(&spec, &mut |f: &Frame| cruise(f));
+    assert_eq!(a.result(), direct, "forking and driving the fork changed nothing of the original");
+    assert!(fork.result().completion < a.result().completion);
+}
