@@ -4,6 +4,7 @@
 mod closed;
 mod fanout;
 mod idle;
+mod learned;
 mod monolith;
 mod peers;
 mod sched;

@@ -154,6 +154,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
     )?;
     md += "\nEach point is one policy at one requirement (2, 5, 8 FPS from left to right for the adaptive policies):\n\n![FPS vs collision](scheduler-fps-collision.svg)\n![FPS vs L2](scheduler-fps-l2.svg)\n\n";
     md += &crate::closed::section(&opts.stack, &opts.out, &opts.data, scenes.clone(), &POLICIES, &REQUIRE)?;
+    md += &crate::learned::section(&opts.stack, &opts.out, &opts.data, opts.quick, scenes.clone(), &reports, &REQUIRE)?;
 
     // The appendix table: invocations per tool, per policy and requirement.
     let g = reports[0].2.graph.clone();

@@ -19,6 +19,7 @@ pub mod exec;
 pub mod fps;
 pub mod graph;
 pub mod io;
+pub mod learned;
 pub mod llm;
 pub mod log;
 pub mod oracle;

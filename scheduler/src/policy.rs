@@ -56,7 +56,7 @@ pub trait PlanPolicy {
     fn fork(&self) -> Option<Box<dyn PlanPolicy>>;
 }
 
-pub const POLICIES: [&str; 5] = ["all-on", "fixed-rate", "zero-shot", "llm", "oracle"];
+pub const POLICIES: [&str; 6] = ["all-on", "fixed-rate", "zero-shot", "llm", "oracle", "learned"];
 
 /// The plan policies a run can use (the closed set behind `--policy` and the stack file's
 /// `scheduler.policy`).
@@ -73,11 +73,19 @@ pub enum PolicyKind {
     Llm,
     /// Chooses each window's plan with the ground truth (evaluation only).
     Oracle,
+    /// The learned policy (`drivingagent train-policy`), served through ONNX Runtime.
+    Learned,
 }
 
 impl PolicyKind {
-    pub const ALL: [PolicyKind; 5] =
-        [PolicyKind::AllOn, PolicyKind::FixedRate, PolicyKind::ZeroShot, PolicyKind::Llm, PolicyKind::Oracle];
+    pub const ALL: [PolicyKind; 6] = [
+        PolicyKind::AllOn,
+        PolicyKind::FixedRate,
+        PolicyKind::ZeroShot,
+        PolicyKind::Llm,
+        PolicyKind::Oracle,
+        PolicyKind::Learned,
+    ];
 
     pub fn name(self) -> &'static str {
         POLICIES[self as usize]

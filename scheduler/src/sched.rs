@@ -233,6 +233,20 @@ impl Scheduler {
         })
     }
 
+    /// The context a plan policy would get now (the learned policy's trainer reads it at the
+    /// points it branches from).
+    pub fn policy_context(&self) -> PolicyContext<'_> {
+        PolicyContext {
+            g: &self.g,
+            now_ns: self.state.bank.short.event_time_ns,
+            frame: self.state.frames,
+            fps_requirement: self.settings.fps_requirement,
+            frame_interval_ns: self.settings.frame_interval_ns,
+            short: &self.state.bank.short,
+            long: &self.state.bank.long,
+        }
+    }
+
     /// Replace the policy (e.g. an oracle trying candidate plans from a fork).
     pub fn set_policy(&mut self, policy: Box<dyn PlanPolicy>) {
         self.policy = policy;

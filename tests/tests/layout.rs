@@ -14,9 +14,11 @@ const GRAPH: &[(&str, &[&str])] = &[
     ("drivingagent-nn", &["drivingagent-schemas"]),
     ("drivingagent-stack", &["drivingagent-world", "drivingagent-nn", "drivingagent-schemas"]),
     ("drivingagent-scheduler", &["drivingagent-runtime", "drivingagent-schemas"]),
+    ("drivingagent-learn", &["drivingagent-scheduler", "drivingagent-nn", "drivingagent-schemas"]),
     (
         "drivingagent-runner",
         &[
+            "drivingagent-learn",
             "drivingagent-scheduler",
             "drivingagent-stack",
             "drivingagent-world",
@@ -30,6 +32,7 @@ const GRAPH: &[(&str, &[&str])] = &[
         "drivingagent-bench",
         &[
             "drivingagent-runner",
+            "drivingagent-learn",
             "drivingagent-scheduler",
             "drivingagent-stack",
             "drivingagent-world",

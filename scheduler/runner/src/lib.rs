@@ -10,6 +10,7 @@
 pub mod closed;
 pub mod run;
 pub mod source;
+pub mod train;
 pub mod workers;
 
 pub use run::{Mode, RunOpts, RunReport, metric, run, summary_md, to_stream};

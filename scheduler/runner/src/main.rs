@@ -69,6 +69,9 @@ enum Command {
         /// The plan policy (default: the stack file's).
         #[arg(long, value_enum)]
         policy: Option<drivingagent_scheduler::policy::PolicyKind>,
+        /// The learned policy's model (with --policy learned): DIR/policy.onnx from train-policy.
+        #[arg(long)]
+        policy_model: Option<PathBuf>,
         /// The FPS requirement ("require N FPS"; default: the stack file's).
         #[arg(long)]
         fps: Option<f64>,
@@ -104,6 +107,24 @@ enum Command {
         /// With --source iceoryx: end after this many seconds without a frame.
         #[arg(long, default_value_t = 10.0)]
         idle_s: f64,
+    },
+    /// Train the learned plan policy on the world's train split: supervised on the zero-shot
+    /// policy's plans (π_ref), then GRPO with the paper's hybrid reward; writes DIR/policy.onnx
+    /// (use with `run --policy learned --policy-model DIR/policy.onnx`), a checkpoint it
+    /// resumes from, its settings and the rollouts as JSON Lines for TRL.
+    TrainPolicy {
+        stack: PathBuf,
+        /// Train scenes A..B.
+        #[arg(long, default_value = "0..20")]
+        scenes: String,
+        /// GRPO settings (RON; missing fields take their defaults).
+        #[arg(long)]
+        settings: Option<PathBuf>,
+        /// Charge this latency table (default: the stack's).
+        #[arg(long)]
+        latency: Option<PathBuf>,
+        #[arg(long, default_value = ".cache/policy")]
+        out: PathBuf,
     },
     /// Write world scenes as a nuScenes dataset that the official devkit loads unchanged:
     /// `NuScenes(version="v1.0-drivingagent", dataroot=OUT)`.
@@ -193,6 +214,7 @@ fn main() -> ExitCode {
             stack,
             source,
             policy,
+            policy_model,
             fps,
             kernel,
             latency,
@@ -219,6 +241,7 @@ fn main() -> ExitCode {
             };
             let mut opts = RunOpts::new(stack, source);
             opts.policy = policy;
+            opts.policy_model = policy_model;
             opts.fps = fps;
             opts.mode = if kernel { Mode::Kernel } else { Mode::Theoretical };
             opts.latency = latency;
@@ -238,6 +261,40 @@ fn main() -> ExitCode {
                     if r.rejected_frames > 0 {
                         println!("{} input frame(s) rejected (see stderr)", r.rejected_frames);
                     }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::TrainPolicy { stack, scenes, settings, latency, out } => {
+            let range = match drivingagent_runner::Source::parse(&format!("world:train:{scenes}")) {
+                Ok(drivingagent_runner::Source::World { scenes, .. }) => scenes,
+                Ok(_) => unreachable!("a world source"),
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            let result = drivingagent_runner::train::load_settings(settings.as_ref()).and_then(|s| {
+                drivingagent_runner::train::train_policy(&stack, latency.as_deref(), range, &s, &out, true)
+            });
+            match result {
+                Ok(r) => {
+                    println!(
+                        "wrote {} ({} groups{}; π_ref from {} zero-shot plans; calibration anchors ({:.2} FPS, {:.4}) and ({:.2} FPS, {:.4}); mean group reward per epoch {:?})",
+                        r.model.display(),
+                        r.groups,
+                        r.resumed_at.map_or(String::new(), |g| format!(", resumed at group {g}")),
+                        r.sft_samples,
+                        r.anchors.a.fps,
+                        r.anchors.a.quality,
+                        r.anchors.c.fps,
+                        r.anchors.c.quality,
+                        r.epoch_reward
+                    );
                     ExitCode::SUCCESS
                 }
                 Err(e) => {

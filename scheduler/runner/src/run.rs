@@ -98,6 +98,8 @@ pub struct RunOpts {
     pub publish_control: bool,
     /// Drive the world's ego with the control output (world sources only; see `closed`).
     pub closed_loop: bool,
+    /// The learned policy's model (`policy.onnx` from `drivingagent train-policy`).
+    pub policy_model: Option<PathBuf>,
     /// Run this fixed plan instead of a policy (the base planners alone, for reference).
     pub fixed_plan: Option<(&'static str, Vec<drivingagent_schemas::Action>)>,
 }
@@ -118,6 +120,7 @@ impl RunOpts {
             max_frames: None,
             publish_control: false,
             closed_loop: false,
+            policy_model: None,
             fixed_plan: None,
         }
     }
@@ -140,6 +143,21 @@ pub struct RunReport {
     pub closed: Option<crate::closed::ClosedLoopReport>,
 }
 
+/// The learned policy from its model file; whether it reads the FPS calculator's feedback is
+/// taken from the `settings.ron` the trainer wrote beside it (default: yes).
+pub fn learned_policy(model: &Path, g: &Graph) -> Result<Box<dyn PlanPolicy>, String> {
+    let settings = model.with_file_name("settings.ron");
+    let feedback = match std::fs::read_to_string(&settings) {
+        Ok(text) => {
+            ron::from_str::<drivingagent_learn::GrpoSettings>(&text)
+                .map_err(|e| format!("`{}`: {e}", settings.display()))?
+                .feedback
+        }
+        Err(_) => true,
+    };
+    Ok(Box::new(drivingagent_scheduler::learned::Learned::load(model, g, feedback)?))
+}
+
 pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
     Ok(match kind {
         PolicyKind::AllOn => Box::new(AllOn),
@@ -150,6 +168,7 @@ pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Re
             Box::new(Llm::new(s.clone(), g.tools.iter().map(|t| t.name.clone()).collect()))
         }
         PolicyKind::Oracle => Box::new(AllOn), // replaced per window by the oracle's choice
+        PolicyKind::Learned => return Err("policy `learned` needs its model (--policy-model DIR/policy.onnx)".into()),
     })
 }
 
@@ -236,6 +255,10 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             }
             Box::new(drivingagent_scheduler::policy::Fixed { actions: actions.clone(), label })
         }
+        None if policy_name == PolicyKind::Learned => match &opts.policy_model {
+            Some(m) => learned_policy(m, &g)?,
+            None => make_policy(policy_name, &g, opts.llm.as_ref())?,
+        },
         None => make_policy(policy_name, &g, opts.llm.as_ref())?,
     };
     if policy_name == PolicyKind::Oracle && opts.mode != Mode::Theoretical {

@@ -135,7 +135,9 @@ impl Trainable {
             .collect()
     }
 
-    fn vars(&self) -> Vec<Var> {
+    /// The parameters as candle variables (for training loops of their own, e.g. the policy
+    /// trainer's GRPO).
+    pub fn vars(&self) -> Vec<Var> {
         self.vars.values().cloned().collect()
     }
 }

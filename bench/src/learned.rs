@@ -1,0 +1,258 @@
+//! The learned plan policy — the paper's ablation (§4, Figure 4, Table 3): **A** zero-shot,
+//! **B** + GRPO with the episodic reward, **C** + the dense reward, **D** + the FPS
+//! calculator's feedback in the context. B–D are trained here (`drivingagent train-policy`,
+//! the world's train split) and run like every policy at require 2 / 5 / 8 FPS on the val
+//! split, theoretical mode, the A100 latency table: FPS and its error, σ/μ, L2 and VAD
+//! collision with per-frame paired differences against A (95 % bootstrap over scenes), the
+//! policy's decision latency beside the paper's 651 ms, and the speed–accuracy plot.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Result, anyhow};
+use drivingagent_learn::GrpoSettings;
+use drivingagent_runner::{RunOpts, RunReport, Source, run};
+use drivingagent_scheduler::policy::PolicyKind;
+use drivingagent_world::scene::Split;
+
+use crate::stats::{Diff, scene_bootstrap};
+use crate::svg::{Series, linear};
+
+/// Per-frame (scene, L2 avg, collision avg) from a run's frames.csv (frames with a metric).
+fn per_frame(dir: &Path) -> Result<Vec<(usize, f64, f64)>> {
+    let mut rd = csv::Reader::from_path(dir.join("frames.csv"))?;
+    let h = rd.headers()?.clone();
+    let col = |n: &str| h.iter().position(|x| x == n).ok_or_else(|| anyhow!("frames.csv has no column `{n}`"));
+    let (fr, l2, c) = (
+        col("frame")?,
+        [col("l2_1s")?, col("l2_2s")?, col("l2_3s")?],
+        [col("col_1s")?, col("col_2s")?, col("col_3s")?],
+    );
+    let mut scene = 0usize;
+    let mut out = Vec::new();
+    let mut first = true;
+    for r in rd.records() {
+        let r = r?;
+        if r.get(fr) == Some("0") && !first {
+            scene += 1;
+        }
+        first = false;
+        let v = |i: usize| r.get(i).and_then(|s| s.parse::<f64>().ok());
+        if let (Some(a), Some(b), Some(cc)) = (v(l2[0]), v(l2[1]), v(l2[2]))
+            && let (Some(x), Some(y), Some(z)) = (v(c[0]), v(c[1]), v(c[2]))
+        {
+            out.push((scene, (a + b + cc) / 3.0, (x + y + z) / 3.0 * 100.0));
+        }
+    }
+    Ok(out)
+}
+
+fn paired(a: &[(usize, f64, f64)], b: &[(usize, f64, f64)]) -> (Diff, Diff) {
+    let l2: Vec<(usize, f64)> = a.iter().zip(b).map(|(x, y)| (x.0, x.1 - y.1)).collect();
+    let col: Vec<(usize, f64)> = a.iter().zip(b).map(|(x, y)| (x.0, x.2 - y.2)).collect();
+    (scene_bootstrap(&l2), scene_bootstrap(&col))
+}
+
+/// The ablation section (Markdown); `reports` are the speed–accuracy runs of the other
+/// policies (zero-shot is variant A).
+pub fn section(
+    stack: &Path,
+    out: &Path,
+    data: &Path,
+    quick: bool,
+    scenes: std::ops::Range<usize>,
+    reports: &[(String, f64, RunReport)],
+    require: &[f64],
+) -> Result<String> {
+    let train_scenes = if quick { 0..4 } else { 0..60 };
+    let base = GrpoSettings { epochs: if quick { 1 } else { 2 }, ..GrpoSettings::default() };
+    let variants: [(&str, &str, GrpoSettings); 3] = [
+        ("B", "+ GRPO, R_epi", GrpoSettings { alpha: 0.0, feedback: false, ..base.clone() }),
+        ("C", "+ R_dense", GrpoSettings { feedback: false, ..base.clone() }),
+        ("D", "+ FPS calculator", GrpoSettings { feedback: true, ..base.clone() }),
+    ];
+    let latency = stack.with_file_name("latency_a100.ron");
+    let mut md = format!(
+        "### The learned policy (the paper's ablation, Figure 4 and Table 3)\n\n**A** is the zero-shot policy; **B**–**D** are the learned policy (`--policy learned`), trained by `drivingagent train-policy --scenes {}..{}` (train split, {} epoch(s), G = {}, H = {}, the settings below) and served through ONNX Runtime. The reward is the paper's (episodic against the zero-shot calibration line, dense = mean frame quality with β = 0) **plus an FPS-instruction term** λ·|F − F_req| / F_req (λ = {}) that the paper does not define (without it nothing in the reward ties a plan to the requirement); it is the same for B, C and D. ΔL2 / ΔCol: per-frame paired differences against A at the same requirement, 95 % bootstrap over scenes.\n\n",
+        train_scenes.start, train_scenes.end, base.epochs, base.group, base.horizon, base.requirement_weight
+    );
+    let mut runs: Vec<(String, f64, RunReport, std::path::PathBuf)> = Vec::new();
+    for (id, what, set) in &variants {
+        let dir = data.join("policy").join(id);
+        let _ = std::fs::remove_dir_all(&dir);
+        eprintln!("scheduler: training learned policy {id} ({what})");
+        let t0 = Instant::now();
+        let r = drivingagent_runner::train::train_policy(
+            stack,
+            Some(&latency).filter(|p| p.is_file()).map(|p| p.as_path()),
+            train_scenes.clone(),
+            set,
+            &dir,
+            false,
+        )
+        .map_err(|e| anyhow!("training {id}: {e}"))?;
+        md += &format!(
+            "- **{id}** ({what}): {} groups in {:.0} s; π_ref from {} zero-shot plans; anchors ({:.2} FPS, {:.3}) – ({:.2} FPS, {:.3}); mean group reward per epoch {}.\n",
+            r.groups,
+            t0.elapsed().as_secs_f64(),
+            r.sft_samples,
+            r.anchors.a.fps,
+            r.anchors.a.quality,
+            r.anchors.c.fps,
+            r.anchors.c.quality,
+            r.epoch_reward.iter().map(|v| format!("{v:+.4}")).collect::<Vec<_>>().join(", ")
+        );
+        for &f in require {
+            let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });
+            o.policy = Some(PolicyKind::Learned);
+            o.policy_model = Some(r.model.clone());
+            o.fps = Some(f);
+            let odir = data.join("scheduler").join(format!("learned-{id}-{f}"));
+            o.out = Some(odir.clone());
+            let rep = run(&o).map_err(|e| anyhow!("learned {id} at {f} FPS: {e}"))?;
+            runs.push((id.to_string(), f, rep, odir));
+        }
+    }
+    md += "\n| variant | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 avg | ΔL2 vs A [95 %] | Col avg (%) | ΔCol vs A (pp) [95 %] |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    let mut csv = String::from(
+        "variant,require_fps,avg_fps,fps_error,cv_frame,cv_window,l2_avg,dl2,dl2_lo,dl2_hi,col_avg,dcol,dcol_lo,dcol_hi\n",
+    );
+    let a_dir = |f: f64| data.join("scheduler").join(format!("zero-shot-{f}"));
+    let mut d_errors = Vec::new();
+    let mut d_cv = Vec::new();
+    for &f in require {
+        let a = reports.iter().find(|(p, r, _)| p == "zero-shot" && *r == f).map(|x| &x.2);
+        let a_frames = per_frame(&a_dir(f)).ok();
+        let rows: Vec<(String, &RunReport, Option<std::path::PathBuf>)> = a
+            .map(|r| ("A".to_string(), r, None))
+            .into_iter()
+            .chain(runs.iter().filter(|x| x.1 == f).map(|x| (x.0.clone(), &x.2, Some(x.3.clone()))))
+            .collect();
+        for (id, r, dir) in rows {
+            let s = &r.summary;
+            let (l2, col) = s.open_loop();
+            let (l2a, cola) = (l2.iter().sum::<f64>() / 3.0, col.iter().sum::<f64>() / 3.0);
+            let err = s.avg_fps() / f - 1.0;
+            if id == "D" {
+                d_errors.push((f, err));
+                d_cv.push((f, s.cv_windowed()));
+            }
+            let diffs = match (&dir, &a_frames) {
+                (Some(d), Some(af)) => per_frame(d).ok().filter(|b| b.len() == af.len()).map(|b| paired(&b, af)),
+                _ => None,
+            };
+            let fmt = |d: &Option<Diff>, k: f64| {
+                d.map_or("–".to_string(), |d| format!("{:+.4} [{:+.4}, {:+.4}]", d.mean * k, d.lo * k, d.hi * k))
+            };
+            let (dl, dc) = match &diffs {
+                Some((l, c)) => (Some(*l), Some(*c)),
+                None => (None, None),
+            };
+            md += &format!(
+                "| {id} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {l2a:.3} | {} | {cola:.3} | {} |\n",
+                s.avg_fps(),
+                err * 100.0,
+                s.cv_per_frame(),
+                s.cv_windowed(),
+                fmt(&dl, 1.0),
+                fmt(&dc, 1.0)
+            );
+            let g = |d: &Option<Diff>| d.map_or(",,".to_string(), |d| format!("{:.5},{:.5},{:.5}", d.mean, d.lo, d.hi));
+            csv += &format!(
+                "{id},{f},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{},{cola:.4},{}\n",
+                s.avg_fps(),
+                err,
+                s.cv_per_frame(),
+                s.cv_windowed(),
+                g(&dl),
+                g(&dc)
+            );
+        }
+    }
+    std::fs::write(data.join("scheduler_learned.csv"), csv)?;
+    let within = d_errors.iter().all(|(_, e)| e.abs() <= 0.03);
+    let stable = d_cv.iter().all(|(_, c)| *c <= 0.05);
+    md += &format!(
+        "\nTargets for D: FPS within 3 % of the requirement at each — **{}** ({}); σ/μ per 16-frame window ≤ 0.05 — **{}** ({}).\n",
+        if within { "met" } else { "not met" },
+        d_errors.iter().map(|(f, e)| format!("{f} FPS: {:+.1} %", e * 100.0)).collect::<Vec<_>>().join(", "),
+        if stable { "met" } else { "not met" },
+        d_cv.iter().map(|(f, c)| format!("{f} FPS: {c:.3}")).collect::<Vec<_>>().join(", ")
+    );
+
+    // Decision latency of the served policy (one ONNX Runtime call + decoding).
+    if let Some((_, _, _, dir)) = runs.iter().find(|x| x.0 == "D") {
+        let model = dir.parent().and_then(|p| p.parent()).map(|d| d.join("policy").join("D").join("policy.onnx"));
+        if let Some(model) = model.filter(|m| m.is_file()) {
+            let loaded = drivingagent_schemas::load_stack(stack, None).map_err(|d| anyhow!("{d}"))?;
+            let g = std::sync::Arc::new(drivingagent_scheduler::Graph::new(&loaded, None).map_err(|e| anyhow!("{e}"))?);
+            let mut p = drivingagent_scheduler::learned::Learned::load(&model, &g, true).map_err(|e| anyhow!(e))?;
+            let s = drivingagent_scheduler::Scheduler::new(
+                g.clone(),
+                drivingagent_scheduler::Settings::from_stack(&loaded.stack.value.scheduler),
+                Box::new(drivingagent_scheduler::policy::ZeroShot::default()),
+            );
+            let mut times: Vec<f64> = Vec::new();
+            use drivingagent_scheduler::PlanPolicy;
+            for k in 0..2200 {
+                let t0 = Instant::now();
+                let _ = p.request(&s.policy_context());
+                if k >= 200 {
+                    times.push(t0.elapsed().as_secs_f64() * 1e6);
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            md += &format!(
+                "\nDecision latency of the learned policy on this machine (2000 calls after warm-up, one ONNX Runtime call and the constrained decoding): p50 {:.1} µs, p99 {:.1} µs — the paper's scheduler LLM takes 651 ms per decision. (Not yet charged in theoretical FPS for any policy.)\n",
+                times[times.len() / 2],
+                times[times.len() * 99 / 100]
+            );
+        }
+    }
+
+    // Figure 4: FPS vs collision with the other policies.
+    let mut series: Vec<Series> = ["all-on", "fixed-rate", "oracle"]
+        .iter()
+        .map(|p| Series {
+            name: p.to_string(),
+            points: reports
+                .iter()
+                .filter(|r| r.0 == *p)
+                .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
+                .collect(),
+        })
+        .collect();
+    series.push(Series {
+        name: "A zero-shot".into(),
+        points: reports
+            .iter()
+            .filter(|r| r.0 == "zero-shot")
+            .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
+            .collect(),
+    });
+    for id in ["B", "C", "D"] {
+        series.push(Series {
+            name: format!("{id} learned"),
+            points: runs
+                .iter()
+                .filter(|r| r.0 == id)
+                .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
+                .collect(),
+        });
+    }
+    std::fs::write(
+        out.join("scheduler-learned-fps-collision.svg"),
+        linear(
+            "Ablation A–D: theoretical compute FPS vs collision (require 2/5/8 FPS)",
+            "avg FPS (A100 table)",
+            "collision avg (%)",
+            &series,
+        ),
+    )?;
+    md += "\n![Ablation: FPS vs collision](scheduler-learned-fps-collision.svg)\n\n";
+    md += &format!(
+        "Settings of D (RON, `drivingagent train-policy --settings`):\n\n```ron\n{}\n```\n\n",
+        ron::ser::to_string_pretty(&variants[2].2, Default::default()).map_err(|e| anyhow!("{e}"))?
+    );
+    Ok(md)
+}

@@ -1,0 +1,719 @@
+//! Training the learned plan policy (`drivingagent train-policy`): supervised fine-tuning on
+//! the zero-shot policy's plans gives π_ref, then the paper's GRPO (§3.2.2) with its hybrid
+//! speed–accuracy reward. The model is the factored policy of
+//! [`drivingagent_scheduler::learned`] — an MLP from the context vector to the decisions'
+//! logits — trained with candle and exported as ONNX for the scheduler to serve.
+//!
+//! **GRPO, as the paper defines it.** The trainer drives a scheduler over the training stream
+//! with the zero-shot policy (so the branch points do not depend on the weights being trained,
+//! and a resumed run reproduces an uninterrupted one); every `horizon` frames it branches: from the
+//! scheduler's state it samples `group` schema-valid plans from π_old, rolls each out for
+//! `horizon` frames on a fork (`Scheduler::fork`, theoretical mode, the fixed latency table),
+//! and scores it:
+//! - M* = mean signed quality over the frames (−(L2 avg + 5 × collision avg), the oracle's
+//!   cost negated), F*_comp = H / Σ ℓ;
+//! - **episodic**: R_epi = M* − f(F̄*), f the line through the two calibration anchors (zero-shot
+//!   runs at several requirements) with |F_c − F_a| > ε_F that lies on or above every point
+//!   (the closest such line), F̄* = F* clipped to the anchors' range;
+//! - **dense**: R_dense = mean over the frames of M_t + β V_ψ(t) (no value model: β = 0);
+//! - R = R_epi + α R_dense − λ |F* − F_req| / F_req. The last term is **this project's
+//!   addition**: the paper's reward does not say how the FPS instruction enters it, and
+//!   without it a plan far faster than required scores like one at the requirement;
+//!   `requirement_weight` = 0 gives the paper's reward exactly.
+//!
+//! Advantages are normalised within the group; the same advantage weighs every decision of a
+//! plan; the loss is the clipped surrogate plus a KL penalty to π_ref (the k3 estimator).
+//! Training is deterministic given the seed, shows progress, checkpoints every
+//! `checkpoint_every` groups and resumes from the last checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use drivingagent_nn::train::Trainable;
+use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
+use drivingagent_scheduler::learned::{Decoded, FEATURES, INPUT, K, OUTPUT, PolicySpace, features};
+use drivingagent_scheduler::log::FrameMetric;
+use drivingagent_scheduler::oracle;
+use drivingagent_scheduler::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
+use drivingagent_scheduler::{Executor, Graph, Scheduler, Settings, StreamFrame};
+use drivingagent_schemas::{Action, DType, Dim, Shape};
+use serde::{Deserialize, Serialize};
+
+/// The trainer's settings (a RON file; every field has a default).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct GrpoSettings {
+    /// G: plans sampled per context.
+    pub group: usize,
+    /// H: frames each plan is rolled out for.
+    pub horizon: usize,
+    /// α: weight of the dense reward.
+    pub alpha: f64,
+    /// β: weight of the value model in the dense reward (0: none).
+    pub beta: f64,
+    /// ε_F: the anchors' minimal FPS distance.
+    pub eps_fps: f64,
+    /// The surrogate's clip range.
+    pub clip: f64,
+    /// Weight of the KL penalty to π_ref.
+    pub kl: f64,
+    /// SGD step size of the GRPO updates.
+    pub lr: f64,
+    /// Gradient steps per group.
+    pub inner_steps: usize,
+    /// Passes over the training stream.
+    pub epochs: usize,
+    /// Supervised epochs on the zero-shot plans (π_ref).
+    pub sft_epochs: usize,
+    /// λ: weight of the FPS-instruction term (0: the paper's reward exactly).
+    pub requirement_weight: f64,
+    /// The FPS requirements the trainer cycles through (per scene).
+    pub requirements: Vec<f64>,
+    /// The zero-shot requirements the calibration points come from.
+    pub calibration: Vec<f64>,
+    /// The FPS calculator's feedback in the context (the paper's variant D).
+    pub feedback: bool,
+    pub hidden: usize,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+}
+
+impl Default for GrpoSettings {
+    fn default() -> Self {
+        GrpoSettings {
+            group: 8,
+            horizon: 8,
+            alpha: 0.5,
+            beta: 0.0,
+            eps_fps: 0.5,
+            clip: 0.2,
+            kl: 0.04,
+            lr: 0.05,
+            inner_steps: 2,
+            epochs: 2,
+            sft_epochs: 60,
+            requirement_weight: 1.0,
+            requirements: vec![2.0, 5.0, 8.0],
+            calibration: vec![1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0],
+            feedback: true,
+            hidden: 64,
+            seed: 11,
+            checkpoint_every: 20,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnError {
+    #[error("{0}")]
+    Setup(String),
+    #[error(
+        "no calibration anchor pair: no two zero-shot points more than ε_F = {eps} FPS apart have a line on or above every point; points (FPS, M): {points}"
+    )]
+    NoAnchors { eps: f64, points: String },
+    #[error("checkpoint `{path}`: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
+    #[error("training: {0}")]
+    Candle(String),
+    #[error("`{path}`: {reason}")]
+    Io { path: PathBuf, reason: String },
+    #[error("stopped after {groups} groups; the checkpoint `{checkpoint}` resumes it")]
+    Stopped { groups: usize, checkpoint: PathBuf },
+}
+
+fn ce(e: candle_core::Error) -> LearnError {
+    LearnError::Candle(e.to_string())
+}
+
+/// One calibration point: theoretical compute FPS and mean signed quality.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Point {
+    pub fps: f64,
+    pub quality: f64,
+}
+
+/// The speed–accuracy reference line through two anchors.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Anchors {
+    pub a: Point,
+    pub c: Point,
+}
+
+impl Anchors {
+    /// The closest line through two points at least `eps` FPS apart that lies on or above
+    /// every point.
+    pub fn fit(points: &[Point], eps: f64) -> Result<Anchors, LearnError> {
+        let mut best: Option<(f64, Anchors)> = None;
+        for (i, a) in points.iter().enumerate() {
+            for c in &points[i + 1..] {
+                if (c.fps - a.fps).abs() <= eps {
+                    continue;
+                }
+                let l = Anchors { a: *a, c: *c };
+                let gaps: Vec<f64> = points.iter().map(|p| l.line(p.fps) - p.quality).collect();
+                if gaps.iter().any(|g| *g < -1e-9) {
+                    continue;
+                }
+                let gap = gaps.iter().sum::<f64>() / gaps.len() as f64;
+                if best.as_ref().is_none_or(|(g, _)| gap < *g) {
+                    best = Some((gap, l));
+                }
+            }
+        }
+        best.map(|b| b.1).ok_or_else(|| LearnError::NoAnchors {
+            eps,
+            points: points.iter().map(|p| format!("({:.3}, {:.4})", p.fps, p.quality)).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// f(F) on the line.
+    pub fn line(&self, fps: f64) -> f64 {
+        let (a, c) = (self.a, self.c);
+        a.quality + (c.quality - a.quality) * (fps - a.fps) / (c.fps - a.fps)
+    }
+
+    /// F clipped to the anchors' range.
+    pub fn clip(&self, fps: f64) -> f64 {
+        fps.clamp(self.a.fps.min(self.c.fps), self.a.fps.max(self.c.fps))
+    }
+}
+
+/// The quality of one frame's control output (the oracle's cost, negated: higher is better).
+pub fn signed_quality(m: &FrameMetric) -> f64 {
+    -oracle::cost(m)
+}
+
+/// The training stream: frames with their scene index and a scorer of a control output.
+pub struct Stream<'a> {
+    pub frames: &'a [StreamFrame],
+    /// The scene of each frame (frames of a scene are contiguous).
+    pub scene: &'a [usize],
+    pub score: &'a dyn Fn(usize, &[f32]) -> Option<FrameMetric>,
+}
+
+/// The policy network: context → tanh MLP → logits.
+pub fn policy_model(space: &PolicySpace, hidden: usize) -> ModelDef {
+    let b = || Dim::Symbol("B".into());
+    let lin = |name: &str, i: usize, o: usize, input: &str, output: &str| NodeDef {
+        name: name.into(),
+        op: Op::Linear { in_features: i, out_features: o },
+        inputs: vec![input.into()],
+        output: output.into(),
+    };
+    let act = |name: &str, input: &str, output: &str| NodeDef {
+        name: name.into(),
+        op: Op::Tanh,
+        inputs: vec![input.into()],
+        output: output.into(),
+    };
+    ModelDef {
+        name: "plan-policy".into(),
+        inputs: vec![(INPUT.into(), DType::F32, Shape(vec![b(), Dim::Fixed(FEATURES as u64)]))],
+        nodes: vec![
+            lin("policy.fc1", FEATURES, hidden, INPUT, "h1"),
+            act("policy.act1", "h1", "a1"),
+            lin("policy.fc2", hidden, hidden, "a1", "h2"),
+            act("policy.act2", "h2", "a2"),
+            lin("policy.head", hidden, space.logits_len(), "a2", OUTPUT),
+        ],
+        outputs: vec![(OUTPUT.into(), DType::F32, Shape(vec![b(), Dim::Fixed(space.logits_len() as u64)]))],
+    }
+}
+
+/// Log-probabilities of decoded plans under the model (differentiable): `x` [N, F],
+/// `masks` [N, L] additive, `onehot` [N, L] (1 at each decision's choice).
+fn log_probs(
+    model: &Trainable,
+    space: &PolicySpace,
+    x: &Tensor,
+    masks: &Tensor,
+    onehot: &Tensor,
+) -> Result<Tensor, LearnError> {
+    let logits = model.forward(std::slice::from_ref(x)).map_err(|e| LearnError::Candle(e.to_string()))?.remove(0);
+    let n = logits.dim(0).map_err(ce)?;
+    let z = (logits + masks).map_err(ce)?;
+    let fam = z.narrow(1, 0, space.families).map_err(ce)?;
+    let tools = z.narrow(1, space.families, space.tools * K).map_err(ce)?.reshape((n, space.tools, K)).map_err(ce)?;
+    let lf = candle_nn::ops::log_softmax(&fam, 1).map_err(ce)?;
+    let lt = candle_nn::ops::log_softmax(&tools, 2).map_err(ce)?.reshape((n, space.tools * K)).map_err(ce)?;
+    let all = Tensor::cat(&[lf, lt], 1).map_err(ce)?;
+    // Masked entries are −1e9 − lse; the one-hot never selects them.
+    (all * onehot).map_err(ce)?.sum(1).map_err(ce)
+}
+
+/// The log-probability of one decoded plan through the training path (candle), for checking
+/// it against [`PolicySpace::log_prob`] on the exported model's logits.
+pub fn training_log_prob(
+    def: &ModelDef,
+    weights: &Weights,
+    space: &PolicySpace,
+    x: &[f32],
+    d: &Decoded,
+) -> Result<f64, LearnError> {
+    let model = Trainable::new(def.clone(), weights).map_err(|e| LearnError::Candle(e.to_string()))?;
+    let xs = Tensor::from_slice(x, (1, FEATURES), &Device::Cpu).map_err(ce)?;
+    let m = Tensor::from_slice(&space.masks(d), (1, space.logits_len()), &Device::Cpu).map_err(ce)?;
+    let oh = Tensor::from_slice(&onehot(space, d), (1, space.logits_len()), &Device::Cpu).map_err(ce)?;
+    let lp = log_probs(&model, space, &xs, &m, &oh)?;
+    Ok(lp.to_vec1::<f32>().map_err(ce)?[0] as f64)
+}
+
+fn onehot(space: &PolicySpace, d: &Decoded) -> Vec<f32> {
+    let mut v = vec![0.0f32; space.logits_len()];
+    v[d.family] = 1.0;
+    for (t, &c) in d.choices.iter().enumerate() {
+        v[space.families + t * K + c] = 1.0;
+    }
+    v
+}
+
+fn logits_of(model: &Trainable, x: &[f32]) -> Result<Vec<f32>, LearnError> {
+    let t = Tensor::from_slice(x, (1, FEATURES), &Device::Cpu).map_err(ce)?;
+    let out = model.forward(&[t]).map_err(|e| LearnError::Candle(e.to_string()))?.remove(0);
+    out.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(ce)
+}
+
+/// One supervised sample: a context and the zero-shot policy's actions there.
+type Sample = ([f32; FEATURES], Vec<Action>);
+
+/// Records the zero-shot policy's contexts and plans (the supervised data for π_ref).
+#[derive(Clone)]
+struct Recording {
+    inner: ZeroShot,
+    feedback: bool,
+    samples: Arc<parking_lot::Mutex<Vec<Sample>>>,
+}
+
+impl PlanPolicy for Recording {
+    fn name(&self) -> &'static str {
+        "zero-shot"
+    }
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        let actions = ZeroShot::actions(cx);
+        self.samples.lock().push((features(cx, self.feedback), actions));
+        self.inner.request(cx)
+    }
+    fn stats(&self) -> PolicyStats {
+        self.inner.stats()
+    }
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        Some(Box::new(self.clone()))
+    }
+}
+
+/// A seeded generator (SplitMix64).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// An index drawn from probabilities `p`.
+    pub fn pick(&mut self, p: &[f64]) -> usize {
+        let total: f64 = p.iter().sum();
+        let mut u = self.unit() * total;
+        for (i, v) in p.iter().enumerate() {
+            if *v > 0.0 {
+                if u < *v {
+                    return i;
+                }
+                u -= v;
+            }
+        }
+        (0..p.len()).rev().find(|&i| p[i] > 0.0).unwrap_or(0)
+    }
+}
+
+/// A checkpoint: the weights, π_ref's, the calibration, the position and the generator.
+#[derive(Serialize, Deserialize)]
+struct Checkpoint {
+    settings: GrpoSettings,
+    anchors: Anchors,
+    points: Vec<Point>,
+    weights: Vec<(String, Vec<f32>)>,
+    reference: Vec<(String, Vec<f32>)>,
+    groups_done: usize,
+    rng: Rng,
+}
+
+/// What a training run produced.
+#[derive(Clone, Debug)]
+pub struct TrainReport {
+    pub model: PathBuf,
+    pub points: Vec<Point>,
+    pub anchors: Anchors,
+    pub sft_samples: usize,
+    pub groups: usize,
+    /// Mean group reward per epoch.
+    pub epoch_reward: Vec<f64>,
+    pub resumed_at: Option<usize>,
+}
+
+fn zero_shot_run(
+    g: &Arc<Graph>,
+    base: &Settings,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    fps: f64,
+    record: Option<&Recording>,
+) -> Point {
+    let mut settings = base.clone();
+    settings.fps_requirement = fps;
+    let policy: Box<dyn PlanPolicy> = match record {
+        Some(r) => Box::new(r.clone()),
+        None => Box::new(ZeroShot::default()),
+    };
+    let mut s = Scheduler::new(g.clone(), settings, policy);
+    let mut rec = s.record();
+    let (mut ms, mut q, mut n) = (0.0, 0.0, 0usize);
+    for (i, f) in stream.frames.iter().enumerate() {
+        s.step(exec, f, &mut rec);
+        ms += rec.theoretical_ms;
+        if let Some(m) = (stream.score)(i, &rec.control) {
+            q += signed_quality(&m);
+            n += 1;
+        }
+    }
+    Point { fps: stream.frames.len() as f64 * 1000.0 / ms.max(1e-9), quality: q / n.max(1) as f64 }
+}
+
+fn weights_vec(w: &Weights) -> Vec<(String, Vec<f32>)> {
+    w.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+}
+
+fn weights_map(v: &[(String, Vec<f32>)]) -> Weights {
+    v.iter().cloned().collect()
+}
+
+/// Train the policy on `stream` and write `policy.onnx` (and its checkpoint, settings and the
+/// TRL-format rollouts) into `out`. `stop_after`: stop (checkpointed) after that many groups
+/// in all, as a kill after a checkpoint would; a later call resumes.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    g: &Arc<Graph>,
+    base: &Settings,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    set: &GrpoSettings,
+    out: &Path,
+    progress: bool,
+    stop_after: Option<usize>,
+) -> Result<TrainReport, LearnError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: std::io::Error| LearnError::Io { path: path.clone(), reason: e.to_string() }
+    };
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    if set.group < 2 || set.horizon == 0 {
+        return Err(LearnError::Setup(format!(
+            "group must be ≥ 2 and horizon ≥ 1 (got {} and {})",
+            set.group, set.horizon
+        )));
+    }
+    let space = PolicySpace::of(g);
+    let def = policy_model(&space, set.hidden);
+    let ckpt_path = out.join("checkpoint.json");
+
+    // Resume, or calibrate and fit π_ref.
+    let resumed: Option<Checkpoint> = if ckpt_path.is_file() {
+        let text = std::fs::read_to_string(&ckpt_path).map_err(io(&ckpt_path))?;
+        let c: Checkpoint = serde_json::from_str(&text).map_err(|e| LearnError::Checkpoint {
+            path: ckpt_path.clone(),
+            reason: format!("not a checkpoint: {e}"),
+        })?;
+        if c.settings != *set {
+            return Err(LearnError::Checkpoint {
+                path: ckpt_path.clone(),
+                reason: "it was written with other settings (remove it to start over)".into(),
+            });
+        }
+        let expect = def.parameters();
+        for (name, shape) in &expect {
+            let n: usize = shape.iter().product();
+            if !c.weights.iter().any(|(k, v)| k == name && v.len() == n) {
+                return Err(LearnError::Checkpoint {
+                    path: ckpt_path.clone(),
+                    reason: format!(
+                        "weight `{name}` is missing or not {n} values: the checkpoint is for another stack or model size"
+                    ),
+                });
+            }
+        }
+        Some(c)
+    } else {
+        None
+    };
+    let (points, anchors, mut weights, reference, mut groups_done, mut rng, sft_samples) = match resumed {
+        Some(c) => (c.points, c.anchors, weights_map(&c.weights), weights_map(&c.reference), c.groups_done, c.rng, 0),
+        None => {
+            let rec = Recording { inner: ZeroShot::default(), feedback: set.feedback, samples: Default::default() };
+            let mut points = Vec::new();
+            for &f in &set.calibration {
+                points.push(zero_shot_run(g, base, exec, stream, f, Some(&rec)));
+            }
+            let anchors = Anchors::fit(&points, set.eps_fps)?;
+            let samples = rec.samples.lock().clone();
+            let w = sft(&def, &space, &samples, set)?;
+            (points, anchors, w.clone(), w, 0, Rng(set.seed), samples.len())
+        }
+    };
+    let resumed_at = (groups_done > 0).then_some(groups_done);
+
+    let model = Trainable::new(def.clone(), &weights).map_err(|e| LearnError::Candle(e.to_string()))?;
+    let refm = Trainable::new(def.clone(), &reference).map_err(|e| LearnError::Candle(e.to_string()))?;
+    // Plain SGD: stateless, so a checkpoint (weights, position, generator) resumes exactly.
+    let mut opt = candle_nn::SGD::new(model.vars(), set.lr).map_err(ce)?;
+
+    // Branch points: every `horizon` frames of every scene, once per epoch.
+    let starts: Vec<usize> = (0..stream.frames.len())
+        .filter(|&i| {
+            let first = i == 0 || stream.scene[i] != stream.scene[i - 1];
+            let k = (0..=i).rev().take_while(|&j| stream.scene[j] == stream.scene[i]).count() - 1;
+            first || k % set.horizon == 0
+        })
+        .filter(|&i| i + set.horizon <= stream.frames.len() && stream.scene[i + set.horizon - 1] == stream.scene[i])
+        .collect();
+    let total = starts.len() * set.epochs;
+    let bar = progress.then(|| {
+        let b = indicatif::ProgressBar::new(total as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("policy GRPO [{bar:30}] {pos}/{len} groups, reward {msg} ({eta})")
+                .expect("template"),
+        );
+        b.set_position(groups_done as u64);
+        b
+    });
+    let rollouts_path = out.join("rollouts.jsonl");
+    let mut rollouts =
+        std::fs::OpenOptions::new().create(true).append(true).open(&rollouts_path).map_err(io(&rollouts_path))?;
+    let mut epoch_reward = vec![0.0; set.epochs];
+    let mut epoch_n = vec![0usize; set.epochs];
+    let tools: Vec<String> = g.tools.iter().map(|t| t.name.clone()).collect();
+
+    let mut group_index = 0usize;
+    for epoch in 0..set.epochs {
+        let mut driver: Option<Scheduler> = None;
+        for &start in &starts {
+            let scene = stream.scene[start];
+            let req = set.requirements[scene % set.requirements.len().max(1)];
+            let new_scene = start == 0 || stream.scene[start - 1] != scene;
+            if new_scene || driver.is_none() {
+                let mut settings = base.clone();
+                settings.fps_requirement = req;
+                driver = Some(Scheduler::new(g.clone(), settings, Box::new(ZeroShot::default())));
+            }
+            let drv = driver.as_mut().expect("set");
+            let x = features(&drv.policy_context(), set.feedback);
+            if group_index < groups_done {
+                // Resumed: replay the driver without training.
+                advance(drv, exec, stream, start, set.horizon);
+                group_index += 1;
+                continue;
+            }
+            // The group: G plans sampled from π_old, each rolled out on a fork.
+            let logits = logits_of(&model, &x)?;
+            let mut plans = Vec::with_capacity(set.group);
+            let mut rewards = Vec::with_capacity(set.group);
+            for _ in 0..set.group {
+                let d = space.decode(&logits, &mut |p| rng.pick(p));
+                let r = reward(drv, exec, stream, start, set, &anchors, req, &space.actions(&d));
+                plans.push(d);
+                rewards.push(r);
+            }
+            let mean = rewards.iter().sum::<f64>() / rewards.len() as f64;
+            let sd = (rewards.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / rewards.len() as f64).sqrt();
+            let adv: Vec<f32> = rewards.iter().map(|r| ((r - mean) / (sd + 1e-6)) as f32).collect();
+            epoch_reward[epoch] += mean;
+            epoch_n[epoch] += 1;
+            // The TRL rows: the prompt as the `llm` policy's messages, the completion as its
+            // JSON answer (the schema `llm::answer_schema` gives), reward and advantage.
+            let user = drivingagent_scheduler::llm::prompt(&drv.policy_context()).to_string();
+            for (d, (r, a)) in plans.iter().zip(rewards.iter().zip(&adv)) {
+                let answer = serde_json::json!({
+                    "tools": tools.iter().zip(space.actions(d)).map(|(t, a)| answer_tool(t, &a)).collect::<Vec<_>>(),
+                    "rationale": format!("sampled by the learned policy (group {group_index})"),
+                });
+                let row = serde_json::json!({
+                    "prompt": [
+                        {"role": "system", "content": drivingagent_scheduler::llm::SYSTEM},
+                        {"role": "user", "content": user},
+                    ],
+                    "completion": [{"role": "assistant", "content": answer.to_string()}],
+                    "reward": r, "advantage": a, "group": group_index, "fps_requirement": req, "log_prob": d.logp,
+                });
+                use std::io::Write;
+                writeln!(rollouts, "{row}").map_err(io(&rollouts_path))?;
+            }
+            if sd > 1e-9 {
+                let n = plans.len();
+                let xs = Tensor::from_slice(&x.repeat(n), (n, FEATURES), &Device::Cpu).map_err(ce)?;
+                let masks: Vec<f32> = plans.iter().flat_map(|d| space.masks(d)).collect();
+                let masks = Tensor::from_slice(&masks, (n, space.logits_len()), &Device::Cpu).map_err(ce)?;
+                let oh: Vec<f32> = plans.iter().flat_map(|d| onehot(&space, d)).collect();
+                let oh = Tensor::from_slice(&oh, (n, space.logits_len()), &Device::Cpu).map_err(ce)?;
+                let old: Vec<f32> = plans.iter().map(|d| d.logp as f32).collect();
+                let old = Tensor::from_slice(&old, n, &Device::Cpu).map_err(ce)?;
+                let adv = Tensor::from_slice(&adv, n, &Device::Cpu).map_err(ce)?;
+                let lref = log_probs(&refm, &space, &xs, &masks, &oh)?.detach();
+                for _ in 0..set.inner_steps {
+                    let lp = log_probs(&model, &space, &xs, &masks, &oh)?;
+                    let ratio = (&lp - &old).map_err(ce)?.exp().map_err(ce)?;
+                    let s1 = (&ratio * &adv).map_err(ce)?;
+                    let s2 = (ratio.clamp(1.0 - set.clip, 1.0 + set.clip).map_err(ce)? * &adv).map_err(ce)?;
+                    let surrogate = s1.minimum(&s2).map_err(ce)?.mean_all().map_err(ce)?;
+                    let dr = (&lref - &lp).map_err(ce)?;
+                    let kl = ((dr.exp().map_err(ce)? - &dr).map_err(ce)? - 1.0).map_err(ce)?.mean_all().map_err(ce)?;
+                    let loss = ((kl * set.kl).map_err(ce)? - surrogate).map_err(ce)?;
+                    opt.backward_step(&loss).map_err(ce)?;
+                }
+            }
+            // The driver goes on with its own (zero-shot) plans.
+            advance(drv, exec, stream, start, set.horizon);
+            group_index += 1;
+            groups_done = group_index;
+            if let Some(b) = &bar {
+                b.set_position(group_index as u64);
+                b.set_message(format!("{mean:+.4}"));
+            }
+            if groups_done % set.checkpoint_every.max(1) == 0 || stop_after == Some(groups_done) {
+                weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
+                save_checkpoint(&ckpt_path, set, &anchors, &points, &weights, &reference, groups_done, &rng)?;
+            }
+            if stop_after == Some(groups_done) {
+                return Err(LearnError::Stopped { groups: groups_done, checkpoint: ckpt_path.clone() });
+            }
+        }
+    }
+    if let Some(b) = bar {
+        b.finish();
+    }
+    weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
+    save_checkpoint(&ckpt_path, set, &anchors, &points, &weights, &reference, groups_done, &rng)?;
+    let model_path = out.join("policy.onnx");
+    def.write_onnx(&weights, &model_path)
+        .map_err(|e| LearnError::Io { path: model_path.clone(), reason: e.to_string() })?;
+    let settings_path = out.join("settings.ron");
+    let text = ron::ser::to_string_pretty(set, Default::default()).map_err(|e| LearnError::Setup(e.to_string()))?;
+    std::fs::write(&settings_path, text).map_err(io(&settings_path))?;
+    Ok(TrainReport {
+        model: model_path,
+        points,
+        anchors,
+        sft_samples,
+        groups: groups_done,
+        epoch_reward: epoch_reward.iter().zip(&epoch_n).map(|(r, n)| r / (*n).max(1) as f64).collect(),
+        resumed_at,
+    })
+}
+
+/// One tool of an answer in the `llm` policy's format.
+fn answer_tool(tool: &str, a: &Action) -> serde_json::Value {
+    let (action, period) = match a {
+        Action::Skip => ("skip", 1),
+        Action::Reuse => ("reuse", 1),
+        Action::Refresh { period_frames } => ("refresh", *period_frames),
+    };
+    serde_json::json!({"tool": tool, "action": action, "period_frames": period})
+}
+
+#[allow(clippy::too_many_arguments)]
+fn save_checkpoint(
+    path: &Path,
+    set: &GrpoSettings,
+    anchors: &Anchors,
+    points: &[Point],
+    weights: &Weights,
+    reference: &Weights,
+    groups_done: usize,
+    rng: &Rng,
+) -> Result<(), LearnError> {
+    let c = Checkpoint {
+        settings: set.clone(),
+        anchors: *anchors,
+        points: points.to_vec(),
+        weights: weights_vec(weights),
+        reference: weights_vec(reference),
+        groups_done,
+        rng: rng.clone(),
+    };
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string(&c).map_err(|e| LearnError::Setup(e.to_string()))?;
+    std::fs::write(&tmp, text)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| LearnError::Io { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// Run the driver `horizon` frames from `start`.
+fn advance(drv: &mut Scheduler, exec: &mut dyn Executor, stream: &Stream, start: usize, horizon: usize) {
+    let mut rec = drv.record();
+    for f in &stream.frames[start..start + horizon] {
+        drv.step(exec, f, &mut rec);
+    }
+}
+
+/// The reward of one plan rolled out on a fork of the driver (module docs).
+#[allow(clippy::too_many_arguments)]
+fn reward(
+    drv: &Scheduler,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    start: usize,
+    set: &GrpoSettings,
+    anchors: &Anchors,
+    req: f64,
+    actions: &[Action],
+) -> f64 {
+    let Some(mut f) = drv.fork() else { return f64::NEG_INFINITY };
+    oracle::install(&mut f, actions, stream.frames[start].event_time_ns);
+    let mut rec = f.record();
+    let (mut ms, mut q, mut n) = (0.0, 0.0, 0usize);
+    for (k, frame) in stream.frames[start..start + set.horizon].iter().enumerate() {
+        f.step(exec, frame, &mut rec);
+        ms += rec.theoretical_ms;
+        if let Some(m) = (stream.score)(start + k, &rec.control) {
+            q += signed_quality(&m);
+            n += 1;
+        }
+    }
+    let m_star = q / n.max(1) as f64;
+    let fps = set.horizon as f64 * 1000.0 / ms.max(1e-9);
+    let r_epi = m_star - anchors.line(anchors.clip(fps));
+    let r_dense = m_star; // mean of M_t + β V_ψ(t), no value model (β = 0)
+    r_epi + set.alpha * r_dense - set.requirement_weight * (fps - req).abs() / req
+}
+
+/// π_ref: maximise the log-probability of the zero-shot policy's plans (mapped to the nearest
+/// decisions) given their contexts.
+fn sft(def: &ModelDef, space: &PolicySpace, samples: &[Sample], set: &GrpoSettings) -> Result<Weights, LearnError> {
+    let model =
+        Trainable::new(def.clone(), &def.init_weights(set.seed)).map_err(|e| LearnError::Candle(e.to_string()))?;
+    if samples.is_empty() {
+        return model.weights().map_err(|e| LearnError::Candle(e.to_string()));
+    }
+    let n = samples.len();
+    let decoded: Vec<Decoded> = samples.iter().map(|(_, a)| space.nearest(a)).collect();
+    let xs: Vec<f32> = samples.iter().flat_map(|(x, _)| x.iter().copied()).collect();
+    let xs = Tensor::from_slice(&xs, (n, FEATURES), &Device::Cpu).map_err(ce)?;
+    let masks: Vec<f32> = decoded.iter().flat_map(|d| space.masks(d)).collect();
+    let masks = Tensor::from_slice(&masks, (n, space.logits_len()), &Device::Cpu).map_err(ce)?;
+    let oh: Vec<f32> = decoded.iter().flat_map(|d| onehot(space, d)).collect();
+    let oh = Tensor::from_slice(&oh, (n, space.logits_len()), &Device::Cpu).map_err(ce)?;
+    let mut opt =
+        AdamW::new(model.vars(), ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() }).map_err(ce)?;
+    for _ in 0..set.sft_epochs {
+        let lp = log_probs(&model, space, &xs, &masks, &oh)?;
+        let loss = lp.mean_all().map_err(ce)?.neg().map_err(ce)?;
+        opt.backward_step(&loss).map_err(ce)?;
+    }
+    model.weights().map_err(|e| LearnError::Candle(e.to_string()))
+}
