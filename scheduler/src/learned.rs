@@ -6,8 +6,8 @@
 //! **Factored per tool, not autoregressive over text.** The plan is a short sequence of
 //! decisions: first the control family to keep drivable, then one action per tool in the
 //! graph's dependency order, each from [`CHOICES`]. Every decision is a categorical over its
-//! *allowed* choices only — the family's essential tools cannot be skipped, a tool whose
-//! required input comes from a skipped tool must be skipped — so every sampled plan is
+//! *allowed* choices only — the family's essential tools are refreshed every frame, a tool
+//! whose required input comes from a skipped tool must be skipped — so every sampled plan is
 //! schema-valid by construction, and the log-probability of a whole plan is the exact sum of
 //! the decisions' masked log-softmax terms (what GRPO's ratio needs). One forward pass gives all
 //! the logits (family logits, then `tools × CHOICES` tool logits); the masks depend only on
@@ -96,7 +96,10 @@ impl PolicySpace {
             a = [false; K];
             a[0] = true;
         } else if self.essential[family][t] {
-            a[0] = false;
+            // The control path of the chosen family runs every frame (as the zero-shot policy
+            // and the oracle's candidates do): a reused trajectory is a held fallback.
+            a = [false; K];
+            a[1] = true;
         }
         a
     }
