@@ -21,7 +21,7 @@ BENCHES=(
   "idle|CPU of a supervisor and 4 idle workers|8|15"
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies (full: ~10 min of training, cached after)|90|660"
-  "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, overhead, control path with a background refresh|150|1500"
+  "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, closed loop (Bench2Drive), the learned policy's ablation A-D, overhead, control path with a background refresh|200|2100"
 )
 
 quick=0
