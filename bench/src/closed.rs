@@ -158,16 +158,15 @@ pub fn section(
             compared += 1;
             separated += d.significant() as usize;
         }
-        let (dm, lo, hi, shown) = d.map_or(("–".into(), "–".into(), "–".into(), "–"), |d| {
+        let (dm, interval, shown) = d.map_or(("–".into(), "–".into(), "–"), |d| {
             (
                 format!("{:+.2}", d.mean),
-                format!("{:+.2}", d.lo),
-                format!("{:+.2}", d.hi),
+                format!("[{:+.2}, {:+.2}]", d.lo, d.hi),
                 if d.significant() { "yes" } else { "no" },
             )
         });
         md += &format!(
-            "| {} | {} | {} | {ds:.2} | {dm} | [{lo}, {hi}] | {shown} | {rc:.1} | {sr:.1} | {} |\n",
+            "| {} | {} | {} | {ds:.2} | {dm} | {interval} | {shown} | {rc:.1} | {sr:.1} | {} |\n",
             r.label,
             r.require.map_or("–".into(), |f| format!("{f}")),
             r.fps.map_or("–".into(), |f| format!("{f:.2}")),

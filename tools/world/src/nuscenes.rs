@@ -108,11 +108,24 @@ fn err(m: String) -> StreamError {
     StreamError::NuScenes(m)
 }
 
-/// How nuScenes categories become the world's classes.
+/// The frame trajectories and boxes are expressed in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Reference {
+    /// The `LIDAR_TOP` sensor's pose (ego pose ∘ `calibrated_sensor`), turned so that x points
+    /// forward: what VAD's converter uses (`get_global_sensor_pose`), so its L2 and collision
+    /// figures can be put beside VAD's.
+    #[default]
+    Lidar,
+    /// The `ego_pose` itself (the rear-axle centre).
+    Ego,
+}
+
+/// How nuScenes is read: the reference frame and how categories become the world's classes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct LoadOptions {
     /// Load `movable_object.*` as long-tail hazards (debris as debris, the rest as barriers).
     pub movable_objects_as_hazards: bool,
+    pub reference: Reference,
 }
 
 /// The world class of a nuScenes category (see the module's table); `None`: not loaded.
@@ -286,14 +299,17 @@ impl NuScenesSource {
         let (calibrated, sensors) = (&t["calibrated_sensor"], &t["sensor"]);
         let (anns, instances, categories) = (&t["sample_annotation"], &t["instance"], &t["category"]);
 
-        // LIDAR_TOP through calibrated_sensor → sensor.channel.
-        let mut lidar_cs: HashSet<&str> = HashSet::new();
+        // LIDAR_TOP through calibrated_sensor → sensor.channel, with each one's mounting
+        // (translation in the ego frame, yaw of the sensor's x axis).
+        let mut lidar_cs: HashMap<&str, (f64, f64, f64)> = HashMap::new();
         for ct in &calibrated.order {
             let c = &calibrated.by_token[ct];
             let st = calibrated.str(c, "sensor_token")?;
             let s = sensors.get(st, &format!("calibrated_sensor `{ct}`.sensor_token"))?;
             if sensors.str(s, "channel")? == "LIDAR_TOP" {
-                lidar_cs.insert(ct.as_str());
+                let tr = calibrated.nums::<3>(c, "translation")?;
+                let q = calibrated.quat(c, "rotation")?;
+                lidar_cs.insert(ct.as_str(), (tr[0], tr[1], yaw_of(q)));
             }
         }
         let mut lidar: HashMap<&str, Lidar> = HashMap::new();
@@ -303,20 +319,26 @@ impl NuScenesSource {
             let cs = sample_data.str(r, "calibrated_sensor_token")?;
             calibrated.get(cs, &format!("sample_data `{sdt}`.calibrated_sensor_token"))?;
             let key = sample_data.bool(r, "is_key_frame")?;
-            if !lidar_cs.contains(cs) {
+            let Some(&(mx, my, myaw)) = lidar_cs.get(cs) else {
                 continue;
-            }
+            };
             let pt = sample_data.str(r, "ego_pose_token")?;
             let p = poses.get(pt, &format!("sample_data `{sdt}`.ego_pose_token"))?;
             let tr = poses.nums::<3>(p, "translation")?;
             let q = poses.quat(p, "rotation")?;
+            let ego = Pose::new(tr[0], tr[1], yaw_of(q));
+            let pose = match opts.reference {
+                Reference::Ego => ego,
+                Reference::Lidar => {
+                    // The sensor's pose in the world; its x axis points right, y forward: turn
+                    // it by +90° so that x points forward as in the project's frames.
+                    let (x, y) = ego.to_world(mx, my);
+                    Pose::new(x, y, crate::geom::wrap_angle(ego.yaw + myaw + std::f64::consts::FRAC_PI_2))
+                }
+            };
             lidar.insert(
                 sdt,
-                Lidar {
-                    timestamp_us: sample_data.timestamp(r)?,
-                    pose: Pose::new(tr[0], tr[1], yaw_of(q)),
-                    prev: sample_data.str(r, "prev")?.to_string(),
-                },
+                Lidar { timestamp_us: sample_data.timestamp(r)?, pose, prev: sample_data.str(r, "prev")?.to_string() },
             );
             if key {
                 let st = sample_data.str(r, "sample_token")?;

@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 
 use drivingagent_world::frame::Frame;
 use drivingagent_world::geom::{Box2, Pose, wrap_angle};
-use drivingagent_world::nuscenes::{LoadOptions, NuScenesSource, TABLES, class_of, command_of, write_dataset};
+use drivingagent_world::nuscenes::{
+    LoadOptions, NuScenesSource, Reference, TABLES, class_of, command_of, write_dataset,
+};
 use drivingagent_world::scene::{NavCommand, Split, scene};
 use drivingagent_world::sim::Class;
 use drivingagent_world::stream::FrameSource;
@@ -41,7 +43,8 @@ fn open_err(dir: &Path) -> String {
     NuScenesSource::open(dir).err().expect("must fail").to_string()
 }
 
-const ALL: LoadOptions = LoadOptions { movable_objects_as_hazards: true };
+const ALL: LoadOptions = LoadOptions { movable_objects_as_hazards: true, reference: Reference::Ego };
+const EGO: LoadOptions = LoadOptions { movable_objects_as_hazards: false, reference: Reference::Ego };
 
 #[test]
 fn a_written_dataset_has_all_13_tables_and_reads_back_to_the_worlds_ground_truth() {
@@ -84,7 +87,7 @@ fn a_written_dataset_has_all_13_tables_and_reads_back_to_the_worlds_ground_truth
 fn ego_speed_comes_from_the_past_and_no_input_depends_on_a_later_pose() {
     let spec = scene(Split::Val, 1);
     let (_dir, tables) = dataset(std::slice::from_ref(&spec));
-    let frames = drain(&mut NuScenesSource::open(&tables).unwrap());
+    let frames = drain(&mut NuScenesSource::open_with(&tables, EGO).unwrap());
     let snaps = drivingagent_world::frame::rollout(&spec);
     assert_eq!(frames[0].ego_speed, 0.0, "the first key frame has no earlier pose");
     for i in 1..frames.len() {
@@ -114,7 +117,7 @@ fn ego_speed_comes_from_the_past_and_no_input_depends_on_a_later_pose() {
             r["translation"][1] = (r["translation"][1].as_f64().unwrap() - 11.0).into();
         }
     });
-    let moved = drain(&mut NuScenesSource::open(&tables).unwrap());
+    let moved = drain(&mut NuScenesSource::open_with(&tables, EGO).unwrap());
     for i in 0..=k {
         assert_eq!(moved[i].ego_speed, frames[i].ego_speed, "frame {i}: speed");
         assert_eq!(moved[i].bev, frames[i].bev, "frame {i}: BEV");
@@ -153,10 +156,32 @@ fn a_sweep_between_key_frames_gives_the_speed_over_half_a_second() {
         v[2]["prev"] = "sweep".into();
         v.push(sweep);
     });
-    let frames = drain(&mut NuScenesSource::open(&tables).unwrap());
+    let frames = drain(&mut NuScenesSource::open_with(&tables, EGO).unwrap());
     let d = (p2["translation"][0].as_f64().unwrap() - p1["translation"][0].as_f64().unwrap())
         .hypot(p2["translation"][1].as_f64().unwrap() - p1["translation"][1].as_f64().unwrap());
     assert!((frames[2].ego_speed as f64 - d / 0.5).abs() < 1e-4, "{} vs {}", frames[2].ego_speed, d / 0.5);
+}
+
+#[test]
+fn by_default_poses_are_the_lidar_sensors_as_vad_uses_them() {
+    let spec = scene(Split::Val, 4);
+    let (_dir, tables) = dataset(std::slice::from_ref(&spec));
+    let lidar = drain(&mut NuScenesSource::open(&tables).unwrap());
+    let ego = drain(&mut NuScenesSource::open_with(&tables, EGO).unwrap());
+    let cs = &read(&tables, "calibrated_sensor")[0];
+    let (mx, my) = (cs["translation"][0].as_f64().unwrap(), cs["translation"][1].as_f64().unwrap());
+    let q: Vec<f64> = cs["rotation"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let (w, x, y, z) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+    let mount_yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    for (l, e) in lidar.iter().zip(&ego) {
+        let (pl, pe) = (&l.gt.snapshot.ego, &e.gt.snapshot.ego);
+        let (wx, wy) = pe.to_world(mx, my);
+        assert!((pl.x - wx).abs() < 1e-9 && (pl.y - wy).abs() < 1e-9);
+        assert!(wrap_angle(pl.yaw - (pe.yaw + mount_yaw + std::f64::consts::FRAC_PI_2)).abs() < 1e-9);
+        // The LiDAR sits 0.94 m ahead of the ego pose: its future path is the ego's, shifted.
+        assert!((pl.x - pe.x).hypot(pl.y - pe.y) > 0.9);
+    }
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use drivingagent_world::geom::wrap_angle;
-use drivingagent_world::nuscenes::{LoadOptions, NuScenesSource, VERSION, token, write_dataset};
+use drivingagent_world::nuscenes::{LoadOptions, NuScenesSource, Reference, VERSION, token, write_dataset};
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::stream::FrameSource;
 use serde_json::Value;
@@ -43,7 +43,11 @@ fn the_devkit_loads_an_exported_world_and_reads_what_the_project_reads() {
     assert!(out.status.success(), "the devkit could not load the exported dataset");
     let devkit: Vec<Value> = serde_json::from_slice(&out.stdout).unwrap();
 
-    let mut src = NuScenesSource::open_with(dir.path(), LoadOptions { movable_objects_as_hazards: true }).unwrap();
+    let mut src = NuScenesSource::open_with(
+        dir.path(),
+        LoadOptions { movable_objects_as_hazards: true, reference: Reference::Ego },
+    )
+    .unwrap();
     let mut n = 0;
     for spec in &specs {
         let snaps = drivingagent_world::frame::rollout(spec);
