@@ -151,6 +151,8 @@ pub struct Summary {
     pub degraded: Vec<u64>,
     pub frame_ms: Vec<f64>,
     pub fallbacks: u64,
+    /// Frames whose control output was non-finite and not published (the held one was).
+    pub nonfinite_controls: u64,
     pub policy_calls: u64,
     pub plans_rejected: u64,
     pub failures: u64,
@@ -199,6 +201,7 @@ impl Summary {
         }
         self.frame_ms.push(r.theoretical_ms);
         self.fallbacks += r.control_field.is_none() as u64;
+        self.nonfinite_controls += r.nonfinite_control as u64;
         self.policy_calls += r.policy_called as u64;
         self.plans_rejected += r.plan_rejected.is_some() as u64;
         self.failures += r.failures as u64;

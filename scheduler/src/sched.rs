@@ -78,6 +78,8 @@ pub struct FrameRecord {
     pub control: Vec<f32>,
     /// The field the control output came from (None: fallback to the last output).
     pub control_field: Option<usize>,
+    /// A control field had a non-finite value this frame and was not published.
+    pub nonfinite_control: bool,
     /// Theoretical compute latency of the frame (ms): the latency-table values of every tool
     /// invoked for it, inline and background.
     pub theoretical_ms: f64,
@@ -497,12 +499,22 @@ impl Scheduler {
         call_ns
     }
 
-    /// The control output: the first control field this frame has; else the last one
-    /// published, flagged as a fallback (`control_field` None).
+    /// The control output: the first control field this frame has whose values are all
+    /// finite; else the last one published, flagged as a fallback (`control_field` None). A
+    /// non-finite trajectory (a NaN in a sensor frame goes through the models) is never
+    /// published; it is counted in `rec.nonfinite_control`.
     fn publish_control(&mut self, rec: &mut FrameRecord) {
         let g = &*self.g;
         let long = &self.state.bank.long;
-        rec.control_field = g.control.iter().copied().find(|&c| self.state.avail[c]);
+        let avail = &self.state.avail;
+        rec.nonfinite_control = false;
+        rec.control_field = g.control.iter().copied().find(|&c| {
+            avail[c] && {
+                let finite = long.entries[c].data.iter().all(|v| v.is_finite());
+                rec.nonfinite_control |= !finite;
+                finite
+            }
+        });
         match rec.control_field {
             Some(c) => {
                 let data = &long.entries[c].data;

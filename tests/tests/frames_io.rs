@@ -59,10 +59,14 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
         }
     }
     publisher.end().unwrap();
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
     let status = child.wait().unwrap();
     let mut rest = String::new();
     std::io::Read::read_to_string(&mut err, &mut rest).unwrap();
     assert!(status.success(), "{rest}");
+    // A live source has no ground truth: the summary says n/a instead of printing zeros.
+    assert!(out.contains("Open loop: n/a") && !out.contains("L2 0.000"), "{out}");
     let ids: Vec<u64> = got.iter().map(|c| c.0).collect();
     assert_eq!(ids, [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11], "{rest}");
     assert!(got.iter().all(|c| c.2 == 1 && c.1 == 0), "{got:?}");

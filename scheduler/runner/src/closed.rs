@@ -199,7 +199,7 @@ pub(crate) fn closed_loop(
         let mut cl = ClosedLoop::new(&spec);
         let mut held = HeldControl::default();
         while !cl.done() {
-            if opts.max_frames.is_some_and(|m| sinks.frames_done >= m) {
+            if opts.max_frames.is_some_and(|m| sinks.frames_done >= m) || crate::run::stop_requested() {
                 report.routes.push(route_log(&cl, held.held_frames));
                 break 'routes;
             }

@@ -255,6 +255,9 @@ fn main() -> ExitCode {
                 model: llm_model,
                 timeout: std::time::Duration::from_millis(llm_timeout_ms),
             });
+            // SIGINT / SIGTERM end the run cleanly: logs flushed, summary written, the
+            // supervisor it started (and so its workers) stopped.
+            drivingagent_runtime::supervisor::install_stop_handler();
             match run(&opts) {
                 Ok(r) => {
                     print!("{}", summary_md(&r));

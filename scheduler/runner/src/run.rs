@@ -141,6 +141,8 @@ pub struct RunReport {
     pub rejected_frames: u64,
     /// The closed-loop routes, when the run drove the world.
     pub closed: Option<crate::closed::ClosedLoopReport>,
+    /// The run ended early on SIGINT / SIGTERM (everything up to then is logged).
+    pub stopped: bool,
 }
 
 /// The learned policy from its model file; whether it reads the FPS calculator's feedback is
@@ -174,6 +176,12 @@ pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Re
 
 pub fn load_latency(path: &Path) -> Result<LatencyTable, String> {
     load::<LatencyTable>(path).map(|l| l.value).map_err(|d| d.to_string())
+}
+
+/// A stop was asked for (SIGINT / SIGTERM, when the binary installed the handler): the loops
+/// end after the frame in hand, and the run flushes its logs and writes its summary as usual.
+pub fn stop_requested() -> bool {
+    drivingagent_runtime::supervisor::stop_flag().load(std::sync::atomic::Ordering::SeqCst)
 }
 
 /// What every frame of a run goes through once the scheduler has stepped: the control
@@ -332,6 +340,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         elapsed: t_start.elapsed(),
         rejected_frames,
         closed,
+        stopped: stop_requested(),
     };
     if let Some(dir) = &opts.out {
         if let Some(c) = &report.closed {
@@ -362,6 +371,9 @@ fn live_loop(
     let mut last = Instant::now();
     let mut rejected = 0;
     loop {
+        if stop_requested() {
+            break;
+        }
         match input.try_next(g, &mut sf).map_err(|e| e.to_string())? {
             Some(Received::Frame) => {
                 // The workers read this very sample: name it, do not publish it again.
@@ -406,6 +418,9 @@ fn replay_loop(
     let mut pace: Option<(Instant, u64)> = None;
     loop {
         buf_frames.clear();
+        if stop_requested() {
+            return Ok(());
+        }
         while buf_frames.len() < window {
             if opts.max_frames.is_some_and(|m| sinks.frames_done + buf_frames.len() >= m) {
                 break;
@@ -431,6 +446,9 @@ fn replay_loop(
             oracle::install(sched, &cands[best], buf_stream[0].event_time_ns);
         }
         for (f, s) in buf_frames.iter().zip(&buf_stream) {
+            if stop_requested() {
+                return Ok(());
+            }
             if opts.realtime {
                 pace_to_event_time(&mut pace, s);
             }
@@ -481,7 +499,18 @@ pub fn summary_md(r: &RunReport) -> String {
         s.failures
     );
     let exact = s.collision_exact();
-    if r.closed.is_none() {
+    if s.nonfinite_controls > 0 {
+        md += &format!(
+            "\n{} frame(s) produced a non-finite control output; it was not published (the held fallback was).\n",
+            s.nonfinite_controls
+        );
+    }
+    if r.stopped {
+        md += &format!("\nStopped by SIGINT/SIGTERM after {} frame(s); everything up to there is logged.\n", s.frames);
+    }
+    if r.closed.is_none() && s.metric_frames == 0 {
+        md += "\nOpen loop: n/a (no frame of this source has a ground-truth future to score against).\n";
+    } else if r.closed.is_none() {
         md += &format!(
             "\nOpen loop (VAD protocol, {} frames with 6 future steps): L2 {:.3} / {:.3} / {:.3} m (avg {:.3}); collision, VAD's rule, {:.3} / {:.3} / {:.3} % (avg {:.3}); collision, exact rule, {:.3} / {:.3} / {:.3} % (avg {:.3}) at 1 / 2 / 3 s.\n",
             s.metric_frames,

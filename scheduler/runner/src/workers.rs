@@ -22,12 +22,18 @@ impl Workers {
     /// Start `drivingagent up <stack>` (`exe` is the drivingagent executable). Readiness is
     /// the client's to wait for ([`drivingagent_runtime::Client::wait_ready`]).
     pub fn start(exe: &Path, stack: &Path) -> Result<Workers, String> {
-        let child = std::process::Command::new(exe)
-            .arg("up")
-            .arg(stack)
-            .stdout(std::process::Stdio::null())
-            .spawn()
-            .map_err(|e| format!("cannot start `{} up`: {e}", exe.display()))?;
+        let mut cmd = std::process::Command::new(exe);
+        cmd.arg("up").arg(stack).stdout(std::process::Stdio::null());
+        // SAFETY: prctl is async-signal-safe; the supervisor gets SIGTERM if this process dies
+        // (even by SIGKILL), and stops its workers, so nothing of the stack outlives the run.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().map_err(|e| format!("cannot start `{} up`: {e}", exe.display()))?;
         Ok(Workers { child })
     }
 }
