@@ -108,19 +108,46 @@ impl Default for Sizing {
     }
 }
 
+/// The iceoryx2 publish-subscribe settings a tensor service is opened with — what an outside
+/// peer (a simulator, a recorder) must open it with too (`drivingagent describe` prints them).
+/// Payload type `[u64]`, no user header.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ServiceSettings {
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub subscriber_max_buffer_size: usize,
+    pub subscriber_max_borrowed_samples: usize,
+    pub history_size: usize,
+    pub enable_safe_overflow: bool,
+}
+
+impl Sizing {
+    pub fn settings(self) -> ServiceSettings {
+        ServiceSettings {
+            max_publishers: 2,
+            max_subscribers: self.max_subscribers,
+            subscriber_max_buffer_size: self.buffer.max(1),
+            subscriber_max_borrowed_samples: self.hold.max(1) + 1,
+            history_size: self.history,
+            enable_safe_overflow: true,
+        }
+    }
+}
+
 fn open_pubsub(
     node: &Node<Svc>,
     name: &str,
     sizing: Sizing,
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u64], ()>, TransportError> {
+    let st = sizing.settings();
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[u64]>()
-        .max_publishers(2)
-        .max_subscribers(sizing.max_subscribers)
-        .subscriber_max_buffer_size(sizing.buffer.max(1))
-        .subscriber_max_borrowed_samples(sizing.hold.max(1) + 1)
-        .history_size(sizing.history)
-        .enable_safe_overflow(true)
+        .max_publishers(st.max_publishers)
+        .max_subscribers(st.max_subscribers)
+        .subscriber_max_buffer_size(st.subscriber_max_buffer_size)
+        .subscriber_max_borrowed_samples(st.subscriber_max_borrowed_samples)
+        .history_size(st.history_size)
+        .enable_safe_overflow(st.enable_safe_overflow)
         .open_or_create()
         .map_err(|e| svc_err("publish-subscribe service", name, e))
 }

@@ -22,6 +22,9 @@ use crate::error::SchedError;
 use crate::graph::Graph;
 use crate::sched::{FrameRecord, StreamFrame};
 
+/// How `da/<stack>/control` is sized (the frames service: `worker::frames_sizing`).
+pub const CONTROL_SIZING: Sizing = Sizing { max_subscribers: 4, hold: 4, buffer: 8, history: 0 };
+
 fn terr(e: ipc::TransportError) -> SchedError {
     SchedError::Transport(e)
 }
@@ -45,6 +48,8 @@ pub struct FrameInput {
     /// The sample sequence of the last frame handed out: the workers read that sample in place
     /// (the same service), so the scheduler names it instead of writing the frame again.
     pub last_sequence: u64,
+    /// Event time of the last frame handed out (None before the first).
+    last_event_ns: Option<u64>,
 }
 
 impl FrameInput {
@@ -52,7 +57,14 @@ impl FrameInput {
         let node = ipc::node(&format!("da-{}-frames-in-{}", g.stack, std::process::id())).map_err(terr)?;
         let sizing = frames_sizing(g.stream_readers());
         let sub = TensorSubscriber::open(&node, &Names::new(&g.stack).frames(), sizing).map_err(terr)?;
-        Ok(FrameInput { _node: node, sub, queue: Default::default(), rejected: 0, last_sequence: 0 })
+        Ok(FrameInput {
+            _node: node,
+            sub,
+            queue: Default::default(),
+            rejected: 0,
+            last_sequence: 0,
+            last_event_ns: None,
+        })
     }
 
     /// The next frame, if one has arrived: filled into `out` after checking every tensor
@@ -89,9 +101,28 @@ impl FrameInput {
                 g.stream.len()
             ));
         }
+        // The workers name the sample they read by its sequence: it must increase.
+        if self.last_event_ns.is_some() && seq <= self.last_sequence {
+            self.rejected += 1;
+            return reject(format!(
+                "sample sequence {seq} is not after the last frame's {}: a publisher must number its samples in increasing order",
+                self.last_sequence
+            ));
+        }
+        let first_of_scene = h.flags & FLAG_FIRST_OF_SCENE != 0;
+        if let Some(last) = self.last_event_ns
+            && !first_of_scene
+            && h.event_time_ns <= last
+        {
+            self.rejected += 1;
+            return reject(format!(
+                "event time {} ns is not after the last frame's {last} ns (only a frame flagged first of a scene may start a new clock)",
+                h.event_time_ns
+            ));
+        }
         out.frame_id = h.frame_id;
         out.event_time_ns = h.event_time_ns;
-        out.first_of_scene = h.flags & FLAG_FIRST_OF_SCENE != 0;
+        out.first_of_scene = first_of_scene;
         out.fields.resize_with(g.stream.len(), Vec::new);
         for (k, &f) in g.stream.iter().enumerate() {
             let info = &g.fields[f];
@@ -116,6 +147,7 @@ impl FrameInput {
             dst.extend_from_slice(bytemuck::cast_slice(bytes));
         }
         self.last_sequence = seq;
+        self.last_event_ns = Some(h.event_time_ns);
         Ok(Some(Received::Frame))
     }
 }
@@ -165,7 +197,7 @@ impl ControlOutput {
     pub fn open(g: &Graph) -> Result<ControlOutput, SchedError> {
         let node = ipc::node(&format!("da-{}-control-{}", g.stack, std::process::id())).map_err(terr)?;
         let n = g.control.iter().map(|&c| g.fields[c].elements).max().unwrap_or(0);
-        let sizing = Sizing { max_subscribers: 4, hold: 4, buffer: 8, history: 0 };
+        let sizing = CONTROL_SIZING;
         let publisher =
             TensorPublisher::open(&node, &Names::new(&g.stack).control(), sizing, n * 4 + 1024).map_err(terr)?;
         Ok(ControlOutput { _node: node, publisher, dims: [1, n as u64] })
@@ -192,7 +224,7 @@ pub struct ControlReader {
 impl ControlReader {
     pub fn open(stack: &str) -> Result<ControlReader, SchedError> {
         let node = ipc::node(&format!("da-{stack}-control-in-{}", std::process::id())).map_err(terr)?;
-        let sizing = Sizing { max_subscribers: 4, hold: 4, buffer: 8, history: 0 };
+        let sizing = CONTROL_SIZING;
         let sub = TensorSubscriber::open(&node, &Names::new(stack).control(), sizing).map_err(terr)?;
         Ok(ControlReader { _node: node, sub })
     }

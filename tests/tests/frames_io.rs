@@ -58,6 +58,15 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
             std::thread::sleep(Duration::from_millis(1));
         }
     }
+    // Event time going backwards within a scene: rejected by name, the stream goes on.
+    let back = StreamFrame {
+        frame_id: 12,
+        event_time_ns: 1_000_000_000,
+        first_of_scene: false,
+        fields: vec![vec![0.5; 8], vec![3.0]],
+    };
+    publisher.publish(&back, &[&[1, 8], &[1, 1]]).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
     publisher.end().unwrap();
     let mut out = String::new();
     std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
@@ -72,6 +81,12 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
     assert!(got.iter().all(|c| c.2 == 1 && c.1 == 0), "{got:?}");
     assert!(rest.contains("rejected input: frame 5"), "{rest}");
     assert!(rest.contains("tensor 0 (`x`) is f32 [1, 4], expected f32 [1, 8]"), "{rest}");
+    assert!(
+        rest.contains(
+            "frame 12 (event time 1000000000 ns): event time 1000000000 ns is not after the last frame's 5500000000 ns"
+        ),
+        "{rest}"
+    );
     let latest = controls.sub.latest().unwrap();
     assert_eq!(latest.f32s(0).unwrap().len(), g.fields[g.control[0]].elements);
 }

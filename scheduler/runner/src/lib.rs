@@ -8,6 +8,7 @@
 //!   scoring, logs and the summary.
 
 pub mod closed;
+pub mod describe;
 pub mod run;
 pub mod source;
 pub mod train;

@@ -139,6 +139,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Print the frame and control contract of a stack for an external simulator: service
+    /// names and settings, the wire header's fields and offsets, flag and dtype values, every
+    /// stream field with its full shape, the control output's layout, start order.
+    Describe {
+        stack: PathBuf,
+        /// JSON instead of Markdown tables.
+        #[arg(long)]
+        json: bool,
+    },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
         /// Print only the ONNX Runtime version.
@@ -349,6 +358,20 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Command::Describe { stack, json } => match drivingagent_runner::describe::contract(&stack) {
+            Ok(c) => {
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&c).expect("a JSON value"));
+                } else {
+                    print!("{}", drivingagent_runner::describe::markdown(&c));
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Info { ort_version } => {
             let found = drivingagent_runtime::onnx::find_library()
                 .and_then(|path| drivingagent_runtime::onnx::loaded_version().map(|v| (path, v)));
