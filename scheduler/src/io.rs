@@ -45,11 +45,18 @@ pub struct FrameInput {
     /// Samples received but not yet handed out (sequence numbers, oldest first).
     queue: std::collections::VecDeque<u64>,
     pub rejected: u64,
+    /// Frames published but never received: overwritten in the buffer before the scheduler
+    /// took them (a burst), counted from gaps in the sample sequence.
+    pub dropped: u64,
     /// The sample sequence of the last frame handed out: the workers read that sample in place
     /// (the same service), so the scheduler names it instead of writing the frame again.
     pub last_sequence: u64,
     /// Event time of the last frame handed out (None before the first).
     last_event_ns: Option<u64>,
+    /// Id and event time of the last frame handed out.
+    last_frame: Option<(u64, u64)>,
+    /// Sequence of the last sample taken from the queue (accepted or rejected).
+    last_taken: Option<u64>,
 }
 
 impl FrameInput {
@@ -62,8 +69,11 @@ impl FrameInput {
             sub,
             queue: Default::default(),
             rejected: 0,
+            dropped: 0,
             last_sequence: 0,
             last_event_ns: None,
+            last_frame: None,
+            last_taken: None,
         })
     }
 
@@ -81,6 +91,13 @@ impl FrameInput {
             }
         }
         let Some(seq) = self.queue.pop_front() else { return Ok(None) };
+        // A gap in the sequence: samples overwritten in the buffer before they were taken.
+        if let Some(prev) = self.last_taken
+            && seq > prev
+        {
+            self.dropped += seq - prev - 1;
+        }
+        self.last_taken = Some(seq);
         let Some(sample) = self.sub.find(seq) else {
             self.rejected += 1;
             return Ok(Some(Received::Rejected(format!("frame sample {seq} was overwritten before it was read"))));
@@ -110,6 +127,16 @@ impl FrameInput {
             ));
         }
         let first_of_scene = h.flags & FLAG_FIRST_OF_SCENE != 0;
+        if let Some((last_id, _)) = self.last_frame
+            && !first_of_scene
+            && h.frame_id <= last_id
+        {
+            self.rejected += 1;
+            return reject(format!(
+                "frame id {} is not after the last frame's {last_id} (only a frame flagged first of a scene may restart the count)",
+                h.frame_id
+            ));
+        }
         if let Some(last) = self.last_event_ns
             && !first_of_scene
             && h.event_time_ns <= last
@@ -148,6 +175,7 @@ impl FrameInput {
         }
         self.last_sequence = seq;
         self.last_event_ns = Some(h.event_time_ns);
+        self.last_frame = Some((h.frame_id, h.event_time_ns));
         Ok(Some(Received::Frame))
     }
 }

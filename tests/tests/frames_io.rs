@@ -66,6 +66,14 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
         fields: vec![vec![0.5; 8], vec![3.0]],
     };
     publisher.publish(&back, &[&[1, 8], &[1, 1]]).unwrap();
+    // A frame id lower than the last, event time fine: rejected by name too.
+    let lower = StreamFrame {
+        frame_id: 3,
+        event_time_ns: 9_000_000_000,
+        first_of_scene: false,
+        fields: vec![vec![0.5; 8], vec![3.0]],
+    };
+    publisher.publish(&lower, &[&[1, 8], &[1, 1]]).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     publisher.end().unwrap();
     let mut out = String::new();
@@ -76,6 +84,7 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
     assert!(status.success(), "{rest}");
     // A live source has no ground truth: the summary says n/a instead of printing zeros.
     assert!(out.contains("Open loop: n/a") && !out.contains("L2 0.000"), "{out}");
+    assert!(out.contains("Input: 3 frame(s) rejected (each named on stderr), 0 dropped"), "{out}");
     let ids: Vec<u64> = got.iter().map(|c| c.0).collect();
     assert_eq!(ids, [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11], "{rest}");
     assert!(got.iter().all(|c| c.2 == 1 && c.1 == 0), "{got:?}");

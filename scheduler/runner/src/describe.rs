@@ -39,7 +39,7 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
         ("magic", offset_of!(WireHeader, magic), 4, format!("u32 = {WIRE_MAGIC:#010x} (\"DAT1\" little endian)")),
         ("version", offset_of!(WireHeader, version), 2, format!("u16 = {WIRE_VERSION}")),
         ("kind", offset_of!(WireHeader, kind), 2, format!("u16: {} = frame (request), {} = control (response)", WireKind::Request as u16, WireKind::Response as u16)),
-        ("frame_id", offset_of!(WireHeader, frame_id), 8, "u64: the frame's id; the control output carries the same".into()),
+        ("frame_id", offset_of!(WireHeader, frame_id), 8, "u64: the frame's id, increasing except on a frame flagged first of a scene (else rejected); the control output carries the same".into()),
         ("event_time_ns", offset_of!(WireHeader, event_time_ns), 8, "u64: source timestamp (ns); must increase from frame to frame except on a frame flagged first of a scene (else the frame is rejected)".into()),
         ("sequence", offset_of!(WireHeader, sequence), 8, "u64: required, increasing per publisher (1, 2, 3, …): the workers name the sample they read by it; a frame whose sequence is not after the last one is rejected".into()),
         ("request_id", offset_of!(WireHeader, request_id), 8, "u64: 0 in a frame".into()),
@@ -113,7 +113,7 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
         "protocol": {
             "start_order": "start `drivingagent run <stack> --source iceoryx` first (it creates both services with these settings), then publish; a service created first with other settings makes the runtime fail to open it",
             "idle_timeout": "the run ends after `--idle-s` seconds (default 10) without a frame, or at a frame with the end-of-stream flag",
-            "burst": format!("frames published faster than the scheduler takes them queue up to subscriber_max_buffer_size = {} per subscriber; older ones are overwritten (safe overflow) and never answered", frames.subscriber_max_buffer_size),
+            "burst": format!("frames published faster than the scheduler takes them queue up to subscriber_max_buffer_size = {} per subscriber; older ones are overwritten (safe overflow), never answered, and counted as dropped in the run's summary (from gaps in the sequence)", frames.subscriber_max_buffer_size),
             "rejected": "a frame whose tensors do not match (names by position, dtype, full shape) is rejected with a message naming the frame, the tensor and both shapes, and counted; the stream goes on",
         },
     }))

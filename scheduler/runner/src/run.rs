@@ -139,6 +139,8 @@ pub struct RunReport {
     pub elapsed: Duration,
     /// Input frames rejected (malformed), each reported on stderr.
     pub rejected_frames: u64,
+    /// Input frames published but never taken (overwritten in the buffer: a burst).
+    pub dropped_frames: u64,
     /// The closed-loop routes, when the run drove the world.
     pub closed: Option<crate::closed::ClosedLoopReport>,
     /// The run ended early on SIGINT / SIGTERM (everything up to then is logged).
@@ -296,6 +298,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     };
     let t_start = Instant::now();
     let mut rejected_frames = 0;
+    let mut dropped_frames = 0;
     let mut closed = None;
     let oracle_window =
         (policy_name == PolicyKind::Oracle && opts.fixed_plan.is_none()).then_some(opts.oracle_window.max(1));
@@ -318,7 +321,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             );
         }
         Source::Iceoryx { idle } => {
-            rejected_frames = live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
+            (rejected_frames, dropped_frames) =
+                live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
         }
         source => {
             let mut frames = source.open()?;
@@ -339,6 +343,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         overhead_ns: sinks.overhead_ns,
         elapsed: t_start.elapsed(),
         rejected_frames,
+        dropped_frames,
         closed,
         stopped: stop_requested(),
     };
@@ -354,7 +359,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
 
 /// Frames published by another process on `da/<stack>/frames`, until an end-of-stream
 /// sample, `idle` without a frame, or `max_frames`. No ground truth, so no metric. Returns
-/// how many input frames were rejected (each reported on stderr).
+/// how many input frames were rejected (each reported on stderr) and how many were dropped
+/// (overwritten before they were taken).
 fn live_loop(
     g: &Graph,
     sched: &mut Scheduler,
@@ -362,7 +368,7 @@ fn live_loop(
     sinks: &mut Sinks,
     idle: Duration,
     max_frames: Option<usize>,
-) -> Result<u64, String> {
+) -> Result<(u64, u64), String> {
     use drivingagent_scheduler::io::{FrameInput, Received};
     let mut input = FrameInput::open(g).map_err(|e| e.to_string())?;
     eprintln!("waiting for frames on da/{}/frames (control outputs on da/{}/control)", g.stack, g.stack);
@@ -394,7 +400,7 @@ fn live_loop(
             None => std::thread::sleep(Duration::from_micros(100)),
         }
     }
-    Ok(rejected)
+    Ok((rejected, input.dropped))
 }
 
 /// Frames of a world, recording or nuScenes source, scored against their ground truth. With
@@ -499,6 +505,12 @@ pub fn summary_md(r: &RunReport) -> String {
         s.failures
     );
     let exact = s.collision_exact();
+    if r.rejected_frames > 0 || r.dropped_frames > 0 {
+        md += &format!(
+            "\nInput: {} frame(s) rejected (each named on stderr), {} dropped (overwritten in the buffer before they were taken: published faster than the scheduler runs).\n",
+            r.rejected_frames, r.dropped_frames
+        );
+    }
     if s.nonfinite_controls > 0 {
         md += &format!(
             "\n{} frame(s) produced a non-finite control output; it was not published (the held fallback was).\n",
