@@ -16,7 +16,7 @@
 use std::path::Path;
 
 use drivingagent_runtime::OrtModel;
-use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
+use drivingagent_schemas::{Action, SchedulePlan};
 
 use crate::graph::Graph;
 use crate::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply};
@@ -282,19 +282,8 @@ impl PlanPolicy for Learned {
         }
         let d = self.space.decode(&self.logits, &mut |p| argmax(p));
         let actions = self.space.actions(&d);
-        Reply::Plan(SchedulePlan {
-            made_at_ns: cx.now_ns,
-            effective_from_ns: cx.now_ns + 1,
-            fps_requirement: Some(cx.fps_requirement),
-            tools: cx
-                .g
-                .tools
-                .iter()
-                .zip(&actions)
-                .map(|(t, a)| ToolPlan { tool: t.name.clone(), action: a.clone() })
-                .collect(),
-            rationale: Some(format!("learned, family {}, log p {:.3}", d.family, d.logp)),
-        })
+        let rationale = format!("learned, family {}, log p {:.3}", d.family, d.logp);
+        Reply::Plan(crate::policy::plan_of(cx.g, cx, &actions, rationale))
     }
     fn poll(&mut self) -> Option<Result<SchedulePlan, String>> {
         self.failed.take().map(Err)
