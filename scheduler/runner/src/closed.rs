@@ -17,7 +17,6 @@ use std::path::Path;
 use drivingagent_scheduler::oracle::{self, Rollout};
 use drivingagent_scheduler::{Executor, FrameRecord, Graph, Scheduler, StreamFrame};
 use drivingagent_world::closed::{ClosedLoop, Infraction, InfractionKind};
-use drivingagent_world::frame::FUTURE_STEPS;
 use drivingagent_world::geom::Pose;
 use drivingagent_world::metrics::{RouteResult, closed_loop_summary};
 use drivingagent_world::scene::{Split, scene};
@@ -40,9 +39,9 @@ pub struct HeldControl {
 impl HeldControl {
     /// The waypoints (current ego frame) to follow at `frame`, the ego at `pose`.
     pub fn plan(&mut self, rec: &FrameRecord, pose: Pose, frame: usize) -> Vec<(f64, f64)> {
-        if rec.control_field.is_some() && rec.control.len() >= 2 * FUTURE_STEPS {
-            let wps: Vec<(f64, f64)> =
-                rec.control.chunks(2).take(FUTURE_STEPS).map(|c| (c[0] as f64, c[1] as f64)).collect();
+        if rec.control_field.is_some()
+            && let Some(wps) = crate::run::waypoints(&rec.control)
+        {
             self.last = Some((pose, frame, wps.clone()));
             return wps;
         }

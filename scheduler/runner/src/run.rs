@@ -50,13 +50,16 @@ pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), Stri
     Ok(())
 }
 
+/// The 6 waypoints (x, y) of a control output; `None` when it has fewer values.
+pub fn waypoints(control: &[f32]) -> Option<Vec<(f64, f64)>> {
+    (control.len() >= 2 * FUTURE_STEPS)
+        .then(|| control.chunks(2).take(FUTURE_STEPS).map(|c| (c[0] as f64, c[1] as f64)).collect())
+}
+
 /// VAD-protocol L2 and collision at 1/2/3 s of a control output (6 waypoints) on one frame,
 /// collisions under VAD's own rule and under the exact one.
 pub fn metric(f: &Frame, control: &[f32]) -> Option<FrameMetric> {
-    if control.len() < 2 * FUTURE_STEPS {
-        return None;
-    }
-    let plan: Vec<(f64, f64)> = control.chunks(2).take(FUTURE_STEPS).map(|c| (c[0] as f64, c[1] as f64)).collect();
+    let plan = waypoints(control)?;
     let s = score_frame(&plan, &f.gt.ego_future, &f.gt.objects_future)?;
     let mut m = FrameMetric::default();
     for (h, steps) in [2usize, 4, 6].into_iter().enumerate() {
