@@ -9,17 +9,10 @@ use drivingagent_runner::{Mode, RunOpts, Source, run};
 use drivingagent_scheduler::policy::PolicyKind;
 use drivingagent_world::scene::Split;
 
-/// A barely trained reference stack (`--size smoke`), built once per test binary.
+mod common;
+
 fn stack() -> PathBuf {
-    static ONCE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    ONCE.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("closed-loop-reference");
-        let stacks =
-            drivingagent_stack::reference::train_stacks(drivingagent_stack::reference::Size::Smoke, &dir.join("cache"))
-                .expect("smoke training");
-        drivingagent_stack::reference::write_reference(&dir.join("ref"), &stacks).expect("write the reference stack")
-    })
-    .clone()
+    common::smoke_stack("closed-loop-reference")
 }
 
 fn opts(policy: PolicyKind, scenes: std::ops::Range<usize>, out: &Path) -> RunOpts {

@@ -6,16 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn stack() -> PathBuf {
-    static ONCE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    ONCE.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("stop-reference");
-        let stacks =
-            drivingagent_stack::reference::train_stacks(drivingagent_stack::reference::Size::Smoke, &dir.join("cache"))
-                .expect("smoke training");
-        drivingagent_stack::reference::write_reference(&dir.join("ref"), &stacks).expect("write the reference stack")
-    })
-    .clone()
+    common::smoke_stack("stop-reference")
 }
 
 fn start(args: &[&str], out: &Path) -> Child {

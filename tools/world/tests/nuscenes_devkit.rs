@@ -2,7 +2,6 @@
 //! `tests/reference/provision-venv.sh` installs) loads what the project exports, and reads the
 //! same ego poses, boxes and velocities the project does — within 1e-6 of the world itself.
 
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use drivingagent_world::geom::wrap_angle;
@@ -11,18 +10,8 @@ use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::stream::FrameSource;
 use serde_json::Value;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python() -> PathBuf {
-    let out = Command::new(root().join("tests/reference/provision-venv.sh"))
-        .stderr(Stdio::inherit())
-        .output()
-        .expect("run tests/reference/provision-venv.sh");
-    assert!(out.status.success(), "the reference venv could not be provisioned (needs python3 and PyPI)");
-    PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().expect("the venv's python").trim())
-}
+mod common;
+use common::{python, root};
 
 fn close(a: f64, b: f64, what: &str) {
     assert!((a - b).abs() < 1e-6, "{what}: {a} vs {b}");

@@ -4,7 +4,6 @@
 //! differing cells and flags is the only pass.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use drivingagent_world::frame::{FUTURE_STEPS, FutureBox};
@@ -17,19 +16,8 @@ use drivingagent_world::sim::Class;
 use drivingagent_world::vad::{EGO_COLS, EGO_ROWS, Mask, SIZE, VadOccupancy, box_corners, fill_poly};
 use serde_json::{Value, json};
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// The reference venv's python (provisioned on first use; a failure here fails the test).
-fn python() -> PathBuf {
-    let out = Command::new(root().join("tests/reference/provision-venv.sh"))
-        .stderr(Stdio::inherit())
-        .output()
-        .expect("run tests/reference/provision-venv.sh");
-    assert!(out.status.success(), "the reference venv could not be provisioned (needs python3 and PyPI)");
-    PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().expect("the venv's python").trim())
-}
+mod common;
+use common::{python, root};
 
 fn reference(req: &Value) -> Value {
     let mut child = Command::new(python())
