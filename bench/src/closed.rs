@@ -13,18 +13,13 @@ use drivingagent_runner::{RunOpts, RunReport, Source, run};
 use drivingagent_scheduler::Graph;
 use drivingagent_scheduler::policy::PolicyKind;
 use drivingagent_schemas::Action;
+use drivingagent_world::RouteResult;
 use drivingagent_world::closed::{InfractionKind, run_closed_loop};
 use drivingagent_world::metrics::closed_loop_summary;
 use drivingagent_world::scene::{Split, scene};
-use drivingagent_world::{Frame, RouteResult};
 
 use crate::stats::scene_bootstrap;
 use crate::svg::{Series, linear};
-
-fn constant_velocity(f: &Frame) -> Vec<(f64, f64)> {
-    let v = f.ego_speed as f64;
-    (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect()
-}
 
 /// One configuration's routes, for the table.
 struct Row {
@@ -125,7 +120,7 @@ pub fn section(
         go(format!("{name} ({label})"), None, PolicyKind::AllOn, Some((name, actions)))?;
     }
     let cv: Vec<RouteResult> =
-        scenes.clone().map(|i| run_closed_loop(&scene(Split::Val, i), &mut constant_velocity)).collect();
+        scenes.clone().map(|i| run_closed_loop(&scene(Split::Val, i), &mut crate::world::constant_velocity)).collect();
     rows.push(Row { label: "constant velocity (no stack)".into(), require: None, fps: None, routes: cv, report: None });
 
     // Per-route paired differences against all-on.

@@ -211,33 +211,18 @@ pub fn section(
     }
 
     // Figure 4: FPS vs collision with the other policies.
-    let mut series: Vec<Series> = ["all-on", "fixed-rate", "oracle"]
-        .iter()
-        .map(|p| Series {
-            name: p.to_string(),
-            points: reports
-                .iter()
-                .filter(|r| r.0 == *p)
-                .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
-                .collect(),
-        })
-        .collect();
-    series.push(Series {
-        name: "A zero-shot".into(),
-        points: reports
-            .iter()
-            .filter(|r| r.0 == "zero-shot")
-            .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
-            .collect(),
-    });
+    let fps_collision = |r: &RunReport| (r.summary.avg_fps(), r.summary.open_loop().1.iter().sum::<f64>() / 3.0);
+    let from_reports = |name: String, policy: &str| Series {
+        name,
+        points: reports.iter().filter(|r| r.0 == policy).map(|r| fps_collision(&r.2)).collect(),
+    };
+    let mut series: Vec<Series> =
+        ["all-on", "fixed-rate", "oracle"].iter().map(|p| from_reports(p.to_string(), p)).collect();
+    series.push(from_reports("A zero-shot".into(), "zero-shot"));
     for id in ["B", "C", "D"] {
         series.push(Series {
             name: format!("{id} learned"),
-            points: runs
-                .iter()
-                .filter(|r| r.0 == id)
-                .map(|r| (r.2.summary.avg_fps(), r.2.summary.open_loop().1.iter().sum::<f64>() / 3.0))
-                .collect(),
+            points: runs.iter().filter(|r| r.0 == id).map(|r| fps_collision(&r.2)).collect(),
         });
     }
     std::fs::write(

@@ -15,7 +15,8 @@ pub struct Opts {
     pub quick: bool,
 }
 
-fn constant_velocity(f: &Frame) -> Vec<(f64, f64)> {
+/// The constant-velocity baseline: 6 waypoints straight ahead at the current speed.
+pub(crate) fn constant_velocity(f: &Frame) -> Vec<(f64, f64)> {
     let v = f.ego_speed as f64;
     (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect()
 }
