@@ -30,6 +30,11 @@ fn settings_json(s: drivingagent_runtime::ipc::ServiceSettings) -> Value {
     })
 }
 
+/// A struct layout as JSON: (name, offset, size, meaning) per field.
+fn layout_json(fields: &[(&str, usize, usize, String)]) -> Value {
+    fields.iter().map(|(n, o, s, m)| json!({"name": n, "offset": o, "size": s, "meaning": m})).collect()
+}
+
 /// The contract of a stack, as JSON.
 pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
     let stack = load_stack(stack_path, None).map_err(|d| d.to_string())?;
@@ -95,8 +100,8 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
         "wire_header": {
             "size": HEADER_SIZE,
             "byte_order": "little endian, #[repr(C)]",
-            "fields": header_fields.iter().map(|(n, o, s, m)| json!({"name": n, "offset": o, "size": s, "meaning": m})).collect::<Vec<_>>(),
-            "tensor_desc": desc_fields.iter().map(|(n, o, s, m)| json!({"name": n, "offset": o, "size": s, "meaning": m})).collect::<Vec<_>>(),
+            "fields": layout_json(&header_fields),
+            "tensor_desc": layout_json(&desc_fields),
         },
         "dtype_codes": DType::ALL.iter().map(|d| json!({"dtype": d.name(), "code": d.code()})).collect::<Vec<_>>(),
         "frame": {
@@ -117,6 +122,24 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
             "rejected": "a frame whose tensors do not match (names by position, dtype, full shape) is rejected with a message naming the frame, the tensor and both shapes, and counted; the stream goes on",
         },
     }))
+}
+
+/// Markdown rows of a struct layout (`name`, `offset`, `size`, `meaning` per field).
+fn layout_rows(fields: &Value) -> String {
+    fields
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|f| {
+            format!(
+                "| `{}` | {} | {} | {} |\n",
+                f["name"].as_str().unwrap_or(""),
+                f["offset"],
+                f["size"],
+                f["meaning"].as_str().unwrap_or("")
+            )
+        })
+        .collect()
 }
 
 /// The contract as Markdown tables.
@@ -143,25 +166,9 @@ pub fn markdown(c: &Value) -> String {
         c["wire_header"]["size"],
         c["wire_header"]["byte_order"].as_str().unwrap_or("")
     );
-    for f in c["wire_header"]["fields"].as_array().into_iter().flatten() {
-        md += &format!(
-            "| `{}` | {} | {} | {} |\n",
-            f["name"].as_str().unwrap_or(""),
-            f["offset"],
-            f["size"],
-            f["meaning"].as_str().unwrap_or("")
-        );
-    }
+    md += &layout_rows(&c["wire_header"]["fields"]);
     md += "\nEach `TensorDesc`:\n\n| field | offset | size | meaning |\n|---|---|---|---|\n";
-    for f in c["wire_header"]["tensor_desc"].as_array().into_iter().flatten() {
-        md += &format!(
-            "| `{}` | {} | {} | {} |\n",
-            f["name"].as_str().unwrap_or(""),
-            f["offset"],
-            f["size"],
-            f["meaning"].as_str().unwrap_or("")
-        );
-    }
+    md += &layout_rows(&c["wire_header"]["tensor_desc"]);
     md += "\n## dtype codes\n\n| dtype | code |\n|---|---|\n";
     for d in c["dtype_codes"].as_array().into_iter().flatten() {
         md += &format!("| {} | {} |\n", d["dtype"].as_str().unwrap_or(""), d["code"]);
