@@ -474,15 +474,17 @@ pub fn train(
     // Plain SGD: stateless, so a checkpoint (weights, position, generator) resumes exactly.
     let mut opt = candle_nn::SGD::new(model.vars(), set.lr).map_err(ce)?;
 
-    // Branch points: every `horizon` frames of every scene, once per epoch.
-    let starts: Vec<usize> = (0..stream.frames.len())
-        .filter(|&i| {
-            let first = i == 0 || stream.scene[i] != stream.scene[i - 1];
-            let k = (0..=i).rev().take_while(|&j| stream.scene[j] == stream.scene[i]).count() - 1;
-            first || k % set.horizon == 0
-        })
-        .filter(|&i| i + set.horizon <= stream.frames.len() && stream.scene[i + set.horizon - 1] == stream.scene[i])
-        .collect();
+    // Branch points: every `horizon` frames of every scene (a frame's position in its scene
+    // counted in one pass), each with a whole horizon left in the scene; once per epoch.
+    let mut starts = Vec::new();
+    let mut pos = 0usize;
+    for i in 0..stream.frames.len() {
+        pos = if i > 0 && stream.scene[i] == stream.scene[i - 1] { pos + 1 } else { 0 };
+        let whole = i + set.horizon <= stream.frames.len() && stream.scene[i + set.horizon - 1] == stream.scene[i];
+        if pos.is_multiple_of(set.horizon) && whole {
+            starts.push(i);
+        }
+    }
     let total = starts.len() * set.epochs;
     let bar = progress.then(|| {
         let b = indicatif::ProgressBar::new(total as u64);
@@ -513,13 +515,13 @@ pub fn train(
                 driver = Some(Scheduler::new(g.clone(), settings, Box::new(ZeroShot::default())));
             }
             let drv = driver.as_mut().expect("set");
-            let x = features(&drv.policy_context(), set.feedback);
             if group_index < groups_done {
                 // Resumed: replay the driver without training.
                 advance(drv, exec, stream, start, set.horizon);
                 group_index += 1;
                 continue;
             }
+            let x = features(&drv.policy_context(), set.feedback);
             // The group: G plans sampled from π_old, each rolled out on a fork.
             let logits = logits_of(&model, &x)?;
             let mut plans = Vec::with_capacity(set.group);
