@@ -165,7 +165,13 @@ pub fn learned_policy(model: &Path, g: &Graph) -> Result<Box<dyn PlanPolicy>, St
     Ok(Box::new(drivingagent_scheduler::learned::Learned::load(model, g, feedback)?))
 }
 
-pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Result<Box<dyn PlanPolicy>, String> {
+/// The plan policy of `kind`; `llm` and `learned` need their endpoint and model.
+pub fn make_policy(
+    kind: PolicyKind,
+    g: &Graph,
+    llm: Option<&LlmSettings>,
+    model: Option<&Path>,
+) -> Result<Box<dyn PlanPolicy>, String> {
     Ok(match kind {
         PolicyKind::AllOn => Box::new(AllOn),
         PolicyKind::FixedRate => Box::new(FixedRate),
@@ -175,7 +181,9 @@ pub fn make_policy(kind: PolicyKind, g: &Graph, llm: Option<&LlmSettings>) -> Re
             Box::new(Llm::new(s.clone(), g.tools.iter().map(|t| t.name.clone()).collect()))
         }
         PolicyKind::Oracle => Box::new(AllOn), // replaced per window by the oracle's choice
-        PolicyKind::Learned => return Err("policy `learned` needs its model (--policy-model DIR/policy.onnx)".into()),
+        PolicyKind::Learned => {
+            learned_policy(model.ok_or("policy `learned` needs its model (--policy-model DIR/policy.onnx)")?, g)?
+        }
     })
 }
 
@@ -268,11 +276,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             }
             Box::new(drivingagent_scheduler::policy::Fixed { actions: actions.clone(), label })
         }
-        None if policy_name == PolicyKind::Learned => match &opts.policy_model {
-            Some(m) => learned_policy(m, &g)?,
-            None => make_policy(policy_name, &g, opts.llm.as_ref())?,
-        },
-        None => make_policy(policy_name, &g, opts.llm.as_ref())?,
+        None => make_policy(policy_name, &g, opts.llm.as_ref(), opts.policy_model.as_deref())?,
     };
     if policy_name == PolicyKind::Oracle && opts.mode != Mode::Theoretical {
         return Err("the oracle runs in theoretical mode only (it forks the scheduler's state)".into());
