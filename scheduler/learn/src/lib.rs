@@ -291,9 +291,13 @@ impl PlanPolicy for Recording {
         "zero-shot"
     }
     fn request(&mut self, cx: &PolicyContext) -> Reply {
-        let actions = ZeroShot::actions(cx);
-        self.samples.lock().push((features(cx, self.feedback), actions));
-        self.inner.request(cx)
+        let reply = self.inner.request(cx);
+        if let Reply::Plan(p) = &reply {
+            // The zero-shot plan names every tool in the graph's order.
+            let actions = p.tools.iter().map(|t| t.action.clone()).collect();
+            self.samples.lock().push((features(cx, self.feedback), actions));
+        }
+        reply
     }
     fn stats(&self) -> PolicyStats {
         self.inner.stats()
