@@ -1,9 +1,11 @@
 //! The reference driving world: deterministic scenes from (split, index), the sensor tensors
 //! the reference tools consume, privileged ground truth, open- and closed-loop driving, frame
-//! streams (the world, recordings, nuScenes-format tables), and the benchmarks' metrics.
+//! streams (the world, recordings, nuScenes datasets), and the benchmarks' metrics (VAD's
+//! collision rule in `vad`, bit for bit).
 //!
 //! nuScenes and Bench2Drive cannot be downloaded here, so the project trains and measures on
-//! this world, and keeps a real nuScenes-table loader (tested on fixtures it writes) so that a
+//! this world, and keeps a real nuScenes loader (tested on datasets it exports, which the
+//! official devkit loads too) so that a
 //! user with the dataset gets ground truth and metrics on real data. Nothing here may depend on
 //! wall-clock time or unseeded randomness: the same split and index always give the same bytes.
 
