@@ -10,6 +10,7 @@
 
 pub mod blueprint;
 pub mod check;
+pub mod design;
 pub mod diag;
 pub mod latency;
 pub mod load;
@@ -23,6 +24,7 @@ pub mod wire;
 
 pub use blueprint::{AttachmentPoint, Blueprint, CacheField, MetaField, Module};
 pub use check::{LoadedStack, ModelInspector, ModelSignature, load_stack, resolve};
+pub use design::{DesignSpec, SpecField, SpecRuntime};
 pub use diag::{Diagnostic, Diagnostics};
 pub use latency::{LatencyEntry, LatencyTable};
 pub use load::{Contract, FileKind, Loaded, detect_kind, load, load_lenient, parse_str, to_ron};

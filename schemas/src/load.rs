@@ -7,7 +7,7 @@ use serde::de::DeserializeOwned;
 
 use crate::diag::{Checker, Diagnostic, Diagnostics};
 use crate::source::{Pos, SourceMap};
-use crate::{AgentToolProfile, Blueprint, LatencyTable, SchedulePlan, Stack};
+use crate::{AgentToolProfile, Blueprint, DesignSpec, LatencyTable, SchedulePlan, Stack};
 
 /// The RON dialect of every contract file: `Option` fields may be written without `Some(..)`.
 pub fn ron_options() -> ron::Options {
@@ -41,6 +41,7 @@ contract!(Blueprint, "Blueprint");
 contract!(LatencyTable, "LatencyTable");
 contract!(SchedulePlan, "SchedulePlan");
 contract!(Stack, "Stack");
+contract!(DesignSpec, "DesignSpec");
 
 /// A parsed file with its text positions, for checks that span several files.
 #[derive(Clone, Debug)]
@@ -113,11 +114,18 @@ pub enum FileKind {
     LatencyTable,
     Plan,
     Stack,
+    DesignSpec,
 }
 
 impl FileKind {
-    pub const ALL: [FileKind; 5] =
-        [FileKind::Profile, FileKind::Blueprint, FileKind::LatencyTable, FileKind::Plan, FileKind::Stack];
+    pub const ALL: [FileKind; 6] = [
+        FileKind::Profile,
+        FileKind::Blueprint,
+        FileKind::LatencyTable,
+        FileKind::Plan,
+        FileKind::Stack,
+        FileKind::DesignSpec,
+    ];
 
     pub fn struct_name(self) -> &'static str {
         match self {
@@ -126,6 +134,7 @@ impl FileKind {
             FileKind::LatencyTable => LatencyTable::KIND,
             FileKind::Plan => SchedulePlan::KIND,
             FileKind::Stack => Stack::KIND,
+            FileKind::DesignSpec => DesignSpec::KIND,
         }
     }
 }

@@ -37,6 +37,13 @@ pub struct AgentToolProfile {
     pub scheduler_note: String,
     #[serde(default)]
     pub claim_alignment: Option<String>,
+    /// How the tool was trained and what training showed (the design agent's probe and full
+    /// runs), for a designed tool.
+    #[serde(default)]
+    pub training_evidence: Option<String>,
+    /// The validation gate's decision with its figures, for a designed tool.
+    #[serde(default)]
+    pub acceptance_record: Option<String>,
     #[serde(default)]
     pub limitations: Vec<String>,
     /// The ONNX model and its tensors; required for a tool that is part of a stack.

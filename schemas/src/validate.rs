@@ -54,6 +54,7 @@ fn check_file(path: &Path, inspector: &dyn ModelInspector) -> Result<FileKind, D
         FileKind::Blueprint => load::<Blueprint>(path).map(drop)?,
         FileKind::LatencyTable => load::<LatencyTable>(path).map(drop)?,
         FileKind::Plan => load::<SchedulePlan>(path).map(drop)?,
+        FileKind::DesignSpec => load::<crate::DesignSpec>(path).map(drop)?,
     }
     Ok(kind)
 }

@@ -279,7 +279,7 @@ fn a_file_of_unknown_kind() {
     let e = detect_kind(Path::new("x.ron"), "// hello\n#![enable(implicit_some)]\nProfile(name: \"x\")").unwrap_err();
     assert_eq!(
         e.to_string(),
-        "x.ron:3:1: cannot tell what kind of contract this is (`Profile`): start it with one of `AgentToolProfile(`, `Blueprint(`, `LatencyTable(`, `SchedulePlan(`, `Stack(`"
+        "x.ron:3:1: cannot tell what kind of contract this is (`Profile`): start it with one of `AgentToolProfile(`, `Blueprint(`, `LatencyTable(`, `SchedulePlan(`, `Stack(`, `DesignSpec(`"
     );
 }
 
@@ -293,4 +293,34 @@ fn every_problem_is_reported_not_just_the_first() {
     find(&e, "output_key `nope`");
     find(&e, "no entry for tool `demo-planner`");
     find(&e, "hook_point `nowhere`");
+}
+
+const SPEC: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/design/ltp-sgate64.ron");
+
+#[test]
+fn a_design_spec_is_checked_with_file_line_and_field() {
+    use drivingagent_schemas::{DesignSpec, FileKind};
+    let text = std::fs::read_to_string(SPEC).unwrap();
+    assert_eq!(detect_kind(Path::new(SPEC), &text).unwrap(), FileKind::DesignSpec);
+    let spec = load::<DesignSpec>(Path::new(SPEC)).unwrap().value;
+    assert_eq!(spec.rewrites, "henet_bev_feat");
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("spec.ron");
+    // The rewritten field must be read; the output must be new; the budget must be > 0.
+    let edited = text
+        .replace("rewrites: \"henet_bev_feat\"", "rewrites: \"henet_det_grid\"")
+        .replace("field: \"henet_bev_feat_ltp_sgate64\"", "field: \"longtail_proposal\"")
+        .replace("latency_budget_ms: 1.0", "latency_budget_ms: 0.0");
+    std::fs::write(&bad, &edited).unwrap();
+    let e = load::<DesignSpec>(&bad).unwrap_err();
+    let d = find(&e, "the rewritten field `henet_det_grid` must be one of the required inputs");
+    assert_eq!(d.field, "rewrites");
+    assert_eq!(d.pos.line, 17);
+    find(&e, "the output `longtail_proposal` must be a new field");
+    assert_eq!(find(&e, "must be > 0, got 0").field, "runtime.latency_budget_ms");
+    // An inline-only attribute on an async module, and a field the spec does not know.
+    std::fs::write(&bad, text.replace("execution_class: inline", "execution_class: async")).unwrap();
+    find(&load::<DesignSpec>(&bad).unwrap_err(), "only an inline module can affect the current frame");
+    std::fs::write(&bad, text.replace("margin: 0.05", "margn: 0.05")).unwrap();
+    find(&load::<DesignSpec>(&bad).unwrap_err(), "Unexpected field named `margn`");
 }
