@@ -310,6 +310,8 @@ pub fn write_sched_stack(dir: &Path, stack_name: &str) -> Result<PathBuf, NnErro
             model_profile: ModelProfile { parameter_count: params, latency_ms: None, latency_note: None },
             scheduler_note: "-".into(),
             claim_alignment: None,
+            training_evidence: None,
+            acceptance_record: None,
             limitations: vec![],
             model: Some(ModelBinding {
                 path: format!("models/{name}.onnx"),

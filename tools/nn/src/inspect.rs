@@ -21,7 +21,7 @@ fn dtype_of(d: DataType) -> Option<DType> {
     })
 }
 
-fn tensor_of(v: &ValueInfo) -> ModelTensor {
+pub(crate) fn tensor_of(v: &ValueInfo) -> ModelTensor {
     let shape = v
         .tensor_shape()
         .map(|s| {

@@ -9,10 +9,12 @@ pub mod demo;
 mod export;
 #[cfg(feature = "fixtures")]
 pub mod fixtures;
+mod import;
 mod inspect;
 pub mod train;
 
 pub use export::{ModelDef, NodeDef, Op, Weights};
+pub use import::{import_bytes, import_file};
 pub use inspect::{OnnxInspector, inspect_bytes, inspect_file};
 
 /// What can go wrong building or reading a model file.

@@ -105,6 +105,8 @@ fn expand_dims(dims: &[usize], shape: &[i64]) -> Result<Vec<usize>, String> {
 pub struct Trainable {
     pub def: ModelDef,
     vars: BTreeMap<String, Var>,
+    /// Name prefixes of parameters that training leaves unchanged (a frozen host).
+    frozen: Vec<String>,
 }
 
 impl Trainable {
@@ -120,7 +122,7 @@ impl Trainable {
             let t = Tensor::from_slice(w, shape.as_slice(), &Device::Cpu).map_err(&e)?;
             vars.insert(name, Var::from_tensor(&t).map_err(&e)?);
         }
-        Ok(Trainable { def, vars })
+        Ok(Trainable { def, vars, frozen: Vec::new() })
     }
 
     pub fn forward(&self, inputs: &[Tensor]) -> Result<Vec<Tensor>, NnError> {
@@ -135,10 +137,20 @@ impl Trainable {
             .collect()
     }
 
-    /// The parameters as candle variables (for training loops of their own, e.g. the policy
-    /// trainer's GRPO).
+    /// The trainable parameters as candle variables (for training loops of their own, e.g. the
+    /// policy trainer's GRPO); frozen ones are left out.
     pub fn vars(&self) -> Vec<Var> {
-        self.vars.values().cloned().collect()
+        self.vars.iter().filter(|(k, _)| !self.is_frozen(k)).map(|(_, v)| v.clone()).collect()
+    }
+
+    /// Freeze every parameter whose name starts with `prefix`: [`train`] leaves it unchanged
+    /// (gradients still flow through it to the parameters before it).
+    pub fn freeze(&mut self, prefix: &str) {
+        self.frozen.push(prefix.to_string());
+    }
+
+    fn is_frozen(&self, name: &str) -> bool {
+        self.frozen.iter().any(|p| name.starts_with(p.as_str()))
     }
 }
 
@@ -401,8 +413,24 @@ pub fn train_cached_from(
     cfg: &TrainConfig,
     cache_dir: &Path,
 ) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
+    train_cached_frozen(def, init, data, cfg, cache_dir, &[])
+}
+
+/// [`train_cached_from`] with the parameters under the `frozen` name prefixes left unchanged
+/// (an adapter trained against a frozen host). The prefixes are part of the cache key.
+pub fn train_cached_frozen(
+    def: &ModelDef,
+    init: &Weights,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    cache_dir: &Path,
+    frozen: &[String],
+) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
     let mut h = Sha256::new();
     h.update(format!("{def:?}"));
+    if !frozen.is_empty() {
+        h.update(format!("frozen {frozen:?}"));
+    }
     for (k, v) in init {
         h.update(k);
         h.update(bytemuck_f32(v));
@@ -429,6 +457,9 @@ pub fn train_cached_from(
         return Ok((weights, None, path));
     }
     let mut model = Trainable::new(def.clone(), init)?;
+    for p in frozen {
+        model.freeze(p);
+    }
     let report = train(&mut model, data, cfg)?;
     std::fs::create_dir_all(cache_dir)
         .map_err(|source| NnError::Write { path: cache_dir.display().to_string(), source })?;
