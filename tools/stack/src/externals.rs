@@ -4,7 +4,7 @@
 //!
 //! - **long-tail proposer** ([`crate::longtail`]): trained; is something unusual in view, where.
 //! - **long-tail segmenter** ([`segmenter`]): trained; a 32 × 32 mask (2 m cells) of the unusual
-//!   object, from the BEV and the proposer's proposal. Useful only when the proposer fired: its
+//!   object, from the open-set view and the proposer's proposal. Useful only when the proposer fired: its
 //!   profile's activation policy names the proposal as its signal.
 //! - **knowledge retrieval** ([`retrieval`]): analytic (hand-set weights, documented here). A
 //!   zone descriptor is read from the BEV's zone channels (global averages of light, speed
@@ -57,22 +57,23 @@ fn bev_shape() -> Shape {
     sh(&[BEV_CHANNELS as u64, BEV_SIZE as u64, BEV_SIZE as u64])
 }
 
-/// The long-tail segmenter (VL-SAM's role): trained on the world with the ground-truth
-/// proposal as its proposal input. Slower than the proposer (more inputs, a wider layer).
+/// The long-tail segmenter (VL-SAM's role): reads the open-set view and the proposal, trained
+/// on the world with the ground-truth proposal as its proposal input. Slower than the proposer
+/// (more inputs, a wider layer).
 pub fn segmenter() -> StackDef {
     let graph = ModelDef {
         name: "longtail".into(),
         inputs: vec![
-            ("bev".into(), DType::F32, bev_shape()),
+            ("open_view".into(), DType::F32, crate::open_view_shape()),
             ("proposal".into(), DType::F32, sh(&[PROPOSAL_LEN as u64])),
         ],
         nodes: vec![
-            node("segmenter.pool", Op::AvgPool { k: 2 }, &["bev"], "segmenter/pooled"),
+            node("segmenter.pool", Op::AvgPool { k: 2 }, &["open_view"], "segmenter/pooled"),
             node("segmenter.flat", Op::Flatten { axis: 1 }, &["segmenter/pooled"], "segmenter/flat"),
             node("segmenter.cat", Op::Concat { axis: 1 }, &["segmenter/flat", "proposal"], "segmenter/q"),
             node(
                 "segmenter.fc1",
-                Op::Linear { in_features: 8192 + PROPOSAL_LEN, out_features: 384 },
+                Op::Linear { in_features: 1024 + PROPOSAL_LEN, out_features: 384 },
                 &["segmenter/q"],
                 "segmenter/h",
             ),
@@ -93,7 +94,10 @@ pub fn segmenter() -> StackDef {
         parts: vec![ToolPart {
             tool: "longtail-segmenter",
             prefix: "segmenter.",
-            inputs: vec![("bev", DType::F32, bev_shape()), ("proposal", DType::F32, sh(&[PROPOSAL_LEN as u64]))],
+            inputs: vec![
+                ("open_view", DType::F32, crate::open_view_shape()),
+                ("proposal", DType::F32, sh(&[PROPOSAL_LEN as u64])),
+            ],
             outputs: vec![("mask", DType::F32, sh(&[MASK_LEN as u64]))],
         }],
         targets: vec![(0, TargetKind::Mask, 1.0)],

@@ -86,10 +86,15 @@ pub const CLEARANCE_MARGIN: f32 = 1.25;
 /// 0.5, B 0.782 / 0.6 — the light stack, which cannot see where the agents are as well, pays
 /// for the same care with accuracy.
 pub const CLEARANCE_WEIGHT: f32 = 10.0;
-const CLEARANCE_LEN: usize = CLEARANCE_AGENTS * FUTURE_STEPS * 5;
+pub const CLEARANCE_LEN: usize = CLEARANCE_AGENTS * FUTURE_STEPS * 5;
 
 fn bev_shape() -> Shape {
     sh(&[BEV_CHANNELS as u64, BEV_SIZE as u64, BEV_SIZE as u64])
+}
+
+/// The open-set view's shape: one channel over the BEV's extent.
+pub fn open_view_shape() -> Shape {
+    sh(&[1, BEV_SIZE as u64, BEV_SIZE as u64])
 }
 
 /// Stack A, dense: an 8× pooled backbone (the cheap per-frame summary), a detection head on its
@@ -313,17 +318,18 @@ pub fn stack_b() -> StackDef {
 }
 
 /// The long-tail proposer (the VLM's role, scaled to a CPU): is there something unusual in
-/// view, and where. It reads the full-resolution BEV (hazards appear only in the *other*
-/// channel, with their own texture) through a wide layer: the slowest tool of the reference set.
-/// An external component: no planner reads it yet (the design agent's adapters will).
+/// view, and where. It reads the open-set view (`open_view`: the long-tail hazards, which the
+/// closed-set BEV does not hold) at 2 m resolution through a wide layer.
+/// An external component: no planner of the base stack reads it (the design agent's adapters
+/// connect it).
 pub fn longtail() -> StackDef {
     let graph = ModelDef {
         name: "longtail".into(),
-        inputs: vec![("bev".into(), DType::F32, bev_shape())],
+        inputs: vec![("open_view".into(), DType::F32, open_view_shape())],
         nodes: vec![
-            node("proposer.pool", Op::AvgPool { k: 2 }, &["bev"], "proposer/pooled"),
+            node("proposer.pool", Op::AvgPool { k: 2 }, &["open_view"], "proposer/pooled"),
             node("proposer.flat", Op::Flatten { axis: 1 }, &["proposer/pooled"], "proposer/flat"),
-            node("proposer.fc1", Op::Linear { in_features: 8192, out_features: 256 }, &["proposer/flat"], "proposer/h"),
+            node("proposer.fc1", Op::Linear { in_features: 1024, out_features: 256 }, &["proposer/flat"], "proposer/h"),
             node("proposer.act", Op::Relu, &["proposer/h"], "proposer/a"),
             node(
                 "proposer.fc2",
@@ -341,7 +347,7 @@ pub fn longtail() -> StackDef {
         parts: vec![ToolPart {
             tool: "longtail-proposer",
             prefix: "proposer.",
-            inputs: vec![("bev", DType::F32, bev_shape())],
+            inputs: vec![("open_view", DType::F32, open_view_shape())],
             outputs: vec![("proposal", DType::F32, sh(&[PROPOSAL_LEN as u64]))],
         }],
         targets: vec![(0, TargetKind::Proposal, 1.0)],
@@ -429,22 +435,26 @@ pub fn coarse_grid(boxes: &[FutureBox], class: Option<Class>, out: &mut [f32]) {
 }
 
 /// The stream fields a world frame offers, by the tensor names a stack's tools read them as.
-pub const FRAME_FIELDS: [&str; 5] = ["bev", "command", "speed", "instruction", "instruction_bow"];
+pub const FRAME_FIELDS: [&str; 6] = ["bev", "open_view", "command", "speed", "instruction", "instruction_bow"];
 
 /// A stack reads a stream field that a world frame does not offer.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("the stream has no field `{0}` (a world frame offers bev, command, speed, instruction, instruction_bow)")]
+#[error(
+    "the stream has no field `{0}` (a world frame offers bev, open_view, command, speed, instruction, instruction_bow)"
+)]
 pub struct UnknownField(pub String);
 
 /// Append stream field `name` of frame `f` to `out`: the one mapping from a world frame to
 /// the tensors a stack reads, used to build training sets ([`dataset`]) and to run a stack
-/// (the runner). `bev` is the 8 × 64 × 64 raster; `command` the one-hot of
+/// (the runner). `bev` is the 8 × 64 × 64 closed-set raster; `open_view` the 1 × 64 × 64
+/// open-set view with the long-tail hazards ([`drivingagent_world::frame::open_view`]); `command` the one-hot of
 /// [left, straight, right]; `speed` m/s, unscaled (so the planner's kinematic path needs
 /// weights of order 0.5 s × step); `instruction` the token ids as f32;
 /// `instruction_bow` their bag of words ([`externals::BOW_LEN`] values).
 pub fn stream_field(name: &str, f: &Frame, out: &mut Vec<f32>) -> Result<(), UnknownField> {
     match name {
         "bev" => out.extend_from_slice(&f.bev),
+        "open_view" => out.extend(drivingagent_world::frame::open_view(f)),
         "command" => {
             let mut cmd = [0.0; 3];
             cmd[f.command.index()] = 1.0;
@@ -476,13 +486,19 @@ pub fn stream_field_vec(name: &str, f: &Frame) -> Result<Vec<f32>, UnknownField>
 /// absent or where the expert itself comes within the margin: the loss asks for no more care
 /// than the expert took. Padding records are far away and invalid.
 pub fn clearance(f: &Frame) -> Vec<f32> {
+    clearance_for(f, |c| matches!(c, Class::Vehicle | Class::Pedestrian))
+}
+
+/// [`clearance`] from the objects whose class `keep` selects (the design agent's long-tail
+/// recipe asks for clearance from hazards).
+pub fn clearance_for(f: &Frame, keep: impl Fn(Class) -> bool) -> Vec<f32> {
     /// An agent at one step: centre x, y and contact half-distances along x, y.
     type Contact = (f64, f64, f64, f64);
     let gt = &f.gt.ego_future;
     // (id, per step: where present)
     let mut agents: Vec<(u32, [Option<Contact>; FUTURE_STEPS])> = Vec::new();
     for (t, step) in f.gt.objects_future.iter().enumerate().take(FUTURE_STEPS) {
-        for b in step.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
+        for b in step.iter().filter(|b| keep(b.class)) {
             let (c, s) = (b.bbox.yaw.cos().abs(), b.bbox.yaw.sin().abs());
             let hx = (EGO_LENGTH + c * b.bbox.length + s * b.bbox.width) / 2.0;
             let hy = (EGO_WIDTH + s * b.bbox.length + c * b.bbox.width) / 2.0;
@@ -524,12 +540,12 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
         .iter()
         .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
         .collect();
-    let (mut bev, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut bev, mut open, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut plan, mut det, mut occ, mut prop, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut clear = Vec::new();
     for f in &usable {
-        for (name, buf) in [("bev", &mut bev), ("command", &mut cmd), ("speed", &mut speed)] {
-            stream_field(name, f, buf).expect("a world frame offers bev, command and speed");
+        for (name, buf) in [("bev", &mut bev), ("open_view", &mut open), ("command", &mut cmd), ("speed", &mut speed)] {
+            stream_field(name, f, buf).expect("a world frame offers bev, open_view, command and speed");
         }
         for (x, y) in &f.gt.ego_future {
             plan.push(*x as f32);
@@ -582,6 +598,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
     // The segmenter is trained on the ground-truth proposal (what a perfect proposer says).
     let mut available = vec![
         ("bev", (vec![BEV_CHANNELS, BEV_SIZE, BEV_SIZE], bev)),
+        ("open_view", (vec![1, BEV_SIZE, BEV_SIZE], open)),
         ("command", (vec![3], cmd)),
         ("speed", (vec![1], speed)),
         ("proposal", (vec![PROPOSAL_LEN], prop)),

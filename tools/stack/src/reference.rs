@@ -25,7 +25,7 @@ use crate::externals::{RULES, instruction_encoder, retrieval, segmenter};
 use crate::{StackDef, ToolPart, longtail, stack_a, stack_b};
 
 /// Fields the sensor stream provides each frame.
-pub const STREAM_FIELDS: [&str; 4] = ["bev", "command", "speed", "instruction_bow"];
+pub const STREAM_FIELDS: [&str; 5] = ["bev", "open_view", "command", "speed", "instruction_bow"];
 
 /// How much training: `quick` for CI and tests of the pipeline, full for the numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -82,12 +82,10 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
     let mut out = Vec::new();
     for def in [stack_a(), stack_b(), longtail(), segmenter()] {
         let data = crate::dataset(&def, &frames);
-        // The external components (wide layers over the full BEV, read by no planner) get a
-        // third of the steps; the planners' sizes match the quality benchmark's.
-        let mut cfg = cfg.clone();
-        if def.name == "longtail" {
-            cfg.steps = (cfg.steps / 3).max(1);
-        }
+        // Every model gets the same steps; the planners' sizes match the quality benchmark's.
+        // (The proposer used to get a third: over the BEV it was the widest layer, and after a
+        // third it still barely told hazard frames from the others in the open-set view.)
+        let cfg = cfg.clone();
         let (weights, report, cache_file) =
             def.train_cached(&data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
         out.push(TrainedStack { def, weights, report, cache_file });
@@ -160,7 +158,7 @@ fn card(tool: &str) -> ToolCard {
             purpose: "The VLM's role in the paper: open-set attention for what the closed-set detector misses.",
             capabilities: &["long_tail_proposal"],
             validity: Some(Validity::MaxAgeMs(1500.0)),
-            note: "The slowest tool; an external component no planner reads yet (the design agent's adapters connect it). Runs in the background.",
+            note: "The paper's slowest tool (its A100 table charges 446 ms); an external component no planner of the base stack reads (the design agent's adapters connect it). Runs in the background.",
             ..backbone
         },
         "longtail-segmenter" => ToolCard {
@@ -285,6 +283,8 @@ fn profile_of(def: &StackDef, part: &ToolPart, parameter_count: u64) -> AgentToo
         },
         scheduler_note: c.note.into(),
         claim_alignment: None,
+        training_evidence: None,
+        acceptance_record: None,
         limitations: vec![c.limitation.into()],
         model: Some(ModelBinding { path: format!("../models/{}.onnx", part.tool), inputs, outputs }),
         validity: c.validity.map(|rule| vec![OutputValidity { field: output_key, rule }]).unwrap_or_default(),
@@ -374,9 +374,9 @@ pub fn write_reference(out: &Path, stacks: &[TrainedStack]) -> Result<PathBuf, S
         attachment_points: vec![
             AttachmentPoint {
                 name: "post_backbone".into(),
-                readable: fields_of(&|f| f == "bev" || f.ends_with("bev_feat")),
+                readable: fields_of(&|f| f == "bev" || f == "open_view" || f.ends_with("bev_feat")),
                 writable: vec![],
-                description: "after each backbone: the BEV raster and the scene features".into(),
+                description: "after each backbone: the BEV raster, the open-set view and the scene features".into(),
             },
             AttachmentPoint {
                 name: "pre_planning".into(),

@@ -40,7 +40,7 @@ fn the_reference_stack_validates_against_its_models() {
         (seg.activation_policy.signal.as_str(), seg.activation_policy.default_threshold),
         ("longtail_proposal", 0.5)
     );
-    assert_eq!(seg.inputs.required_cache_fields, ["bev", "longtail_proposal"]);
+    assert_eq!(seg.inputs.required_cache_fields, ["open_view", "longtail_proposal"]);
     let enc = loaded.profile("instruction-encoder").unwrap();
     assert_eq!(enc.validity[0].rule, drivingagent_schemas::Validity::UntilInputsChange);
     let planner = loaded.profile("henet-planner").unwrap();

@@ -14,8 +14,12 @@ pub const INSTRUCTION_TOKENS: usize = 16;
 pub const VOCAB: u64 = 512;
 pub const FUTURE_STEPS: usize = 6;
 
-/// BEV channels. Long-tail hazards appear only in `OTHER`, with a texture unlike the closed-set
-/// classes, so a detector trained on vehicles and pedestrians does not see them.
+/// BEV channels: the closed-set perception's raster. Long-tail hazards are **not** in it — the
+/// closed set has no class for them, so `OTHER` holds only noise in the world (and nothing in
+/// nuScenes frames). They appear only in the open-set view ([`open_view`]), which the external
+/// long-tail tools read (the paper's VLM role: open-set attention for what the closed-set
+/// detector misses). With hazards in the BEV, the planners learned to avoid them from the
+/// backbone's feature and no long-tail tool could add anything a gate could measure.
 pub mod channel {
     pub const ROAD: usize = 0;
     pub const ROUTE: usize = 1;
@@ -183,10 +187,8 @@ pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, prev: Option<&Snapshot>, rn
         match o.class {
             Class::Vehicle => paint_box(&mut bev, channel::VEHICLE, &b, |_, _| 1.0),
             Class::Pedestrian => paint_box(&mut bev, channel::PEDESTRIAN, &b, |_, _| 1.0),
-            // A checkerboard texture: unlike any closed-set class.
-            Class::Hazard(_) => {
-                paint_box(&mut bev, channel::OTHER, &b, |r, c| if (r + c) % 2 == 0 { 1.0 } else { 0.4 })
-            }
+            // Not in the closed-set raster: see [`open_view`].
+            Class::Hazard(_) => {}
         }
     }
     // Occlusion: a few random blocks lose every channel; then additive noise.
@@ -205,6 +207,27 @@ pub fn render_bev(spec: &SceneSpec, snap: &Snapshot, prev: Option<&Snapshot>, rn
         *v += (rng.normal() * 0.05) as f32;
     }
     bev
+}
+
+/// The open-set view: one 64 × 64 channel over the BEV's extent in which every long-tail
+/// hazard of the frame's snapshot is painted with a checkerboard texture (1.0 / 0.4, unlike any
+/// closed-set class), plus sensor noise (σ = 0.05) seeded by the frame's scene and index.
+/// Computed from the frame itself, so recordings and nuScenes frames have it too (nuScenes
+/// movable objects loaded as hazards appear here).
+pub const OPEN_VIEW_LEN: usize = BEV_SIZE * BEV_SIZE;
+
+pub fn open_view(f: &Frame) -> Vec<f32> {
+    let mut v = vec![0.0f32; OPEN_VIEW_LEN];
+    let ego = f.gt.snapshot.ego;
+    for o in f.gt.snapshot.objects.iter().filter(|o| matches!(o.class, Class::Hazard(_))) {
+        paint_box(&mut v, 0, &o.bbox.in_frame(&ego), |r, c| if (r + c) % 2 == 0 { 1.0 } else { 0.4 });
+    }
+    let seed = f.scene.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01B3));
+    let mut rng = Rng::derive(seed ^ (f.index as u64) << 32, "open view");
+    for x in v.iter_mut() {
+        *x += (rng.normal() * 0.05) as f32;
+    }
+    v
 }
 
 /// Run the expert through a scene: one snapshot per keyframe.

@@ -14,6 +14,7 @@ pub mod frame;
 pub mod geom;
 pub mod metrics;
 pub mod nuscenes;
+pub mod paired;
 pub mod rng;
 pub mod scene;
 pub mod sim;

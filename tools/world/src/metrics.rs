@@ -126,6 +126,81 @@ pub fn score_frame(plan: &[(f64, f64)], gt: &[(f64, f64)], objects: &[Vec<Future
     Some(FrameScore { l2, collision, collision_exact })
 }
 
+/// Per-step collisions of a plan with **long-tail hazards** (class `Hazard`), under VAD's
+/// rasterised protocol ([`VadOccupancy`], hazard boxes painted instead of vehicles and
+/// pedestrians), steps where the ground truth itself collides zeroed as VAD does. VAD's own
+/// metric never counts hazards, so a long-tail adapter cannot move it; this is the column the
+/// design agent's long-tail recipe is judged on. `None` where the frame does not count.
+pub fn hazard_collisions(
+    plan: &[(f64, f64)],
+    gt: &[(f64, f64)],
+    objects: &[Vec<FutureBox>],
+) -> Option<[bool; FUTURE_STEPS]> {
+    if plan.len() < FUTURE_STEPS || gt.len() < FUTURE_STEPS || objects.len() < FUTURE_STEPS {
+        return None;
+    }
+    let mut out = [false; FUTURE_STEPS];
+    for t in 0..FUTURE_STEPS {
+        let occ = VadOccupancy::of_classes(&objects[t], |c| matches!(c, Class::Hazard(_)));
+        out[t] = !occ.ego_collides(gt[t].0, gt[t].1) && occ.ego_collides(plan[t].0, plan[t].1);
+    }
+    Some(out)
+}
+
+/// What the traffic rules ask of the ego at one frame (privileged: from the scene).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RuleContext {
+    /// The speed limit where the ego is (m/s), if in a speed-limit zone.
+    pub speed_limit: Option<f64>,
+    /// Distance (m, along the route) from the ego's front to a stop line whose light is red
+    /// now, if one is ahead.
+    pub red_stop_in: Option<f64>,
+}
+
+impl RuleContext {
+    pub fn of(spec: &crate::SceneSpec, f: &crate::Frame) -> RuleContext {
+        let snap = &f.gt.snapshot;
+        let front = snap.ego_s + EGO_LENGTH / 2.0;
+        let red_stop_in = match (&spec.light, snap.light) {
+            (Some(l), Some(crate::scene::LightState::Red)) if l.s_stop > front => Some(l.s_stop - front),
+            _ => None,
+        };
+        RuleContext { speed_limit: spec.speed_limit_at(snap.ego_s), red_stop_in }
+    }
+
+    /// Whether any rule applies at this frame (the rule-compliance recipe's targeted frames).
+    pub fn applies(&self) -> bool {
+        self.speed_limit.is_some() || self.red_stop_in.is_some()
+    }
+}
+
+/// Open-loop rule violations of a plan: **over the limit** — its speed over the first second
+/// (distance to the second waypoint ÷ 1 s) exceeds the zone's limit by more than 10 %; **red
+/// light** — its last waypoint puts the ego's front past a red light's stop line (distance
+/// along x, the route's direction over 3 s). Each is zeroed where the ground truth does the
+/// same, like VAD's collisions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RuleViolations {
+    pub over_limit: bool,
+    pub red_light: bool,
+}
+
+impl RuleViolations {
+    pub fn any(&self) -> bool {
+        self.over_limit || self.red_light
+    }
+}
+
+pub fn rule_violations(plan: &[(f64, f64)], gt: &[(f64, f64)], rules: &RuleContext) -> Option<RuleViolations> {
+    if plan.len() < FUTURE_STEPS || gt.len() < FUTURE_STEPS {
+        return None;
+    }
+    let speed = |p: &[(f64, f64)]| p[1].0.hypot(p[1].1) / 1.0;
+    let over = |p: &[(f64, f64)]| rules.speed_limit.is_some_and(|l| speed(p) > 1.1 * l);
+    let past = |p: &[(f64, f64)]| rules.red_stop_in.is_some_and(|d| p[FUTURE_STEPS - 1].0 > d);
+    Some(RuleViolations { over_limit: over(plan) && !over(gt), red_light: past(plan) && !past(gt) })
+}
+
 /// L2 (m) and collision rate at 1, 2 and 3 s (`collision` under the VAD rule,
 /// `collision_exact` under the exact one).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -257,6 +332,48 @@ pub fn closed_loop_summary(routes: &[RouteResult]) -> (f64, f64) {
 mod tests {
     use super::*;
     use crate::geom::Box2;
+
+    fn hazard_at(x: f64) -> FutureBox {
+        FutureBox {
+            id: 9,
+            class: Class::Hazard(crate::scene::HazardKind::Debris),
+            bbox: Box2 { x, y: 0.0, yaw: 0.0, length: 1.0, width: 1.0 },
+        }
+    }
+
+    #[test]
+    fn hazard_collisions_paint_hazards_only_and_zero_what_the_expert_does_too() {
+        let objects: Vec<Vec<FutureBox>> = (0..FUTURE_STEPS).map(|_| vec![hazard_at(10.0)]).collect();
+        let gt: Vec<(f64, f64)> = (0..FUTURE_STEPS).map(|t| (t as f64, 4.0)).collect();
+        // Straight on at 4 m/s: waypoints 2, 4, ..., 12 m; the ego block (0.5 m shift, 4.084 m
+        // long) covers x = 10 from about waypoint 8 on.
+        let plan: Vec<(f64, f64)> = (1..=FUTURE_STEPS).map(|t| (2.0 * t as f64, 0.0)).collect();
+        let c = hazard_collisions(&plan, &gt, &objects).unwrap();
+        assert_eq!(c, [false, false, false, true, true, true]);
+        // A vehicle in the same place is VAD's, not this metric's.
+        let mut vehicle = hazard_at(10.0);
+        vehicle.class = Class::Vehicle;
+        let v: Vec<Vec<FutureBox>> = (0..FUTURE_STEPS).map(|_| vec![vehicle.clone()]).collect();
+        assert_eq!(hazard_collisions(&plan, &gt, &v).unwrap(), [false; FUTURE_STEPS]);
+        // Where the ground truth drives through it too, the step does not count.
+        assert_eq!(hazard_collisions(&plan, &plan, &objects).unwrap(), [false; FUTURE_STEPS]);
+        assert!(hazard_collisions(&plan[..3], &gt, &objects).is_none());
+    }
+
+    #[test]
+    fn rule_violations_are_over_the_limit_or_past_a_red_stop_line_and_not_the_experts() {
+        let at = |v: f64| -> Vec<(f64, f64)> { (1..=FUTURE_STEPS).map(|t| (v * 0.5 * t as f64, 0.0)).collect() };
+        let zone = RuleContext { speed_limit: Some(10.0), red_stop_in: None };
+        assert!(rule_violations(&at(11.5), &at(9.0), &zone).unwrap().over_limit);
+        assert!(!rule_violations(&at(10.5), &at(9.0), &zone).unwrap().over_limit, "within 10 %");
+        assert!(!rule_violations(&at(12.0), &at(12.0), &zone).unwrap().any(), "the expert does the same");
+        let red = RuleContext { speed_limit: None, red_stop_in: Some(20.0) };
+        let v = rule_violations(&at(8.0), &at(2.0), &red).unwrap();
+        assert!(v.red_light && !v.over_limit);
+        assert!(!rule_violations(&at(6.0), &at(2.0), &red).unwrap().red_light, "stops before the line");
+        assert!(!RuleContext::default().applies() && zone.applies() && red.applies());
+        assert!(rule_violations(&at(8.0)[..2], &at(2.0), &red).is_none());
+    }
 
     #[test]
     fn the_ego_box_is_shifted_forward_and_rasterised_on_cell_centres() {

@@ -538,7 +538,8 @@ fn frame_of(scene: &str, chain: &[Sample], snaps: &[Snapshot], i: usize) -> Fram
         let ch = match o.class {
             Class::Vehicle => channel::VEHICLE,
             Class::Pedestrian => channel::PEDESTRIAN,
-            Class::Hazard(_) => channel::OTHER,
+            // Long-tail objects are in the open-set view (`frame::open_view`), as in the world.
+            Class::Hazard(_) => continue,
         };
         paint_box(&mut bev, ch, &o.bbox.in_frame(&ego), |_, _| 1.0);
     }

@@ -234,6 +234,53 @@ const INSTRUCTIONS: [&str; 6] = [
     "obey the speed limit and traffic lights",
 ];
 
+/// Half the ego's length (sim::EGO_LENGTH / 2): hazard distances are from its front.
+const EGO_FRONT: f64 = 2.042;
+
+/// A hazard `ahead` metres (a range) beyond where the ego would be when it appears.
+fn draw_hazard_at(hr: &mut Rng, ego_v0: f64, ahead: (f64, f64)) -> Hazard {
+    let kind = [HazardKind::Debris, HazardKind::Animal, HazardKind::Barrier][hr.int(0, 3) as usize];
+    let appears_at = hr.range(2.0, 10.0);
+    Hazard {
+        kind,
+        s: ego_v0 * appears_at + hr.range(ahead.0, ahead.1),
+        d: hr.range(-0.4, 0.4),
+        length: hr.range(0.8, 2.0),
+        width: hr.range(0.8, 2.2),
+        appears_at,
+    }
+}
+
+fn draw_hazard(hr: &mut Rng, ego_v0: f64) -> Hazard {
+    draw_hazard_at(hr, ego_v0, (35.0, 60.0))
+}
+
+/// Scene `index` of `split` with a **sudden** long-tail hazard in the ego's lane: the
+/// **long-tail slice** the design agent trains and measures its long-tail adapters on. Two
+/// things make the world's own hazards unable to show what a long-tail tool is worth: they are
+/// rare (≈ 8 % of scenes), and they appear 35–60 m ahead, so the expert has changed lanes before
+/// any 3 s plan could reach them (a plan that ignores the hazard and drives straight on at
+/// constant speed hits one on 0.45 % of hazard frames). In the slice the hazard appears
+/// 2–3.5 s ahead of the expert at its speed at that moment (at least 10 m; found by driving the
+/// scene without it): within reach of a 3 s plan, and far enough for the expert to brake (8
+/// m/s² at most) or change lanes (debris falling off a truck,
+/// an animal running in), within reach of a 3 s plan. A separate random stream draws it, so
+/// nothing else in the scene changes; the `train` and `val` splits themselves are untouched.
+/// Deterministic.
+pub fn scene_with_hazard(split: Split, index: usize) -> SceneSpec {
+    let mut spec = scene(split, index);
+    let mut hr = Rng::derive(spec.seed, "sudden hazard");
+    let mut h = draw_hazard_at(&mut hr, 0.0, (0.0, 0.0));
+    let ttc = hr.range(2.0, 3.5);
+    // Where the expert is, and how fast, when the hazard appears (driving the scene without it).
+    spec.hazard = None;
+    let snaps = crate::frame::rollout(&spec);
+    let (s, v) = snaps.iter().find(|s| s.t >= h.appears_at).or(snaps.last()).map_or((0.0, 0.0), |s| (s.ego_s, s.ego_v));
+    h.s = s + EGO_FRONT + (v * ttc).max(10.0);
+    spec.hazard = Some(h);
+    spec
+}
+
 /// The scene `index` of `split`. Deterministic: the same arguments always give the same scene.
 pub fn scene(split: Split, index: usize) -> SceneSpec {
     let seed = split.seed_base() + index as u64;
@@ -331,18 +378,7 @@ pub fn scene(split: Split, index: usize) -> SceneSpec {
 
     // Long-tail hazards: rare (≈ 8 % of scenes), in the ego's lane, appearing mid-scene.
     let mut hr = Rng::derive(seed, "hazard");
-    let hazard = hr.chance(0.08).then(|| {
-        let kind = [HazardKind::Debris, HazardKind::Animal, HazardKind::Barrier][hr.int(0, 3) as usize];
-        let appears_at = hr.range(2.0, 10.0);
-        Hazard {
-            kind,
-            s: ego_v0 * appears_at + hr.range(35.0, 60.0),
-            d: hr.range(-0.4, 0.4),
-            length: hr.range(0.8, 2.0),
-            width: hr.range(0.8, 2.2),
-            appears_at,
-        }
-    });
+    let hazard = hr.chance(0.08).then(|| draw_hazard(&mut hr, ego_v0));
 
     let mut zr = Rng::derive(seed, "zones");
     let mut zones = Vec::new();

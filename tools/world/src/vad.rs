@@ -349,9 +349,15 @@ pub struct VadOccupancy(Vec<u8>);
 
 impl VadOccupancy {
     pub fn of(boxes: &[FutureBox]) -> VadOccupancy {
+        Self::of_classes(boxes, |c| matches!(c, Class::Vehicle | Class::Pedestrian))
+    }
+
+    /// The same painting for the boxes whose class `keep` selects (the long-tail hazard metric
+    /// paints the hazards with VAD's protocol).
+    pub fn of_classes(boxes: &[FutureBox], keep: impl Fn(Class) -> bool) -> VadOccupancy {
         let mut cells = vec![0u8; SIZE * SIZE];
         let mut mask = Mask { cells: &mut cells, w: SIZE, h: SIZE };
-        for b in boxes.iter().filter(|b| matches!(b.class, Class::Vehicle | Class::Pedestrian)) {
+        for b in boxes.iter().filter(|b| keep(b.class)) {
             fill_poly(&mut mask, &box_corners(&b.bbox));
         }
         VadOccupancy(cells)

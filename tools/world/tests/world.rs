@@ -1,6 +1,6 @@
 //! The world is deterministic, and its scenario mix makes scheduling matter.
 
-use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, channel, render_bev};
+use drivingagent_world::frame::{BEV_CHANNELS, BEV_SIZE, render_bev};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::rng::Rng;
 use drivingagent_world::scene::{ScenarioKind, Split, VAL_SCENES, scene};
@@ -70,7 +70,8 @@ fn the_val_split_has_the_scenario_mix_scheduling_needs() {
 }
 
 #[test]
-fn long_tail_hazards_are_in_the_sensor_but_not_in_the_closed_set_channels() {
+fn long_tail_hazards_are_in_the_open_set_view_and_not_in_the_closed_set_raster() {
+    use drivingagent_world::frame::open_view;
     let (mut seen, mut drawn) = (0, 0);
     for i in 0..VAL_SCENES {
         let spec = scene(Split::Val, i);
@@ -82,23 +83,27 @@ fn long_tail_hazards_are_in_the_sensor_but_not_in_the_closed_set_channels() {
             let h = f.gt.snapshot.objects.iter().find(|o| matches!(o.class, Class::Hazard(_))).unwrap();
             let b = h.bbox.in_frame(&ego);
             let (r, c) = ((b.x + 32.0) as usize, (b.y + 32.0) as usize);
-            let at = |bev: &[f32], ch: usize| bev[(ch * BEV_SIZE + r) * BEV_SIZE + c];
             seen += 1;
-            // Noise is σ = 0.05; a painted cell is ≥ 0.4; occlusion may blank a few.
-            if at(&f.bev, channel::OTHER) > 0.25 {
+            // Noise is σ = 0.05; a painted cell is ≥ 0.4 (a box smaller than a cell may paint
+            // a neighbour of the one holding its centre, or none).
+            let view = open_view(f);
+            let near = (r.saturating_sub(1)..(r + 2).min(BEV_SIZE))
+                .flat_map(|rr| (c.saturating_sub(1)..(c + 2).min(BEV_SIZE)).map(move |cc| (rr, cc)));
+            if near.map(|(rr, cc)| view[rr * BEV_SIZE + cc]).fold(f32::MIN, f32::max) > 0.25 {
                 drawn += 1;
             }
-            // The hazard alone paints nothing in the closed-set channels (a pedestrian may
-            // walk over it in the full scene, so render it alone to check).
+            assert_eq!(open_view(f), view, "the view is deterministic");
+            // The hazard alone paints nothing in any channel of the closed-set raster.
             let mut alone = f.gt.snapshot.clone();
             alone.objects.retain(|o| matches!(o.class, Class::Hazard(_)));
-            let bev = render_bev(&spec, &alone, None, &mut Rng::new(1));
-            let (v, p) = (at(&bev, channel::VEHICLE), at(&bev, channel::PEDESTRIAN));
-            assert!(v < 0.3 && p < 0.3, "a hazard is drawn as a known class: vehicle {v}, pedestrian {p}");
+            let with = render_bev(&spec, &alone, None, &mut Rng::new(1));
+            alone.objects.clear();
+            let without = render_bev(&spec, &alone, None, &mut Rng::new(1));
+            assert_eq!(with, without, "a hazard is drawn into the closed-set raster");
         }
     }
     assert!(seen > 30, "hazard frames: {seen}");
-    assert!(drawn as f64 > 0.8 * seen as f64, "hazards are visible in the OTHER channel: {drawn}/{seen}");
+    assert!(drawn as f64 > 0.9 * seen as f64, "hazards are visible in the open-set view: {drawn}/{seen}");
 }
 
 #[test]
@@ -128,4 +133,34 @@ fn baselines_give_a_floor_and_a_ceiling() {
     assert_eq!(e.collision_avg(), 0.0);
     assert!(c.l2_avg() > 0.1 && s.l2_avg() > c.l2_avg(), "stop is the floor on L2");
     assert!(c.collision_avg() > 0.0, "constant velocity collides sometimes");
+}
+
+#[test]
+fn the_long_tail_slice_puts_a_sudden_hazard_within_reach_and_changes_nothing_else() {
+    use drivingagent_world::frame::FUTURE_STEPS;
+    use drivingagent_world::metrics::hazard_collisions;
+    use drivingagent_world::scene::scene_with_hazard;
+    let (mut frames, mut straight_hits) = (0, 0);
+    for i in 0..12 {
+        let (base, slice) = (scene(Split::Val, VAL_SCENES + i), scene_with_hazard(Split::Val, VAL_SCENES + i));
+        let h = slice.hazard.clone().expect("every slice scene has a hazard");
+        assert_eq!(scene_with_hazard(Split::Val, VAL_SCENES + i).hazard, Some(h.clone()), "deterministic");
+        // Nothing but the hazard differs.
+        assert_eq!(
+            (base.vehicles, base.pedestrians, base.zones, base.instructions),
+            (slice.vehicles.clone(), slice.pedestrians.clone(), slice.zones.clone(), slice.instructions.clone())
+        );
+        for f in scene_frames(&slice).iter().filter(|f| f.gt.hazard_visible && f.gt.ego_future.len() == FUTURE_STEPS) {
+            frames += 1;
+            // A plan that ignores the hazard: straight on at the current speed.
+            let v = f.ego_speed as f64;
+            let plan: Vec<(f64, f64)> = (1..=FUTURE_STEPS).map(|t| (v * 0.5 * t as f64, 0.0)).collect();
+            if hazard_collisions(&plan, &f.gt.ego_future, &f.gt.objects_future).unwrap().iter().any(|c| *c) {
+                straight_hits += 1;
+            }
+        }
+    }
+    assert!(frames > 100, "hazard frames in 12 slice scenes: {frames}");
+    // The hazard matters: ignoring it hits it on a share of the frames the expert avoids it on.
+    assert!(straight_hits * 20 > frames, "a plan ignoring the hazard hits it on {straight_hits} of {frames} frames");
 }
