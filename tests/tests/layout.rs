@@ -15,9 +15,11 @@ const GRAPH: &[(&str, &[&str])] = &[
     ("drivingagent-stack", &["drivingagent-world", "drivingagent-nn", "drivingagent-schemas"]),
     ("drivingagent-scheduler", &["drivingagent-runtime", "drivingagent-schemas"]),
     ("drivingagent-learn", &["drivingagent-scheduler", "drivingagent-nn", "drivingagent-schemas"]),
+    ("drivingagent-designer", &["drivingagent-stack", "drivingagent-world", "drivingagent-nn", "drivingagent-schemas"]),
     (
         "drivingagent-runner",
         &[
+            "drivingagent-designer",
             "drivingagent-learn",
             "drivingagent-scheduler",
             "drivingagent-stack",
@@ -32,6 +34,7 @@ const GRAPH: &[(&str, &[&str])] = &[
         "drivingagent-bench",
         &[
             "drivingagent-runner",
+            "drivingagent-designer",
             "drivingagent-learn",
             "drivingagent-scheduler",
             "drivingagent-stack",

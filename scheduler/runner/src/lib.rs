@@ -9,6 +9,7 @@
 
 pub mod closed;
 pub mod describe;
+pub mod design;
 pub mod run;
 pub mod source;
 pub mod train;

@@ -126,6 +126,33 @@ enum Command {
         #[arg(long, default_value = ".cache/policy")]
         out: PathBuf,
     },
+    /// The design agent: read the stack's white-box interface, find the capabilities that do
+    /// not reach its planner, and for each write a spec, generate and verify modules, train them
+    /// against the frozen host (probe, then full), admit them through the quality + latency
+    /// gate and export each admitted one as ONNX + profile + a new stack file. Writes
+    /// OUT/design-log.jsonl as it goes and resumes from it.
+    Design {
+        stack: PathBuf,
+        /// Design only for these gaps (by name, external field, tag or recipe; repeatable).
+        #[arg(long)]
+        gap: Vec<String>,
+        /// The module generator (only the built-in family grammar so far).
+        #[arg(long, value_enum, default_value_t = GeneratorArg::Builtin)]
+        generator: GeneratorArg,
+        #[arg(long, default_value = ".cache/design")]
+        out: PathBuf,
+        /// How much world and training.
+        #[arg(long, value_enum, default_value_t = drivingagent_designer::DesignSize::Full)]
+        size: drivingagent_designer::DesignSize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Design rounds per gap.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+        /// Training cache folder.
+        #[arg(long, default_value = ".cache/models")]
+        cache: PathBuf,
+    },
     /// Write world scenes as a nuScenes dataset that the official devkit loads unchanged:
     /// `NuScenes(version="v1.0-drivingagent", dataroot=OUT)`.
     ExportNuscenes {
@@ -154,6 +181,14 @@ enum Command {
         #[arg(long)]
         ort_version: bool,
     },
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum GeneratorArg {
+    /// Gates, FiLM and concept bottlenecks from the typed family grammar.
+    Builtin,
+    /// A model behind an OpenAI-compatible endpoint (not built yet).
+    Llm,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -307,6 +342,32 @@ fn main() -> ExitCode {
                         r.anchors.c.quality,
                         r.epoch_reward
                     );
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::Design { stack, gap, generator, out, size, seed, rounds, cache } => {
+            if generator == GeneratorArg::Llm {
+                eprintln!("error: the llm generator is not built yet; use --generator builtin");
+                return ExitCode::from(2);
+            }
+            let opts = drivingagent_designer::DesignOptions {
+                stack,
+                out,
+                gaps: gap,
+                size,
+                seed,
+                rounds,
+                progress: true,
+                cache,
+            };
+            match drivingagent_designer::design(&opts, &drivingagent_runner::design::OrtProbe) {
+                Ok(r) => {
+                    print!("{}", drivingagent_runner::design::summary(&r));
                     ExitCode::SUCCESS
                 }
                 Err(e) => {

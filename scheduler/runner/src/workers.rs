@@ -10,13 +10,19 @@ pub struct Workers {
 
 impl Workers {
     /// The `drivingagent` executable: this process when it is that binary, else the one beside
-    /// it (a benchmark or test binary in the same target folder).
+    /// it (a benchmark binary in the same target folder) or one folder up (an integration test
+    /// binary, which cargo puts in `target/<profile>/deps/`).
     pub fn drivingagent_exe() -> Result<std::path::PathBuf, String> {
         let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
         if exe.file_stem().is_some_and(|s| s == "drivingagent") {
             return Ok(exe);
         }
-        exe.parent().map(|d| d.join("drivingagent")).ok_or_else(|| "cannot find the drivingagent executable".into())
+        let dir = exe.parent().ok_or("cannot find the drivingagent executable")?;
+        let beside = dir.join("drivingagent");
+        match dir.parent().map(|up| up.join("drivingagent")) {
+            Some(up) if !beside.is_file() && dir.ends_with("deps") && up.is_file() => Ok(up),
+            _ => Ok(beside),
+        }
     }
 
     /// Start `drivingagent up <stack>` (`exe` is the drivingagent executable). Readiness is

@@ -41,7 +41,8 @@ fn edit(path: &Path, from: &str, to: &str) {
 fn the_shipped_files_validate() {
     let (code, out, err) = validate(&[&root().join("schemas/examples")]);
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
-    assert!(out.contains("8 file(s) ok, 0 problem(s)"), "{out}");
+    assert!(out.contains("9 file(s) ok, 0 problem(s)"), "{out}");
+    assert!(out.contains("design/ltp-sgate64.ron (DesignSpec)"), "{out}");
     assert!(out.contains("demo/stack.ron (Stack)"), "{out}");
 }
 

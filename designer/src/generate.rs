@@ -1,0 +1,267 @@
+//! Step 4, generation: a spec and a module for a gap. The built-in generator draws from a typed
+//! family grammar (the paper's appendix adapters): a **gate** (a learned sigmoid gate on a
+//! residual computed from the planner's feature and the external tokens), a **signal gate** (the
+//! same, with a scalar gate that only the external tokens open), **FiLM** conditioning
+//! (the external tokens scale and shift the planner's feature) and a **concept bottleneck** (the
+//! external tokens squeezed into a few sigmoid concepts, projected back as a residual). Every
+//! family is a residual whose last layer starts at zero, so an untrained adapter leaves the host
+//! exactly as it was. Cross-attention and credit routers need operators the toolchain does not
+//! have yet (MatMul of two activations, Softmax, Reshape); they are not generated.
+
+use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
+use drivingagent_schemas::{DType, DesignSpec, ExecutionClass, Shape, SpecField, SpecRuntime};
+use serde::{Deserialize, Serialize};
+
+use crate::gap::Gap;
+use crate::space::{DesignSpace, elements};
+use crate::verify::RepairSignal;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// The external tokens alone open a scalar gate (starting nearly shut) on a residual
+    /// computed from the feature and the tokens: without a signal from the external component
+    /// the host's feature passes unchanged, so the adapter cannot buy its gain with a bias.
+    SignalGate(usize),
+    Gate(usize),
+    Film(usize),
+    Bottleneck(usize),
+}
+
+impl Family {
+    pub fn label(self) -> String {
+        match self {
+            Family::SignalGate(h) => format!("sgate{h}"),
+            Family::Gate(h) => format!("gate{h}"),
+            Family::Film(h) => format!("film{h}"),
+            Family::Bottleneck(k) => format!("bottleneck{k}"),
+        }
+    }
+
+    /// Parse `gate64` / `film32` / `bottleneck8`.
+    pub fn parse(s: &str) -> Option<Family> {
+        let split = s.find(|c: char| c.is_ascii_digit())?;
+        let n: usize = s[split..].parse().ok()?;
+        match &s[..split] {
+            "sgate" => Some(Family::SignalGate(n)),
+            "gate" => Some(Family::Gate(n)),
+            "film" => Some(Family::Film(n)),
+            "bottleneck" => Some(Family::Bottleneck(n)),
+            _ => None,
+        }
+    }
+
+    fn shrink(self) -> Family {
+        match self {
+            Family::SignalGate(h) => Family::SignalGate((h / 2).max(4)),
+            Family::Gate(h) => Family::Gate((h / 2).max(4)),
+            Family::Film(h) => Family::Film((h / 2).max(4)),
+            Family::Bottleneck(k) => Family::Bottleneck((k / 2).max(2)),
+        }
+    }
+}
+
+/// A proposed module with its spec and initial weights.
+#[derive(Clone, Debug)]
+pub struct Candidate {
+    pub spec: DesignSpec,
+    pub module: ModelDef,
+    pub init: Weights,
+}
+
+/// What a generator can get wrong in its own right (a bad answer is a repair signal instead).
+#[derive(Debug, thiserror::Error)]
+pub enum GenerateError {
+    #[error("the generator has nothing to propose for gap `{0}`")]
+    Exhausted(String),
+}
+
+pub trait Generator {
+    /// Candidates for `gap` in design round `round`, given the repair signals of earlier rounds.
+    fn propose(
+        &mut self,
+        space: &DesignSpace,
+        gap: &Gap,
+        round: usize,
+        repairs: &[RepairSignal],
+    ) -> Result<Vec<Candidate>, GenerateError>;
+}
+
+/// The built-in generator: round 0 proposes one module of each family; a later round re-sizes
+/// the families named in repair signals (halved when a budget was exceeded, doubled when the
+/// gate found no improvement) and drops those that failed verification for a structural reason.
+pub struct Builtin {
+    pub seed: u64,
+    families: Vec<Family>,
+}
+
+impl Builtin {
+    pub fn new(seed: u64) -> Builtin {
+        Builtin {
+            seed,
+            families: vec![Family::SignalGate(64), Family::Bottleneck(16), Family::Gate(64), Family::Film(32)],
+        }
+    }
+}
+
+pub const LATENCY_BUDGET_MS: f64 = 1.0;
+pub const PARAMETER_BUDGET: u64 = 200_000;
+
+impl Generator for Builtin {
+    fn propose(
+        &mut self,
+        space: &DesignSpace,
+        gap: &Gap,
+        round: usize,
+        repairs: &[RepairSignal],
+    ) -> Result<Vec<Candidate>, GenerateError> {
+        if round > 0 {
+            let mut next = Vec::new();
+            for f in &self.families {
+                let name = candidate_name(gap, *f);
+                let mine: Vec<&RepairSignal> = repairs.iter().filter(|r| r.candidate == name).collect();
+                if mine.iter().any(|r| r.what == "budget") {
+                    next.push(f.shrink());
+                } else if mine.iter().any(|r| r.what == "no_improvement") {
+                    next.push(match *f {
+                        Family::SignalGate(h) => Family::SignalGate(h * 2),
+                        Family::Gate(h) => Family::Gate(h * 2),
+                        Family::Film(h) => Family::Film(h * 2),
+                        Family::Bottleneck(k) => Family::Bottleneck(k * 2),
+                    });
+                } else if mine.is_empty() {
+                    next.push(*f);
+                }
+            }
+            next.dedup();
+            self.families = next;
+        }
+        if self.families.is_empty() {
+            return Err(GenerateError::Exhausted(gap.name.clone()));
+        }
+        self.families.iter().map(|f| Ok(build(space, gap, *f, self.seed))).collect()
+    }
+}
+
+pub fn candidate_name(gap: &Gap, f: Family) -> String {
+    format!("{}-{}", gap.short, f.label())
+}
+
+fn node(name: &str, op: Op, inputs: &[&str], output: &str) -> NodeDef {
+    NodeDef { name: name.into(), op, inputs: inputs.iter().map(|s| s.to_string()).collect(), output: output.into() }
+}
+
+/// The spec and module of family `f` for `gap`.
+pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate {
+    let name = candidate_name(gap, f);
+    let field = |n: &str| {
+        let v = space.field(n).expect("gap fields come from the space");
+        SpecField { field: n.to_string(), dtype: v.dtype, shape: v.shape.clone() }
+    };
+    let feat = field(&gap.rewrites);
+    let ext = field(&gap.field);
+    let (d, e) = (elements(&feat.shape), elements(&ext.shape));
+    let out_field = format!("{}_{}", gap.rewrites, name.replace('-', "_"));
+    let (fi, xi, o) = (feat.field.as_str(), ext.field.as_str(), out_field.as_str());
+    let lin = |a, b| Op::Linear { in_features: a, out_features: b };
+    let mut zero = Vec::new();
+    let mut shut = None;
+    let nodes = match f {
+        Family::SignalGate(h) => {
+            zero.push("adapter.delta");
+            shut = Some("adapter.gate.bias");
+            vec![
+                node("adapter.gate", lin(e, 1), &[xi], "adapter/g_logit"),
+                node("adapter.sig", Op::Sigmoid, &["adapter/g_logit"], "adapter/g"),
+                node("adapter.cat", Op::Concat { axis: 1 }, &[fi, xi], "adapter/cat"),
+                node("adapter.fc", lin(d + e, h), &["adapter/cat"], "adapter/h"),
+                node("adapter.act", Op::Relu, &["adapter/h"], "adapter/a"),
+                node("adapter.delta", lin(h, d), &["adapter/a"], "adapter/delta"),
+                node("adapter.mul", Op::Mul, &["adapter/g", "adapter/delta"], "adapter/gd"),
+                node("adapter.sum", Op::Add, &[fi, "adapter/gd"], o),
+            ]
+        }
+        Family::Gate(h) => {
+            zero.push("adapter.delta");
+            vec![
+                node("adapter.cat", Op::Concat { axis: 1 }, &[fi, xi], "adapter/cat"),
+                node("adapter.fc", lin(d + e, h), &["adapter/cat"], "adapter/h"),
+                node("adapter.act", Op::Relu, &["adapter/h"], "adapter/a"),
+                node("adapter.gate", lin(h, d), &["adapter/a"], "adapter/g_logit"),
+                node("adapter.sig", Op::Sigmoid, &["adapter/g_logit"], "adapter/g"),
+                node("adapter.delta", lin(h, d), &["adapter/a"], "adapter/delta"),
+                node("adapter.mul", Op::Mul, &["adapter/g", "adapter/delta"], "adapter/gd"),
+                node("adapter.sum", Op::Add, &[fi, "adapter/gd"], o),
+            ]
+        }
+        Family::Film(h) => {
+            zero.extend(["adapter.gamma", "adapter.beta"]);
+            vec![
+                node("adapter.fc", lin(e, h), &[xi], "adapter/h"),
+                node("adapter.act", Op::Relu, &["adapter/h"], "adapter/a"),
+                node("adapter.gamma", lin(h, d), &["adapter/a"], "adapter/gamma_raw"),
+                node("adapter.tanh", Op::Tanh, &["adapter/gamma_raw"], "adapter/gamma"),
+                node("adapter.beta", lin(h, d), &["adapter/a"], "adapter/beta"),
+                node("adapter.scale", Op::Mul, &[fi, "adapter/gamma"], "adapter/fg"),
+                node("adapter.add1", Op::Add, &[fi, "adapter/fg"], "adapter/scaled"),
+                node("adapter.add2", Op::Add, &["adapter/scaled", "adapter/beta"], o),
+            ]
+        }
+        Family::Bottleneck(k) => {
+            zero.push("adapter.up");
+            vec![
+                node("adapter.concepts", lin(e, k), &[xi], "adapter/c_logit"),
+                node("adapter.sig", Op::Sigmoid, &["adapter/c_logit"], "adapter/c"),
+                node("adapter.up", lin(k, d), &["adapter/c"], "adapter/delta"),
+                node("adapter.sum", Op::Add, &[fi, "adapter/delta"], o),
+            ]
+        }
+    };
+    let module = ModelDef {
+        name: name.clone(),
+        inputs: vec![
+            (feat.field.clone(), feat.dtype, feat.shape.clone()),
+            (ext.field.clone(), ext.dtype, ext.shape.clone()),
+        ],
+        nodes,
+        outputs: vec![(out_field.clone(), DType::F32, feat.shape.clone())],
+    };
+    let mut init = module.init_weights(seed);
+    if let Some(b) = shut.and_then(|n| init.get_mut(n)) {
+        // Nearly shut: sigmoid(−2) ≈ 0.12.
+        b.iter_mut().for_each(|x| *x = -2.0);
+    }
+    for z in zero {
+        for suffix in ["weight", "bias"] {
+            if let Some(w) = init.get_mut(&format!("{z}.{suffix}")) {
+                w.iter_mut().for_each(|x| *x = 0.0);
+            }
+        }
+    }
+    let spec = DesignSpec {
+        name: name.clone(),
+        gap: gap.name.clone(),
+        recipe: gap.recipe.clone(),
+        attachment_point: "pre_planning".into(),
+        host_tool: gap.host.clone(),
+        family: f.label(),
+        required_inputs: vec![feat.clone()],
+        optional_inputs: vec![ext],
+        rewrites: feat.field.clone(),
+        output: SpecField { field: out_field, dtype: DType::F32, shape: feat.shape },
+        runtime: SpecRuntime {
+            execution_class: ExecutionClass::Inline,
+            affects_current_frame: true,
+            latest_wins: true,
+            latency_budget_ms: LATENCY_BUDGET_MS,
+            parameter_budget: PARAMETER_BUDGET,
+        },
+        margin: 0.05,
+    };
+    Candidate { spec, module, init }
+}
+
+/// The shape of a spec field, for messages.
+pub fn shape_text(s: &Shape) -> String {
+    s.to_string()
+}

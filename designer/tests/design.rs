@@ -1,0 +1,327 @@
+//! The design agent's steps on a barely trained reference stack (`--size smoke`): the design
+//! space, the gaps, the generator's families, the verifier's repair signals, the gate's
+//! conditions, the log's resume, and a whole smoke run twice (deterministic, and the second
+//! run redoes nothing).
+
+use std::path::{Path, PathBuf};
+
+use drivingagent_designer::eval::{Data, FrameCtx, FrameMetrics, Model};
+use drivingagent_designer::generate::{Family, build};
+use drivingagent_designer::log::DesignLog;
+use drivingagent_designer::space::{DesignSpace, elements};
+use drivingagent_designer::*;
+use drivingagent_schemas::{Dim, Shape};
+
+fn smoke_stack() -> PathBuf {
+    static ONCE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    ONCE.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("designer-reference");
+        let stacks =
+            drivingagent_stack::reference::train_stacks(drivingagent_stack::reference::Size::Smoke, &dir.join("cache"))
+                .expect("smoke training");
+        drivingagent_stack::reference::write_reference(&dir.join("ref"), &stacks).expect("write the reference stack")
+    })
+    .clone()
+}
+
+fn space() -> DesignSpace {
+    DesignSpace::read(&smoke_stack()).unwrap()
+}
+
+fn gap(space: &DesignSpace, short: &str) -> gap::Gap {
+    gap::find(space, &recipe::registry()).into_iter().find(|g| g.short == short).unwrap()
+}
+
+/// A constant latency: these tests check the designer's logic; the runner's tests measure
+/// through ONNX Runtime.
+struct Fixed(f64);
+impl LatencyProbe for Fixed {
+    fn median_ms(&self, model: &Path) -> Result<f64, String> {
+        assert!(model.is_file(), "the probe is given a written model");
+        Ok(self.0)
+    }
+}
+
+#[test]
+fn the_space_reads_fields_producers_and_what_reaches_the_planners() {
+    let s = space();
+    let f = |n: &str| s.field(n).unwrap_or_else(|| panic!("field {n}"));
+    assert!(f("henet_bev_feat").reaches_control && !f("henet_bev_feat").external);
+    assert!(f("bev").producer.is_none() && f("bev").reaches_control);
+    for ext in ["longtail_proposal", "longtail_mask", "knowledge_scores", "instruction_embedding"] {
+        assert!(f(ext).external && !f(ext).reaches_control, "{ext}");
+    }
+    assert!(!f("open_view").reaches_control, "only the external tools read the open-set view");
+    // The tools' I/O is what their ONNX files declare.
+    let p = s.tool("henet-planner").unwrap();
+    assert_eq!(p.signature.inputs.len(), p.inputs.len());
+    assert_eq!(s.host_reading("henet_bev_feat").unwrap().name, "henet-planner");
+}
+
+#[test]
+fn gaps_are_the_external_capabilities_a_recipe_covers() {
+    let s = space();
+    let mut gaps = gap::find(&s, &recipe::registry());
+    gaps.sort_by(|a, b| a.short.cmp(&b.short));
+    let got: Vec<(&str, &str, &str)> =
+        gaps.iter().map(|g| (g.short.as_str(), g.field.as_str(), g.recipe.as_str())).collect();
+    assert_eq!(
+        got,
+        [
+            ("ie", "instruction_embedding", "instruction_following"),
+            ("ltp", "longtail_proposal", "long_tail_hazard_avoidance"),
+            ("lts", "longtail_mask", "long_tail_hazard_avoidance"),
+            ("rr", "knowledge_scores", "rule_compliance"),
+        ]
+    );
+    assert!(gaps.iter().all(|g| g.host == "henet-planner" && g.rewrites == "henet_bev_feat"));
+}
+
+fn random(n: usize, seed: u32) -> Vec<f32> {
+    (0..n).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 / 500.0 - 1.0).collect()
+}
+
+#[test]
+fn every_family_verifies_and_starts_as_the_identity_on_the_feature() {
+    let s = space();
+    for short in ["ltp", "rr"] {
+        let g = gap(&s, short);
+        for f in [Family::SignalGate(16), Family::Gate(16), Family::Film(8), Family::Bottleneck(4)] {
+            let c = build(&s, &g, f, 3);
+            assert_eq!(verify::verify(&s, &c), vec![], "{}", c.spec.name);
+            let m = Model::new(c.module.clone(), &c.init).unwrap();
+            let n = 3;
+            let feat = random(n * elements(&c.module.inputs[0].2), 1);
+            let ext = random(n * elements(&c.module.inputs[1].2), 2);
+            let out = m.run(n, &[&feat, &ext]).unwrap();
+            assert_eq!(out[0], feat, "{}: an untrained adapter leaves the host's feature as it is", c.spec.name);
+            assert_eq!(Family::parse(&f.label()), Some(f));
+        }
+    }
+}
+
+#[test]
+fn verification_returns_repair_signals_naming_what_where_expected_and_found() {
+    let s = space();
+    let g = gap(&s, "ltp");
+    let good = build(&s, &g, Family::Gate(16), 3);
+    let kinds = |c: &generate::Candidate| -> Vec<(String, String)> {
+        verify::verify(&s, c).into_iter().map(|r| (r.what, r.at)).collect()
+    };
+    let mut c = good.clone();
+    c.spec.optional_inputs[0].field = "no_such_field".into();
+    c.module.inputs[1].0 = "no_such_field".into();
+    assert!(kinds(&c).contains(&("missing_field".into(), "inputs[1] `no_such_field`".into())), "{:?}", kinds(&c));
+    let mut c = good.clone();
+    c.spec.optional_inputs[0].shape = Shape(vec![Dim::Symbol("B".into()), Dim::Fixed(3)]);
+    assert!(kinds(&c).iter().any(|k| k.0 == "shape"), "{:?}", kinds(&c));
+    let mut c = good.clone();
+    c.spec.attachment_point = "nowhere".into();
+    let sig = verify::verify(&s, &c);
+    assert_eq!(sig.len(), 1);
+    assert_eq!((sig[0].what.as_str(), sig[0].found.as_str()), ("attachment", "nowhere"));
+    assert!(sig[0].expected.contains("pre_planning"), "{}", sig[0]);
+    let mut c = good.clone();
+    c.spec.rewrites = "bev".into();
+    c.spec.required_inputs[0].field = "bev".into();
+    c.spec.required_inputs[0].shape = s.field("bev").unwrap().shape.clone();
+    assert!(kinds(&c).iter().any(|k| k == &("attachment".to_string(), "rewrites".to_string())), "{:?}", kinds(&c));
+    let mut c = good.clone();
+    c.spec.host_tool = "henet-backbone".into();
+    assert!(kinds(&c).iter().any(|k| k.0 == "host"));
+    let mut c = good.clone();
+    c.spec.recipe = "make_it_better".into();
+    assert!(kinds(&c).contains(&("recipe".into(), "recipe".into())));
+    let mut c = good.clone();
+    c.spec.runtime.parameter_budget = 10;
+    assert!(kinds(&c).contains(&("budget".into(), "parameters".into())));
+    // A module whose output does not have the shape the host consumes.
+    let mut c = good.clone();
+    let last = c.module.nodes.len() - 1;
+    c.module.nodes[last].op = drivingagent_nn::Op::ReduceSum { axes: vec![1], keepdims: true };
+    c.module.nodes[last].inputs = vec!["adapter/gd".into()];
+    let sig = verify::verify(&s, &c);
+    assert_eq!(sig.len(), 1, "{sig:?}");
+    assert_eq!((sig[0].what.as_str(), sig[0].at.as_str(), sig[0].found.as_str()), ("shape", "forward", "1"));
+    assert!(sig[0].expected.contains("128"), "{}", sig[0]);
+    // The spec's own checks run too.
+    let mut c = good.clone();
+    c.spec.margin = 2.0;
+    assert!(kinds(&c).contains(&("spec".into(), "margin".into())));
+}
+
+fn ctx(scene: usize, hazard: bool) -> FrameCtx {
+    FrameCtx {
+        scene,
+        hazard_visible: hazard,
+        rules: Default::default(),
+        instruction_changed: false,
+        gt: vec![],
+        objects: vec![],
+    }
+}
+
+#[test]
+fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
+    let r = recipe::recipe("long_tail_hazard_avoidance").unwrap();
+    let mut val = Data::default();
+    for s in 0..40 {
+        for k in 0..10 {
+            val.ctx.push(ctx(s, k < 5));
+        }
+    }
+    let n = val.len();
+    let general = vec![true; n];
+    let m = |hz: f64, l2: f64| FrameMetrics { l2, collision: 0.01, hazard_collision: hz, rule_violation: 0.0 };
+    let base: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.2 } else { 0.0 }, 0.7)).collect();
+    let better: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.1 } else { 0.0 }, 0.71)).collect();
+    let judge = |cand: &[FrameMetrics], zeroed: &[FrameMetrics], latency: f64| {
+        gate::judge(&r, &val, &general, &base, cand, zeroed, 0.05, latency, 1.0, 1000, 2000)
+    };
+    let v = judge(&better, &base, 0.1);
+    assert!(v.admitted, "{:?}", v.reasons);
+    assert_eq!(v.targeted_frames, 200);
+    assert!((v.targeted_diff.mean + 0.1).abs() < 1e-9);
+    // The same gain with the external input zeroed: the recipe's training did it, not the input.
+    let v = judge(&better, &better, 0.1);
+    assert!(!v.admitted && v.reasons[0].contains("external input"), "{:?}", v.reasons);
+    // No gain; over budget; L2 worse than the margin.
+    let v = judge(&base, &base, 0.1);
+    assert!(v.reasons.iter().any(|x| x.starts_with("no shown improvement")));
+    let v = judge(&better, &base, 3.0);
+    assert!(!v.admitted && v.reasons.iter().any(|x| x.contains("latency")));
+    let worse: Vec<FrameMetrics> = better.iter().map(|x| FrameMetrics { l2: 0.8, ..*x }).collect();
+    let v = judge(&worse, &base, 0.1);
+    assert!(!v.admitted && v.reasons.iter().any(|x| x.starts_with("L2 worse")), "{:?}", v.reasons);
+}
+
+#[test]
+fn the_log_survives_a_torn_line_and_reads_back_verdicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("log.jsonl");
+    {
+        let mut log = DesignLog::open(&path).unwrap();
+        log.record("verdict", serde_json::json!({ "candidate": "a", "gap": "g", "admitted": false })).unwrap();
+    }
+    // A kill mid-write leaves half a record.
+    let mut text = std::fs::read_to_string(&path).unwrap();
+    text += "{\"event\": \"verdict\", \"cand";
+    std::fs::write(&path, text).unwrap();
+    let mut log = DesignLog::open(&path).unwrap();
+    assert_eq!(log.past.len(), 1);
+    assert!(log.verdict_of("a").is_some() && log.verdict_of("b").is_none());
+    assert_eq!(log.rejections("g"), 1);
+    log.record("verdict", serde_json::json!({ "candidate": "b", "gap": "g", "admitted": true })).unwrap();
+    let back = DesignLog::open(&path).unwrap();
+    assert_eq!(back.past.len(), 2, "the torn line is dropped, the new record is whole");
+    assert_eq!(back.rejections("g"), 1);
+}
+
+#[test]
+fn probe_training_freezes_the_host_and_a_diverging_probe_is_a_repair_signal() {
+    let s = space();
+    let g = gap(&s, "ltp");
+    let c = build(&s, &g, Family::Gate(16), 3);
+    let comp = train::composite(&s, &c).unwrap();
+    let needed: Vec<String> = comp.fields.iter().map(|f| f.0.clone()).collect();
+    let ev = eval::Evaluator::new(&s, &needed).unwrap();
+    let scenes = vec![(0, drivingagent_world::scene(drivingagent_world::Split::Train, 0))];
+    let data = eval::collect(&s, &ev, &needed, &scenes, &indicatif::ProgressBar::hidden()).unwrap();
+    let rows: Vec<usize> = (0..data.len()).collect();
+    let set = train::dataset(&comp, &data, &recipe::recipe(&g.recipe).unwrap(), &rows, true);
+    let cfg =
+        |lr| drivingagent_nn::train::TrainConfig { steps: 3, batch: 8, lr, seed: 1, held_out: 0.2, progress: false };
+    // Training moves the adapter only.
+    let dir = tempfile::tempdir().unwrap();
+    let (w, _) = train::stage(&comp, &set, &cfg(1e-2), dir.path()).unwrap();
+    for (k, v) in &w {
+        if k.starts_with("adapter.") {
+            continue;
+        }
+        assert_eq!(v, &comp.init[k], "host weight `{k}` changed: the host must stay frozen");
+    }
+    assert!(w.iter().any(|(k, v)| k.starts_with("adapter.") && v != &comp.init[k]), "the adapter trained");
+    // An absurd learning rate blows the loss up: the probe says so instead of crashing (the
+    // host's ReLU turns NaN into 0, so here the loss explodes rather than turning NaN).
+    let report = train::probe(&comp, &set, &cfg(1e25)).unwrap();
+    let (what, why) = probe_failure(&report).unwrap_or_else(|| panic!("a diverged probe fails: {report:?}"));
+    assert!(what == "diverged" || what == "regression", "{what}: {why}");
+    let nan = drivingagent_nn::train::TrainReport {
+        steps: 1,
+        train_loss: f64::NAN,
+        held_out_loss: f64::NAN,
+        initial_held_out_loss: 1.0,
+    };
+    let (what, why) = probe_failure(&nan).unwrap();
+    assert_eq!(what, "diverged");
+    assert!(why.contains("not finite"), "{why}");
+    // A probe whose held-out loss rises beyond the tolerance is a regression.
+    let rose = drivingagent_nn::train::TrainReport {
+        steps: 1,
+        train_loss: 1.0,
+        held_out_loss: 1.1,
+        initial_held_out_loss: 1.0,
+    };
+    assert_eq!(probe_failure(&rose).unwrap().0, "regression");
+}
+
+fn opts(out: &Path, cache: &Path) -> DesignOptions {
+    DesignOptions {
+        stack: smoke_stack(),
+        out: out.to_path_buf(),
+        gaps: vec!["ltp".into(), "rr".into()],
+        size: DesignSize::Smoke,
+        seed: 5,
+        rounds: 2,
+        progress: false,
+        cache: cache.to_path_buf(),
+    }
+}
+
+fn verdicts(out: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join("design-log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["event"] == "verdict")
+        .collect()
+}
+
+#[test]
+fn a_smoke_design_run_is_deterministic_logs_every_verdict_and_resumes_without_redoing_work() {
+    let (a, b, cache) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let ra = design(&opts(a.path(), cache.path()), &Fixed(0.01)).unwrap();
+    assert_eq!(ra.gaps.len(), 2);
+    assert!(!ra.candidates.is_empty());
+    assert!(ra.candidates.iter().all(|c| !c.resumed));
+    let va = verdicts(a.path());
+    assert_eq!(va.len(), ra.candidates.len(), "one verdict per candidate");
+    for v in &va {
+        assert!(
+            v["admitted"].as_bool().unwrap() || !v["reasons"].as_array().unwrap().is_empty(),
+            "a rejection says why: {v}"
+        );
+    }
+    // A second, fresh run with the same seed decides the same.
+    design(&opts(b.path(), cache.path()), &Fixed(0.01)).unwrap();
+    let strip = |v: &[serde_json::Value]| -> Vec<String> {
+        v.iter().map(|x| format!("{} {} {} {}", x["candidate"], x["stage"], x["admitted"], x["reasons"])).collect()
+    };
+    assert_eq!(strip(&va), strip(&verdicts(b.path())));
+    // Rerun into the first folder: every candidate is read back, nothing new is decided.
+    let again = design(&opts(a.path(), cache.path()), &Fixed(0.01)).unwrap();
+    assert!(again.candidates.iter().all(|c| c.resumed), "{:?}", again.candidates);
+    assert_eq!(verdicts(a.path()).len(), va.len());
+    // The history counts: the rerun's ranking saw the earlier rejections.
+    let rejected = va.iter().filter(|v| v["admitted"] == false).count();
+    assert_eq!(again.gaps.iter().map(|g| g.rejections_before).sum::<usize>(), rejected);
+}
+
+#[test]
+fn an_unknown_gap_is_refused_with_the_gaps_there_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = opts(dir.path(), dir.path());
+    o.gaps = vec!["teleportation".into()];
+    let e = design(&o, &Fixed(0.01)).unwrap_err().to_string();
+    assert!(e.contains("no gap `teleportation`") && e.contains("longtail_proposal -> henet-planner (ltp)"), "{e}");
+}
