@@ -2,6 +2,7 @@
 //! writes its report section (Markdown + SVG) into `--out` and its raw data into `--data`.
 
 mod closed;
+mod design;
 mod fanout;
 mod idle;
 mod learned;
@@ -69,6 +70,20 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// The design agent on the reference stack (the paper's Table 2), then the scheduler on
+    /// each extended stack.
+    Design {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long, default_value = ".cache/reference/stack.ron")]
+        stack: PathBuf,
+        #[arg(long, default_value = ".cache/models")]
+        cache: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
         #[arg(long, default_value = "bench/report")]
@@ -114,6 +129,9 @@ fn main() -> anyhow::Result<()> {
         Cmd::Stack { out, data, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),
         Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
         Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
+        Cmd::Design { out, data, stack, cache, quick } => {
+            design::bench(&design::Opts { out, data, stack, cache, quick })
+        }
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == EchoMode::Blocking, full_reply),
         Cmd::UdsServer { model, socket, spin } => peers::uds_server(&model, &socket, spin),

@@ -1,0 +1,233 @@
+//! The design agent (paper §3.1, Table 2): `drivingagent design` on the reference stack, end to
+//! end, and its outcome — per gap the evidence it was ranked by; per admitted adapter its
+//! latency through ONNX Runtime, parameters, L2, VAD collision and the targeted metric with
+//! paired intervals against the base stack A, and the ablation with the external input zeroed;
+//! the rejected candidates counted by reason; the wall time. Then the scheduling agent on each
+//! extended stack (zero-shot at require 2/5/8 FPS) beside the base stack.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Result, anyhow};
+use drivingagent_designer::{DesignOptions, DesignSize, design};
+use drivingagent_runner::{RunOpts, Source, run};
+use drivingagent_scheduler::policy::PolicyKind;
+use drivingagent_world::scene::Split;
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    pub stack: PathBuf,
+    pub cache: PathBuf,
+    pub quick: bool,
+}
+
+const REQUIRE: [f64; 3] = [2.0, 5.0, 8.0];
+
+fn reason_kind(r: &str) -> &'static str {
+    if r.starts_with("no shown improvement") {
+        "no shown improvement of the targeted metric"
+    } else if r.contains("external input") {
+        "gain not from the external input (same with it zeroed)"
+    } else if r.starts_with("L2 worse") {
+        "L2 worse than the margin"
+    } else if r.starts_with("VAD collision worse") {
+        "VAD collision worse than the margin"
+    } else if r.contains("probe held-out loss rose") {
+        "probe: held-out loss rose"
+    } else if r.contains("not finite") {
+        "probe: diverged"
+    } else if r.contains("budget") {
+        "over a budget"
+    } else {
+        "verification"
+    }
+}
+
+pub fn bench(opts: &Opts) -> Result<()> {
+    std::fs::create_dir_all(&opts.data)?;
+    let out = opts.data.join("design");
+    // A fresh design run each time (the training cache still serves unchanged candidates).
+    let _ = std::fs::remove_dir_all(&out);
+    let size = if opts.quick { DesignSize::Quick } else { DesignSize::Full };
+    let d = DesignOptions {
+        stack: opts.stack.clone(),
+        out: out.clone(),
+        gaps: vec![],
+        size,
+        seed: 7,
+        rounds: 2,
+        progress: false,
+        cache: opts.cache.clone(),
+    };
+    let t0 = Instant::now();
+    let r = design(&d, &drivingagent_runner::design::OrtProbe).map_err(|e| anyhow!("design: {e}"))?;
+    let wall = t0.elapsed().as_secs_f64();
+    eprintln!("{}", drivingagent_runner::design::summary(&r));
+    let b = r.budget;
+    let mut md = String::from("## The design agent (the paper's Table 2)\n\n");
+    md += &format!(
+        "Command: `drivingagent design {} --size {} --out bench/report/data/design` (seed 7, 2 rounds per gap; the design log is `bench/report/data/design/design-log.jsonl`). Wall time of the whole design run on this machine: **{wall:.0} s** (rendering and encoding {} train and {} val scenes, then every candidate's probe, full training and gate). Train: {} `train` scenes + {} long-tail-slice scenes ({} frames); val: {} `val` scenes ({} frames) for L2 and VAD collision + {} long-tail-slice scenes (sudden hazards, `scene_with_hazard`). Probe {} steps on every fourth training frame, full {} steps, host frozen, AdamW lr {}.\n\n",
+        opts.stack.display(),
+        if opts.quick { "quick" } else { "full" },
+        b.train_scenes + b.train_longtail_scenes,
+        b.val_scenes + b.val_longtail_scenes,
+        b.train_scenes,
+        b.train_longtail_scenes,
+        r.train_frames,
+        b.val_scenes,
+        r.val_frames,
+        b.val_longtail_scenes,
+        b.probe_steps,
+        b.full_steps,
+        drivingagent_designer::ADAPTER_LR,
+    );
+    md += "### Gaps (capabilities that exist but reach no planner), ranked\n\n| gap | tag | recipe | targeted val frames | base failure rate | evidence |\n|---|---|---|---|---|---|\n";
+    for g in &r.gaps {
+        md += &format!(
+            "| `{}` | {} | {} | {} | {} | {} |\n",
+            g.name,
+            g.short,
+            g.recipe,
+            g.targeted_frames,
+            if g.measurable { format!("{:.3} %", g.base_failure_rate * 100.0) } else { "not measurable".into() },
+            g.evidence
+        );
+    }
+    md += &format!(
+        "\n### Admitted adapters against the base stack A\n\nPaired per frame on the same val frames, 95 % intervals from a bootstrap over whole scenes; *targeted*: the recipe's metric on the frames it targets; *zeroed*: the same adapter with its external input zeroed (what it reads when the scheduler skips the external tool) minus with it — positive: the external component is what helps. Latency: one call through ONNX Runtime, 1 intra-op thread, batch 1, median of 50.\n\n| stack | adapter latency (ms) | parameters | L2 avg (m) | ΔL2 [95 %] | VAD Col avg (%) | ΔCol pp [95 %] | targeted metric | base → with adapter | Δ [95 %] | zeroed − with [95 %] |\n|---|---|---|---|---|---|---|---|---|---|---|\n| A (base) | — | — | {:.4} | — | {:.3} | — | — | — | — | — |\n",
+        r.base_l2,
+        r.base_collision * 100.0
+    );
+    let mut csv = String::from(
+        "candidate,gap,family,stage,admitted,latency_ms,parameters,l2,dl2,dl2_lo,dl2_hi,col,dcol,dcol_lo,dcol_hi,targeted_frames,targeted_base,targeted_cand,dt,dt_lo,dt_hi,attr,attr_lo,attr_hi,reasons\n",
+    );
+    let mut admitted = Vec::new();
+    for c in &r.candidates {
+        let v = c.verdict.as_ref();
+        csv += &format!(
+            "{},{},{},{},{},{}\n",
+            c.candidate,
+            c.gap.replace(',', ";"),
+            c.family,
+            c.stage,
+            c.admitted,
+            v.map_or(",,,,,,,,,,,,,,,,,".to_string(), |v| format!(
+                "{:.4},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
+                v.latency_ms,
+                v.parameters,
+                v.l2_candidate,
+                v.l2_diff.mean,
+                v.l2_diff.lo,
+                v.l2_diff.hi,
+                v.collision_candidate,
+                v.collision_diff.mean,
+                v.collision_diff.lo,
+                v.collision_diff.hi,
+                v.targeted_frames,
+                v.targeted_base,
+                v.targeted_candidate,
+                v.targeted_diff.mean,
+                v.targeted_diff.lo,
+                v.targeted_diff.hi,
+                v.attribution_diff.mean,
+                v.attribution_diff.lo,
+                v.attribution_diff.hi
+            )) + &format!(",\"{}\"", c.reasons.join("; ").replace('"', "'"))
+        );
+        if let (true, Some(v), Some(stack)) = (c.admitted, v, &c.stack) {
+            let metric = r.gaps.iter().find(|g| g.name == c.gap).map_or("?".to_string(), |g| g.recipe.clone());
+            md += &format!(
+                "| A + `{}` ({}) | {:.3} | {} | {:.4} | {:+.4} [{:+.4}, {:+.4}] | {:.3} | {:+.3} [{:+.3}, {:+.3}] | {} on {} frames | {:.4} → {:.4} | {:+.4} [{:+.4}, {:+.4}] | {:+.4} [{:+.4}, {:+.4}] |\n",
+                c.candidate,
+                c.gap,
+                v.latency_ms,
+                v.parameters,
+                v.l2_candidate,
+                v.l2_diff.mean,
+                v.l2_diff.lo,
+                v.l2_diff.hi,
+                v.collision_candidate * 100.0,
+                v.collision_diff.mean * 100.0,
+                v.collision_diff.lo * 100.0,
+                v.collision_diff.hi * 100.0,
+                metric,
+                v.targeted_frames,
+                v.targeted_base,
+                v.targeted_candidate,
+                v.targeted_diff.mean,
+                v.targeted_diff.lo,
+                v.targeted_diff.hi,
+                -v.attribution_diff.mean,
+                -v.attribution_diff.hi,
+                -v.attribution_diff.lo
+            );
+            admitted.push((c.candidate.clone(), stack.clone()));
+        }
+    }
+    if admitted.is_empty() {
+        md += "\n**No adapter was admitted in this run.**\n";
+    }
+    std::fs::write(opts.data.join("design-candidates.csv"), csv)?;
+    let rejected: Vec<_> = r.candidates.iter().filter(|c| !c.admitted).collect();
+    md += &format!(
+        "\n### Rejected candidates: {} of {}\n\n| reason (a candidate may have several) | candidates |\n|---|---|\n",
+        rejected.len(),
+        r.candidates.len()
+    );
+    let mut kinds: Vec<(&str, usize)> = Vec::new();
+    for c in &rejected {
+        let mut mine: Vec<&str> = c.reasons.iter().map(|x| reason_kind(x)).collect();
+        mine.dedup();
+        for k in mine {
+            match kinds.iter_mut().find(|x| x.0 == k) {
+                Some(x) => x.1 += 1,
+                None => kinds.push((k, 1)),
+            }
+        }
+    }
+    for (k, n) in &kinds {
+        md += &format!("| {k} | {n} |\n");
+    }
+    md += "\nEvery candidate with its spec, verdict and repair signals: `bench/report/data/design-candidates.csv` and the design log.\n";
+
+    // The scheduling agent on the extended stacks.
+    let scenes = if opts.quick { 0..10 } else { 0..50 };
+    md += &format!(
+        "\n### Scheduling the extended stacks\n\nThe zero-shot policy, theoretical mode on each stack's latency table (the A100 table plus the adapter's measured entry), `val` scenes {}..{}; nothing in the scheduler knows the adapters (they are inline tools of their profiles; the external tool they read stays under the plan's control). L2 and VAD collision only (the runner's metric).\n\n| stack | require FPS | avg FPS | σ/μ per frame | L2 avg (m) | Col avg (%) | invocations of the external tool |\n|---|---|---|---|---|---|---|\n",
+        scenes.start, scenes.end
+    );
+    let mut stacks = vec![("A (base)".to_string(), opts.stack.clone(), None::<String>)];
+    for (name, stack) in &admitted {
+        let ext = r
+            .candidates
+            .iter()
+            .find(|c| &c.candidate == name)
+            .and_then(|c| r.gaps.iter().find(|g| g.name == c.gap))
+            .map(|g| g.producer.clone());
+        stacks.push((format!("A + `{name}`"), stack.clone(), ext));
+    }
+    for (label, stack, ext) in &stacks {
+        for f in REQUIRE {
+            let mut o = RunOpts::new(stack.clone(), Source::World { split: Split::Val, scenes: scenes.clone() });
+            o.policy = Some(PolicyKind::ZeroShot);
+            o.fps = Some(f);
+            let rep = run(&o).map_err(|e| anyhow!("{label} at {f} FPS: {e}"))?;
+            let s = &rep.summary;
+            let (l2, col) = s.open_loop();
+            let inv = ext
+                .as_ref()
+                .and_then(|t| rep.graph.tools.iter().position(|x| &x.name == t))
+                .map_or("—".to_string(), |i| s.invocations[i].to_string());
+            md += &format!(
+                "| {label} | {f} | {:.3} | {:.3} | {:.4} | {:.3} | {inv} |\n",
+                s.avg_fps(),
+                s.cv_per_frame(),
+                l2.iter().sum::<f64>() / 3.0,
+                col.iter().sum::<f64>() / 3.0
+            );
+        }
+    }
+    std::fs::write(opts.out.join("design.md"), md)?;
+    Ok(())
+}
