@@ -24,6 +24,12 @@ pub struct Opts {
 
 const REQUIRE: [f64; 3] = [2.0, 5.0, 8.0];
 
+/// A path as the report shows it: relative to the repository (the working folder) when inside it.
+fn shown(p: &std::path::Path) -> String {
+    let cwd = std::env::current_dir().unwrap_or_default();
+    p.strip_prefix(&cwd).unwrap_or(p).display().to_string()
+}
+
 fn reason_kind(r: &str) -> &'static str {
     if r.starts_with("no shown improvement") {
         "no shown improvement of the targeted metric"
@@ -67,9 +73,11 @@ pub fn bench(opts: &Opts) -> Result<()> {
     let b = r.budget;
     let mut md = String::from("## The design agent (the paper's Table 2)\n\n");
     md += &format!(
-        "Command: `drivingagent design {} --size {} --out bench/report/data/design` (seed 7, 2 rounds per gap; the design log is `bench/report/data/design/design-log.jsonl`). Wall time of the whole design run on this machine: **{wall:.0} s** (rendering and encoding {} train and {} val scenes, then every candidate's probe, full training and gate). Train: {} `train` scenes + {} long-tail-slice scenes ({} frames); val: {} `val` scenes ({} frames) for L2 and VAD collision + {} long-tail-slice scenes (sudden hazards, `scene_with_hazard`). Probe {} steps on every fourth training frame, full {} steps, host frozen, AdamW lr {}.\n\n",
-        opts.stack.display(),
+        "Command: `drivingagent design {} --size {} --out {}` (seed 7, 2 rounds per gap; the design log is `{}/design-log.jsonl`). Wall time of the whole design run on this machine: **{wall:.0} s** (rendering and encoding {} train and {} val scenes, then every candidate's probe, full training and gate). Train: {} `train` scenes + {} long-tail-slice scenes ({} frames); val: {} `val` scenes ({} frames) for L2 and VAD collision + {} long-tail-slice scenes (sudden hazards, `scene_with_hazard`). Probe {} steps on every fourth training frame, full {} steps, host frozen, AdamW lr {}.\n\n",
+        shown(&opts.stack),
         if opts.quick { "quick" } else { "full" },
+        shown(&out),
+        shown(&out),
         b.train_scenes + b.train_longtail_scenes,
         b.val_scenes + b.val_longtail_scenes,
         b.train_scenes,
@@ -189,7 +197,10 @@ pub fn bench(opts: &Opts) -> Result<()> {
     for (k, n) in &kinds {
         md += &format!("| {k} | {n} |\n");
     }
-    md += "\nEvery candidate with its spec, verdict and repair signals: `bench/report/data/design-candidates.csv` and the design log.\n";
+    md += &format!(
+        "\nEvery candidate with its verdict: `{}`; with its spec and repair signals: the design log.\n",
+        shown(&opts.data.join("design-candidates.csv"))
+    );
 
     // The scheduling agent on the extended stacks.
     let scenes = if opts.quick { 0..10 } else { 0..50 };
