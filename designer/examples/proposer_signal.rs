@@ -15,7 +15,20 @@ fn main() {
     let mut hit = 0;
     for (i, c) in d.ctx.iter().enumerate() {
         let v = p[i * 257] as f64;
-        if c.hazard_visible { h += v; nh += 1; if v > 0.5 { hit += 1; } } else { o += v; no += 1; }
+        if c.hazard_visible {
+            h += v;
+            nh += 1;
+            if v > 0.5 {
+                hit += 1;
+            }
+        } else {
+            o += v;
+            no += 1;
+        }
     }
-    println!("hazard frames {nh}: mean p0 {:.3}, >0.5 on {hit}; other frames {no}: mean p0 {:.3}", h / nh as f64, o / no as f64);
+    println!(
+        "hazard frames {nh}: mean p0 {:.3}, >0.5 on {hit}; other frames {no}: mean p0 {:.3}",
+        h / nh as f64,
+        o / no as f64
+    );
 }
