@@ -138,3 +138,55 @@ fn a_stack_whose_host_cannot_be_rebound_is_refused_with_the_problem() {
     let msg = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
     assert!(msg.contains("henet_bev_feat_nobody"), "{msg}");
 }
+
+#[test]
+fn a_design_run_killed_midway_resumes_without_redoing_or_duplicating_verdicts() {
+    let out = tempfile::tempdir().unwrap();
+    let cache = tempfile::tempdir().unwrap();
+    let cmd = || {
+        let mut c = bin();
+        c.arg("design")
+            .arg(stack())
+            .args(["--size", "smoke", "--gap", "ltp", "--rounds", "1", "--out"])
+            .arg(out.path())
+            .arg("--cache")
+            .arg(cache.path())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null());
+        c
+    };
+    let log = out.path().join("design-log.jsonl");
+    let verdicts = || -> Vec<String> {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| l.contains("\"event\":\"verdict\""))
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["candidate"].to_string())
+            .collect()
+    };
+    let mut child = cmd().spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    while verdicts().is_empty() && t0.elapsed() < std::time::Duration::from_secs(300) {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    // SIGKILL: no chance to clean up (if the run already finished, the rerun still must not redo it).
+    let _ = child.kill();
+    let _ = child.wait();
+    let before = verdicts();
+    eprintln!("killed after {} verdict(s)", before.len());
+    assert!(!before.is_empty(), "the first run wrote at least one verdict before it was killed");
+    let o = cmd().output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains(&format!("{} read back from the log", before.len())), "{text}");
+    let after = verdicts();
+    assert_eq!(after.len(), 4, "one verdict per candidate of round 0, none twice: {after:?}");
+    let mut unique = after.clone();
+    unique.sort();
+    unique.dedup();
+    assert_eq!(unique.len(), after.len(), "a verdict was redone: {after:?}");
+    assert_eq!(&after[..before.len()], &before[..], "the rerun kept what the killed run decided");
+}
