@@ -45,6 +45,12 @@ trap 'rm -f "$block"' EXIT
     table_after "$report/stack.md" "Open loop, VAD protocol"
     echo
   fi
+  if [[ -f "$report/design.md" ]]; then
+    echo "**The design agent** (admitted adapters against stack A, paired 95 % intervals; the last column is the ablation with the adapter's external input zeroed):"
+    echo
+    table_after "$report/design.md" "### Admitted adapters"
+    echo
+  fi
   if [[ -f "$report/scheduler.md" ]]; then
     echo "**The scheduling agent** (theoretical compute FPS, the paper's A100 latency table):"
     echo
