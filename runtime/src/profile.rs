@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::OrtModel;
-use drivingagent_schemas::{DType, LatencyEntry, LatencyTable, load_stack, resolve, to_ron};
+use drivingagent_schemas::{DType, Dim, LatencyEntry, LatencyTable, Shape, load_stack, resolve, to_ron};
 
 pub struct Opts {
     pub stack: PathBuf,
@@ -58,6 +58,39 @@ fn filler(dtype: DType, n: usize) -> Vec<u8> {
     out
 }
 
+/// Median latency (ms) of one forward call of the model at `path`: 1 intra-op thread, every
+/// symbolic dimension 1, deterministic filler inputs already in memory, `runs` timed calls after
+/// `warmup`. The method of `drivingagent profile`, also the design agent's latency probe.
+pub fn median_ms(path: &Path, inputs: &[(&str, DType, &Shape)], warmup: usize, runs: usize) -> Result<f64, String> {
+    let mut m = OrtModel::load(path, 1).map_err(|e| e.to_string())?;
+    let data: Vec<(&str, DType, Vec<u64>, Vec<u8>)> = inputs
+        .iter()
+        .map(|&(name, dtype, shape)| {
+            let dims: Vec<u64> = shape
+                .0
+                .iter()
+                .map(|d| match d {
+                    Dim::Fixed(n) => *n,
+                    Dim::Symbol(_) => 1,
+                })
+                .collect();
+            let n: u64 = dims.iter().product();
+            (name, dtype, dims, filler(dtype, n as usize))
+        })
+        .collect();
+    let args: Vec<(&str, DType, &[u64], &[u8])> =
+        data.iter().map(|(n, d, dims, b)| (*n, *d, dims.as_slice(), b.as_slice())).collect();
+    let mut times = Vec::with_capacity(runs);
+    for k in 0..warmup + runs {
+        let dt = m.run_timed(&args).map_err(|e| e.to_string())?;
+        if k >= warmup {
+            times.push(dt.as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    times.get(times.len() / 2).copied().ok_or_else(|| "no timed runs".to_string())
+}
+
 /// Measure every tool; returns the table and where it was written.
 pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
     let stack = load_stack(&opts.stack, None).map_err(|d| d.to_string())?;
@@ -66,35 +99,9 @@ pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
         let prof = &p.value;
         let model = prof.model.as_ref().ok_or_else(|| format!("tool `{}` names no model", prof.name))?;
         let path = resolve(&p.path, &model.path);
-        let mut m = OrtModel::load(&path, 1).map_err(|e| e.to_string())?;
-        let data: Vec<(String, DType, Vec<u64>, Vec<u8>)> = model
-            .inputs
-            .iter()
-            .map(|t| {
-                let dims: Vec<u64> = t
-                    .shape
-                    .0
-                    .iter()
-                    .map(|d| match d {
-                        drivingagent_schemas::Dim::Fixed(n) => *n,
-                        drivingagent_schemas::Dim::Symbol(_) => 1,
-                    })
-                    .collect();
-                let n: u64 = dims.iter().product();
-                (t.name.clone(), t.dtype, dims, filler(t.dtype, n as usize))
-            })
-            .collect();
-        let inputs: Vec<(&str, DType, &[u64], &[u8])> =
-            data.iter().map(|(n, d, dims, b)| (n.as_str(), *d, dims.as_slice(), b.as_slice())).collect();
-        let mut times = Vec::with_capacity(opts.runs);
-        for k in 0..opts.warmup + opts.runs {
-            let dt = m.run_timed(&inputs).map_err(|e| e.to_string())?;
-            if k >= opts.warmup {
-                times.push(dt.as_secs_f64() * 1e3);
-            }
-        }
-        times.sort_by(f64::total_cmp);
-        let median = times[times.len() / 2];
+        let inputs: Vec<(&str, DType, &Shape)> =
+            model.inputs.iter().map(|t| (t.name.as_str(), t.dtype, &t.shape)).collect();
+        let median = median_ms(&path, &inputs, opts.warmup, opts.runs)?;
         tracing::info!(tool = %prof.name, median_ms = median, "profiled");
         entries.push(LatencyEntry { tool: prof.name.clone(), latency_ms: median, samples: Some(opts.runs as u32) });
     }

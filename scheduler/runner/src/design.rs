@@ -4,37 +4,24 @@
 use std::path::Path;
 
 use drivingagent_designer::{DesignReport, LatencyProbe};
-use drivingagent_runtime::OrtModel;
-use drivingagent_schemas::{DType, Dim};
 
-/// Median of 50 calls after 10 warm-up, 1 intra-op thread, batch 1, zero inputs — the same
-/// method as `drivingagent profile`.
+/// Median of 50 calls after 10 warm-up, 1 intra-op thread, batch 1 — `drivingagent profile`'s
+/// method ([`drivingagent_runtime::profile::median_ms`]), on the inputs the ONNX file declares.
 pub struct OrtProbe;
 
 impl LatencyProbe for OrtProbe {
     fn median_ms(&self, model: &Path) -> Result<f64, String> {
         let sig = drivingagent_nn::inspect_file(model).map_err(|e| e.to_string())?;
-        let mut m = OrtModel::load(model, 1).map_err(|e| e.to_string())?;
-        let inputs: Vec<(String, Vec<u64>, Vec<u8>)> = sig
+        let inputs = sig
             .inputs
             .iter()
             .map(|t| {
-                let dims: Vec<u64> = t.shape.0.iter().map(|d| if let Dim::Fixed(n) = d { *n } else { 1 }).collect();
-                let bytes = vec![0u8; dims.iter().product::<u64>() as usize * 4];
-                (t.name.clone(), dims, bytes)
+                let dtype =
+                    t.dtype.ok_or_else(|| format!("input `{}` has a type the runtime does not feed", t.name))?;
+                Ok((t.name.as_str(), dtype, &t.shape))
             })
-            .collect();
-        let args: Vec<(&str, DType, &[u64], &[u8])> =
-            inputs.iter().map(|(n, d, b)| (n.as_str(), DType::F32, d.as_slice(), b.as_slice())).collect();
-        let mut t = Vec::new();
-        for i in 0..60 {
-            let dt = m.run_timed(&args).map_err(|e| e.to_string())?;
-            if i >= 10 {
-                t.push(dt.as_secs_f64() * 1e3);
-            }
-        }
-        t.sort_by(f64::total_cmp);
-        Ok(t[t.len() / 2])
+            .collect::<Result<Vec<_>, String>>()?;
+        drivingagent_runtime::profile::median_ms(model, &inputs, 10, 50)
     }
 }
 
