@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor};
 use drivingagent_nn::{ModelDef, Weights};
-use drivingagent_stack::{clearance, clearance_for, stream_field};
+use drivingagent_stack::{PLAN_LEN, clearance, clearance_for, stream_field};
 use drivingagent_world::frame::{FUTURE_STEPS, FutureBox};
 use drivingagent_world::metrics::{RuleContext, hazard_collisions, rule_violations, score_frame};
 use drivingagent_world::paired::{frame_vad, vad_avg};
@@ -225,6 +225,11 @@ pub struct FrameMetrics {
     pub collision: f64,
     pub hazard_collision: f64,
     pub rule_violation: f64,
+}
+
+/// Per frame of `data`, the metrics of `plans` (one plan of [`PLAN_LEN`] values per frame).
+pub fn metrics_of(plans: &[f32], data: &Data) -> Vec<FrameMetrics> {
+    plans.chunks(PLAN_LEN).zip(&data.ctx).map(|(p, c)| frame_metrics(p, c)).collect()
 }
 
 pub fn frame_metrics(plan: &[f32], ctx: &FrameCtx) -> FrameMetrics {

@@ -13,7 +13,7 @@ use drivingagent_schemas::{DType, DesignSpec, ExecutionClass, Shape, SpecField, 
 use serde::{Deserialize, Serialize};
 
 use crate::gap::Gap;
-use crate::space::{DesignSpace, elements};
+use crate::space::DesignSpace;
 use crate::verify::RepairSignal;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -160,7 +160,7 @@ pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate 
     };
     let feat = field(&gap.rewrites);
     let ext = field(&gap.field);
-    let (d, e) = (elements(&feat.shape), elements(&ext.shape));
+    let (d, e) = (feat.shape.elements_with(1) as usize, ext.shape.elements_with(1) as usize);
     let out_field = format!("{}_{}", gap.rewrites, name.replace('-', "_"));
     let (fi, xi, o) = (feat.field.as_str(), ext.field.as_str(), out_field.as_str());
     let lin = |a, b| Op::Linear { in_features: a, out_features: b };

@@ -31,11 +31,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use drivingagent_nn::train::TrainConfig;
-use drivingagent_world::scene::{Split, VAL_SCENES, scene, scene_with_hazard};
+use drivingagent_world::scene::{Split, TRAIN_SCENES, VAL_SCENES, scene, scene_with_hazard};
 use serde::Serialize;
 use serde_json::json;
 
-use crate::eval::{Evaluator, FrameMetrics, Model, collect, frame_metrics};
+use crate::eval::{Evaluator, FrameMetrics, Model, collect, metrics_of};
 use crate::gap::Gap;
 use crate::gate::Verdict;
 use crate::generate::{Builtin, Generator};
@@ -125,6 +125,10 @@ pub const ADAPTER_LR: f64 = 3e-4;
 /// judges the targeted metric.
 pub const PROBE_TOLERANCE: f64 = 0.01;
 
+/// Scene ids of the long-tail slice start here (the bootstrap resamples by scene id, and the
+/// general-split figures leave these scenes out).
+const LONGTAIL_SCENE_ID: usize = 1_000_000;
+
 /// Measures a model's latency (the runner passes one over ONNX Runtime; the designer itself
 /// does not run ONNX Runtime).
 pub trait LatencyProbe {
@@ -208,32 +212,9 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
     if !opts.gaps.is_empty() {
         gaps.retain(|g| opts.gaps.iter().any(|w| matches(g, w)));
     }
-    let host = gaps.first().map(|g| g.host.clone());
-    let mut needed: Vec<String> = gaps.iter().map(|g| g.field.clone()).collect();
-    if let Some(h) = &host {
-        needed.extend(space.tool(h).expect("a host").inputs.iter().map(|i| i.1.clone()));
-    }
-    needed.sort();
-    needed.dedup();
-    let evaluator = Evaluator::new(&space, &needed)?;
     let b = opts.size.budget();
-    let train_scenes: Vec<_> = (0..b.train_scenes)
-        .map(|i| (i, scene(Split::Train, i)))
-        .chain(
-            (0..b.train_longtail_scenes)
-                .map(|i| (1_000_000 + i, scene_with_hazard(Split::Train, b.train_scenes.max(600) + i))),
-        )
-        .collect();
-    let val_scenes: Vec<_> = (0..b.val_scenes)
-        .map(|i| (i, scene(Split::Val, i)))
-        .chain((0..b.val_longtail_scenes).map(|i| (1_000_000 + i, scene_with_hazard(Split::Val, VAL_SCENES + i))))
-        .collect();
-    let bar_r = bar(opts.progress, train_scenes.len() + val_scenes.len(), "rendering and encoding");
-    let train = collect(&space, &evaluator, &needed, &train_scenes, &bar_r)?;
-    let mut val = collect(&space, &evaluator, &needed, &val_scenes, &bar_r)?;
-    bar_r.finish_and_clear();
-    let general: Vec<bool> = val.ctx.iter().map(|c| c.scene < 1_000_000).collect();
-    let Some(host) = host else {
+    let Some(host) = gaps.first().map(|g| g.host.clone()) else {
+        // Nothing to design for: no world to render.
         log.record(
             "gaps",
             json!({ "gaps": [], "note": "no external capability outside the planner path that a recipe covers" }),
@@ -244,18 +225,40 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
             budget: b,
             base_l2: 0.0,
             base_collision: 0.0,
-            val_frames: val.len(),
-            train_frames: train.len(),
+            val_frames: 0,
+            train_frames: 0,
             wall_s: t0.elapsed().as_secs_f64(),
         });
     };
+    let mut needed: Vec<String> = gaps.iter().map(|g| g.field.clone()).collect();
+    needed.extend(space.tool(&host).expect("a host").inputs.iter().map(|i| i.1.clone()));
+    needed.sort();
+    needed.dedup();
+    let evaluator = Evaluator::new(&space, &needed)?;
+    let train_scenes: Vec<_> =
+        (0..b.train_scenes)
+            .map(|i| (i, scene(Split::Train, i)))
+            .chain((0..b.train_longtail_scenes).map(|i| {
+                (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Train, b.train_scenes.max(TRAIN_SCENES) + i))
+            }))
+            .collect();
+    let val_scenes: Vec<_> = (0..b.val_scenes)
+        .map(|i| (i, scene(Split::Val, i)))
+        .chain(
+            (0..b.val_longtail_scenes).map(|i| (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Val, VAL_SCENES + i))),
+        )
+        .collect();
+    let bar_r = bar(opts.progress, train_scenes.len() + val_scenes.len(), "rendering and encoding");
+    let train = collect(&space, &evaluator, &needed, &train_scenes, &bar_r)?;
+    let mut val = collect(&space, &evaluator, &needed, &val_scenes, &bar_r)?;
+    bar_r.finish_and_clear();
+    let general: Vec<bool> = val.ctx.iter().map(|c| c.scene < LONGTAIL_SCENE_ID).collect();
     let host_tool = space.tool(&host).expect("a host");
-    let (hdef, hw) =
-        drivingagent_nn::import_file(&host_tool.model_path).map_err(|e| DesignError::Model(e.to_string()))?;
-    let host_model = Model::new(hdef, &hw)?;
+    let host = train::Host::import(&space, &host)?;
+    let host_model = Model::new(host.def.clone(), &host.weights)?;
     let host_fields: Vec<String> = host_tool.inputs.iter().map(|i| i.1.clone()).collect();
     let base_plans = train::run_chunks(&host_model, &val, &host_fields)?;
-    let base: Vec<FrameMetrics> = base_plans.chunks(12).zip(&val.ctx).map(|(p, c)| frame_metrics(p, c)).collect();
+    let base = metrics_of(&base_plans, &val);
     let gen_idx: Vec<usize> = (0..val.len()).filter(|&i| general[i]).collect();
     let mean = |f: &dyn Fn(&FrameMetrics) -> f64| {
         gen_idx.iter().map(|&i| f(&base[i])).sum::<f64>() / gen_idx.len().max(1) as f64
@@ -264,6 +267,9 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
     gap::rank(&mut gaps, &val, &base, &|g| log.rejections(g));
     log.record("gaps", json!({ "gaps": gaps }))?;
 
+    // Full training on every training frame; the probe on every fourth.
+    let rows: Vec<usize> = (0..train.len()).collect();
+    let probe_rows: Vec<usize> = rows.iter().copied().filter(|r| r % 4 == 0).collect();
     let mut records: Vec<CandidateRecord> = Vec::new();
     for g in gaps.iter().filter(|g| g.measurable) {
         let recipe = recipe::recipe(&g.recipe).expect("registered");
@@ -312,11 +318,8 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
                     records.push(rec);
                     continue;
                 }
-                // Probe: a short run on every fourth training frame.
                 rec.stage = "probe".into();
-                let comp = train::composite(&space, &c)?;
-                let rows: Vec<usize> = (0..train.len()).collect();
-                let probe_rows: Vec<usize> = rows.iter().copied().filter(|r| r % 4 == 0).collect();
+                let comp = train::composite(&space, &c, &host)?;
                 let cfg = |steps| TrainConfig {
                     steps,
                     batch: 32,
@@ -346,7 +349,6 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
                 let scratch = opts.out.join("candidates").join(format!("{name}.onnx"));
                 c.module.write_onnx(&c.init, &scratch).map_err(|e| DesignError::Model(e.to_string()))?;
                 let latency_ms = probe.median_ms(&scratch).map_err(DesignError::Latency)?;
-                // Full training on every training frame.
                 rec.stage = "gate".into();
                 let full_set = train::dataset(&comp, &train, &recipe, &rows, true);
                 let (weights, full_report) = train::stage(&comp, &full_set, &cfg(b.full_steps), &opts.cache)?;
@@ -365,16 +367,14 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
                     continue;
                 }
                 let plans = train::plans(&comp, &weights, &val)?;
-                let cand: Vec<FrameMetrics> =
-                    plans.chunks(12).zip(&val.ctx).map(|(p, c)| frame_metrics(p, c)).collect();
+                let cand = metrics_of(&plans, &val);
                 // The ablation: the external input zeroed (what the adapter reads when the
                 // scheduler skips its producer).
                 let ext = &c.spec.optional_inputs[0].field;
                 let kept = val.fields.insert(ext.clone(), vec![0.0; val.fields[ext].len()]).expect("collected");
                 let zeroed_plans = train::plans(&comp, &weights, &val);
                 val.fields.insert(ext.clone(), kept);
-                let zeroed: Vec<FrameMetrics> =
-                    zeroed_plans?.chunks(12).zip(&val.ctx).map(|(p, c)| frame_metrics(p, c)).collect();
+                let zeroed = metrics_of(&zeroed_plans?, &val);
                 let verdict = gate::judge(
                     &recipe,
                     &val,

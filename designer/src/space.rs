@@ -180,11 +180,6 @@ impl DesignSpace {
     }
 }
 
-/// Elements of a shape with the batch symbol as 1.
-pub fn elements(shape: &Shape) -> usize {
-    shape.0.iter().map(|d| if let drivingagent_schemas::Dim::Fixed(n) = d { *n as usize } else { 1 }).product()
-}
-
 /// The per-sample dimensions of a shape (the leading batch symbol dropped).
 pub fn sample_dims(shape: &Shape) -> Vec<usize> {
     shape.0.iter().skip(1).map(|d| if let drivingagent_schemas::Dim::Fixed(n) = d { *n as usize } else { 1 }).collect()

@@ -33,10 +33,33 @@ pub struct Composite {
     pub fields: Vec<(String, bool)>,
 }
 
-pub fn composite(space: &DesignSpace, c: &Candidate) -> Result<Composite, DesignError> {
+/// A host planner read back from its ONNX file, once per design run (every candidate of a gap
+/// attaches to the same host).
+pub struct Host {
+    pub tool: String,
+    pub def: ModelDef,
+    pub weights: Weights,
+}
+
+impl Host {
+    pub fn import(space: &DesignSpace, tool: &str) -> Result<Host, DesignError> {
+        let t = space.tool(tool).ok_or_else(|| DesignError::Stack(format!("no host `{tool}`")))?;
+        let (def, weights) =
+            drivingagent_nn::import_file(&t.model_path).map_err(|e| DesignError::Model(e.to_string()))?;
+        Ok(Host { tool: tool.to_string(), def, weights })
+    }
+}
+
+pub fn composite(space: &DesignSpace, c: &Candidate, h: &Host) -> Result<Composite, DesignError> {
+    if c.spec.host_tool != h.tool {
+        return Err(DesignError::Stack(format!(
+            "candidate `{}` attaches to `{}`, not to the host `{}`",
+            c.spec.name, c.spec.host_tool, h.tool
+        )));
+    }
     let host =
         space.tool(&c.spec.host_tool).ok_or_else(|| DesignError::Stack(format!("no host `{}`", c.spec.host_tool)))?;
-    let (hdef, hw) = drivingagent_nn::import_file(&host.model_path).map_err(|e| DesignError::Model(e.to_string()))?;
+    let (hdef, hw) = (&h.def, &h.weights);
     let rewritten = host
         .inputs
         .iter()
@@ -76,7 +99,7 @@ pub fn composite(space: &DesignSpace, c: &Candidate) -> Result<Composite, Design
         outputs: vec![hdef.outputs[0].clone()],
     };
     let mut init = c.init.clone();
-    init.extend(hw);
+    init.extend(hw.iter().map(|(k, v)| (k.clone(), v.clone())));
     let frozen = hdef.nodes.iter().map(|n| format!("{}.", n.name)).collect();
     Ok(Composite { def, init, frozen, fields })
 }
@@ -170,7 +193,7 @@ pub fn plans(comp: &Composite, weights: &Weights, data: &Data) -> Result<Vec<f32
 pub fn run_chunks(model: &Model, data: &Data, fields: &[String]) -> Result<Vec<f32>, DesignError> {
     let mut out = Vec::new();
     let n = data.len();
-    let pers: Vec<usize> = model.def.inputs.iter().map(|(_, _, s)| crate::space::elements(s)).collect();
+    let pers: Vec<usize> = model.def.inputs.iter().map(|(_, _, s)| s.elements_with(1) as usize).collect();
     let mut start = 0;
     while start < n {
         let end = (start + 512).min(n);

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::eval::Model;
 use crate::generate::Candidate;
 use crate::recipe;
-use crate::space::{DesignSpace, elements};
+use crate::space::DesignSpace;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RepairSignal {
@@ -149,15 +149,16 @@ pub fn verify(space: &DesignSpace, c: &Candidate) -> Vec<RepairSignal> {
     }
     if out.borrow().is_empty() {
         match Model::new(m.clone(), &c.init).and_then(|model| {
-            let zeros: Vec<Vec<f32>> = m.inputs.iter().map(|(_, _, s)| vec![0.0; 2 * elements(s)]).collect();
+            let zeros: Vec<Vec<f32>> =
+                m.inputs.iter().map(|(_, _, s)| vec![0.0; 2 * s.elements_with(1) as usize]).collect();
             let args: Vec<&[f32]> = zeros.iter().map(Vec::as_slice).collect();
             model.run(2, &args)
         }) {
             Err(e) => sig("module", "forward", "a module that runs".into(), e.to_string()),
-            Ok(o) if o[0].len() != 2 * elements(&spec.output.shape) => sig(
+            Ok(o) if o[0].len() != 2 * spec.output.shape.elements_with(1) as usize => sig(
                 "shape",
                 "forward",
-                format!("{} values per sample", elements(&spec.output.shape)),
+                format!("{} values per sample", spec.output.shape.elements_with(1)),
                 format!("{}", o[0].len() / 2),
             ),
             Ok(_) => {}

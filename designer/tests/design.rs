@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use drivingagent_designer::eval::{Data, FrameCtx, FrameMetrics, Model};
 use drivingagent_designer::generate::{Family, build};
 use drivingagent_designer::log::DesignLog;
-use drivingagent_designer::space::{DesignSpace, elements};
+use drivingagent_designer::space::DesignSpace;
 use drivingagent_designer::*;
 use drivingagent_schemas::{Dim, Shape};
 
@@ -91,8 +91,8 @@ fn every_family_verifies_and_starts_as_the_identity_on_the_feature() {
             assert_eq!(verify::verify(&s, &c), vec![], "{}", c.spec.name);
             let m = Model::new(c.module.clone(), &c.init).unwrap();
             let n = 3;
-            let feat = random(n * elements(&c.module.inputs[0].2), 1);
-            let ext = random(n * elements(&c.module.inputs[1].2), 2);
+            let feat = random(n * c.module.inputs[0].2.elements_with(1) as usize, 1);
+            let ext = random(n * c.module.inputs[1].2.elements_with(1) as usize, 2);
             let out = m.run(n, &[&feat, &ext]).unwrap();
             assert_eq!(out[0], feat, "{}: an untrained adapter leaves the host's feature as it is", c.spec.name);
             assert_eq!(Family::parse(&f.label()), Some(f));
@@ -222,7 +222,8 @@ fn probe_training_freezes_the_host_and_a_diverging_probe_is_a_repair_signal() {
     let s = space();
     let g = gap(&s, "ltp");
     let c = build(&s, &g, Family::Gate(16), 3);
-    let comp = train::composite(&s, &c).unwrap();
+    let host = train::Host::import(&s, &c.spec.host_tool).unwrap();
+    let comp = train::composite(&s, &c, &host).unwrap();
     let needed: Vec<String> = comp.fields.iter().map(|f| f.0.clone()).collect();
     let ev = eval::Evaluator::new(&s, &needed).unwrap();
     let scenes = vec![(0, drivingagent_world::scene(drivingagent_world::Split::Train, 0))];
