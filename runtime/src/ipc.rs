@@ -149,7 +149,24 @@ fn open_pubsub(
         .history_size(st.history_size)
         .enable_safe_overflow(st.enable_safe_overflow)
         .open_or_create()
-        .map_err(|e| svc_err("publish-subscribe service", name, e))
+        .map_err(|e| {
+            let mut err = svc_err("publish-subscribe service", name, e);
+            if let TransportError::Service { message, .. } = &mut err
+                && incompatible(message)
+            {
+                message.push_str(&format!(
+                    " (the service exists with settings this process cannot use: another process created it first \
+                     with other ones, e.g. iceoryx2's defaults; open it with exactly these: {st:?} — \
+                     `drivingagent describe <stack>` prints them, the Python client uses them)"
+                ));
+            }
+            err
+        })
+}
+
+/// An open error that means "the existing service was created with other settings or types".
+fn incompatible(message: &str) -> bool {
+    message.contains("DoesNotSupport") || message.contains("Incompatible")
 }
 
 /// Writes tensor samples: header + tensors, each tensor written in place by the caller.

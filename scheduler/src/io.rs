@@ -45,6 +45,8 @@ pub struct FrameInput {
     /// Samples received but not yet handed out (sequence numbers, oldest first).
     queue: std::collections::VecDeque<u64>,
     pub rejected: u64,
+    /// Of the rejected: frames with a NaN or an infinity in a stream field.
+    pub nonfinite: u64,
     /// Frames published but never received: overwritten in the buffer before the scheduler
     /// took them (a burst), counted from gaps in the sample sequence.
     pub dropped: u64,
@@ -69,6 +71,7 @@ impl FrameInput {
             sub,
             queue: Default::default(),
             rejected: 0,
+            nonfinite: 0,
             dropped: 0,
             last_sequence: 0,
             last_event_ns: None,
@@ -109,6 +112,16 @@ impl FrameInput {
         let reject = |why: String| {
             Ok(Some(Received::Rejected(format!("frame {} (event time {} ns): {why}", h.frame_id, h.event_time_ns))))
         };
+        if h.kind != WireKind::Request as u16 {
+            self.rejected += 1;
+            return reject(format!(
+                "wire kind {} is not a frame ({}; {} is a control output, {} an error reply)",
+                h.kind,
+                WireKind::Request as u16,
+                WireKind::Response as u16,
+                WireKind::Error as u16
+            ));
+        }
         if h.tensor_count as usize != g.stream.len() {
             self.rejected += 1;
             let names: Vec<&str> = g.stream.iter().map(|&f| g.fields[f].name.as_str()).collect();
@@ -172,6 +185,19 @@ impl FrameInput {
             let dst = &mut out.fields[k];
             dst.clear();
             dst.extend_from_slice(bytemuck::cast_slice(bytes));
+            // A NaN or an infinity in a stream field would reach every model that reads it
+            // (and the control output): the frame is rejected, named and counted. The check
+            // is branch-free so it vectorises (a few µs for the reference stack's 37k values).
+            let nonfinite = dst.iter().map(|v| (v.to_bits() & 0x7f80_0000 == 0x7f80_0000) as u32).sum::<u32>();
+            if nonfinite > 0 {
+                self.rejected += 1;
+                self.nonfinite += 1;
+                let at = dst.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                return reject(format!(
+                    "tensor {k} (`{}`) holds {nonfinite} non-finite value(s), the first {} at element {at}",
+                    info.name, dst[at]
+                ));
+            }
         }
         self.last_sequence = seq;
         self.last_event_ns = Some(h.event_time_ns);

@@ -142,6 +142,8 @@ pub struct RunReport {
     pub elapsed: Duration,
     /// Input frames rejected (malformed), each reported on stderr.
     pub rejected_frames: u64,
+    /// Of the rejected: frames with a NaN or an infinity in a stream field.
+    pub nonfinite_frames: u64,
     /// Input frames published but never taken (overwritten in the buffer: a burst).
     pub dropped_frames: u64,
     /// The closed-loop routes, when the run drove the world.
@@ -285,7 +287,10 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     if policy_name == PolicyKind::Oracle && live {
         return Err("the oracle needs ground truth: it cannot run on an iceoryx source".into());
     }
-    let control_out = if opts.publish_control || live {
+    // A live run opens its control publisher last (in `live_loop`), after its frames
+    // subscriber and every worker: a client takes "the control service has a publisher" as
+    // "the runtime is taking frames".
+    let control_out = if opts.publish_control && !live {
         Some(drivingagent_scheduler::io::ControlOutput::open(&g).map_err(|e| e.to_string())?)
     } else {
         None
@@ -306,6 +311,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     let t_start = Instant::now();
     let mut rejected_frames = 0;
     let mut dropped_frames = 0;
+    let mut nonfinite_frames = 0;
     let mut closed = None;
     let oracle_window =
         (policy_name == PolicyKind::Oracle && opts.fixed_plan.is_none()).then_some(opts.oracle_window.max(1));
@@ -328,7 +334,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             );
         }
         Source::Iceoryx { idle } => {
-            (rejected_frames, dropped_frames) =
+            (rejected_frames, nonfinite_frames, dropped_frames) =
                 live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
         }
         source => {
@@ -350,6 +356,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         overhead_ns: sinks.overhead_ns,
         elapsed: t_start.elapsed(),
         rejected_frames,
+        nonfinite_frames,
         dropped_frames,
         closed,
         stopped: stop_requested(),
@@ -366,8 +373,8 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
 
 /// Frames published by another process on `da/<stack>/frames`, until an end-of-stream
 /// sample, `idle` without a frame, or `max_frames`. No ground truth, so no metric. Returns
-/// how many input frames were rejected (each reported on stderr) and how many were dropped
-/// (overwritten before they were taken).
+/// how many input frames were rejected (each reported on stderr), how many of those for a
+/// non-finite value, and how many were dropped (overwritten before they were taken).
 fn live_loop(
     g: &Graph,
     sched: &mut Scheduler,
@@ -375,9 +382,10 @@ fn live_loop(
     sinks: &mut Sinks,
     idle: Duration,
     max_frames: Option<usize>,
-) -> Result<(u64, u64), String> {
+) -> Result<(u64, u64, u64), String> {
     use drivingagent_scheduler::io::{FrameInput, Received};
     let mut input = FrameInput::open(g).map_err(|e| e.to_string())?;
+    sinks.control_out = Some(drivingagent_scheduler::io::ControlOutput::open(g).map_err(|e| e.to_string())?);
     eprintln!("waiting for frames on da/{}/frames (control outputs on da/{}/control)", g.stack, g.stack);
     let mut rec = sched.record();
     let mut sf = StreamFrame::default();
@@ -407,7 +415,7 @@ fn live_loop(
             None => std::thread::sleep(Duration::from_micros(100)),
         }
     }
-    Ok((rejected, input.dropped))
+    Ok((rejected, input.nonfinite, input.dropped))
 }
 
 /// Frames of a world, recording or nuScenes source, scored against their ground truth. With
@@ -514,8 +522,14 @@ pub fn summary_md(r: &RunReport) -> String {
     let exact = s.collision_exact();
     if r.rejected_frames > 0 || r.dropped_frames > 0 {
         md += &format!(
-            "\nInput: {} frame(s) rejected (each named on stderr), {} dropped (overwritten in the buffer before they were taken: published faster than the scheduler runs).\n",
-            r.rejected_frames, r.dropped_frames
+            "\nInput: {} frame(s) rejected (each named on stderr{}), {} dropped (overwritten in the buffer before they were taken: published faster than the scheduler runs).\n",
+            r.rejected_frames,
+            if r.nonfinite_frames > 0 {
+                format!("; {} for a non-finite value", r.nonfinite_frames)
+            } else {
+                String::new()
+            },
+            r.dropped_frames
         );
     }
     if s.nonfinite_controls > 0 {
