@@ -18,7 +18,10 @@ use serde_json::{Value, json};
 
 fn settings_json(s: drivingagent_runtime::ipc::ServiceSettings) -> Value {
     json!({
+        "service_type": "ipc",
         "messaging_pattern": "publish_subscribe",
+        "payload_element_type": "u64",
+        "user_header_type": "()",
         "payload_type": "[u64] (a slice of u64; the sample is the wire header followed by the tensors)",
         "user_header": "none (())",
         "max_publishers": s.max_publishers,
@@ -30,9 +33,25 @@ fn settings_json(s: drivingagent_runtime::ipc::ServiceSettings) -> Value {
     })
 }
 
-/// A struct layout as JSON: (name, offset, size, meaning) per field.
+/// A struct layout as JSON: (name, offset, size, meaning) per field, with the field's type
+/// for a program: every field of the header and of `TensorDesc` is an unsigned little-endian
+/// integer of its size, except the two arrays (`shape`: `u64[MAX_RANK]`, `tensors`:
+/// `TensorDesc[MAX_TENSORS]`).
 fn layout_json(fields: &[(&str, usize, usize, String)]) -> Value {
-    fields.iter().map(|(n, o, s, m)| json!({"name": n, "offset": o, "size": s, "meaning": m})).collect()
+    fields
+        .iter()
+        .map(|(n, o, s, m)| {
+            let ty = match (*n, s) {
+                ("shape", _) => format!("u64[{MAX_RANK}]"),
+                ("tensors", _) => format!("TensorDesc[{MAX_TENSORS}]"),
+                (_, 2) => "u16".into(),
+                (_, 4) => "u32".into(),
+                (_, 8) => "u64".into(),
+                (_, s) => format!("u8[{s}]"),
+            };
+            json!({"name": n, "offset": o, "size": s, "type": ty, "meaning": m})
+        })
+        .collect()
 }
 
 /// The contract of a stack, as JSON.
@@ -99,6 +118,18 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
         },
         "wire_header": {
             "size": HEADER_SIZE,
+            "magic": WIRE_MAGIC,
+            "version": WIRE_VERSION,
+            "max_tensors": MAX_TENSORS,
+            "max_rank": MAX_RANK,
+            "tensor_align": TENSOR_ALIGN,
+            "tensor_desc_size": size_of::<TensorDesc>(),
+            "kinds": {"frame": WireKind::Request as u16, "control": WireKind::Response as u16},
+            "flags": {
+                "first_of_scene": FLAG_FIRST_OF_SCENE,
+                "end_of_stream": FLAG_END_OF_STREAM,
+                "fallback": FLAG_FALLBACK,
+            },
             "byte_order": "little endian, #[repr(C)]",
             "fields": layout_json(&header_fields),
             "tensor_desc": layout_json(&desc_fields),
@@ -116,7 +147,7 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
             "layout": "the control field's values in order; for the reference stacks 6 waypoints (x, y) in metres, 0.5 s apart, in the ego frame at the frame's time (x forward, y left)",
         },
         "protocol": {
-            "start_order": "start `drivingagent run <stack> --source iceoryx` first (it creates both services with these settings), then publish; a service created first with other settings makes the runtime fail to open it",
+            "start_order": "either side may start first: the runtime (`drivingagent run <stack> --source iceoryx`) and a client (e.g. the Python package in python/) both open-or-create both services with exactly these settings. A frame published before the runtime subscribes is lost (history 0), so a client waits until the control service has a publisher: the runtime opens it last, after its frames subscriber and (kernel mode) every worker. A service created first with other settings (e.g. iceoryx2's defaults) makes the later side fail to open it; the runtime's error then names the settings to use",
             "idle_timeout": "the run ends after `--idle-s` seconds (default 10) without a frame, or at a frame with the end-of-stream flag",
             "burst": format!("frames published faster than the scheduler takes them queue up to subscriber_max_buffer_size = {} per subscriber; older ones are overwritten (safe overflow), never answered, and counted as dropped in the run's summary (from gaps in the sequence)", frames.subscriber_max_buffer_size),
             "rejected": "a frame whose tensors do not match (names by position, dtype, full shape) is rejected with a message naming the frame, the tensor and both shapes, and counted; the stream goes on",

@@ -10,6 +10,7 @@
 pub mod closed;
 pub mod describe;
 pub mod design;
+pub mod export_stream;
 pub mod run;
 pub mod source;
 pub mod train;

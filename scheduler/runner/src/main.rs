@@ -153,6 +153,20 @@ enum Command {
         #[arg(long, default_value = ".cache/models")]
         cache: PathBuf,
     },
+    /// Write the stream a run of SOURCE would see, as NumPy files a program outside the project
+    /// can replay (the Python client's example does): OUT/<stream field>.npy `[N, <shape>]`
+    /// f32, OUT/frame_id.npy, OUT/event_time_ns.npy, OUT/first_of_scene.npy, OUT/contract.json.
+    ExportStream {
+        stack: PathBuf,
+        /// world[:train|val[:A..B]], recording:PATH or nuscenes:DIR
+        #[arg(long, default_value = "world:val:0..3")]
+        source: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this many frames.
+        #[arg(long)]
+        max_frames: Option<usize>,
+    },
     /// Write world scenes as a nuScenes dataset that the official devkit loads unchanged:
     /// `NuScenes(version="v1.0-drivingagent", dataroot=OUT)`.
     ExportNuscenes {
@@ -415,6 +429,29 @@ fn main() -> ExitCode {
                 }
                 Err(e) => {
                     eprintln!("error: cannot write `{}`: {e}", out.display());
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::ExportStream { stack, source, out, max_frames } => {
+            let source = match drivingagent_runner::Source::parse(&source) {
+                Ok(drivingagent_runner::Source::Iceoryx { .. }) => {
+                    eprintln!("error: export-stream records a world, recording or nuScenes source, not iceoryx");
+                    return ExitCode::from(2);
+                }
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            match drivingagent_runner::export_stream::export_stream(&stack, &source, &out, max_frames) {
+                Ok(n) => {
+                    println!("wrote {n} frame(s) to {}", out.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
                     ExitCode::FAILURE
                 }
             }
