@@ -82,6 +82,10 @@ pub struct CallOutput {
     pub compute_ns: u64,
     pub copy_ns: u64,
     pub service_ns: u64,
+    /// `CLOCK_MONOTONIC` (ns) when the worker took the command ([`crate::protocol::monotonic_ns`]).
+    pub started_ns: u64,
+    /// The worker process that served it.
+    pub pid: u32,
     pub padded: bool,
 }
 
@@ -555,6 +559,8 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
                     compute_ns: h.compute_ns,
                     copy_ns: h.copy_ns,
                     service_ns: h.service_ns,
+                    started_ns: h.started_ns,
+                    pid: p.pid,
                     padded: h.flags & FLAG_PADDED != 0,
                 }))
             }

@@ -291,6 +291,9 @@ impl TensorPublisher {
             bytes[end..].fill(0);
             header.copy_ns = t0.elapsed().as_nanos() as u64;
             header.service_ns = meta.started.map_or(0, |s| s.elapsed().as_nanos() as u64);
+            header.started_ns = meta
+                .started
+                .map_or(0, |s| crate::protocol::monotonic_ns().saturating_sub(s.elapsed().as_nanos() as u64));
             bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
         }
         // SAFETY: every byte of the payload was written above: the header, each tensor (by

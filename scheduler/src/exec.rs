@@ -21,6 +21,8 @@ pub struct CallCost {
     /// Measured compute: in-process wall time of the ONNX Runtime run, or the worker's reported
     /// compute time (kernel mode).
     pub measured_ms: f64,
+    /// Kernel mode: the worker's own account of the call (process, start, service, compute).
+    pub worker: Option<crate::trace::WorkerSpan>,
 }
 
 /// A finished background refresh, landed (or failed) in the bank.
@@ -95,6 +97,32 @@ pub trait Executor {
     /// The next frame arrived as sample `sequence` of the stack's frames service (from an
     /// external process): it is handed on by reference, not published again.
     fn frame_arrived_as(&mut self, _sequence: u64) {}
+    /// Kernel mode: the tool's worker process as its heartbeats and the supervisor last
+    /// reported it (for the diagnostics service; never consulted on the control path).
+    /// In-process: None.
+    fn worker_view(&mut self, _tool: usize) -> Option<WorkerView> {
+        None
+    }
+}
+
+fn worker_span(o: &drivingagent_runtime::CallOutput) -> crate::trace::WorkerSpan {
+    crate::trace::WorkerSpan {
+        pid: o.pid,
+        started_ns: o.started_ns,
+        service_ns: o.service_ns,
+        compute_ns: o.compute_ns,
+    }
+}
+
+/// A worker process as the diagnostics service shows it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WorkerView {
+    pub pid: u32,
+    /// ready, starting, overdue (a call past its deadline), restarting, failed, stopped.
+    pub state: &'static str,
+    pub restarts: u32,
+    /// Calls the worker has served (its heartbeat's count).
+    pub calls: u64,
 }
 
 /// Store a landed or inline output as the field's cached value for `(frame, for_ns)`.
@@ -194,7 +222,7 @@ impl Executor for InProcess {
         for &f in &g.tools[tool].outputs {
             mark(long, f, now.frame, now.event_time_ns, None);
         }
-        Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms })
+        Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms, worker: None })
     }
 
     fn dispatch(
@@ -227,7 +255,11 @@ impl Executor for InProcess {
             }
             let theoretical_ms = g.tools[tool].latency_ms;
             let measured_ms = long.tools[tool].observed_ms.unwrap_or(0.0);
-            out.push(Landed { tool, frame: f.frame, result: Ok(CallCost { theoretical_ms, measured_ms }) });
+            out.push(Landed {
+                tool,
+                frame: f.frame,
+                result: Ok(CallCost { theoretical_ms, measured_ms, worker: None }),
+            });
         }
     }
 }
@@ -460,7 +492,11 @@ impl Executor for Kernel {
         let ticket = self.submit(g, tool, now, long, avail)?;
         let out = self.client.wait(&ticket)?;
         self.store(g, tool, out.out_sequence, now.frame, now.event_time_ns, long)?;
-        Ok(CallCost { theoretical_ms: g.tools[tool].latency_ms, measured_ms: out.compute_ns as f64 / 1e6 })
+        Ok(CallCost {
+            theoretical_ms: g.tools[tool].latency_ms,
+            measured_ms: out.compute_ns as f64 / 1e6,
+            worker: Some(worker_span(&out)),
+        })
     }
 
     fn dispatch(
@@ -497,6 +533,32 @@ impl Executor for Kernel {
         }
     }
 
+    fn worker_view(&mut self, tool: usize) -> Option<WorkerView> {
+        use drivingagent_runtime::protocol::{ProcessState, WorkerState};
+        let i = self.index[tool];
+        let status = self.client.status(i);
+        let health = self.client.health(i);
+        let state = match status.and_then(|s| s.state()) {
+            Some(ProcessState::Exited) => "restarting",
+            Some(ProcessState::FailedStart) => "failed",
+            Some(ProcessState::Stopped) => "stopped",
+            _ => match health.and_then(|h| WorkerState::from_code(h.state)) {
+                _ if self.client.overdue(i) > 0 => "overdue",
+                Some(WorkerState::Ready) => "ready",
+                Some(WorkerState::Starting) => "starting",
+                Some(WorkerState::Failed) => "failed",
+                Some(WorkerState::Stopped) => "stopped",
+                None => "unknown",
+            },
+        };
+        Some(WorkerView {
+            pid: health.map(|h| h.pid).or(status.map(|s| s.pid)).unwrap_or(0),
+            state,
+            restarts: status.map_or(0, |s| s.restarts),
+            calls: health.map_or(0, |h| h.calls),
+        })
+    }
+
     fn frame_arrived_as(&mut self, sequence: u64) {
         self.arrived = Some(sequence);
     }
@@ -512,6 +574,7 @@ impl Executor for Kernel {
                 Ok(o) => self.store(g, tool, o.out_sequence, f.frame, f.for_ns, long).map(|_| CallCost {
                     theoretical_ms: g.tools[tool].latency_ms,
                     measured_ms: o.compute_ns as f64 / 1e6,
+                    worker: Some(worker_span(&o)),
                 }),
                 Err(e) => Err(e.into()),
             };

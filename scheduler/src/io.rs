@@ -4,7 +4,7 @@
 //! "External simulators" paragraph says the same for users):
 //!
 //! - service `da/<stack>/frames`, publish-subscribe, payload a `[u64]` slice, no user header;
-//!   each sample is one frame: the 656-byte `WireHeader` (`schemas/src/wire.rs`, `#[repr(C)]`,
+//!   each sample is one frame: the 664-byte `WireHeader` (`schemas/src/wire.rs`, `#[repr(C)]`,
 //!   little endian) with `kind` = 1, `frame_id`, `event_time_ns`, `flags` (bit 1: first frame
 //!   of a scene; bit 2: end of stream, no tensors), then one f32 tensor per stream field of the
 //!   blueprint, in its `stream_fields` order, each at a 64-byte-aligned offset given in the

@@ -12,6 +12,7 @@
 //! - [`policy`], [`llm`], [`oracle`]: plan policies.
 //! - [`log`]: the per-frame log and the summary.
 //! - [`io`]: frames in and control outputs out over iceoryx2 (external simulators).
+//! - [`trace`]: each frame's phases and tool calls on the machine's one monotonic clock.
 
 pub mod bank;
 pub mod error;
@@ -26,6 +27,7 @@ pub mod oracle;
 pub mod plan;
 pub mod policy;
 pub mod sched;
+pub mod trace;
 
 pub use error::{Availability, Degradation, ExecError, FailureCause, GraphError, PlanError, PlanProblem, SchedError};
 pub use exec::{ExecMode, Executor, InProcess, Kernel};

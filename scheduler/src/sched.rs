@@ -21,6 +21,8 @@
 //!
 //! Nothing here allocates per frame after warm-up: every buffer is sized from the stack.
 
+use crate::trace::{SpanKind, ToolSpan};
+use drivingagent_runtime::protocol::monotonic_ns as mono_ns;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -104,6 +106,8 @@ pub struct FrameRecord {
     pub scene_change: f32,
     /// The active plan, e.g. `R1 R2 U S` (tool order of the stack).
     pub plan_code: String,
+    /// The frame's phases and tool calls on the machine's monotonic clock.
+    pub trace: crate::trace::FrameTrace,
 }
 
 /// Scheduler settings (from the stack file's `scheduler` section, overridable). Every threshold
@@ -220,6 +224,7 @@ impl Scheduler {
             outcome: vec![(None, None); self.g.tools.len()],
             control: vec![0.0; n],
             plan_code: String::with_capacity(self.g.tools.len() * 4),
+            trace: crate::trace::FrameTrace::with_tools(self.g.tools.len()),
             ..Default::default()
         }
     }
@@ -261,16 +266,25 @@ impl Scheduler {
     pub fn step(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, rec: &mut FrameRecord) {
         let t0 = Instant::now();
         let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns };
+        let mut phase = crate::trace::PhaseClock::start();
         self.begin_frame(frame, rec);
         self.land_refreshes(exec, now, rec);
+        phase.close(&mut rec.trace, 0);
         self.store_stream_fields(exec, frame, now);
+        phase.close(&mut rec.trace, 1);
         self.activate_plan(now, rec);
+        phase.close(&mut rec.trace, 2);
         let mut call_ns = self.route_tools(exec, now, rec);
+        phase.close(&mut rec.trace, 3);
         self.publish_control(rec);
         rec.control_path_ns = t0.elapsed().as_nanos() as u64;
+        phase.close(&mut rec.trace, 4);
         call_ns += self.dispatch_refreshes(exec, now, rec);
+        phase.close(&mut rec.trace, 5);
         self.fps_feedback(exec.mode(), rec);
+        phase.close(&mut rec.trace, 6);
         call_ns += self.renew_plan_if_stale(now, rec);
+        phase.close(&mut rec.trace, 7);
         rec.plan_code.clear();
         self.state.bank.long.active.code(&mut rec.plan_code);
         self.state.frames += 1;
@@ -288,6 +302,7 @@ impl Scheduler {
         rec.plan_rejected = None;
         rec.failures = 0;
         rec.outcome.iter_mut().for_each(|o| *o = (None, None));
+        rec.trace.calls.clear();
         if frame.first_of_scene {
             self.state.bank.clear_cache();
         }
@@ -306,6 +321,16 @@ impl Scheduler {
             let r = &mut self.state.bank.long.tools[l.tool];
             match &l.result {
                 Ok(c) => {
+                    if let Some(w) = c.worker {
+                        rec.trace.calls.push(ToolSpan {
+                            tool: l.tool,
+                            kind: SpanKind::Landed,
+                            for_frame: l.frame,
+                            start_ns: w.started_ns,
+                            end_ns: w.started_ns + w.service_ns,
+                            worker: Some(w),
+                        });
+                    }
                     r.completions += 1;
                     rec.measured_ms += c.measured_ms;
                     r.observe(c.measured_ms, gain);
@@ -445,9 +470,20 @@ impl Scheduler {
             match (blocked, tool.class) {
                 (Some(why), _) => degraded = Some(why),
                 (None, ExecutionClass::Inline) => {
-                    let c0 = Instant::now();
+                    let c0 = mono_ns();
                     let r = exec.run_inline(g, t, now, long, avail);
-                    call_ns = c0.elapsed().as_nanos() as u64;
+                    let c1 = mono_ns();
+                    call_ns = c1 - c0;
+                    let worker = r.as_ref().ok().and_then(|c| c.worker);
+                    let span = ToolSpan {
+                        tool: t,
+                        kind: SpanKind::Inline,
+                        for_frame: now.frame,
+                        start_ns: c0,
+                        end_ns: c1,
+                        worker,
+                    };
+                    rec.trace.calls.push(span);
                     let rt = &mut long.tools[t];
                     match r {
                         Ok(c) => {
@@ -532,9 +568,19 @@ impl Scheduler {
         let long = &mut self.state.bank.long;
         let mut call_ns = 0;
         for &t in &self.state.dispatch {
-            let c0 = Instant::now();
+            let c0 = mono_ns();
             let r = exec.dispatch(g, t, now, long, &self.state.avail);
-            call_ns += c0.elapsed().as_nanos() as u64;
+            let c1 = mono_ns();
+            call_ns += c1 - c0;
+            let span = ToolSpan {
+                tool: t,
+                kind: SpanKind::Dispatch,
+                for_frame: now.frame,
+                start_ns: c0,
+                end_ns: c1,
+                worker: None,
+            };
+            rec.trace.calls.push(span);
             let rt = &mut long.tools[t];
             match r {
                 Ok(f) => {

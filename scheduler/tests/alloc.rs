@@ -76,7 +76,7 @@ impl Executor for Null {
         _: &[bool],
     ) -> Result<CallCost, ExecError> {
         put(g, t, long, now.frame, now.event_time_ns);
-        Ok(CallCost { theoretical_ms: g.tools[t].latency_ms, measured_ms: 0.0 })
+        Ok(CallCost { theoretical_ms: g.tools[t].latency_ms, measured_ms: 0.0, worker: None })
     }
     fn dispatch(&mut self, g: &Graph, t: usize, now: Now, _: &mut LongTerm, _: &[bool]) -> Result<InFlight, ExecError> {
         Ok(InFlight {

@@ -10,7 +10,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::tensor::{DType, Shape};
 
 pub const WIRE_MAGIC: u32 = u32::from_le_bytes(*b"DAT1");
-pub const WIRE_VERSION: u16 = 2;
+pub const WIRE_VERSION: u16 = 3;
 pub const MAX_TENSORS: usize = 8;
 pub const MAX_RANK: usize = 6;
 /// Alignment of each tensor's first byte within a sample (one cache line).
@@ -58,6 +58,10 @@ pub struct WireHeader {
     pub compute_ns: u64,
     pub copy_ns: u64,
     pub service_ns: u64,
+    /// In a response: `CLOCK_MONOTONIC` (ns) when the worker took the command — the same clock
+    /// in every process, so a trace can place the worker's span beside the scheduler's. Zero
+    /// in a request. (Added in wire version 3.)
+    pub started_ns: u64,
     /// Bit 0: the call was padded to its latency-table value.
     pub flags: u32,
     pub _reserved: u32,
@@ -163,6 +167,7 @@ impl WireHeader {
             compute_ns: 0,
             copy_ns: 0,
             service_ns: 0,
+            started_ns: 0,
             flags: 0,
             _reserved: 0,
             tensors: [TensorDesc::zeroed(); MAX_TENSORS],
