@@ -296,6 +296,11 @@ impl Names {
         format!("{}/control", self.prefix)
     }
 
+    /// What a running stack is doing (a JSON snapshot ~10 times a second; `drivingagent top`).
+    pub fn diagnostics(&self) -> String {
+        format!("{}/diagnostics", self.prefix)
+    }
+
     /// Event: wakes the supervisor (a worker's state changed: starting, ready, failed, stopped).
     pub fn supervisor_wake(&self) -> String {
         format!("{}/supervisor/wake", self.prefix)

@@ -222,7 +222,7 @@ pub(crate) fn closed_loop(
             sched.step(exec, &sf, &mut rec);
             let plan = held.plan(&rec, cl.ego_pose(), frame.index);
             cl.step(&plan);
-            sinks.frame(g, &rec, None)?;
+            sinks.frame(g, &rec, None, sched, exec)?;
         }
         report.routes.push(route_log(&cl, held.held_frames));
     }

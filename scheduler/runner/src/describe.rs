@@ -115,6 +115,11 @@ pub fn contract(stack_path: &std::path::Path) -> Result<Value, String> {
                 "direction": "the scheduler publishes one sample per frame, you subscribe",
                 "settings": settings_json(CONTROL_SIZING.settings()),
             },
+            "diagnostics": {
+                "name": names.diagnostics(),
+                "direction": "the run publishes a JSON snapshot (one u8 tensor) about 10 times a second; `drivingagent top` reads it; history 1, so a late reader gets the latest at once",
+                "settings": settings_json(crate::diag::DIAG_SIZING.settings()),
+            },
         },
         "wire_header": {
             "size": HEADER_SIZE,
@@ -179,7 +184,7 @@ pub fn markdown(c: &Value) -> String {
         "# Frame and control contract of stack `{}`\n\n## Services\n\n| service | name | direction | settings |\n|---|---|---|---|\n",
         c["stack"].as_str().unwrap_or("?")
     );
-    for k in ["frames", "control"] {
+    for k in ["frames", "control", "diagnostics"] {
         let s = &c["services"][k];
         md += &format!(
             "| {k} | `{}` | {} | {} |\n",

@@ -10,9 +10,12 @@
 pub mod closed;
 pub mod describe;
 pub mod design;
+pub mod diag;
 pub mod export_stream;
 pub mod run;
 pub mod source;
+pub mod top;
+pub mod trace;
 pub mod train;
 pub mod workers;
 

@@ -107,6 +107,15 @@ enum Command {
         /// With --source iceoryx: end after this many seconds without a frame.
         #[arg(long, default_value_t = 10.0)]
         idle_s: f64,
+        /// Write the run as a Chrome trace-event JSON file (open it in ui.perfetto.dev or
+        /// chrome://tracing): each frame's phases, inline calls and dispatches on the scheduler
+        /// thread, and every call each worker process served, on one clock, with frame ids.
+        #[arg(long)]
+        trace: Option<PathBuf>,
+        /// Publish a diagnostics snapshot (JSON) on da/<stack>/diagnostics this many times a
+        /// second, for `drivingagent top`; 0 turns it off.
+        #[arg(long, default_value_t = drivingagent_runner::diag::DIAG_HZ)]
+        diagnostics_hz: f64,
     },
     /// Train the learned plan policy on the world's train split: supervised on the zero-shot
     /// policy's plans (π_ref), then GRPO with the paper's hybrid reward; writes DIR/policy.onnx
@@ -188,6 +197,18 @@ enum Command {
         /// JSON instead of Markdown tables.
         #[arg(long)]
         json: bool,
+    },
+    /// A live view of a running stack (like htop): per tool its state, calls, failures,
+    /// restarts, in flight, last and p99 service time; the active plan and who wrote it;
+    /// predicted vs measured FPS; the memory bank's field ages — read from the diagnostics
+    /// service `drivingagent run` publishes. `q` quits.
+    Top {
+        stack: PathBuf,
+        /// Print one snapshot as text and exit (waits up to --timeout-s for it).
+        #[arg(long)]
+        once: bool,
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
     },
     /// Show where ONNX Runtime is loaded from and its version.
     Info {
@@ -285,6 +306,8 @@ fn main() -> ExitCode {
             publish_control,
             closed_loop,
             idle_s,
+            trace,
+            diagnostics_hz,
         } => {
             use drivingagent_runner::{Mode, RunOpts, Source, run, summary_md};
             let source = match Source::parse(&source) {
@@ -308,6 +331,8 @@ fn main() -> ExitCode {
             opts.max_frames = max_frames;
             opts.publish_control = publish_control;
             opts.closed_loop = closed_loop;
+            opts.trace = trace;
+            opts.diagnostics_hz = diagnostics_hz;
             opts.llm = llm_endpoint.map(|endpoint| drivingagent_scheduler::llm::LlmSettings {
                 endpoint,
                 model: llm_model,
@@ -450,6 +475,20 @@ fn main() -> ExitCode {
                     println!("wrote {n} frame(s) to {}", out.display());
                     ExitCode::SUCCESS
                 }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::Top { stack, once, timeout_s } => {
+            let r = if once {
+                drivingagent_runner::top::once(&stack, std::time::Duration::from_secs_f64(timeout_s.max(0.0)))
+            } else {
+                drivingagent_runner::top::live(&stack)
+            };
+            match r {
+                Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("error: {e}");
                     ExitCode::FAILURE

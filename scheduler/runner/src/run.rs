@@ -105,6 +105,10 @@ pub struct RunOpts {
     pub policy_model: Option<PathBuf>,
     /// Run this fixed plan instead of a policy (the base planners alone, for reference).
     pub fixed_plan: Option<(&'static str, Vec<drivingagent_schemas::Action>)>,
+    /// Write the run as a Chrome trace-event / Perfetto JSON file (see `trace`).
+    pub trace: Option<PathBuf>,
+    /// Publish a diagnostics snapshot on `da/<stack>/diagnostics` at this rate (0: off).
+    pub diagnostics_hz: f64,
 }
 
 impl RunOpts {
@@ -125,6 +129,8 @@ impl RunOpts {
             closed_loop: false,
             policy_model: None,
             fixed_plan: None,
+            trace: None,
+            diagnostics_hz: crate::diag::DIAG_HZ,
         }
     }
 }
@@ -207,11 +213,22 @@ pub(crate) struct Sinks {
     summary: Summary,
     control_path_ns: Vec<u64>,
     overhead_ns: Vec<u64>,
+    trace: Option<crate::trace::TraceWriter>,
+    pub(crate) diag: Option<crate::diag::Diagnostics>,
     pub(crate) frames_done: usize,
 }
 
 impl Sinks {
-    pub(crate) fn frame(&mut self, g: &Graph, rec: &FrameRecord, m: Option<&FrameMetric>) -> Result<(), String> {
+    /// One frame done: control output published, counted, logged, traced, and (at most every
+    /// diagnostics period) a diagnostics snapshot published.
+    pub(crate) fn frame(
+        &mut self,
+        g: &Graph,
+        rec: &FrameRecord,
+        m: Option<&FrameMetric>,
+        sched: &Scheduler,
+        exec: &mut dyn Executor,
+    ) -> Result<(), String> {
         if let Some(c) = &mut self.control_out {
             c.publish(rec).map_err(|e| e.to_string())?;
         }
@@ -220,6 +237,12 @@ impl Sinks {
         self.overhead_ns.push(rec.overhead_ns);
         if let Some(log) = &mut self.log {
             log.write(g, rec, m).map_err(|e| e.to_string())?;
+        }
+        if let Some(t) = &mut self.trace {
+            t.frame(g, rec)?;
+        }
+        if let Some(d) = &mut self.diag {
+            d.frame(g, rec, sched, exec, &self.summary, false)?;
         }
         self.frames_done += 1;
         Ok(())
@@ -306,6 +329,30 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         summary: Summary::new(&g),
         control_path_ns: Vec::new(),
         overhead_ns: Vec::new(),
+        trace: opts
+            .trace
+            .as_deref()
+            .map(|p| {
+                crate::trace::TraceWriter::create(
+                    p,
+                    &g,
+                    if opts.mode == Mode::Kernel { "kernel" } else { "theoretical" },
+                )
+            })
+            .transpose()?,
+        diag: if opts.diagnostics_hz > 0.0 {
+            let mode = if opts.mode == Mode::Kernel { "kernel" } else { "theoretical" };
+            // Diagnostics serve a viewer; a run does not fail for want of them.
+            match crate::diag::Diagnostics::open(&g, opts.diagnostics_hz, mode, policy_name.name()) {
+                Ok(d) => Some(d),
+                Err(e) => {
+                    eprintln!("warning: no diagnostics service for this run: {e}");
+                    None
+                }
+            }
+        } else {
+            None
+        },
         frames_done: 0,
     };
     let t_start = Instant::now();
@@ -344,6 +391,9 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     }
     if let Some(log) = &mut sinks.log {
         log.flush().map_err(|e| e.to_string())?;
+    }
+    if let Some(t) = sinks.trace.take() {
+        t.finish()?;
     }
     let report = RunReport {
         graph: g.clone(),
@@ -400,7 +450,10 @@ fn live_loop(
                 // The workers read this very sample: name it, do not publish it again.
                 exec.frame_arrived_as(input.last_sequence);
                 sched.step(exec, &sf, &mut rec);
-                sinks.frame(g, &rec, None)?;
+                if let Some(d) = &mut sinks.diag {
+                    d.input = crate::diag::InputCounts { rejected, nonfinite: input.nonfinite, dropped: input.dropped };
+                }
+                sinks.frame(g, &rec, None, sched, exec)?;
                 last = Instant::now();
                 if max_frames.is_some_and(|m| sinks.frames_done >= m) {
                     break;
@@ -475,7 +528,7 @@ fn replay_loop(
             }
             sched.step(exec, s, &mut rec);
             let m = metric(f, &rec.control);
-            sinks.frame(g, &rec, m.as_ref())?;
+            sinks.frame(g, &rec, m.as_ref(), sched, exec)?;
         }
     }
 }
