@@ -22,6 +22,7 @@ BENCHES=(
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies (full: ~10 min of training, cached after)|90|660"
   "design|the design agent on the reference stack: gaps with evidence, candidates, probe, gate, the admitted adapters against stack A (Table 2), the scheduler on each extended stack|60|420"
+  "timeline|a traced kernel-mode run drawn as a timeline (scheduler phases, inline calls, worker services, a background refresh beside the control path); what the diagnostics service and a reader cost the control path|20|40"
   "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, closed loop (Bench2Drive), the learned policy's ablation A-D, overhead, control path with a background refresh|200|2100"
 )
 
@@ -176,6 +177,16 @@ bench_design() {
   local args=(--out "$report" --data "$report/data" --stack "$dir/stack.ron" --cache "$root/.cache/models")
   [[ $quick -eq 1 ]] && args+=(--quick)
   "$bin/drivingagent-bench" design "${args[@]}"
+}
+
+bench_timeline() {
+  local size=full dir="$root/.cache/reference"
+  [[ $quick -eq 1 ]] && size=quick && dir="$root/.cache/reference-quick"
+  echo "building the reference stack ($size) into $dir"
+  "$bin/drivingagent" reference --out "$dir" --cache "$root/.cache/models" --size "$size" || return
+  local args=(--out "$report" --data "$report/data" --stack "$dir/stack.ron")
+  [[ $quick -eq 1 ]] && args+=(--quick)
+  "$bin/drivingagent-bench" timeline "${args[@]}"
 }
 
 bench_idle() {

@@ -12,6 +12,7 @@ mod sched;
 mod stack;
 mod stats;
 mod svg;
+mod timeline;
 mod transport;
 mod world;
 
@@ -84,6 +85,18 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// A timeline of kernel-mode frames from `run --trace` (SVG Gantt), and what the
+    /// diagnostics service and a reader of it cost the control path.
+    Timeline {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long, default_value = ".cache/reference/stack.ron")]
+        stack: PathBuf,
+        #[arg(long)]
+        quick: bool,
+    },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
         #[arg(long, default_value = "bench/report")]
@@ -132,6 +145,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Design { out, data, stack, cache, quick } => {
             design::bench(&design::Opts { out, data, stack, cache, quick })
         }
+        Cmd::Timeline { out, data, stack, quick } => timeline::bench(&timeline::Opts { out, data, stack, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == EchoMode::Blocking, full_reply),
         Cmd::UdsServer { model, socket, spin } => peers::uds_server(&model, &socket, spin),
