@@ -181,8 +181,12 @@ struct Serving<'s> {
 type Outputs<'o> = SmallVec<[(DType, [u64; MAX_RANK], usize, &'o [u8]); MAX_TENSORS]>;
 
 /// How long a worker waits for a named input sample that is newer than any it holds (still
-/// being delivered) before answering `InputMissing`.
-const DELIVERY_GRACE: Duration = Duration::from_millis(2);
+/// being delivered) before answering `InputMissing`: it spins for `DELIVERY_SPIN`, then
+/// yields the core between looks — the producer still inside its send may share this core
+/// (a worker spinning on it kept the producer from finishing: a 2 ms spin-only grace lost
+/// one frame in ~1000 when both were pinned to one core). The call's own deadline bounds it.
+const DELIVERY_GRACE: Duration = Duration::from_millis(20);
+const DELIVERY_SPIN: Duration = Duration::from_micros(100);
 
 struct Failure {
     status: Status,
@@ -213,7 +217,11 @@ impl Serving<'_> {
                 |sub: &TensorSubscriber| sub.find(r.sequence).is_none() && sub.held_sequences().all(|s| s < r.sequence);
             let t0 = Instant::now();
             while in_flight(sub) && t0.elapsed() < DELIVERY_GRACE {
-                std::hint::spin_loop();
+                if t0.elapsed() < DELIVERY_SPIN {
+                    std::hint::spin_loop();
+                } else {
+                    std::thread::yield_now();
+                }
                 let _ = sub.drain();
             }
         }
