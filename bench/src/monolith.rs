@@ -58,6 +58,10 @@ struct Row {
     inproc: Summary,
     /// Σ of the inline tools' profiled compute: the kernel-mode workers' reported ORT time.
     compute: Summary,
+    /// Frames whose chain failed through the workers (left out of both rows), and the last
+    /// failure.
+    failed: usize,
+    last_failure: Option<String>,
 }
 
 /// Markdown section for the scheduler report.
@@ -82,6 +86,14 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
             r.kernel.p50 / r.inproc.p50,
             r.kernel.p99 / r.inproc.p99,
             r.compute.p50
+        );
+    }
+    for r in rows.iter().filter(|r| r.failed > 0) {
+        md += &format!(
+            "\n{} waiting: {} frame(s) got no control output through the workers (left out of both rows); the last: {}.\n",
+            r.wait.name(),
+            r.failed,
+            r.last_failure.as_deref().unwrap_or("?")
         );
     }
     let default = &rows[0];
@@ -112,10 +124,19 @@ fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
     std::fs::write(&path, to_ron(&stack)?)?;
     let result = measure_on(&path, client, frames);
     let _ = std::fs::remove_file(&path);
-    result.map(|(kernel, inproc, compute)| Row { wait, kernel, inproc, compute })
+    result.map(|(kernel, inproc, compute, failed, last_failure)| Row {
+        wait,
+        kernel,
+        inproc,
+        compute,
+        failed,
+        last_failure,
+    })
 }
 
-fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Summary, Summary, Summary)> {
+type Measured = (Summary, Summary, Summary, usize, Option<String>);
+
+fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Measured> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
     let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
@@ -135,6 +156,7 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Sum
     let (mut k, mut i, mut c) = (Recorder::default(), Recorder::default(), Recorder::default());
     let mut src = WorldSource::new(Split::Val, 0..150);
     let mut sf = StreamFrame::default();
+    let (mut failed, mut last_failure) = (0usize, None::<String>);
     for n in 0..frames {
         let Some(f) = src.next_frame()? else { break };
         to_stream(&g, &f, &mut sf).map_err(|e| anyhow!(e))?;
@@ -147,8 +169,16 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Sum
                 si.step(&mut inproc, &sf, &mut ri);
             }
         }
-        if rk.control_field.is_none() || ri.control_field.is_none() {
-            return Err(anyhow!("frame {n}: no control output ({:?} / {:?})", rk.outcome, ri.outcome));
+        if ri.control_field.is_none() {
+            return Err(anyhow!("frame {n}: no control output in process ({:?})", ri.outcome));
+        }
+        // A failed call through the workers is a fault of the runtime, not of the benchmark:
+        // counted and named in the report, the frame left out of both latency rows.
+        if rk.control_field.is_none() {
+            failed += 1;
+            let why = sk.state.bank.long.tools.iter().find_map(|t| t.last_error.as_ref().map(|e| e.to_string()));
+            last_failure = Some(format!("frame {n}: {}", why.unwrap_or_else(|| format!("{:?}", rk.outcome))));
+            continue;
         }
         if n >= 20 {
             k.record_ns(rk.control_path_ns);
@@ -156,5 +186,5 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<(Sum
             c.record_ns((rk.measured_ms * 1e6) as u64);
         }
     }
-    Ok((k.summary(), i.summary(), c.summary()))
+    Ok((k.summary(), i.summary(), c.summary(), failed, last_failure))
 }
