@@ -44,6 +44,60 @@ pub enum CallError {
     Busy(String),
     #[error("transport: {0}")]
     Transport(#[from] ipc::TransportError),
+    #[error(
+        "stack `{stack}` already has a scheduler (process {pid}, lock `{}`): two clients of one stack would be answered with each other's replies; stop that one first",
+        lock.display()
+    )]
+    StackInUse { stack: String, pid: u32, lock: std::path::PathBuf },
+    #[error("cannot take the scheduler lock `{}` of stack `{stack}`: {message}", lock.display())]
+    Lock { stack: String, lock: std::path::PathBuf, message: String },
+}
+
+/// The one-scheduler-per-stack lock: an exclusive `flock` on a file named for the stack, held
+/// as long as the [`Client`] lives and dropped by the kernel when its process dies (even by
+/// SIGKILL), so no stale lock outlives a crash. The file holds the holder's pid, for the error.
+pub struct StackLock {
+    _file: std::fs::File,
+    pub path: std::path::PathBuf,
+}
+
+impl StackLock {
+    /// Where the lock of `stack` lives: `$DRIVINGAGENT_LOCK_DIR`, else the temp folder.
+    pub fn path(stack: &str) -> std::path::PathBuf {
+        let dir =
+            std::env::var_os("DRIVINGAGENT_LOCK_DIR").map(std::path::PathBuf::from).unwrap_or_else(std::env::temp_dir);
+        dir.join(format!("drivingagent-{stack}.scheduler.lock"))
+    }
+
+    pub fn acquire(stack: &str) -> Result<StackLock, CallError> {
+        use std::io::{Read, Seek, Write};
+        use std::os::fd::AsRawFd;
+        use std::os::unix::fs::OpenOptionsExt;
+        let path = Self::path(stack);
+        let err = |message: String| CallError::Lock { stack: stack.to_string(), lock: path.clone(), message };
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .open(&path)
+            .map_err(|e| err(e.to_string()))?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() != Some(libc::EWOULDBLOCK) {
+                return Err(err(e.to_string()));
+            }
+            let mut text = String::new();
+            let _ = file.read_to_string(&mut text);
+            let pid = text.trim().parse().unwrap_or(0);
+            return Err(CallError::StackInUse { stack: stack.to_string(), pid, lock: path });
+        }
+        file.set_len(0).and_then(|_| file.rewind()).map_err(|e| err(e.to_string()))?;
+        write!(file, "{}", std::process::id()).and_then(|_| file.flush()).map_err(|e| err(e.to_string()))?;
+        Ok(StackLock { _file: file, path })
+    }
 }
 
 /// One input of a call.
@@ -155,6 +209,7 @@ pub struct ClientStats {
 /// The scheduler's connection to the workers of one stack. Not `Send`: it lives on the thread
 /// that owns the control path.
 pub struct Client {
+    _lock: StackLock,
     _node: iceoryx2::node::Node<ipc::Svc>,
     tools: Vec<ToolHandle>,
     listener: Listener<ipc::Svc>,
@@ -169,6 +224,7 @@ pub struct Client {
 impl Client {
     pub fn connect(stack: &LoadedStack, settings: ClientSettings) -> Result<Client, CallError> {
         let terr = CallError::Transport;
+        let lock = StackLock::acquire(&stack.stack.value.name)?;
         let names = Names::new(&stack.stack.value.name);
         let node = ipc::node(&format!("da-{}-client-{}", stack.stack.value.name, std::process::id())).map_err(terr)?;
         let sizing = stack_sizing(stack);
@@ -196,6 +252,7 @@ impl Client {
         }
         let listener = ipc::listener(&node, &names.client_wake()).map_err(terr)?;
         Ok(Client {
+            _lock: lock,
             _node: node,
             tools,
             listener,

@@ -243,3 +243,51 @@ fn a_profile_that_does_not_match_the_model_stops_the_worker_naming_both_sides() 
     assert!(e.contains("output `feat`: profile says shape (B, 32) but the model says (B, 16)"), "{e}");
     sup.shutdown();
 }
+
+/// One scheduler per stack: request ids are per client, so a second client of the same stack
+/// would be answered with the first one's replies. It is refused by name (the holder's pid and
+/// the lock file), and the lock goes with its holder's process, even one killed with SIGKILL.
+#[test]
+fn a_second_scheduler_of_one_stack_is_refused_and_the_lock_dies_with_its_holder() {
+    let stack = TestStack::new("one-sched");
+    let loaded = stack.load();
+    let name = loaded.stack.value.name.clone();
+    let first = Client::connect(&loaded, ClientSettings::default()).unwrap();
+    match Client::connect(&loaded, ClientSettings::default()) {
+        Err(CallError::StackInUse { stack: s, pid, lock }) => {
+            assert_eq!(s, name);
+            assert_eq!(pid, std::process::id());
+            assert_eq!(lock, drivingagent_runtime::client::StackLock::path(&name));
+        }
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("a second client of `{name}` was let in"),
+    }
+    let text = Client::connect(&loaded, ClientSettings::default()).err().unwrap().to_string();
+    assert!(text.contains("already has a scheduler") && text.contains(&name), "{text}");
+    drop(first);
+    let second =
+        Client::connect(&loaded, ClientSettings::default()).expect("the lock is free once the first client is gone");
+    drop(second);
+
+    // Another process holds the same lock (flock(1) takes the same flock(2) lock on a descriptor
+    // the shell then hands to `sleep` by exec: one process), then dies by SIGKILL.
+    let lock = drivingagent_runtime::client::StackLock::path(&name);
+    let mut holder = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!("exec 9>>'{}'; flock 9; exec sleep 60", lock.display()))
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        match Client::connect(&loaded, ClientSettings::default()) {
+            Err(CallError::StackInUse { .. }) => break,
+            Ok(c) => drop(c),
+            Err(e) => panic!("{e}"),
+        }
+        assert!(t0.elapsed() < T, "flock(1) never took the lock");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    holder.kill().unwrap();
+    holder.wait().unwrap();
+    Client::connect(&loaded, ClientSettings::default()).expect("a SIGKILLed holder leaves no stale lock");
+}

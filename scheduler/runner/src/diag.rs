@@ -215,6 +215,7 @@ impl Diagnostics {
             .collect();
         json!({
             "stack": g.stack,
+            "pid": std::process::id(),
             "mode": self.mode,
             "policy": self.policy,
             "uptime_s": self.started.elapsed().as_secs_f64(),

@@ -156,6 +156,8 @@ pub struct RunReport {
     pub closed: Option<crate::closed::ClosedLoopReport>,
     /// The run ended early on SIGINT / SIGTERM (everything up to then is logged).
     pub stopped: bool,
+    /// Kernel mode: supervisors started again after one exited (see [`Workers::watch`]).
+    pub supervisor_restarts: u32,
 }
 
 /// The learned policy from its model file; whether it reads the FPS calculator's feedback is
@@ -216,6 +218,8 @@ pub(crate) struct Sinks {
     trace: Option<crate::trace::TraceWriter>,
     pub(crate) diag: Option<crate::diag::Diagnostics>,
     pub(crate) frames_done: usize,
+    /// Kernel mode: the supervisor, watched once a frame (restarted if it exited).
+    workers: Option<Workers>,
 }
 
 impl Sinks {
@@ -243,6 +247,9 @@ impl Sinks {
         }
         if let Some(d) = &mut self.diag {
             d.frame(g, rec, sched, exec, &self.summary, false)?;
+        }
+        if let Some(w) = &mut self.workers {
+            w.watch()?;
         }
         self.frames_done += 1;
         Ok(())
@@ -310,6 +317,13 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     if policy_name == PolicyKind::Oracle && live {
         return Err("the oracle needs ground truth: it cannot run on an iceoryx source".into());
     }
+    // One scheduler per stack: kernel mode takes the lock in its client; a theoretical run
+    // that uses the stack's services (a live source, a control publisher) takes it here.
+    let _lock = if opts.mode == Mode::Theoretical && (live || opts.publish_control) {
+        Some(drivingagent_runtime::client::StackLock::acquire(&stack.stack.value.name).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
     // A live run opens its control publisher last (in `live_loop`), after its frames
     // subscriber and every worker: a client takes "the control service has a publisher" as
     // "the runtime is taking frames".
@@ -318,7 +332,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     } else {
         None
     };
-    let (mut exec, _workers) = executor(opts.mode, &stack, &opts.stack, &g)?;
+    let (mut exec, workers) = executor(opts.mode, &stack, &opts.stack, &g)?;
     // The scheduler thread (this one) on its cores, apart from background workers.
     drivingagent_runtime::worker::pin_to_cores(&stack.stack.value.scheduler.cpu_pin)?;
     let mut sched = Scheduler::new(g.clone(), settings.clone(), policy);
@@ -354,6 +368,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             None
         },
         frames_done: 0,
+        workers,
     };
     let t_start = Instant::now();
     let mut rejected_frames = 0;
@@ -410,6 +425,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         dropped_frames,
         closed,
         stopped: stop_requested(),
+        supervisor_restarts: sinks.workers.as_ref().map_or(0, |w| w.restarts),
     };
     if let Some(dir) = &opts.out {
         if let Some(c) = &report.closed {
@@ -589,6 +605,12 @@ pub fn summary_md(r: &RunReport) -> String {
         md += &format!(
             "\n{} frame(s) produced a non-finite control output; it was not published (the held fallback was).\n",
             s.nonfinite_controls
+        );
+    }
+    if r.supervisor_restarts > 0 {
+        md += &format!(
+            "\nThe supervisor exited and was started again {} time(s) (each named on stderr); frames in between got the held fallback.\n",
+            r.supervisor_restarts
         );
     }
     if r.stopped {
