@@ -87,6 +87,13 @@ enum Command {
         /// Pace the replay to event time (default: as fast as possible).
         #[arg(long)]
         realtime: bool,
+        /// Pace the replay at this many frames a second of wall time (a sensor's rate) instead.
+        #[arg(long, value_name = "HZ")]
+        rate: Option<f64>,
+        /// Replay the source again from its start each time it ends (a soak run; stop it with
+        /// --max-frames or Ctrl-C).
+        #[arg(long)]
+        repeat: bool,
         /// OpenAI-compatible endpoint for the llm policy, e.g. http://127.0.0.1:8080/v1.
         #[arg(long)]
         llm_endpoint: Option<String>,
@@ -299,6 +306,8 @@ fn main() -> ExitCode {
             latency,
             out,
             realtime,
+            rate,
+            repeat,
             llm_endpoint,
             llm_model,
             llm_timeout_ms,
@@ -328,6 +337,8 @@ fn main() -> ExitCode {
             opts.latency = latency;
             opts.out = out;
             opts.realtime = realtime;
+            opts.rate_hz = rate;
+            opts.repeat = repeat;
             opts.max_frames = max_frames;
             opts.publish_control = publish_control;
             opts.closed_loop = closed_loop;

@@ -92,6 +92,12 @@ pub struct RunOpts {
     pub out: Option<PathBuf>,
     /// Pace the replay to event time (else as fast as possible).
     pub realtime: bool,
+    /// Pace the replay at this many frames a second of wall time instead (a sensor's rate;
+    /// a frame that finishes late is followed at once, not by a burst to catch up).
+    pub rate_hz: Option<f64>,
+    /// Replay a world or recording source again from its start each time it ends (a soak
+    /// run; each pass starts with a new scene). Ends at `max_frames` or a stop signal.
+    pub repeat: bool,
     pub llm: Option<LlmSettings>,
     /// Oracle window (frames).
     pub oracle_window: usize,
@@ -122,6 +128,8 @@ impl RunOpts {
             latency: None,
             out: None,
             realtime: false,
+            rate_hz: None,
+            repeat: false,
             llm: None,
             oracle_window: 8,
             max_frames: None,
@@ -297,6 +305,14 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         }
         settings.fps_requirement = f;
     }
+    if let Some(hz) = opts.rate_hz
+        && !(hz.is_finite() && hz > 0.0)
+    {
+        return Err(format!("--rate must be > 0 frames a second, got {hz}"));
+    }
+    if opts.repeat && matches!(opts.source, Source::Iceoryx { .. }) {
+        return Err("--repeat replays a world or recording source; an iceoryx source is live".into());
+    }
     let policy_name = match opts.policy {
         Some(k) => k,
         None => PolicyKind::from_name(&stack.stack.value.scheduler.policy)?,
@@ -399,10 +415,15 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             (rejected_frames, nonfinite_frames, dropped_frames) =
                 live_loop(&g, &mut sched, exec.as_mut(), &mut sinks, *idle, opts.max_frames)?
         }
-        source => {
+        source => loop {
+            let before = sinks.frames_done;
             let mut frames = source.open()?;
             replay_loop(&g, &mut sched, exec.as_mut(), &mut sinks, frames.as_mut(), oracle_window, opts)?;
-        }
+            let done = opts.max_frames.is_some_and(|m| sinks.frames_done >= m);
+            if !opts.repeat || done || stop_requested() || sinks.frames_done == before {
+                break;
+            }
+        },
     }
     if let Some(log) = &mut sinks.log {
         log.flush().map_err(|e| e.to_string())?;
@@ -539,13 +560,32 @@ fn replay_loop(
             if stop_requested() {
                 return Ok(());
             }
-            if opts.realtime {
+            if let Some(hz) = opts.rate_hz {
+                pace_at_rate(&mut pace, hz);
+            } else if opts.realtime {
                 pace_to_event_time(&mut pace, s);
             }
             sched.step(exec, s, &mut rec);
             let m = metric(f, &rec.control);
             sinks.frame(g, &rec, m.as_ref(), sched, exec)?;
         }
+    }
+}
+
+/// Sleep until the next frame is due at `hz` frames a second of wall time (`pace` holds the
+/// last frame's due time in its first element); a late frame restarts the clock.
+pub(crate) fn pace_at_rate(pace: &mut Option<(Instant, u64)>, hz: f64) {
+    let now = Instant::now();
+    let due = match *pace {
+        Some((last, _)) => last + Duration::from_secs_f64(1.0 / hz),
+        None => now,
+    };
+    match due.checked_duration_since(now) {
+        Some(wait) => {
+            std::thread::sleep(wait);
+            *pace = Some((due, 0));
+        }
+        None => *pace = Some((now, 0)),
     }
 }
 
