@@ -4,10 +4,12 @@
 mod closed;
 mod design;
 mod fanout;
+mod fuzz;
 mod idle;
 mod learned;
 mod monolith;
 mod peers;
+mod reliability;
 mod sched;
 mod stack;
 mod stats;
@@ -85,6 +87,34 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// Hostile input: a seeded mutation loop over real inputs of every parser that takes
+    /// bytes from outside (contract files, wire samples, llm answers, ONNX, nuScenes tables).
+    Fuzz {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        /// Executions per in-memory target (file-based targets run a hundredth).
+        #[arg(long, default_value_t = 1_000_000)]
+        execs: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Reliability: faults injected into a kernel-mode run (workers killed or hung, the
+    /// supervisor killed) and a soak run sampling memory, descriptors, threads and /dev/shm.
+    Reliability {
+        #[arg(long, default_value = "bench/report")]
+        out: PathBuf,
+        #[arg(long, default_value = "bench/report/data")]
+        data: PathBuf,
+        #[arg(long, default_value = ".cache/reference/stack.ron")]
+        stack: PathBuf,
+        #[arg(long)]
+        quick: bool,
+        /// Soak length (minutes; 0 skips the soak).
+        #[arg(long, default_value_t = 10.0)]
+        minutes: f64,
+    },
     /// A timeline of kernel-mode frames from `run --trace` (SVG Gantt), and what the
     /// diagnostics service and a reader of it cost the control path.
     Timeline {
@@ -144,6 +174,10 @@ fn main() -> anyhow::Result<()> {
         Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
         Cmd::Design { out, data, stack, cache, quick } => {
             design::bench(&design::Opts { out, data, stack, cache, quick })
+        }
+        Cmd::Fuzz { out, data, execs, seed } => fuzz::bench(&fuzz::Opts { out, data, execs, seed }),
+        Cmd::Reliability { out, data, stack, quick, minutes } => {
+            reliability::bench(&reliability::Opts { out, data, stack, quick, soak_minutes: minutes })
         }
         Cmd::Timeline { out, data, stack, quick } => timeline::bench(&timeline::Opts { out, data, stack, quick }),
         Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),

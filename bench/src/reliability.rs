@@ -1,0 +1,654 @@
+//! Reliability of the whole stack, measured: faults injected into a kernel-mode run of the
+//! reference stack (a worker killed with SIGKILL or stopped with SIGSTOP, the supervisor killed)
+//! with what every frame got, how long until outputs were fresh again, how long the restart
+//! took and whether anything leaked; and a soak run (10 Hz, background refreshes, the world
+//! looping) sampling every process's memory, descriptors and threads and `/dev/shm` once a
+//! second, beside the control path's p99 per minute.
+//!
+//! The run is the runner's own `run()` on a thread of this process (the scheduler thread), so
+//! the supervisor is a child of this process and the workers its children; faults are sent by
+//! signal to the pids the run's diagnostics service names.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow};
+use drivingagent_runner::diag::DiagnosticsReader;
+use drivingagent_runner::{Mode, RunOpts, RunReport, Source, run};
+use drivingagent_world::scene::Split;
+use serde_json::Value;
+
+use crate::svg::{Series, linear};
+
+pub struct Opts {
+    pub out: PathBuf,
+    pub data: PathBuf,
+    pub stack: PathBuf,
+    pub quick: bool,
+    /// Soak length in minutes (0: no soak).
+    pub soak_minutes: f64,
+}
+
+/// Frames a second the runs are paced at (a sensor's rate).
+const RATE_HZ: f64 = 10.0;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Fault {
+    Kill,
+    Stop,
+    KillSupervisor,
+}
+
+struct Case {
+    label: String,
+    fault: Fault,
+    /// The tool whose worker is hit (None: the supervisor).
+    tool: Option<String>,
+}
+
+#[derive(Default)]
+struct Outcome {
+    frames: usize,
+    expected: usize,
+    lost_or_duplicated: usize,
+    fallbacks: usize,
+    degraded: usize,
+    /// Frames from the fault until the tool's output (and the control output) was fresh again.
+    frames_to_fresh: Option<usize>,
+    /// Fault → the replacement worker(s) reported ready (diagnostics).
+    restart_ms: Option<f64>,
+    leaked_processes: usize,
+    shm_files_delta: i64,
+    note: String,
+}
+
+fn kernel_opts(o: &Opts, out: &Path, max_frames: usize) -> RunOpts {
+    let mut r = RunOpts::new(o.stack.clone(), Source::World { split: Split::Val, scenes: 0..usize::MAX });
+    r.mode = Mode::Kernel;
+    r.rate_hz = Some(RATE_HZ);
+    r.repeat = true;
+    r.max_frames = Some(max_frames);
+    r.out = Some(out.to_path_buf());
+    r.diagnostics_hz = 50.0;
+    r
+}
+
+/// Newest diagnostics snapshot (None before the first).
+fn snapshot(reader: &mut DiagnosticsReader) -> Option<Value> {
+    reader.latest().ok().flatten().filter(|v| v["pid"].as_u64() == Some(std::process::id() as u64))
+}
+
+fn tool_entry<'a>(snap: &'a Value, tool: &str) -> Option<&'a Value> {
+    snap["tools"].as_array()?.iter().find(|t| t["name"] == tool)
+}
+
+fn ppid(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    stat[stat.rfind(')')? + 2..].split(' ').nth(1)?.parse().ok()
+}
+
+/// Every live process (not a zombie) with its parent.
+fn processes() -> Vec<(u32, u32)> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else { continue };
+        let Some(i) = stat.rfind(')') else { continue };
+        let rest = &stat[i + 2..];
+        if rest.starts_with('Z') {
+            continue;
+        }
+        if let Some(pp) = rest.split(' ').nth(1).and_then(|s| s.parse().ok()) {
+            v.push((pid, pp));
+        }
+    }
+    v
+}
+
+/// Descendants of `root` (children, their children, …).
+fn descendants(root: u32) -> Vec<u32> {
+    let all = processes();
+    let mut out = Vec::new();
+    let mut frontier = vec![root];
+    while let Some(p) = frontier.pop() {
+        for &(c, pp) in &all {
+            if pp == p && !out.contains(&c) {
+                out.push(c);
+                frontier.push(c);
+            }
+        }
+    }
+    out
+}
+
+fn cmdline(pid: u32) -> String {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|b| String::from_utf8_lossy(&b).replace('\0', " "))
+        .unwrap_or_default()
+}
+
+/// Files in `/dev/shm` and the bytes they hold (allocated blocks).
+fn shm_usage() -> (usize, u64) {
+    use std::os::unix::fs::MetadataExt;
+    let mut files = 0;
+    let mut bytes = 0;
+    for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        if let Ok(m) = e.metadata() {
+            files += 1;
+            bytes += m.blocks() * 512;
+        }
+    }
+    (files, bytes)
+}
+
+fn read_frames(dir: &Path) -> anyhow::Result<(Vec<String>, Vec<csv::StringRecord>)> {
+    let mut rd = csv::Reader::from_path(dir.join("frames.csv")).context("frames.csv")?;
+    let header: Vec<String> = rd.headers()?.iter().map(String::from).collect();
+    let rows = rd.records().collect::<Result<Vec<_>, _>>()?;
+    Ok((header, rows))
+}
+
+fn run_thread(opts: RunOpts) -> std::thread::JoinHandle<Result<RunReport, String>> {
+    std::thread::spawn(move || run(&opts))
+}
+
+fn wait_snapshot(
+    reader: &mut DiagnosticsReader,
+    h: &std::thread::JoinHandle<Result<RunReport, String>>,
+    frames: u64,
+) -> anyhow::Result<Value> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = snapshot(reader)
+            && s["frames"].as_u64().unwrap_or(0) >= frames
+        {
+            return Ok(s);
+        }
+        if h.is_finished() {
+            return Err(anyhow!("the run ended before frame {frames}"));
+        }
+        if t0.elapsed() > Duration::from_secs(180) {
+            return Err(anyhow!("no frame {frames} after 180 s"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn fault_case(o: &Opts, stack_name: &str, case: &Case, dir: &Path) -> anyhow::Result<Outcome> {
+    let warm = 40usize;
+    let after = if o.quick { 60 } else { 120 };
+    let expected = warm + after;
+    let (shm_files0, _) = shm_usage();
+    let mut reader = DiagnosticsReader::open(stack_name).map_err(|e| anyhow!("{e}"))?;
+    let h = run_thread(kernel_opts(o, dir, expected));
+    let snap = wait_snapshot(&mut reader, &h, warm as u64)?;
+    let me = std::process::id();
+    let supervisor = descendants(me).into_iter().find(|&p| ppid(p) == Some(me) && cmdline(p).contains(" up "));
+    let (target, old_pids): (u32, Vec<u32>) = match &case.tool {
+        Some(t) => {
+            let pid =
+                tool_entry(&snap, t).and_then(|e| e["pid"].as_u64()).ok_or_else(|| anyhow!("no pid for {t}"))? as u32;
+            (pid, vec![pid])
+        }
+        None => {
+            let sup = supervisor.ok_or_else(|| anyhow!("no supervisor process found"))?;
+            let pids =
+                snap["tools"].as_array().into_iter().flatten().filter_map(|t| t["pid"].as_u64()).map(|p| p as u32);
+            (sup, pids.collect())
+        }
+    };
+    let fault_frame = snap["frames"].as_u64().unwrap_or(0) as usize;
+    let t_fault = Instant::now();
+    let sig = if case.fault == Fault::Stop { libc::SIGSTOP } else { libc::SIGKILL };
+    // SAFETY: signalling a process of the stack this benchmark started.
+    unsafe { libc::kill(target as i32, sig) };
+    // Restart: every hit worker replaced by a new process that reports ready.
+    let mut restart_ms = None;
+    while !h.is_finished() {
+        if let Some(s) = snapshot(&mut reader) {
+            let tools: Vec<&Value> = s["tools"].as_array().into_iter().flatten().collect();
+            let up = |e: &&&Value| e["state"] == "ready" || e["state"] == "busy";
+            let replaced = match &case.tool {
+                Some(t) => tools
+                    .iter()
+                    .filter(|e| e["name"] == t.as_str())
+                    .all(|e| e["pid"].as_u64().is_some_and(|p| p as u32 != target) && up(&e)),
+                None => {
+                    tools.iter().all(|e| e["pid"].as_u64().is_some_and(|p| !old_pids.contains(&(p as u32))) && up(&e))
+                }
+            };
+            if replaced {
+                restart_ms = Some(t_fault.elapsed().as_secs_f64() * 1e3);
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let report = h.join().map_err(|_| anyhow!("the run panicked"))?.map_err(|e| anyhow!("{}: {e}", case.label))?;
+    if case.fault == Fault::Stop {
+        // SAFETY: as above; the supervisor has normally killed the hung worker already.
+        unsafe { libc::kill(target as i32, libc::SIGCONT) };
+    }
+    // Leaks: nothing of the stack left running, /dev/shm back to where it was (this
+    // benchmark's own diagnostics reader closed first: its segments are not the stack's).
+    drop(reader);
+    let t0 = Instant::now();
+    let mut left = descendants(me);
+    while !left.is_empty() && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(50));
+        left = descendants(me);
+    }
+    let (shm_files1, _) = shm_usage();
+    let (header, rows) = read_frames(dir)?;
+    let col = |name: &str| header.iter().position(|h| h == name);
+    let control = col("control_from").ok_or_else(|| anyhow!("frames.csv has no control_from"))?;
+    let tool_col = case.tool.as_deref().and_then(col);
+    let ids: Vec<u64> = rows.iter().filter_map(|r| r[0].parse().ok()).collect();
+    let bad_steps = ids.windows(2).filter(|w| !(w[1] == w[0] + 1 || w[1] < w[0])).count();
+    let fresh = |r: &csv::StringRecord| -> bool {
+        r[control] != *"fallback"
+            && tool_col.is_none_or(|c| {
+                let v = &r[c];
+                (v == "R" || v == "D" || v == "U") && !v.contains('(')
+            })
+    };
+    // "Fresh again": the first frame after the fault from which the tool's output (inline: it
+    // ran; async: a refresh was dispatched or its held output reused inside its validity) and
+    // the control output are fresh, having first been degraded.
+    let from = fault_frame.min(rows.len());
+    let first_bad = rows[from..].iter().position(|r| !fresh(r)).map(|i| from + i);
+    let frames_to_fresh = match first_bad {
+        None => Some(0),
+        Some(b) => rows[b..].iter().position(fresh).map(|i| b + i - fault_frame),
+    };
+    let degraded = tool_col.map_or(0, |c| rows.iter().filter(|r| r[c].contains('(')).count());
+    Ok(Outcome {
+        frames: rows.len(),
+        expected,
+        lost_or_duplicated: expected.abs_diff(rows.len()) + bad_steps,
+        fallbacks: rows.iter().filter(|r| r[control] == *"fallback").count(),
+        degraded,
+        frames_to_fresh,
+        restart_ms,
+        leaked_processes: left.len(),
+        shm_files_delta: shm_files1 as i64 - shm_files0 as i64,
+        note: if report.supervisor_restarts > 0 {
+            format!("supervisor restarted {}×", report.supervisor_restarts)
+        } else {
+            String::new()
+        },
+    })
+}
+
+/// One second's sample of a process.
+#[derive(Clone, Copy, Default)]
+struct ProcSample {
+    rss_kib: u64,
+    fds: u64,
+    threads: u64,
+}
+
+fn proc_sample(pid: u32) -> Option<ProcSample> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let field = |name: &str| -> u64 {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).map(|d| d.count() as u64).unwrap_or(0);
+    Some(ProcSample { rss_kib: field("VmRSS:"), fds, threads: field("Threads:") })
+}
+
+struct SoakRow {
+    t_s: f64,
+    /// Per role (scheduler = this process, supervisor, workers summed).
+    roles: [ProcSample; 3],
+    workers: usize,
+    shm_bytes: u64,
+}
+
+const ROLES: [&str; 3] = ["scheduler", "supervisor", "workers (sum)"];
+
+fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
+    let frames = (o.soak_minutes * 60.0 * RATE_HZ).round() as usize;
+    let mut r = kernel_opts(o, dir, frames);
+    r.diagnostics_hz = 10.0;
+    let me = std::process::id();
+    let h = run_thread(r);
+    let t0 = Instant::now();
+    let mut rows: Vec<SoakRow> = Vec::new();
+    let mut next = t0;
+    let mut access: Option<String> = None;
+    while !h.is_finished() {
+        if access.is_none() && t0.elapsed() > Duration::from_secs(8) {
+            access = Some(access_check(me));
+        }
+        let mut roles = [ProcSample::default(); 3];
+        let mut workers = 0;
+        let add = |a: &mut ProcSample, b: ProcSample| {
+            a.rss_kib += b.rss_kib;
+            a.fds += b.fds;
+            a.threads += b.threads;
+        };
+        if let Some(s) = proc_sample(me) {
+            add(&mut roles[0], s);
+        }
+        for p in descendants(me) {
+            let role = if ppid(p) == Some(me) { 1 } else { 2 };
+            if let Some(s) = proc_sample(p) {
+                add(&mut roles[role], s);
+                workers += (role == 2) as usize;
+            }
+        }
+        rows.push(SoakRow { t_s: t0.elapsed().as_secs_f64(), roles, workers, shm_bytes: shm_usage().1 });
+        next += Duration::from_secs(1);
+        if let Some(w) = next.checked_duration_since(Instant::now()) {
+            std::thread::sleep(w);
+        }
+    }
+    let report = h.join().map_err(|_| anyhow!("the soak run panicked"))?.map_err(|e| anyhow!("soak: {e}"))?;
+    let access = access.unwrap_or_else(|| access_check(me));
+    let mut csv = String::from(
+        "t_s,scheduler_rss_kib,scheduler_fds,scheduler_threads,supervisor_rss_kib,supervisor_fds,supervisor_threads,workers_rss_kib,workers_fds,workers_threads,workers,shm_bytes\n",
+    );
+    for r in &rows {
+        let [a, b, c] = r.roles;
+        csv += &format!(
+            "{:.1},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.t_s,
+            a.rss_kib,
+            a.fds,
+            a.threads,
+            b.rss_kib,
+            b.fds,
+            b.threads,
+            c.rss_kib,
+            c.fds,
+            c.threads,
+            r.workers,
+            r.shm_bytes
+        );
+    }
+    std::fs::write(o.data.join("soak.csv"), csv)?;
+    // Flatness after warm-up (the first fifth, at least 30 s): the spread of each quantity
+    // relative to its median.
+    let warm_s = (rows.last().map_or(0.0, |r| r.t_s) * 0.2).max(30.0).min(rows.last().map_or(0.0, |r| r.t_s) * 0.5);
+    let after: Vec<&SoakRow> = rows.iter().filter(|r| r.t_s >= warm_s).collect();
+    let spread = |f: &dyn Fn(&SoakRow) -> f64| -> (f64, f64, f64) {
+        let mut v: Vec<f64> = after.iter().map(|r| f(r)).collect();
+        v.sort_by(f64::total_cmp);
+        if v.is_empty() {
+            return (0.0, 0.0, 0.0);
+        }
+        let med = v[v.len() / 2];
+        let (lo, hi) = (v[0], v[v.len() - 1]);
+        (med, lo, hi)
+    };
+    let mut md = format!(
+        "### Soak\n\n`run --kernel --rate {RATE_HZ} --repeat` for {:.1} min ({} frames, the world's val split looping, the stack's own policy with its background refreshes), every process sampled once a second ({} samples; warm-up = the first {warm_s:.0} s). Flat = every sample after warm-up within ±5 % of the median (a count that must not grow — descriptors, threads, workers — within ±5 % or ±1).\n\n| quantity | median after warm-up | min | max | flat |\n|---|---|---|---|---|\n",
+        o.soak_minutes,
+        report.summary.frames,
+        rows.len()
+    );
+    let mut all_flat = true;
+    let mut line = |name: &str, unit: &str, f: &dyn Fn(&SoakRow) -> f64, count: bool| {
+        let (med, lo, hi) = spread(f);
+        let tol = if count { (med * 0.05).max(1.0) } else { med * 0.05 };
+        let flat = hi - med <= tol && med - lo <= tol;
+        all_flat &= flat;
+        md += &format!("| {name} | {med:.1} {unit} | {lo:.1} | {hi:.1} | {} |\n", if flat { "yes" } else { "**no**" });
+    };
+    for (k, role) in ROLES.iter().enumerate() {
+        line(&format!("{role} RSS"), "MiB", &|r| r.roles[k].rss_kib as f64 / 1024.0, false);
+        line(&format!("{role} open fds"), "", &|r| r.roles[k].fds as f64, true);
+        line(&format!("{role} threads"), "", &|r| r.roles[k].threads as f64, true);
+    }
+    line("worker processes", "", &|r| r.workers as f64, true);
+    line("/dev/shm allocated", "MiB", &|r| r.shm_bytes as f64 / (1 << 20) as f64, false);
+    // Control path p99 per minute (per tenth of the run when shorter than 10 min).
+    let mut trd = csv::Reader::from_path(dir.join("timing.csv")).context("soak timing.csv")?;
+    let cp: Vec<f64> = trd.records().filter_map(|r| r.ok()?.get(1)?.parse().ok()).collect();
+    let chunk = ((60.0 * RATE_HZ) as usize).min((cp.len() / 10).max(1));
+    let mut p99s = Vec::new();
+    for (i, c) in cp.chunks(chunk).enumerate() {
+        if c.len() < chunk / 2 {
+            break;
+        }
+        let mut v = c.to_vec();
+        v.sort_by(f64::total_cmp);
+        let p99 = v[((v.len() as f64 * 0.99) as usize).min(v.len() - 1)];
+        p99s.push(((i * chunk) as f64 / RATE_HZ / 60.0, p99 / 1e3));
+    }
+    let first_p99 = p99s.iter().skip(1).map(|p| p.1).next().unwrap_or(0.0);
+    let last_p99 = p99s.last().map_or(0.0, |p| p.1);
+    md += &format!(
+        "\nControl path p99 per {:.1}-min slice: first after warm-up {:.2} ms, last {:.2} ms (ratio {:.2}); every slice in `soak_p99.svg`.\n\n{}\n\n",
+        chunk as f64 / RATE_HZ / 60.0,
+        first_p99,
+        last_p99,
+        if first_p99 > 0.0 { last_p99 / first_p99 } else { f64::NAN },
+        if all_flat { "Every quantity stayed flat." } else { "**Not every quantity stayed flat** (marked above)." }
+    );
+    let series = |f: &dyn Fn(&SoakRow, usize) -> f64| -> Vec<Series> {
+        (0..3)
+            .map(|k| Series { name: ROLES[k].into(), points: rows.iter().map(|r| (r.t_s / 60.0, f(r, k))).collect() })
+            .collect()
+    };
+    std::fs::write(
+        o.out.join("soak_rss.svg"),
+        linear("RSS per role", "minutes", "MiB", &series(&|r, k| r.roles[k].rss_kib as f64 / 1024.0)),
+    )?;
+    std::fs::write(
+        o.out.join("soak_fds.svg"),
+        linear("open file descriptors", "minutes", "fds", &series(&|r, k| r.roles[k].fds as f64)),
+    )?;
+    std::fs::write(
+        o.out.join("soak_threads.svg"),
+        linear("threads", "minutes", "threads", &series(&|r, k| r.roles[k].threads as f64)),
+    )?;
+    std::fs::write(
+        o.out.join("soak_shm.svg"),
+        linear(
+            "/dev/shm allocated",
+            "minutes",
+            "MiB",
+            &[Series {
+                name: "/dev/shm".into(),
+                points: rows.iter().map(|r| (r.t_s / 60.0, r.shm_bytes as f64 / (1 << 20) as f64)).collect(),
+            }],
+        ),
+    )?;
+    std::fs::write(
+        o.out.join("soak_p99.svg"),
+        linear("control path p99 per slice", "minutes", "ms", &[Series { name: "p99".into(), points: p99s }]),
+    )?;
+    md += "![RSS](soak_rss.svg)\n![fds](soak_fds.svg)\n![threads](soak_threads.svg)\n![shm](soak_shm.svg)\n![p99](soak_p99.svg)\n\n";
+    md += &access;
+    Ok(md)
+}
+
+/// Who may talk to the running stack: the modes of its iceoryx2 files, and read / write /
+/// signal attempts made as uid 65534 (`nobody`) beside the same attempts as this user.
+fn access_check(me: u32) -> String {
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    let mut md = String::from("### Who may talk to a stack\n\n");
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        md += "Not measured: running a process as another user needs root (`tests/tests/access.rs` skips likewise).\n";
+        return md;
+    }
+    let shm: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("iox2_")))
+        .collect();
+    let open: Vec<String> = shm
+        .iter()
+        .filter(|p| std::fs::metadata(p).is_ok_and(|m| m.permissions().mode() & 0o077 != 0))
+        .map(|p| p.file_name().unwrap_or_default().to_string_lossy().into_owned())
+        .collect();
+    let worker = descendants(me).into_iter().find(|&p| cmdline(p).contains(" worker ")).unwrap_or(0);
+    let mut script = String::new();
+    for f in shm.iter().filter(|p| !p.to_string_lossy().ends_with(".global_mgmt")) {
+        let f = f.display();
+        script += &format!("cat '{f}' >/dev/null 2>&1 && echo read\n( : >> '{f}' ) 2>/dev/null && echo write\n");
+    }
+    script += "ls /tmp/iceoryx2/services >/dev/null 2>&1 && echo list\n";
+    script += &format!("kill -0 {worker} 2>/dev/null && echo signal\nexit 0\n");
+    let count = |out: &str, what: &str| out.lines().filter(|l| *l == what).count();
+    let owner = std::process::Command::new("sh").arg("-c").arg(&script).output();
+    let nobody = std::process::Command::new("sh").arg("-c").arg(&script).uid(65534).gid(65534).output();
+    let (Ok(owner), Ok(nobody)) = (owner, nobody) else {
+        md += "Not measured: could not start `sh`.\n";
+        return md;
+    };
+    let (o, n) = (String::from_utf8_lossy(&owner.stdout), String::from_utf8_lossy(&nobody.stdout));
+    let files = shm.len().saturating_sub(shm.iter().filter(|p| p.to_string_lossy().ends_with(".global_mgmt")).count());
+    md += &format!(
+        "During the soak run: {} iceoryx2 files in `/dev/shm`; open to group or others: {}. The same attempts as the stack's user and as uid 65534 (`nobody`):\n\n| attempt | stack's user | nobody |\n|---|---|---|\n| read a segment | {} of {files} | {} of {files} |\n| write a segment | {} of {files} | {} of {files} |\n| list `/tmp/iceoryx2/services` | {} | {} |\n| signal a worker | {} | {} |\n\nAll of a stack's segments are owner-only (iceoryx2's default build); `{}` is iceoryx2's own global management segment (16 bytes, no stack data). The test that asserts it: `tests/tests/access.rs`.\n",
+        shm.len(),
+        if open.is_empty() {
+            "none".to_string()
+        } else {
+            open.iter().map(|f| format!("`{f}`")).collect::<Vec<_>>().join(", ")
+        },
+        count(&o, "read"),
+        count(&n, "read"),
+        count(&o, "write"),
+        count(&n, "write"),
+        if count(&o, "list") > 0 { "yes" } else { "no" },
+        if count(&n, "list") > 0 { "**yes**" } else { "no" },
+        if count(&o, "signal") > 0 { "yes" } else { "no" },
+        if count(&n, "signal") > 0 { "**yes**" } else { "no" },
+        "*.global_mgmt"
+    );
+    md
+}
+
+pub fn bench(o: &Opts) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&o.data)?;
+    let base = o.data.join("reliability");
+    std::fs::create_dir_all(&base)?;
+    let stack = drivingagent_schemas::load_stack(&o.stack, None).map_err(|d| anyhow!("{d}"))?;
+    let stack_name = stack.stack.value.name.clone();
+    let g = drivingagent_scheduler::Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?;
+    // The inline planner: the producer of the preferred control field; the async tool: the
+    // first asynchronous one; the reused tool: the one the run's policy reuses most, read from
+    // a short first run.
+    let planner = g.fields[g.control[0]]
+        .producer
+        .map(|t| g.tools[t].name.clone())
+        .ok_or_else(|| anyhow!("no control producer"))?;
+    let async_tool = g
+        .tools
+        .iter()
+        .find(|t| t.class == drivingagent_schemas::ExecutionClass::Async)
+        .map(|t| t.name.clone())
+        .ok_or_else(|| anyhow!("the stack has no asynchronous tool"))?;
+    let probe_dir = base.join("probe");
+    let mut r = kernel_opts(o, &probe_dir, 60);
+    r.diagnostics_hz = 0.0;
+    let probe = run(&r).map_err(|e| anyhow!("probe run: {e}"))?;
+    let reused = (0..g.tools.len())
+        .filter(|&t| g.tools[t].name != planner && g.tools[t].name != async_tool)
+        .max_by_key(|&t| probe.summary.reused[t])
+        .filter(|&t| probe.summary.reused[t] > 0)
+        .map(|t| g.tools[t].name.clone());
+    let mut cases = vec![
+        Case { label: format!("SIGKILL inline planner `{planner}`"), fault: Fault::Kill, tool: Some(planner.clone()) },
+        Case {
+            label: format!("SIGKILL async tool `{async_tool}`"),
+            fault: Fault::Kill,
+            tool: Some(async_tool.clone()),
+        },
+    ];
+    if let Some(t) = &reused {
+        cases.push(Case { label: format!("SIGKILL reused tool `{t}`"), fault: Fault::Kill, tool: Some(t.clone()) });
+    }
+    cases.push(Case {
+        label: format!("SIGSTOP inline planner `{planner}` (hang)"),
+        fault: Fault::Stop,
+        tool: Some(planner.clone()),
+    });
+    cases.push(Case {
+        label: format!("SIGSTOP async tool `{async_tool}` (hang)"),
+        fault: Fault::Stop,
+        tool: Some(async_tool.clone()),
+    });
+    if let Some(t) = &reused {
+        cases.push(Case {
+            label: format!("SIGSTOP reused tool `{t}` (hang)"),
+            fault: Fault::Stop,
+            tool: Some(t.clone()),
+        });
+    }
+    cases.push(Case { label: "SIGKILL the supervisor".into(), fault: Fault::KillSupervisor, tool: None });
+
+    let mut md = format!(
+        "## Reliability\n\n### Faults during a run\n\nKernel mode, `{}` with its own policy, paced at {RATE_HZ} Hz (`run --kernel --rate {RATE_HZ} --repeat`); after 40 frames one fault, then the run goes on to its frame count. *Frames* = logged / due (a frame lost or logged twice would show); *fallback* = frames whose control output was the held fallback (flagged `control_from = fallback`); *degraded* = frames where the hit tool's action was degraded (Refresh → Reuse → Skip, reason in `frames.csv`); *fresh after* = frames from the fault until the tool's output and the control output were fresh again (× {:.0} ms); *restart* = fault → the replacement worker reported ready (from the diagnostics service at 50 Hz); *leaks* = processes of the stack still alive after the run, and files in `/dev/shm` beyond those before it.{}\n\n| fault | frames | fallback | degraded | fresh after | restart (ms) | leaks (processes / shm files) | note |\n|---|---|---|---|---|---|---|---|\n",
+        o.stack.display(),
+        1000.0 / RATE_HZ,
+        if reused.is_none() {
+            " The policy reused no tool in the probe run, so there is no reused-tool row."
+        } else {
+            ""
+        }
+    );
+    let mut csv = String::from(
+        "fault,frames,expected,lost_or_duplicated,fallbacks,degraded,frames_to_fresh,restart_ms,leaked_processes,shm_files_delta\n",
+    );
+    let mut total_lost = 0;
+    for (i, c) in cases.iter().enumerate() {
+        eprintln!("reliability: {}", c.label);
+        let dir = base.join(format!("fault-{i}"));
+        let r = fault_case(o, &stack_name, c, &dir)?;
+        total_lost += r.lost_or_duplicated;
+        md += &format!(
+            "| {} | {} / {} | {} | {} | {} | {} | {} / {:+} | {} |\n",
+            c.label,
+            r.frames,
+            r.expected,
+            r.fallbacks,
+            r.degraded,
+            r.frames_to_fresh.map_or("never".into(), |f| format!("{f} frames")),
+            r.restart_ms.map_or("—".into(), |m| format!("{m:.0}")),
+            r.leaked_processes,
+            r.shm_files_delta,
+            r.note
+        );
+        csv += &format!(
+            "\"{}\",{},{},{},{},{},{},{},{},{}\n",
+            c.label,
+            r.frames,
+            r.expected,
+            r.lost_or_duplicated,
+            r.fallbacks,
+            r.degraded,
+            r.frames_to_fresh.map_or(String::new(), |f| f.to_string()),
+            r.restart_ms.map_or(String::new(), |m| format!("{m:.1}")),
+            r.leaked_processes,
+            r.shm_files_delta
+        );
+    }
+    std::fs::write(o.data.join("reliability_faults.csv"), csv)?;
+    md += &format!(
+        "\n{}\n\n",
+        if total_lost == 0 {
+            "Every frame of every run got a control output and was logged once.".to_string()
+        } else {
+            format!("**{total_lost} frame(s) lost or duplicated** across the runs (see `data/reliability_faults.csv`).")
+        }
+    );
+    if o.soak_minutes > 0.0 {
+        eprintln!("reliability: soak for {} min", o.soak_minutes);
+        md += &soak(o, &base.join("soak"))?;
+    }
+    std::fs::write(o.out.join("reliability.md"), md)?;
+    Ok(())
+}
