@@ -34,7 +34,13 @@ pub struct FrameLog {
     timing: csv::Writer<Box<dyn Write>>,
     /// One field, formatted (reused: no allocation per frame after the first).
     field: String,
+    /// Per file (frames.csv, timing.csv): why it stopped (a full disk, a removed folder), if
+    /// it did. A log that fails stops at that frame; the run and the other log go on.
+    pub stopped: [Option<String>; 2],
 }
+
+/// The files a [`FrameLog`] writes, in the order of [`FrameLog::stopped`].
+pub const LOG_FILES: [&str; 2] = ["frames.csv", "timing.csv"];
 
 /// Format one field into `buf` and write it (the `csv` crate quotes it if it must).
 fn put(w: &mut csv::Writer<Box<dyn Write>>, buf: &mut String, args: std::fmt::Arguments) -> csv::Result<()> {
@@ -73,10 +79,31 @@ impl FrameLog {
         ]);
         frames.write_record(&header)?;
         timing.write_record(["frame", "control_path_us", "overhead_us", "measured_ms", "measured_window_fps"])?;
-        Ok(FrameLog { frames, timing, field: String::with_capacity(512) })
+        Ok(FrameLog { frames, timing, field: String::with_capacity(512), stopped: [None, None] })
     }
 
-    pub fn write(&mut self, g: &Graph, r: &FrameRecord, metric: Option<&FrameMetric>) -> std::io::Result<()> {
+    /// Log one frame. A file that fails to take it stops (its reason in [`FrameLog::stopped`],
+    /// returned once as `Err` naming the file and the frame); the other goes on.
+    pub fn write(&mut self, g: &Graph, r: &FrameRecord, metric: Option<&FrameMetric>) -> Result<(), String> {
+        let mut first_error = None;
+        if self.stopped[0].is_none()
+            && let Err(e) = self.write_frames(g, r, metric)
+        {
+            let why = format!("{} stopped at frame {}: {e}", LOG_FILES[0], r.frame_id);
+            self.stopped[0] = Some(why.clone());
+            first_error = Some(why);
+        }
+        if self.stopped[1].is_none()
+            && let Err(e) = self.write_timing(r)
+        {
+            let why = format!("{} stopped at frame {}: {e}", LOG_FILES[1], r.frame_id);
+            self.stopped[1] = Some(why.clone());
+            first_error.get_or_insert(why);
+        }
+        first_error.map_or(Ok(()), Err)
+    }
+
+    fn write_frames(&mut self, g: &Graph, r: &FrameRecord, metric: Option<&FrameMetric>) -> csv::Result<()> {
         let (w, b) = (&mut self.frames, &mut self.field);
         put(w, b, format_args!("{}", r.frame_id))?;
         put(w, b, format_args!("{}", r.event_time_ns))?;
@@ -123,20 +150,33 @@ impl FrameLog {
             let _ = write!(b, "{v:.4}");
         }
         w.write_field(b.as_bytes())?;
-        w.write_record(None::<&[u8]>)?;
-        let t = &mut self.timing;
+        w.write_record(None::<&[u8]>)
+    }
+
+    fn write_timing(&mut self, r: &FrameRecord) -> csv::Result<()> {
+        let (t, b) = (&mut self.timing, &mut self.field);
         put(t, b, format_args!("{}", r.frame_id))?;
         put(t, b, format_args!("{:.2}", r.control_path_ns as f64 / 1e3))?;
         put(t, b, format_args!("{:.2}", r.overhead_ns as f64 / 1e3))?;
         put(t, b, format_args!("{:.4}", r.measured_ms))?;
         put(t, b, format_args!("{:.4}", r.measured_window_fps))?;
-        t.write_record(None::<&[u8]>)?;
-        Ok(())
+        t.write_record(None::<&[u8]>)
     }
 
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        self.frames.flush()?;
-        self.timing.flush()
+    /// Flush both files; a file that fails stops as in [`FrameLog::write`]. Returns the
+    /// reasons of the files that failed here.
+    pub fn flush(&mut self) -> Result<(), String> {
+        let mut errors = Vec::new();
+        for (k, w) in [&mut self.frames, &mut self.timing].into_iter().enumerate() {
+            if self.stopped[k].is_none()
+                && let Err(e) = w.flush()
+            {
+                let why = format!("{} stopped at its last flush: {e}", LOG_FILES[k]);
+                self.stopped[k] = Some(why.clone());
+                errors.push(why);
+            }
+        }
+        if errors.is_empty() { Ok(()) } else { Err(errors.join("; ")) }
     }
 }
 

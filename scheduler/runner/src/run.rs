@@ -166,6 +166,8 @@ pub struct RunReport {
     pub stopped: bool,
     /// Kernel mode: supervisors started again after one exited (see [`Workers::watch`]).
     pub supervisor_restarts: u32,
+    /// Logs that stopped before the end (which file, at which frame, why).
+    pub logs_stopped: Vec<String>,
 }
 
 /// The learned policy from its model file; whether it reads the FPS calculator's feedback is
@@ -247,8 +249,11 @@ impl Sinks {
         self.summary.add(rec, m);
         self.control_path_ns.push(rec.control_path_ns);
         self.overhead_ns.push(rec.overhead_ns);
-        if let Some(log) = &mut self.log {
-            log.write(g, rec, m).map_err(|e| e.to_string())?;
+        if let Some(log) = &mut self.log
+            && let Err(why) = log.write(g, rec, m)
+        {
+            // A full disk or a removed folder stops that log, not the control path.
+            eprintln!("warning: {why}; the run goes on (its summary will say so)");
         }
         if let Some(t) = &mut self.trace {
             t.frame(g, rec)?;
@@ -425,9 +430,13 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
             }
         },
     }
-    if let Some(log) = &mut sinks.log {
-        log.flush().map_err(|e| e.to_string())?;
+    if let Some(log) = &mut sinks.log
+        && let Err(why) = log.flush()
+    {
+        eprintln!("warning: {why}");
     }
+    let logs_stopped: Vec<String> =
+        sinks.log.as_ref().map(|l| l.stopped.iter().flatten().cloned().collect()).unwrap_or_default();
     if let Some(t) = sinks.trace.take() {
         t.finish()?;
     }
@@ -447,6 +456,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         closed,
         stopped: stop_requested(),
         supervisor_restarts: sinks.workers.as_ref().map_or(0, |w| w.restarts),
+        logs_stopped,
     };
     if let Some(dir) = &opts.out {
         if let Some(c) = &report.closed {
@@ -645,6 +655,11 @@ pub fn summary_md(r: &RunReport) -> String {
         md += &format!(
             "\n{} frame(s) produced a non-finite control output; it was not published (the held fallback was).\n",
             s.nonfinite_controls
+        );
+    }
+    for why in &r.logs_stopped {
+        md += &format!(
+            "\n**Incomplete log**: {why}; the run went on to the end (everything else here covers every frame).\n"
         );
     }
     if r.supervisor_restarts > 0 {
