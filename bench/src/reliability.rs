@@ -422,7 +422,7 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
         let p99 = v[((v.len() as f64 * 0.99) as usize).min(v.len() - 1)];
         p99s.push(((i * chunk) as f64 / RATE_HZ / 60.0, p99 / 1e3));
     }
-    let first_p99 = p99s.iter().skip(1).map(|p| p.1).next().unwrap_or(0.0);
+    let first_p99 = p99s.iter().find(|p| p.0 * 60.0 >= warm_s).or(p99s.last()).map_or(0.0, |p| p.1);
     let last_p99 = p99s.last().map_or(0.0, |p| p.1);
     md += &format!(
         "\nControl path p99 per {:.1}-min slice: first after warm-up {:.2} ms, last {:.2} ms (ratio {:.2}); every slice in `soak_p99.svg`.\n\n{}\n\n",

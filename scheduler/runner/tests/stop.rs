@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-/// Kernel-mode runs of one stack take turns: a second scheduler of a stack is refused (its
-/// client's lock), and these tests share one stack.
+/// The tests take turns: a second kernel-mode scheduler of a stack is refused (its client's
+/// lock), they share one stack, and one counts the files in `/dev/shm`.
 static KERNEL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn kernel_turn() -> std::sync::MutexGuard<'static, ()> {
@@ -114,6 +114,7 @@ fn assert_complete_logs(out: &Path) {
 
 #[test]
 fn sigint_flushes_the_logs_and_writes_the_summary() {
+    let _turn = kernel_turn();
     let out = tempfile::tempdir().unwrap();
     let mut child = start(&[], out.path());
     std::thread::sleep(Duration::from_millis(2500));
@@ -128,6 +129,7 @@ fn in_kernel_mode_sigterm_stops_the_stack_and_sigkill_leaves_nothing_running() {
     let _turn = kernel_turn();
     let needle = stack().display().to_string();
     for signal in [libc::SIGTERM, libc::SIGKILL] {
+        let shm_before = iceoryx_segments();
         let out = tempfile::tempdir().unwrap();
         let mut child = start(&["--kernel"], out.path());
         let _guard = KillOnDrop(child.id());
@@ -155,7 +157,39 @@ fn in_kernel_mode_sigterm_stops_the_stack_and_sigkill_leaves_nothing_running() {
             assert!(t0.elapsed() < Duration::from_secs(15), "still running after signal {signal}: {left:?}");
             std::thread::sleep(Duration::from_millis(100));
         }
+        if signal == libc::SIGKILL {
+            // The run's own node died with it, unreleased; the next `up` of the stack cleans
+            // dead nodes, and once it stops nothing of either is left in /dev/shm.
+            let mut up = Command::new(env!("CARGO_BIN_EXE_drivingagent"))
+                .arg("up")
+                .arg(stack())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap();
+            let _guard = KillOnDrop(up.id());
+            let t0 = Instant::now();
+            while processes_naming(&needle, up.id()).iter().filter(|&&p| p != std::process::id()).count() < 3 {
+                assert!(t0.elapsed() < Duration::from_secs(60), "`up` did not start its workers");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            std::thread::sleep(Duration::from_millis(500));
+            unsafe { libc::kill(up.id() as i32, libc::SIGTERM) };
+            assert!(wait_exit(&mut up, Duration::from_secs(20)).success());
+            let left: Vec<String> = iceoryx_segments().difference(&shm_before).cloned().collect();
+            assert!(left.is_empty(), "left in /dev/shm after SIGKILL and the next `up`: {left:?}");
+        }
     }
+}
+
+/// iceoryx2's files in /dev/shm (its global management segment aside: it outlives stacks).
+fn iceoryx_segments() -> std::collections::BTreeSet<String> {
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("iox2_") && !n.ends_with(".global_mgmt"))
+        .collect()
 }
 
 /// The parent process id of `pid` (from `/proc/<pid>/stat`).
