@@ -158,22 +158,25 @@ fn in_kernel_mode_sigterm_stops_the_stack_and_sigkill_leaves_nothing_running() {
             std::thread::sleep(Duration::from_millis(100));
         }
         if signal == libc::SIGKILL {
-            // The run's own node died with it, unreleased; the next `up` of the stack cleans
-            // dead nodes, and once it stops nothing of either is left in /dev/shm.
+            // The run's own node died with it, unreleased; the supervisor, stopping on its
+            // parent's death, cleans dead nodes (the run's among them), as the next `up` of
+            // the stack does at start: once that one stops, nothing of either is in /dev/shm.
+            let log = out.path().join("up.log");
             let mut up = Command::new(env!("CARGO_BIN_EXE_drivingagent"))
                 .arg("up")
                 .arg(stack())
-                .stdout(Stdio::null())
+                .stdout(std::fs::File::create(&log).unwrap())
                 .stderr(Stdio::null())
                 .spawn()
                 .unwrap();
             let _guard = KillOnDrop(up.id());
             let t0 = Instant::now();
-            while processes_naming(&needle, up.id()).iter().filter(|&&p| p != std::process::id()).count() < 3 {
-                assert!(t0.elapsed() < Duration::from_secs(60), "`up` did not start its workers");
+            // Its line "stack <name> up: N/N worker(s) ready" (a stop while starting is an error).
+            while !std::fs::read_to_string(&log).unwrap_or_default().contains("worker(s) ready") {
+                assert!(t0.elapsed() < Duration::from_secs(60), "`up` did not get ready");
+                assert!(up.try_wait().unwrap().is_none(), "`up` ended early");
                 std::thread::sleep(Duration::from_millis(100));
             }
-            std::thread::sleep(Duration::from_millis(500));
             unsafe { libc::kill(up.id() as i32, libc::SIGTERM) };
             assert!(wait_exit(&mut up, Duration::from_secs(20)).success());
             let left: Vec<String> = iceoryx_segments().difference(&shm_before).cloned().collect();
