@@ -155,7 +155,10 @@ fn check(kernel: bool) {
         for w in background {
             let at = frames
                 .iter()
-                .position(|f| f.frame() == w.args["landed_at_frame"].as_u64().unwrap() && f.ts >= w.end - EPS)
+                // Frame ids restart per scene: the landing frame is the first with that id that
+                // had not ended when the service did (the reply may come in during that frame,
+                // before its land_refreshes phase collects it).
+                .position(|f| f.frame() == w.args["landed_at_frame"].as_u64().unwrap() && f.end >= w.end - EPS)
                 .unwrap_or_else(|| panic!("no frame landed {w:?}"));
             let land = by_frame("phase", at)[0];
             assert!(w.end <= land.end + EPS, "{w:?} ended after it landed in {land:?}");
