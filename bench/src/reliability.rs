@@ -351,6 +351,13 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
     }
     let report = h.join().map_err(|_| anyhow!("the soak run panicked"))?.map_err(|e| anyhow!("soak: {e}"))?;
     let access = access.unwrap_or_else(|| access_check(me));
+    // The last samples can fall after the last frame, while the stack stops (the run thread
+    // has not returned yet but its workers are exiting): they measure the shutdown, not the
+    // steady state. Drop the trailing samples with fewer workers than the run had.
+    let most = rows.iter().map(|r| r.workers).max().unwrap_or(0);
+    while rows.last().is_some_and(|r| r.workers < most) {
+        rows.pop();
+    }
     let mut csv = String::from(
         "t_s,scheduler_rss_kib,scheduler_fds,scheduler_threads,supervisor_rss_kib,supervisor_fds,supervisor_threads,workers_rss_kib,workers_fds,workers_threads,workers,shm_bytes\n",
     );
