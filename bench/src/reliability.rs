@@ -82,11 +82,6 @@ fn tool_entry<'a>(snap: &'a Value, tool: &str) -> Option<&'a Value> {
     snap["tools"].as_array()?.iter().find(|t| t["name"] == tool)
 }
 
-fn ppid(pid: u32) -> Option<u32> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    stat[stat.rfind(')')? + 2..].split(' ').nth(1)?.parse().ok()
-}
-
 /// Every live process (not a zombie) with its parent.
 fn processes() -> Vec<(u32, u32)> {
     let mut v = Vec::new();
@@ -105,15 +100,16 @@ fn processes() -> Vec<(u32, u32)> {
     v
 }
 
-/// Descendants of `root` (children, their children, …).
-fn descendants(root: u32) -> Vec<u32> {
+/// Descendants of `root` (children, their children, …), each with its parent, from one
+/// reading of `/proc`.
+fn descendants(root: u32) -> Vec<(u32, u32)> {
     let all = processes();
-    let mut out = Vec::new();
+    let mut out: Vec<(u32, u32)> = Vec::new();
     let mut frontier = vec![root];
     while let Some(p) = frontier.pop() {
         for &(c, pp) in &all {
-            if pp == p && !out.contains(&c) {
-                out.push(c);
+            if pp == p && !out.iter().any(|&(o, _)| o == c) {
+                out.push((c, pp));
                 frontier.push(c);
             }
         }
@@ -183,7 +179,8 @@ fn fault_case(o: &Opts, stack_name: &str, case: &Case, dir: &Path) -> anyhow::Re
     let h = run_thread(kernel_opts(o, dir, expected));
     let snap = wait_snapshot(&mut reader, &h, warm as u64)?;
     let me = std::process::id();
-    let supervisor = descendants(me).into_iter().find(|&p| ppid(p) == Some(me) && cmdline(p).contains(" up "));
+    let supervisor =
+        descendants(me).into_iter().find(|&(p, pp)| pp == me && cmdline(p).contains(" up ")).map(|(p, _)| p);
     let (target, old_pids): (u32, Vec<u32>) = match &case.tool {
         Some(t) => {
             let pid =
@@ -336,8 +333,8 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
         if let Some(s) = proc_sample(me) {
             add(&mut roles[0], s);
         }
-        for p in descendants(me) {
-            let role = if ppid(p) == Some(me) { 1 } else { 2 };
+        for (p, pp) in descendants(me) {
+            let role = if pp == me { 1 } else { 2 };
             if let Some(s) = proc_sample(p) {
                 add(&mut roles[role], s);
                 workers += (role == 2) as usize;
@@ -500,7 +497,7 @@ fn access_check(me: u32) -> String {
         .filter(|p| std::fs::metadata(p).is_ok_and(|m| m.permissions().mode() & 0o077 != 0))
         .map(|p| p.file_name().unwrap_or_default().to_string_lossy().into_owned())
         .collect();
-    let worker = descendants(me).into_iter().find(|&p| cmdline(p).contains(" worker ")).unwrap_or(0);
+    let worker = descendants(me).into_iter().map(|(p, _)| p).find(|&p| cmdline(p).contains(" worker ")).unwrap_or(0);
     let mut script = String::new();
     for f in shm.iter().filter(|p| !p.to_string_lossy().ends_with(".global_mgmt")) {
         let f = f.display();
