@@ -71,7 +71,10 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
     client.wait_ready(Duration::from_secs(30))?;
     let node = ipc::node(&format!("{name}-frames"))?;
     let sizing = frames_sizing(stream_readers(&stack));
-    let mut frames = TensorPublisher::open(&node, &Names::new(&name).frames(), sizing, 4096)?;
+    // The frames grow from 8 B to the largest size measured: no growth limit below that.
+    let largest = SIZES.iter().max().copied().unwrap_or(0);
+    let mut frames =
+        TensorPublisher::open(&node, &Names::new(&name).frames(), sizing, 4096)?.with_limit(largest + (1 << 20));
     let mut rows = Vec::new();
     for bytes in SIZES {
         let n = (bytes / 4).max(2);

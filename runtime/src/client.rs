@@ -229,14 +229,15 @@ impl Client {
         let node = ipc::node(&format!("da-{}-client-{}", stack.stack.value.name, std::process::id())).map_err(terr)?;
         let sizing = stack_sizing(stack);
         let mut tools = Vec::new();
-        for p in &stack.profiles {
+        for (p, tool) in stack.profiles.iter().zip(&stack.stack.value.tools) {
             let prof = &p.value;
             let inputs = prof.model.as_ref().map(|m| m.inputs.clone()).unwrap_or_default();
             let initial: usize = inputs.iter().map(|t| t.shape.elements_with(1) as usize * t.dtype.size()).sum();
             tools.push(ToolHandle {
                 name: prof.name.clone(),
                 input_pub: TensorPublisher::open(&node, &names.input(&prof.name), input_sizing(sizing), initial + 4096)
-                    .map_err(terr)?,
+                    .map_err(terr)?
+                    .with_limit(tool.worker.sample_limit(initial + 4096)),
                 inputs,
                 out: TensorSubscriber::open(&node, &names.output(&prof.name), sizing).map_err(terr)?,
                 cmd: MsgPublisher::open(&node, &names.command(&prof.name), 16, 0).map_err(terr)?,

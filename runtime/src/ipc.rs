@@ -33,6 +33,11 @@ pub enum TransportError {
     Service { what: &'static str, name: String, message: String },
     #[error("no shared memory left for a {bytes}-byte sample on `{name}`: {message}")]
     Exhausted { name: String, bytes: usize, message: String },
+    #[error(
+        "a {bytes}-byte sample on `{name}` is over the service's limit of {limit} bytes (the tool's `worker.max_sample_mib`; unset: {growth} × its tensors at batch 1): not sent",
+        growth = drivingagent_schemas::SAMPLE_GROWTH
+    )]
+    TooLarge { name: String, bytes: usize, limit: usize },
     #[error("malformed sample on `{name}`: {source}")]
     Wire { name: String, source: WireError },
 }
@@ -174,6 +179,9 @@ pub struct TensorPublisher {
     name: String,
     publisher: Publisher<Svc, [u64], ()>,
     sequence: u64,
+    /// The largest sample (bytes) this publisher sends; a larger one is refused before any
+    /// shared memory is touched ([`TransportError::TooLarge`]).
+    limit_bytes: usize,
     /// A sample loaned ahead of need by [`TensorPublisher::prepare`], and the size of the
     /// last one sent (words).
     spare: Option<iceoryx2::sample_mut_uninit::SampleMutUninit<Svc, [MaybeUninit<u64>], ()>>,
@@ -209,6 +217,9 @@ impl SampleMeta {
 }
 
 impl TensorPublisher {
+    /// A publisher whose samples start at `initial_bytes` and may grow to
+    /// [`SAMPLE_GROWTH`](drivingagent_schemas::SAMPLE_GROWTH) times that
+    /// ([`with_limit`](Self::with_limit) sets another limit).
     pub fn open(node: &Node<Svc>, name: &str, sizing: Sizing, initial_bytes: usize) -> Result<Self, TransportError> {
         let service = open_pubsub(node, name, sizing)?;
         let publisher = service
@@ -218,7 +229,24 @@ impl TensorPublisher {
             .max_loaned_samples(2)
             .create()
             .map_err(|e| svc_err("publisher", name, e))?;
-        Ok(TensorPublisher { name: name.to_string(), publisher, sequence: 0, spare: None, last_words: 0 })
+        Ok(TensorPublisher {
+            name: name.to_string(),
+            publisher,
+            sequence: 0,
+            limit_bytes: initial_bytes.saturating_mul(drivingagent_schemas::SAMPLE_GROWTH),
+            spare: None,
+            last_words: 0,
+        })
+    }
+
+    /// Refuse samples over `bytes` (header and tensors) from now on.
+    pub fn with_limit(mut self, bytes: usize) -> Self {
+        self.limit_bytes = bytes;
+        self
+    }
+
+    pub fn limit(&self) -> usize {
+        self.limit_bytes
     }
 
     /// Loan the next sample now, sized like the last one sent, so that the next `publish`
@@ -251,6 +279,9 @@ impl TensorPublisher {
         let mut all = [drivingagent_schemas::wire::TensorDesc::zeroed(); drivingagent_schemas::wire::MAX_TENSORS];
         let total = drivingagent_schemas::wire::layout_into(tensors, &mut all);
         let descs = &all[..tensors.len()];
+        if total > self.limit_bytes {
+            return Err(TransportError::TooLarge { name: self.name.clone(), bytes: total, limit: self.limit_bytes });
+        }
         let words = total.div_ceil(8);
         // The spare serves if the outputs are the size of the last ones (a fixed-shape model).
         let spare = self.spare.take().filter(|s| s.payload().len() == words);
@@ -259,7 +290,7 @@ impl TensorPublisher {
             None => self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
                 name: self.name.clone(),
                 bytes: total,
-                message: format!("{e:?}"),
+                message: format!("{e:?}{}", shm_free_hint()),
             })?,
         };
         self.last_words = words;
@@ -306,6 +337,19 @@ impl TensorPublisher {
     pub fn name(&self) -> &str {
         &self.name
     }
+}
+
+/// What is left in `/dev/shm`, for an error that may come from it being full ("" if unknown).
+fn shm_free_hint() -> String {
+    let path = c"/dev/shm";
+    // SAFETY: statvfs writes one struct we own; the path is a valid C string.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
+        return String::new();
+    }
+    let free = st.f_bavail as u64 * st.f_frsize as u64;
+    let total = st.f_blocks as u64 * st.f_frsize as u64;
+    format!(" (/dev/shm has {} KiB free of {} KiB: growing this service's memory needs more)", free >> 10, total >> 10)
 }
 
 /// A received tensor sample, read in place. Holding it keeps it loaned from its publisher.
@@ -479,6 +523,8 @@ impl<T: Pod> MsgPublisher<T> {
 pub struct MsgSubscriber<T: Pod> {
     name: String,
     subscriber: Subscriber<Svc, [u64], ()>,
+    /// Messages of another size than `T` received so far (skipped: not ours to interpret).
+    malformed: std::cell::Cell<u64>,
     _t: std::marker::PhantomData<T>,
 }
 
@@ -487,7 +533,7 @@ impl<T: Pod> MsgSubscriber<T> {
         let service = open_msg_service(node, name, buffer, history)?;
         let subscriber =
             service.subscriber_builder().buffer_size(buffer).create().map_err(|e| svc_err("subscriber", name, e))?;
-        Ok(MsgSubscriber { name: name.to_string(), subscriber, _t: Default::default() })
+        Ok(MsgSubscriber { name: name.to_string(), subscriber, malformed: Default::default(), _t: Default::default() })
     }
 
     pub fn try_recv(&self) -> Result<Option<T>, TransportError> {
@@ -498,12 +544,18 @@ impl<T: Pod> MsgSubscriber<T> {
                     if bytes.len() == std::mem::size_of::<T>() {
                         return Ok(Some(bytemuck::pod_read_unaligned(bytes)));
                     }
-                    // A message of the wrong size is not ours to interpret; skip it.
+                    // A message of the wrong size is not ours to interpret: skip it, counted.
+                    self.malformed.set(self.malformed.get() + 1);
                 }
                 Ok(None) => return Ok(None),
                 Err(e) => return Err(svc_err("receive", &self.name, e)),
             }
         }
+    }
+
+    /// How many messages of another size than `T` arrived (and were skipped).
+    pub fn malformed(&self) -> u64 {
+        self.malformed.get()
     }
 }
 

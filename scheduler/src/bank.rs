@@ -87,6 +87,8 @@ pub struct ToolRecord {
     /// Calls that timed out, and calls lost with their worker process.
     pub timeouts: u64,
     pub worker_losses: u64,
+    /// Calls that found no shared memory for a sample (their first error is logged).
+    pub exhausted: u64,
     /// Set when the tool rejected what the stack sends it (or answered what the stack does not
     /// expect): a stack or plan error; the tool is not offered again in this run.
     pub disabled: Option<ExecError>,
@@ -116,6 +118,12 @@ impl ToolRecord {
             FailureCause::Rejected if self.disabled.is_none() => {
                 tracing::error!(tool, error = %e, "disabling tool `{tool}` for this run: {e}");
                 self.disabled = Some(e.clone());
+            }
+            FailureCause::Exhausted => {
+                if self.exhausted == 0 {
+                    tracing::warn!(tool, error = %e, "tool `{tool}`: {e} (further ones are counted, not logged)");
+                }
+                self.exhausted += 1;
             }
             FailureCause::Rejected | FailureCause::Other => {}
         }

@@ -89,7 +89,10 @@ pub enum FailureCause {
     /// The tool refused what the stack sends it, or answered what the stack does not expect
     /// (shapes, dtypes, a bad command): a stack or plan error, not retried.
     Rejected,
-    /// Anything else (a model error, memory exhausted, transport): this frame degrades.
+    /// A sample found no shared memory (a service at its growth limit, `/dev/shm` full, on
+    /// the scheduler's side or the worker's): this frame degrades; counted per tool.
+    Exhausted,
+    /// Anything else (a model error, transport): this frame degrades.
     Other,
 }
 
@@ -101,6 +104,10 @@ impl ExecError {
             ExecError::Call(CallError::ShapeRejected { .. } | CallError::BadCommand { .. })
             | ExecError::BadOutput { .. }
             | ExecError::OutputSize { .. } => FailureCause::Rejected,
+            ExecError::Call(
+                CallError::OutputExhausted { .. }
+                | CallError::Transport(TransportError::Exhausted { .. } | TransportError::TooLarge { .. }),
+            ) => FailureCause::Exhausted,
             _ => FailureCause::Other,
         }
     }
@@ -129,6 +136,8 @@ pub enum Degradation {
     /// Disabled: it rejected what the stack sends it (see the run's log).
     Rejected,
     CallFailed,
+    /// A call found no shared memory for a sample.
+    MemoryExhausted,
     TimedOut,
     WorkerGone,
     CacheInvalid,
@@ -145,6 +154,7 @@ impl Degradation {
             Degradation::Overdue => "timed-out call unanswered",
             Degradation::Rejected => "disabled: inputs rejected",
             Degradation::CallFailed => "call failed",
+            Degradation::MemoryExhausted => "shared memory exhausted",
             Degradation::TimedOut => "timed out",
             Degradation::WorkerGone => "worker gone",
             Degradation::CacheInvalid => "cache invalid",
@@ -158,6 +168,7 @@ impl Degradation {
             FailureCause::Timeout => Degradation::TimedOut,
             FailureCause::WorkerGone => Degradation::WorkerGone,
             FailureCause::Rejected => Degradation::Rejected,
+            FailureCause::Exhausted => Degradation::MemoryExhausted,
             FailureCause::Other => Degradation::CallFailed,
         }
     }

@@ -47,6 +47,28 @@ pub struct WorkerSettings {
     /// least 20 ms. A hung inline tool holds the control path for one deadline, once.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub deadline_ms: Option<f64>,
+    /// The largest sample (MiB) this tool's input and output services may grow to. A tensor
+    /// service sizes its shared memory for its first samples and grows it (doubling) when a
+    /// larger one is sent; the limit keeps a runaway producer (a symbol bound to a huge value,
+    /// a bug) from filling `/dev/shm`: a larger sample is refused with a typed error and
+    /// counted, and nothing is sent. Unset: [`SAMPLE_GROWTH`] × the tool's tensors with every
+    /// symbol dimension 1 (plus the header).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_sample_mib: Option<f64>,
+}
+
+/// How far a tensor service may grow beyond its tensors at batch 1 when the stack file sets no
+/// `worker.max_sample_mib`.
+pub const SAMPLE_GROWTH: usize = 16;
+
+impl WorkerSettings {
+    /// The largest sample (bytes) a service of this tool may carry, given its size at batch 1.
+    pub fn sample_limit(&self, batch1_bytes: usize) -> usize {
+        match self.max_sample_mib {
+            Some(mib) => (mib * (1u64 << 20) as f64) as usize,
+            None => batch1_bytes.saturating_mul(SAMPLE_GROWTH),
+        }
+    }
 }
 
 impl Default for WorkerSettings {
@@ -58,6 +80,7 @@ impl Default for WorkerSettings {
             spin_us: 50,
             heartbeat_ms: 200,
             deadline_ms: None,
+            max_sample_mib: None,
         }
     }
 }
@@ -118,6 +141,14 @@ impl Stack {
                 cx.error(
                     format!("tools[{i}].worker.deadline_ms"),
                     format!("deadline_ms must be a number > 0, got {d}"),
+                );
+            }
+            if let Some(m) = t.worker.max_sample_mib
+                && !(m.is_finite() && m > 0.0 && m <= 1048576.0)
+            {
+                cx.error(
+                    format!("tools[{i}].worker.max_sample_mib"),
+                    format!("max_sample_mib must be a number in (0, 1048576], got {m}"),
                 );
             }
         }

@@ -256,6 +256,19 @@ fn a_call_deadline_that_is_not_a_positive_number() {
 }
 
 #[test]
+fn a_sample_limit_that_is_not_a_positive_size() {
+    let demo = Demo::new();
+    demo.edit(
+        "stack.ron",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1))",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1, max_sample_mib: Some(-4.0)))",
+    );
+    let e = demo.stack_errors();
+    let d = find(&e, "max_sample_mib must be a number in (0, 1048576], got -4");
+    assert_eq!(d.field, "tools[1].worker.max_sample_mib");
+}
+
+#[test]
 fn a_control_output_no_inline_tool_produces() {
     let demo = Demo::new();
     demo.edit("stack.ron", "control_outputs: [\"trajectory\"]", "control_outputs: [\"trajectory\", \"traj\"]");

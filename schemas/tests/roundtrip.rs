@@ -247,11 +247,28 @@ fn plan() -> impl Strategy<Value = SchedulePlan> {
 }
 
 fn stack() -> impl Strategy<Value = Stack> {
-    let worker =
-        (any::<u16>(), vec(0usize..64, 0..3), any::<bool>(), any::<u32>(), any::<u32>(), proptest::option::of(num()))
-            .prop_map(|(intra_threads, cpu_pin, pad_to_latency_table, spin_us, heartbeat_ms, deadline_ms)| {
-                WorkerSettings { intra_threads, cpu_pin, pad_to_latency_table, spin_us, heartbeat_ms, deadline_ms }
-            });
+    let worker = (
+        any::<u16>(),
+        vec(0usize..64, 0..3),
+        any::<bool>(),
+        any::<u32>(),
+        any::<u32>(),
+        proptest::option::of(num()),
+        proptest::option::of(num()),
+    )
+        .prop_map(
+            |(intra_threads, cpu_pin, pad_to_latency_table, spin_us, heartbeat_ms, deadline_ms, max_sample_mib)| {
+                WorkerSettings {
+                    intra_threads,
+                    cpu_pin,
+                    pad_to_latency_table,
+                    spin_us,
+                    heartbeat_ms,
+                    deadline_ms,
+                    max_sample_mib,
+                }
+            },
+        );
     let tools = vec((text(), worker).prop_map(|(profile, worker)| StackTool { profile, worker }), 0..4);
     let sched = (num(), num(), ident(), vec(0usize..64, 0..3), num(), any::<u32>(), vec(ident(), 0..3)).prop_map(
         |(input_hz, fps_requirement, policy, cpu_pin, min_plan_interval_ms, max_background, control_outputs)| {

@@ -193,6 +193,7 @@ impl Diagnostics {
                     "degraded": summary.degraded[t],
                     "failures": r.failures,
                     "timeouts": r.timeouts,
+                    "exhausted": r.exhausted,
                     "in_flight": r.in_flight.is_some(),
                     "service_us": ring_json(&self.service_us[t]),
                     "last_error": r.last_error.as_ref().map(|e| e.to_string()),

@@ -168,6 +168,8 @@ pub struct RunReport {
     pub supervisor_restarts: u32,
     /// Logs that stopped before the end (which file, at which frame, why).
     pub logs_stopped: Vec<String>,
+    /// Per tool (graph order): calls that found no shared memory for a sample.
+    pub exhausted: Vec<u64>,
 }
 
 /// The learned policy from its model file; whether it reads the FPS calculator's feedback is
@@ -457,6 +459,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         stopped: stop_requested(),
         supervisor_restarts: sinks.workers.as_ref().map_or(0, |w| w.restarts),
         logs_stopped,
+        exhausted: sched.state.bank.long.tools.iter().map(|r| r.exhausted).collect(),
     };
     if let Some(dir) = &opts.out {
         if let Some(c) = &report.closed {
@@ -660,6 +663,20 @@ pub fn summary_md(r: &RunReport) -> String {
     for why in &r.logs_stopped {
         md += &format!(
             "\n**Incomplete log**: {why}; the run went on to the end (everything else here covers every frame).\n"
+        );
+    }
+    let exhausted: Vec<String> = r
+        .exhausted
+        .iter()
+        .enumerate()
+        .filter(|&(_, &n)| n > 0)
+        .map(|(t, n)| format!("`{}` {n}", g.tools[t].name))
+        .collect();
+    if !exhausted.is_empty() {
+        md += &format!(
+            "\nShared memory exhausted: {} call(s) found no memory for a sample (a service at its growth limit, or `/dev/shm` full; the first of each tool is named on stderr): {}. Those frames degraded; the run went on.\n",
+            r.exhausted.iter().sum::<u64>(),
+            exhausted.join(", ")
         );
     }
     if r.supervisor_restarts > 0 {

@@ -91,11 +91,22 @@ pub struct StackOpts {
     /// The latency-table value of every tool.
     pub latency_ms: f64,
     pub pad_to_latency_table: bool,
+    /// Every tool's `worker.max_sample_mib`. The fixture tools take a tensor of any length
+    /// (`[1, "N"]`), so the default (80 MiB) lets through the largest payload the transport
+    /// benchmark and the tests send (64 MiB); None: the stack file leaves it unset.
+    pub max_sample_mib: Option<f64>,
 }
 
 impl Default for StackOpts {
     fn default() -> Self {
-        StackOpts { spin_us: 50, cpu_pin: Vec::new(), heartbeat_ms: 200, latency_ms: 0.0, pad_to_latency_table: false }
+        StackOpts {
+            spin_us: 50,
+            cpu_pin: Vec::new(),
+            heartbeat_ms: 200,
+            latency_ms: 0.0,
+            pad_to_latency_table: false,
+            max_sample_mib: Some(80.0),
+        }
     }
 }
 
@@ -164,8 +175,13 @@ pub fn write_stack(dir: &Path, stack_name: &str, tools: &[ToolDef], opts: &Stack
         let _ = writeln!(lat, "    (tool: {:?}, latency_ms: {:?}),", t.name, opts.latency_ms); // writing to a String cannot fail
         let _ = writeln!(
             st,
-            "    (profile: \"{}.ron\", worker: (spin_us: {}, cpu_pin: {:?}, heartbeat_ms: {}, pad_to_latency_table: {})),",
-            t.name, opts.spin_us, opts.cpu_pin, opts.heartbeat_ms, opts.pad_to_latency_table
+            "    (profile: \"{}.ron\", worker: (spin_us: {}, cpu_pin: {:?}, heartbeat_ms: {}, pad_to_latency_table: {}{})),",
+            t.name,
+            opts.spin_us,
+            opts.cpu_pin,
+            opts.heartbeat_ms,
+            opts.pad_to_latency_table,
+            opts.max_sample_mib.map_or(String::new(), |m| format!(", max_sample_mib: Some({m:?})"))
         ); // writing to a String cannot fail
     }
     lat += "  ],\n)\n";
