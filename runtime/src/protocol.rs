@@ -28,6 +28,17 @@ pub enum CommandKind {
     Stop = 2,
 }
 
+impl CommandKind {
+    /// The kind a command's `kind` field names (None: no kind; the worker answers `BadCommand`).
+    pub fn from_code(c: u32) -> Option<CommandKind> {
+        match c {
+            1 => Some(CommandKind::Run),
+            2 => Some(CommandKind::Stop),
+            _ => None,
+        }
+    }
+}
+
 /// A tensor to read: sample `sequence` on `source`, tensor `tensor` within it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
@@ -162,7 +173,9 @@ pub struct Health {
     /// each one as it comes.
     pub sent_ns: u64,
     pub message_len: u32,
-    pub _pad: u32,
+    /// Messages on the worker's command service that were not a command (another size): they
+    /// cannot be answered, so they are counted here.
+    pub malformed: u32,
     pub message: [u8; MESSAGE_BYTES],
 }
 

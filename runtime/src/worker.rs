@@ -417,7 +417,8 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     }
 
     let initial: usize = spec.outputs.iter().map(|o| o.shape.elements_with(1) as usize * o.dtype.size()).sum();
-    let out = TensorPublisher::open(&node, &names.output(&spec.tool), spec.sizing, initial + 4096)?;
+    let out = TensorPublisher::open(&node, &names.output(&spec.tool), spec.sizing, initial + 4096)?
+        .with_limit(spec.settings.sample_limit(initial + 4096));
     let mut subs = Vec::new();
     for (source, name) in &spec.sources {
         let sizing = match *source {
@@ -464,6 +465,7 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
             }
             !queue.is_empty()
         });
+        health.malformed = cmd_sub.malformed().min(u32::MAX as u64) as u32;
         if last_beat.elapsed() >= beat {
             health.beats += 1;
             health.stamp();
@@ -471,12 +473,30 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
             last_beat = Instant::now();
         }
         while let Some(cmd) = queue.pop_front() {
-            if cmd.kind == CommandKind::Stop as u32 {
-                health.state = WorkerState::Stopped as u32;
-                announce(&mut health)?;
-                return Ok(());
-            }
             let started = Instant::now();
+            match CommandKind::from_code(cmd.kind) {
+                Some(CommandKind::Stop) => {
+                    health.state = WorkerState::Stopped as u32;
+                    announce(&mut health)?;
+                    return Ok(());
+                }
+                Some(CommandKind::Run) => {}
+                None => {
+                    let mut done = Completion::zeroed();
+                    done.request_id = cmd.request_id;
+                    done.status = Status::BadCommand as u32;
+                    done.set_message(&format!(
+                        "command kind {} is not a kind ({} run, {} stop): not run",
+                        cmd.kind,
+                        CommandKind::Run as u32,
+                        CommandKind::Stop as u32
+                    ));
+                    done.service_ns = started.elapsed().as_nanos() as u64;
+                    done_pub.send(&done)?;
+                    let _ = client_wake.notify();
+                    continue;
+                }
+            }
             let pad_to = spec
                 .settings
                 .pad_to_latency_table
