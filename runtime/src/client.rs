@@ -19,6 +19,9 @@ use crate::ipc::{self, HeldSample, MsgPublisher, MsgSubscriber, SampleMeta, Tens
 use crate::protocol::*;
 use crate::worker::{input_sizing, stack_sizing};
 
+/// How often the client looks for shared memory to commit ([`Client::commit_shared_memory`]).
+const COMMIT_EVERY: Duration = Duration::from_millis(250);
+
 /// Why a call did not produce outputs.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CallError {
@@ -218,6 +221,8 @@ pub struct Client {
     settings: ClientSettings,
     /// Running estimate of how late a timed wake-up returns (ns), for `wait`.
     wake_late_ns: u64,
+    /// When this process's shared memory was last committed ([`ipc::commit_shared_memory`]).
+    last_commit: Instant,
     pub stats: ClientStats,
 }
 
@@ -261,6 +266,7 @@ impl Client {
             next_request: 1,
             settings,
             wake_late_ns: 0,
+            last_commit: Instant::now() - COMMIT_EVERY,
             stats: ClientStats::default(),
         })
     }
@@ -324,7 +330,8 @@ impl Client {
         loop {
             let not_ready: Vec<usize> = (0..self.tools.len()).filter(|&i| !self.is_ready(i)).collect();
             if not_ready.is_empty() {
-                return Ok(());
+                self.last_commit = Instant::now() - COMMIT_EVERY;
+                return self.commit_shared_memory();
             }
             if t0.elapsed() > timeout {
                 let i = not_ready[0];
@@ -454,6 +461,20 @@ impl Client {
         let Some(t) = self.tools.get_mut(tool) else { return Err(CallError::UnknownTool(format!("#{tool}"))) };
         let seq = t.input_pub.publish(meta, &shapes[..tensors.len()], |k, dst| dst.copy_from_slice(tensors[k].2))?;
         Ok(seq)
+    }
+
+    /// Commit the shared memory mapped since the last look (at most every 250 ms; it reads
+    /// `/proc/self/maps`, ~0.1 ms, so it is not on the control path: `wait_ready` calls it,
+    /// a publisher that grows commits its new segment itself, and the workers commit every
+    /// segment they share with this client at each heartbeat). A `/dev/shm` too full for it
+    /// is an error here, instead of a SIGBUS at a later write; what was committed stays.
+    pub fn commit_shared_memory(&mut self) -> Result<(), CallError> {
+        if self.last_commit.elapsed() < COMMIT_EVERY {
+            return Ok(());
+        }
+        self.last_commit = Instant::now();
+        ipc::commit_shared_memory()?;
+        Ok(())
     }
 
     /// Collect completions, expire deadlines, notice dead workers. Never blocks.

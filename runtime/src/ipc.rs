@@ -186,6 +186,11 @@ pub struct TensorPublisher {
     /// last one sent (words).
     spare: Option<iceoryx2::sample_mut_uninit::SampleMutUninit<Svc, [MaybeUninit<u64>], ()>>,
     last_words: usize,
+    /// The largest sample loaned so far (words): a larger one makes iceoryx2 create a new
+    /// segment, which needs room in /dev/shm first (see `publish`).
+    grown_to: usize,
+    /// Samples in the publisher's pool (what iceoryx2 sizes a segment for).
+    pool: usize,
 }
 
 /// The header fields of a sample to publish.
@@ -226,7 +231,7 @@ impl TensorPublisher {
             .publisher_builder()
             .initial_max_slice_len(initial_bytes.div_ceil(8).max(HEADER_SIZE / 8 + 8))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .max_loaned_samples(2)
+            .max_loaned_samples(MAX_LOANS)
             .create()
             .map_err(|e| svc_err("publisher", name, e))?;
         Ok(TensorPublisher {
@@ -236,6 +241,8 @@ impl TensorPublisher {
             limit_bytes: initial_bytes.saturating_mul(drivingagent_schemas::SAMPLE_GROWTH),
             spare: None,
             last_words: 0,
+            grown_to: initial_bytes.div_ceil(8).max(HEADER_SIZE / 8 + 8),
+            pool: pool_samples(sizing.settings(), MAX_LOANS),
         })
     }
 
@@ -285,6 +292,28 @@ impl TensorPublisher {
         let words = total.div_ceil(8);
         // The spare serves if the outputs are the size of the last ones (a fixed-shape model).
         let spare = self.spare.take().filter(|s| s.payload().len() == words);
+        if spare.is_none() && words > self.grown_to {
+            // iceoryx2 grows the service by creating a larger segment, and writes into it as it
+            // does: a sparse tmpfs file, so on a full /dev/shm that write is a SIGBUS inside the
+            // loan, where no error can be returned. Check for room first (a conservative
+            // estimate: the whole pool at the next power of two), and refuse by name.
+            let need = (self.pool as u64) * (words * 8).next_power_of_two() as u64 + (64 << 10);
+            if let Some(free) = shm_free()
+                && free < need + need / 8
+            {
+                return Err(TransportError::Exhausted {
+                    name: self.name.clone(),
+                    bytes: total,
+                    message: format!(
+                        "growing the service to {}-byte samples needs about {} KiB of /dev/shm ({} samples in its pool){}",
+                        total,
+                        need >> 10,
+                        self.pool,
+                        shm_free_hint()
+                    ),
+                });
+            }
+        }
         let mut sample = match spare {
             Some(s) => s,
             None => self.publisher.loan_slice_uninit(words).map_err(|e| TransportError::Exhausted {
@@ -293,6 +322,17 @@ impl TensorPublisher {
                 message: format!("{e:?}{}", shm_free_hint()),
             })?,
         };
+        if words > self.grown_to {
+            // The loan grew the service into a new segment: a sparse file until written. Commit
+            // it now, so /dev/shm filling from here on is this error, not a SIGBUS later.
+            commit_shared_memory().map_err(|e| match e {
+                TransportError::Exhausted { message, .. } => {
+                    TransportError::Exhausted { name: self.name.clone(), bytes: total, message }
+                }
+                other => other,
+            })?;
+            self.grown_to = words;
+        }
         self.last_words = words;
         self.sequence += 1;
         let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
@@ -339,17 +379,97 @@ impl TensorPublisher {
     }
 }
 
-/// What is left in `/dev/shm`, for an error that may come from it being full ("" if unknown).
-fn shm_free_hint() -> String {
+/// Commits the shared memory this process maps, so that a `/dev/shm` that fills later cannot
+/// kill it. A tmpfs file is sparse: iceoryx2 zeroes (and so commits) each data segment when it
+/// creates it, but not its other segments (service state, the queues of each connection
+/// between two ports), whose pages are allocated on first write — and a write to a page the
+/// full tmpfs cannot allocate is a SIGBUS, not an error. `commit_new` reads `/proc/self/maps`
+/// and `fallocate`s every `/dev/shm` file mapped since its last call (connections appear when
+/// ports first meet, so the worker calls it each heartbeat — a connection's file is shared by
+/// both ports, so that commits the client's side too):
+/// the memory is then allocated up front, and a full `/dev/shm` is an error here, by name,
+/// instead of a crash later.
+#[derive(Default)]
+pub struct ShmCommit {
+    done: std::collections::HashSet<(u64, u64)>,
+    /// Bytes committed so far (the files' sizes).
+    pub bytes: u64,
+}
+
+impl ShmCommit {
+    /// Commit every shared-memory file mapped since the last call. Returns how many were new.
+    pub fn commit_new(&mut self) -> Result<usize, TransportError> {
+        use std::os::unix::fs::MetadataExt;
+        let maps = std::fs::read_to_string("/proc/self/maps").map_err(|e| svc_err("commit", "/proc/self/maps", e))?;
+        let mut new = 0;
+        for path in maps.lines().filter_map(|l| l.split_whitespace().nth(5)).filter(|p| p.starts_with("/dev/shm/")) {
+            let Ok(file) = std::fs::OpenOptions::new().read(true).write(true).open(path) else { continue };
+            let Ok(meta) = file.metadata() else { continue };
+            if !self.done.insert((meta.dev(), meta.ino())) {
+                continue;
+            }
+            let len = meta.len();
+            // SAFETY: fallocate on a descriptor we own; mode 0 allocates the range inside the
+            // file's size without changing its contents or size.
+            let rc = unsafe { libc::fallocate(std::os::fd::AsRawFd::as_raw_fd(&file), 0, 0, len as libc::off_t) };
+            if rc != 0 {
+                let e = std::io::Error::last_os_error();
+                self.done.remove(&(meta.dev(), meta.ino()));
+                return Err(TransportError::Exhausted {
+                    name: path.to_string(),
+                    bytes: len as usize,
+                    message: format!("cannot commit its memory: {e}{}", shm_free_hint()),
+                });
+            }
+            self.bytes += len;
+            new += 1;
+        }
+        Ok(new)
+    }
+}
+
+/// The process's one [`ShmCommit`]: commit what this process maps and has not committed yet.
+/// The worker calls it before it announces anything and at every heartbeat, the client when
+/// its workers are ready, and a publisher whenever a larger sample made it map a new segment.
+pub fn commit_shared_memory() -> Result<usize, TransportError> {
+    static COMMIT: std::sync::Mutex<Option<ShmCommit>> = std::sync::Mutex::new(None);
+    let mut guard = COMMIT.lock().unwrap_or_else(|p| p.into_inner());
+    guard.get_or_insert_with(ShmCommit::default).commit_new()
+}
+
+/// Loans a tensor publisher may hold at once (one being written, one spare).
+const MAX_LOANS: usize = 2;
+
+/// How many samples iceoryx2 puts in a publisher's pool: every subscriber's buffer and borrows,
+/// the history, and the publisher's own loans.
+pub fn pool_samples(st: ServiceSettings, max_loans: usize) -> usize {
+    st.max_subscribers * (st.subscriber_max_buffer_size + st.subscriber_max_borrowed_samples)
+        + st.history_size
+        + max_loans
+}
+
+/// (free, total) bytes of `/dev/shm`.
+fn shm_space() -> Option<(u64, u64)> {
     let path = c"/dev/shm";
     // SAFETY: statvfs writes one struct we own; the path is a valid C string.
     let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
     if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
-        return String::new();
+        return None;
     }
-    let free = st.f_bavail as u64 * st.f_frsize as u64;
-    let total = st.f_blocks as u64 * st.f_frsize as u64;
-    format!(" (/dev/shm has {} KiB free of {} KiB: growing this service's memory needs more)", free >> 10, total >> 10)
+    Some((st.f_bavail as u64 * st.f_frsize as u64, st.f_blocks as u64 * st.f_frsize as u64))
+}
+
+/// Free bytes in `/dev/shm` (None: cannot tell).
+pub fn shm_free() -> Option<u64> {
+    shm_space().map(|(free, _)| free)
+}
+
+/// What is left in `/dev/shm`, for an error that may come from it being full ("" if unknown).
+fn shm_free_hint() -> String {
+    match shm_space() {
+        Some((free, total)) => format!(" (/dev/shm has {} KiB free of {} KiB)", free >> 10, total >> 10),
+        None => String::new(),
+    }
 }
 
 /// A received tensor sample, read in place. Holding it keeps it loaned from its publisher.

@@ -23,6 +23,20 @@ pub fn up(stack_path: &Path, ready_timeout: u64, inspector: &dyn ModelInspector)
             return ExitCode::FAILURE;
         }
     };
+    // Room in /dev/shm for the stack's services, checked before anything is created: iceoryx2
+    // writes into each new segment, and on a full tmpfs that write kills the process (SIGBUS).
+    let need = crate::worker::shm_estimate(&stack);
+    if let Some(free) = crate::ipc::shm_free()
+        && free < need
+    {
+        eprintln!(
+            "error: stack `{}` needs about {} KiB of /dev/shm for its services and /dev/shm has {} KiB free; nothing was started (free some, or enlarge it: `mount -o remount,size=… /dev/shm`)",
+            stack.stack.value.name,
+            need >> 10,
+            free >> 10
+        );
+        return ExitCode::FAILURE;
+    }
     let exe = match std::env::current_exe() {
         Ok(e) => e,
         Err(e) => {

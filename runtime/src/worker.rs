@@ -71,6 +71,32 @@ pub fn frames_sizing(stream_readers: usize) -> Sizing {
     Sizing { max_subscribers: stream_readers + 2, hold: 8, buffer: 8, history: 0 }
 }
 
+/// About how much of `/dev/shm` a stack's services take once its workers and a client are up
+/// (bytes): each tool's input and output pools at their first size, the frames pool, and the
+/// small services (commands, completions, health, events, connections) at ~256 KiB a tool —
+/// all of it committed by [`ipc::commit_shared_memory`]. `up` checks for this much room before
+/// it starts anything (iceoryx2 writes into a new segment as it creates it, and on a full
+/// tmpfs that write is a SIGBUS, not an error). The reference stack: ~7 MiB measured for its
+/// workers.
+pub fn shm_estimate(stack: &LoadedStack) -> u64 {
+    let sizing = stack_sizing(stack);
+    let tensors =
+        |t: &[TensorSpec]| t.iter().map(|o| o.shape.elements_with(1) as usize * o.dtype.size()).sum::<usize>();
+    let sample = |bytes: usize| (bytes + 4096 + drivingagent_schemas::wire::HEADER_SIZE).next_power_of_two() as u64;
+    let mut total = 0u64;
+    let mut frame = 0usize;
+    for p in &stack.profiles {
+        let Some(m) = &p.value.model else { continue };
+        total += ipc::pool_samples(sizing.settings(), 2) as u64 * sample(tensors(&m.outputs));
+        total += ipc::pool_samples(input_sizing(sizing).settings(), 2) as u64 * sample(tensors(&m.inputs));
+        total += 256 << 10;
+        let stream = &stack.blueprint.value.stream_fields;
+        frame = frame
+            .max(m.inputs.iter().filter(|i| stream.contains(&i.field)).map(|i| tensors(std::slice::from_ref(i))).sum());
+    }
+    total + ipc::pool_samples(frames_sizing(stream_readers(stack)).settings(), 2) as u64 * sample(frame)
+}
+
 /// How many tools of a stack read at least one stream field (the frames service's readers).
 pub fn stream_readers(stack: &LoadedStack) -> usize {
     (0..stack.profiles.len()).filter(|&i| reads_stream(stack, i)).count()
@@ -387,6 +413,8 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         let _ = supervisor.notify();
         Ok(())
     };
+    // Commit the segments before the first write to them (see `ipc::ShmCommit`).
+    ipc::commit_shared_memory()?;
     let pid = std::process::id();
     let mut health = Health::new(pid, WorkerState::Starting);
     announce(&mut health)?;
@@ -448,6 +476,11 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         .collect();
     let mut serving =
         Serving { spec, model, out, subs, bindings: Vec::with_capacity(symbols), model_order, output_order };
+    // Every segment mapped so far, committed (see `ipc::ShmCommit`); connections made later
+    // are committed at the next heartbeat.
+    if let Err(e) = ipc::commit_shared_memory() {
+        return Err(start_failed(&mut health, e.to_string()));
+    }
     health.state = WorkerState::Ready as u32;
     health.load_ms = load_ms;
     announce(&mut health)?;
@@ -467,6 +500,10 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         });
         health.malformed = cmd_sub.malformed().min(u32::MAX as u64) as u32;
         if last_beat.elapsed() >= beat {
+            if let Err(e) = ipc::commit_shared_memory() {
+                tracing::warn!(tool = %spec.tool, "worker: {e}");
+                health.set_message(&e.to_string());
+            }
             health.beats += 1;
             health.stamp();
             health_pub.send(&health)?;
