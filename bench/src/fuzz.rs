@@ -2,9 +2,11 @@
 //! and `cargo fuzz` need an instrumented or nightly build this project does not ship) over a
 //! corpus of real inputs, for each parser that takes bytes from outside: every contract file kind
 //! (the loader `validate` uses), the wire header and tensor views of a sample (frames, outputs),
-//! nuScenes JSON tables (the loader, from a folder), the `llm` policy's model answers, and ONNX
-//! inspection / import of a corrupt model file. A panic is a failure: it is caught, counted, and
-//! its input saved under `data/fuzz/crashes/` to become a regression test.
+//! nuScenes JSON tables (the loader, from a folder), the `llm` policy's model answers, ONNX
+//! inspection / import of a corrupt model file, completion messages as a client reads them, and
+//! commands sent to a live worker process (each one waited for: exactly one reply, the same
+//! worker process throughout). A panic is a failure: it is caught, counted, and its input saved
+//! under `data/fuzz/crashes/` to become a regression test.
 //!
 //! Mutations: bit flips, interesting bytes (0, 0xff, 0x7f, 0x80, digits, quotes, brackets),
 //! byte runs deleted, duplicated or inserted, splices of two corpus inputs, and — for text —
@@ -16,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use bytemuck::Zeroable as _;
 
 pub struct Opts {
     pub out: PathBuf,
@@ -408,6 +411,24 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         res,
     ));
 
+    // 6. Completion messages to a client (any bytes in every field).
+    let corpus = completion_corpus();
+    rows.push((
+        "completion messages, as a client reads them",
+        format!("{} failure messages of each status", corpus.len()),
+        fuzz_target("completion", &corpus, &[], o.execs, o.seed, &crashes, |b| {
+            let mut c = drivingagent_runtime::protocol::Completion::zeroed();
+            let n = b.len().min(std::mem::size_of_val(&c));
+            bytemuck::bytes_of_mut(&mut c)[..n].copy_from_slice(&b[..n]);
+            let e = drivingagent_runtime::CallError::from_completion("fuzz", &c);
+            Err(e.to_string())
+        }),
+    ));
+
+    // 7. Commands to a live worker process.
+    let (res, live) = live_worker(o, &dir, &crashes)?;
+    rows.push(("commands to a live worker process (and wrong-size messages)", live, res));
+
     let mut md = format!(
         "### Hostile input, fuzzed\n\n`drivingagent-bench fuzz --execs {} --seed {}`: a seeded, structure-aware mutation loop over real inputs (no coverage guidance — AFL++/`cargo fuzz` need an instrumented or nightly build; *distinct errors* counts the error messages of different shape each target gave, a rough proxy for the paths reached). A panic is a failure; its input is kept in `data/fuzz/crashes/`.\n\n| target | corpus | executions | accepted | rejected with an error | distinct errors | panics | execs/s |\n|---|---|---|---|---|---|---|---|\n",
         o.execs, o.seed
@@ -432,7 +453,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         }
     }
     md += &format!(
-        "\n\n{}\n\n**Not fuzzed yet**: the command and completion messages to and from a live worker (fixed-size plain structs the worker checks field by field; no test sends it a malformed one yet), and the frames service end to end (the header and views above are what it parses; `python/tests` send bad frames, each rejected by name).\n",
+        "\n\n{}\n\nThe live worker target sends each mutated command (request ids kept unique; a mutation to kind 2, Stop, which a worker obeys by design, is sent as kind 3) to a real worker process of a one-tool stack and waits for its one reply: an output sample (*accepted*) or a failure message (*rejected*); a command with no reply, a second reply, or a worker replaced during the run would be a failure (counted as a panic). A completion is a failure by definition, so all of those are *rejected*: what is checked is that any bytes become a typed `CallError` with valid text. One command in ten is preceded by a message of the wrong size, which the worker cannot answer and counts (its health report's `malformed`, checked against the number sent). **Not fuzzed**: the design agent's model answers (the design agent has no LLM generator yet, so nothing parses them), and the frames service end to end (the header and views above are what it parses; `python/tests` send bad frames, each rejected by name).\n",
         if panics == 0 {
             "Zero panics.".to_string()
         } else {
@@ -446,6 +467,164 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         anyhow::bail!("{panics} panic(s) found; inputs in {}", crashes.display());
     }
     Ok(())
+}
+
+/// Failure messages as workers write them, one of each status, plus a success-status one.
+fn completion_corpus() -> Vec<Vec<u8>> {
+    use drivingagent_runtime::protocol::{Completion, Status};
+    let long = "é".repeat(200);
+    let texts = [
+        (Status::ShapeRejected, "input `x`: expected f32 [B, 16], given f32 [1, 15]: dimension 1 is 15, expected 16"),
+        (Status::InputMissing, "input `x`: sample 7 is not held (held: [8, 9], hold window 4)"),
+        (Status::ModelError, "output `y` is f32 [1, 3] but the profile says f32 [1, 4]"),
+        (Status::OutputExhausted, "no shared memory left for a 4096-byte sample on `da/s/t/out`"),
+        (Status::BadCommand, "command kind 0 is not a kind (1 run, 2 stop): not run"),
+        (Status::Ok, long.as_str()),
+    ];
+    texts
+        .iter()
+        .enumerate()
+        .map(|(i, (status, text))| {
+            let mut c = Completion::zeroed();
+            c.request_id = i as u64 + 1;
+            c.service_ns = 12_345;
+            c.status = *status as u32;
+            c.set_message(text);
+            bytemuck::bytes_of(&c).to_vec()
+        })
+        .collect()
+}
+
+/// Mutated commands to a real worker process (a one-tool Relu stack under a supervisor in
+/// this process), each waited for; returns the target's result and its corpus line.
+fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetResult, String)> {
+    use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
+    use drivingagent_runtime::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, TensorPublisher, TensorSubscriber};
+    use drivingagent_runtime::protocol::{Command, CommandKind, Completion, Health, Names, SOURCE_CLIENT, WorkerState};
+    use drivingagent_runtime::supervisor::Supervisor;
+    use drivingagent_runtime::worker::{input_sizing, stack_sizing};
+    use drivingagent_schemas::DType;
+    use std::time::Duration;
+
+    let sdir = dir.join("live");
+    let _ = std::fs::remove_dir_all(&sdir);
+    let name = format!("fuzz{}live", std::process::id());
+    let defs = [ToolDef { name: "relu".into(), kind: Kind::Relu, input_field: "x0".into(), output_field: "y0".into() }];
+    let path = write_stack(&sdir, &name, &defs, &StackOpts::default())?;
+    let stack = drivingagent_schemas::load_stack(&path, None).map_err(|d| anyhow::anyhow!("{d}"))?;
+    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
+    let sink = lines.clone();
+    let mut sup = Supervisor::new(
+        &stack,
+        &path,
+        crate::transport::drivingagent_exe()?,
+        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    sup.start(Duration::from_secs(60)).map_err(|e| anyhow::anyhow!("{e}\n{}", lines.borrow()))?;
+    let names = Names::new(&name);
+    let node = ipc::node(&format!("{name}-fuzzer"))?;
+    let health = MsgSubscriber::<Health>::open(&node, &names.health("relu"), 4, 1)?;
+    let ready = |health: &MsgSubscriber<Health>| -> anyhow::Result<Health> {
+        let t0 = Instant::now();
+        let mut last = None;
+        loop {
+            while let Some(h) = health.try_recv()? {
+                last = Some(h);
+            }
+            if let Some(h) = last
+                && h.state == WorkerState::Ready as u32
+            {
+                return Ok(h);
+            }
+            anyhow::ensure!(t0.elapsed() < Duration::from_secs(60), "the fuzzed worker is not ready");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    let first = ready(&health)?;
+    let mut input = TensorPublisher::open(&node, &names.input("relu"), input_sizing(stack_sizing(&stack)), 4096)?;
+    let mut out = TensorSubscriber::open(&node, &names.output("relu"), stack_sizing(&stack))?;
+    let cmd = MsgPublisher::<Command>::open(&node, &names.command("relu"), 16, 0)?;
+    let garbage = MsgPublisher::<[u64; 5]>::open(&node, &names.command("relu"), 16, 0)?;
+    let done = MsgSubscriber::<Completion>::open(&node, &names.completion("relu"), 16, 0)?;
+    let wake = ipc::notifier(&node, &names.worker_wake("relu"))?;
+    let x = [1.0f32, -2.0, 3.0, -4.0];
+    let mut seqs = Vec::new();
+    for _ in 0..3 {
+        seqs.push(input.publish(SampleMeta::request(0, 0, 0), &[(DType::F32, &[1, 4][..])], |_, d| {
+            d.copy_from_slice(bytemuck::cast_slice(&x))
+        })?);
+    }
+    let corpus: Vec<Vec<u8>> = seqs
+        .iter()
+        .map(|&seq| {
+            let mut c = Command::zeroed();
+            c.kind = CommandKind::Run as u32;
+            c.input_count = 1;
+            c.inputs[0].source = SOURCE_CLIENT;
+            c.inputs[0].sequence = seq;
+            bytemuck::bytes_of(&c).to_vec()
+        })
+        .collect();
+    let mut id = 0u64;
+    let mut rng = Rng(o.seed ^ 0x11ae);
+    let mut garbage_sent = 0u64;
+    let res = fuzz_target("live-worker", &corpus, &[], o.execs.max(1000), o.seed, crashes, |b| {
+        let mut c = Command::zeroed();
+        let n = b.len().min(std::mem::size_of::<Command>());
+        bytemuck::bytes_of_mut(&mut c)[..n].copy_from_slice(&b[..n]);
+        id += 1;
+        c.request_id = id;
+        if c.kind == CommandKind::Stop as u32 {
+            c.kind = 3;
+        }
+        if rng.below(10) == 0 {
+            let _ = garbage.send(&[rng.next(); 5]);
+            garbage_sent += 1;
+        }
+        cmd.send(&c).map_err(|e| e.to_string())?;
+        let _ = wake.notify();
+        let t0 = Instant::now();
+        loop {
+            let mut reply = None;
+            let _ = out.drain_with(|h| reply = Some(h.request_id));
+            if let Some(r) = reply {
+                assert_eq!(r, id, "an output for another command");
+                return Ok(());
+            }
+            if let Ok(Some(d)) = done.try_recv() {
+                assert_eq!(d.request_id, id, "a failure message for another command");
+                return Err(d.message().to_string());
+            }
+            assert!(t0.elapsed() < Duration::from_secs(5), "no reply to command {id}");
+            std::hint::spin_loop();
+        }
+    });
+    // The same worker process answered everything and counted every wrong-size message.
+    let t0 = Instant::now();
+    let last = loop {
+        let h = ready(&health)?;
+        if h.malformed as u64 == garbage_sent || t0.elapsed() > Duration::from_secs(5) {
+            break h;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    sup.shutdown();
+    anyhow::ensure!(last.pid == first.pid, "the fuzzed worker was replaced (pid {} -> {})", first.pid, last.pid);
+    anyhow::ensure!(
+        last.malformed as u64 == garbage_sent,
+        "the worker counted {} wrong-size messages, {garbage_sent} were sent",
+        last.malformed
+    );
+    let _ = std::fs::remove_dir_all(&sdir);
+    Ok((
+        res,
+        format!(
+            "{} valid commands; {garbage_sent} wrong-size messages sent, {} counted by the worker",
+            corpus.len(),
+            last.malformed
+        ),
+    ))
 }
 
 fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {

@@ -654,6 +654,14 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
     }
 }
 
+impl CallError {
+    /// The error a worker's failure message stands for (any bytes: an unknown status is a
+    /// `BadCommand`, the text is cut to its buffer and checked as UTF-8).
+    pub fn from_completion(tool: &str, done: &Completion) -> CallError {
+        failure(tool, done)
+    }
+}
+
 fn failure(tool: &str, done: &Completion) -> CallError {
     let tool = tool.to_string();
     let message = done.message().to_string();

@@ -213,6 +213,8 @@ type Outputs<'o> = SmallVec<[(DType, [u64; MAX_RANK], usize, &'o [u8]); MAX_TENS
 /// one frame in ~1000 when both were pinned to one core). The call's own deadline bounds it.
 const DELIVERY_GRACE: Duration = Duration::from_millis(20);
 const DELIVERY_SPIN: Duration = Duration::from_micros(100);
+/// How far past the newest held sample a named sequence may still be in delivery.
+const MAX_AHEAD: u64 = 16;
 
 struct Failure {
     status: Status,
@@ -237,10 +239,16 @@ impl Serving<'_> {
         // send puts it into its subscribers' queues one after another, and the client (first in
         // line) may have named it before it reached ours. Wait for it, briefly; a sample older
         // than the window has left it and is a typed InputMissing below.
+        // Only a sample that can be in flight is waited for: at most `MAX_AHEAD` past the newest
+        // held (a client names at most its in-flight calls ahead; the frames service buffers
+        // 8), so a forged command naming a far-future sequence costs no grace period.
         for r in cmd.inputs.iter().take(n.min(MAX_INPUTS)) {
             let Some((_, sub)) = self.subs.iter_mut().find(|(s, _)| *s == r.source) else { continue };
-            let in_flight =
-                |sub: &TensorSubscriber| sub.find(r.sequence).is_none() && sub.held_sequences().all(|s| s < r.sequence);
+            let in_flight = |sub: &TensorSubscriber| {
+                sub.find(r.sequence).is_none()
+                    && sub.held_sequences().all(|s| s < r.sequence)
+                    && sub.latest().is_none_or(|l| r.sequence - l.sequence() <= MAX_AHEAD)
+            };
             let t0 = Instant::now();
             while in_flight(sub) && t0.elapsed() < DELIVERY_GRACE {
                 if t0.elapsed() < DELIVERY_SPIN {
