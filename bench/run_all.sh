@@ -23,7 +23,7 @@ BENCHES=(
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies (full: ~10 min of training, cached after)|90|660"
   "design|the design agent on the reference stack: gaps with evidence, candidates, probe, gate, the admitted adapters against stack A (Table 2), the scheduler on each extended stack|60|420"
   "timeline|a traced kernel-mode run drawn as a timeline (scheduler phases, inline calls, worker services, a background refresh beside the control path); what the diagnostics service and a reader cost the control path|20|40"
-  "reliability|faults during a kernel-mode run (each worker role killed and hung, the supervisor killed: fallbacks, recovery, restart, leaks), a soak (memory, descriptors, threads, /dev/shm per second; 1 min quick, 10 min full) with an access check as another user, and the parsers fuzzed (10^4 quick, 10^6 full executions per target)|180|1000"
+  "reliability|faults during a kernel-mode run (each worker role killed and hung, the supervisor killed: fallbacks, recovery, restart, leaks), a soak (memory, descriptors, threads, /dev/shm per second; 1 min quick, 10 min full) with an access check as another user, and the parsers fuzzed (10^4 quick, 10^6 full executions per target; then coverage-guided in an instrumented build)|300|1300"
   "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, closed loop (Bench2Drive), the learned policy's ablation A-D, overhead, control path with a background refresh|200|2100"
 )
 
@@ -202,6 +202,17 @@ bench_reliability() {
   [[ $quick -eq 1 ]] && execs=10000
   "$bin/drivingagent-bench" fuzz --out "$report/data/fuzz-section" --data "$report/data" --execs "$execs" || return
   { echo; cat "$report/data/fuzz-section/fuzz.md"; } >>"$report/reliability.md"
+  # The same engine guided by coverage: an instrumented build of the light parsers
+  # (SanitizerCoverage on stable rustc), in its own target folder so the main build stays as is.
+  local host cov_target="$root/.cache/fuzzcov-target"
+  host=$(rustc -vV | sed -n 's/^host: //p')
+  echo "building fuzzcov (SanitizerCoverage) for $host into $cov_target"
+  RUSTFLAGS="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=3 -Cllvm-args=-sanitizer-coverage-trace-pc-guard" \
+    cargo build --release --locked --quiet -p drivingagent-fuzz --features sancov --bin fuzzcov \
+    --target "$host" --target-dir "$cov_target" || return
+  "$cov_target/$host/release/fuzzcov" --execs "$execs" --seed 1 --out "$report/data/fuzz-section/fuzzcov.md" \
+    --csv "$report/data/fuzzcov.csv" --data "$report/data" || return
+  { echo; cat "$report/data/fuzz-section/fuzzcov.md"; } >>"$report/reliability.md"
 }
 
 bench_idle() {

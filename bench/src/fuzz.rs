@@ -1,24 +1,22 @@
-//! Hostile input, fuzzed: a seeded, structure-aware mutation loop (no coverage guidance: AFL++
-//! and `cargo fuzz` need an instrumented or nightly build this project does not ship) over a
-//! corpus of real inputs, for each parser that takes bytes from outside: every contract file kind
+//! Hostile input, fuzzed: the seeded, structure-aware mutation loop of `drivingagent-fuzz`
+//! (here unguided; `fuzzcov` runs the contract, wire and nuScenes targets again guided by
+//! coverage, in an instrumented build) over a corpus of real inputs, for each parser that takes
+//! bytes from outside: every contract file kind
 //! (the loader `validate` uses), the wire header and tensor views of a sample (frames, outputs),
 //! nuScenes JSON tables (the loader, from a folder), the `llm` policy's model answers, ONNX
 //! inspection / import of a corrupt model file, completion messages as a client reads them, and
 //! commands sent to a live worker process (each one waited for: exactly one reply, the same
 //! worker process throughout). A panic is a failure: it is caught, counted, and its input saved
 //! under `data/fuzz/crashes/` to become a regression test.
-//!
-//! Mutations: bit flips, interesting bytes (0, 0xff, 0x7f, 0x80, digits, quotes, brackets),
-//! byte runs deleted, duplicated or inserted, splices of two corpus inputs, and — for text —
-//! tokens from a dictionary of the format's own words (field names, `Some(`, `None`, `NaN`,
-//! `1e309`, `-1`, `18446744073709551616`, deep nesting).
 
-use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Context;
 use bytemuck::Zeroable as _;
+use drivingagent_fuzz::{
+    Rng, TargetResult, contract_corpus, contract_dict, files_under, fuzz_nuscenes, fuzz_target, parse_contract,
+    parse_sample, sample_corpus,
+};
 
 pub struct Opts {
     pub out: PathBuf,
@@ -26,218 +24,6 @@ pub struct Opts {
     /// Executions per in-memory target (file-based targets run a hundredth of it).
     pub execs: u64,
     pub seed: u64,
-}
-
-/// xorshift64*: small, seeded, reproducible.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        let mut x = self.0;
-        x ^= x >> 12;
-        x ^= x << 25;
-        x ^= x >> 27;
-        self.0 = x;
-        x.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
-    }
-}
-
-const INTERESTING: &[u8] = b"\x00\xff\x7f\x80\x01-09.eE\"'()[]{},:;\\\n ";
-
-fn mutate(rng: &mut Rng, input: &[u8], corpus: &[Vec<u8>], dict: &[&[u8]], out: &mut Vec<u8>) {
-    out.clear();
-    out.extend_from_slice(input);
-    let rounds = 1 + rng.below(4);
-    for _ in 0..rounds {
-        let len = out.len();
-        match rng.below(if dict.is_empty() { 7 } else { 9 }) {
-            0 if len > 0 => {
-                let i = rng.below(len);
-                out[i] ^= 1 << rng.below(8);
-            }
-            1 if len > 0 => {
-                let i = rng.below(len);
-                out[i] = INTERESTING[rng.below(INTERESTING.len())];
-            }
-            2 if len > 1 => {
-                let a = rng.below(len);
-                let b = (a + 1 + rng.below(16.min(len - a))).min(len);
-                out.drain(a..b);
-            }
-            3 if len > 0 => {
-                let a = rng.below(len);
-                let b = (a + 1 + rng.below(32.min(len - a))).min(len);
-                let run: Vec<u8> = out[a..b].to_vec();
-                let at = rng.below(len + 1);
-                out.splice(at..at, run);
-            }
-            4 => {
-                let at = rng.below(len + 1);
-                let n = 1 + rng.below(8);
-                let bytes: Vec<u8> = (0..n).map(|_| rng.next() as u8).collect();
-                out.splice(at..at, bytes);
-            }
-            5 if !corpus.is_empty() => {
-                // Splice: our head, another input's tail.
-                let other = &corpus[rng.below(corpus.len())];
-                let cut = rng.below(len + 1);
-                let from = rng.below(other.len() + 1);
-                out.truncate(cut);
-                out.extend_from_slice(&other[from..]);
-            }
-            6 if len >= 8 => {
-                // An aligned 8-byte word set to an extreme (binary formats: lengths, offsets).
-                let i = rng.below(len / 8) * 8;
-                let v: u64 = [0, 1, u64::MAX, u32::MAX as u64, 1 << 63, rng.next()][rng.below(6)];
-                out[i..i + 8].copy_from_slice(&v.to_le_bytes());
-            }
-            7 | 8 => {
-                let tok = dict[rng.below(dict.len())];
-                let at = rng.below(len + 1);
-                if rng.below(2) == 0 && len > 0 {
-                    // Replace a token-sized run.
-                    let end = (at + tok.len()).min(len);
-                    out.splice(at..end, tok.iter().copied());
-                } else {
-                    out.splice(at..at, tok.iter().copied());
-                }
-            }
-            _ => {}
-        }
-    }
-    if out.len() > 1 << 20 {
-        out.truncate(1 << 20);
-    }
-}
-
-#[derive(Default)]
-struct TargetResult {
-    execs: u64,
-    ok: u64,
-    errors: u64,
-    panics: u64,
-    distinct_errors: usize,
-    secs: f64,
-    crash_files: Vec<PathBuf>,
-}
-
-/// Run `f` on mutations of the corpus `execs` times; `f` returns Ok / Err(message).
-fn fuzz_target(
-    name: &str,
-    corpus: &[Vec<u8>],
-    dict: &[&[u8]],
-    execs: u64,
-    seed: u64,
-    crashes: &Path,
-    mut f: impl FnMut(&[u8]) -> Result<(), String>,
-) -> TargetResult {
-    let mut rng = Rng(seed ^ 0x9e37_79b9_7f4a_7c15 ^ name.len() as u64);
-    let mut r = TargetResult::default();
-    let mut buf = Vec::new();
-    let mut errors = std::collections::HashSet::new();
-    let t0 = Instant::now();
-    for i in 0..execs {
-        let input = &corpus[rng.below(corpus.len())];
-        // Every 64th input is a corpus file as it is (the parser must still accept it).
-        if i % 64 == 0 {
-            buf.clear();
-            buf.extend_from_slice(input);
-        } else {
-            mutate(&mut rng, input, corpus, dict, &mut buf);
-        }
-        match catch_unwind(AssertUnwindSafe(|| f(&buf))) {
-            Ok(Ok(())) => r.ok += 1,
-            Ok(Err(e)) => {
-                r.errors += 1;
-                if errors.len() < 100_000 {
-                    // The message's shape (digits dropped), as a rough count of distinct paths.
-                    let shape: String = e.chars().filter(|c| !c.is_ascii_digit()).take(120).collect();
-                    errors.insert(shape);
-                }
-            }
-            Err(_) => {
-                r.panics += 1;
-                if r.crash_files.len() < 20 {
-                    let p = crashes.join(format!("{name}-{i}.bin"));
-                    let _ = std::fs::write(&p, &buf);
-                    r.crash_files.push(p);
-                }
-            }
-        }
-        r.execs += 1;
-    }
-    r.secs = t0.elapsed().as_secs_f64();
-    r.distinct_errors = errors.len();
-    r
-}
-
-fn files_under(dir: &Path, ext: &str, out: &mut Vec<PathBuf>) {
-    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-        let p = e.path();
-        if p.is_dir() {
-            files_under(&p, ext, out);
-        } else if p.extension().is_some_and(|x| x == ext) {
-            out.push(p);
-        }
-    }
-}
-
-/// A contract file's text through the loader `validate` uses: kind detection, then the
-/// typed parse (the stack file's own parse; its cross-file checks read the files it names).
-fn parse_contract(bytes: &[u8]) -> Result<(), String> {
-    use drivingagent_schemas::*;
-    let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
-    let p = Path::new("fuzz.ron");
-    let kind = detect_kind(p, text).map_err(|d| d.to_string())?;
-    let r = match kind {
-        FileKind::Stack => parse_str::<Stack>(p, text).map(drop),
-        FileKind::Profile => parse_str::<AgentToolProfile>(p, text).map(drop),
-        FileKind::Blueprint => parse_str::<Blueprint>(p, text).map(drop),
-        FileKind::LatencyTable => parse_str::<LatencyTable>(p, text).map(drop),
-        FileKind::Plan => parse_str::<SchedulePlan>(p, text).map(drop),
-        FileKind::DesignSpec => parse_str::<DesignSpec>(p, text).map(drop),
-    };
-    r.map_err(|d| d.to_string())
-}
-
-/// A sample as a worker or the scheduler reads it: the header, then every tensor it names.
-fn parse_sample(bytes: &[u8]) -> Result<(), String> {
-    use drivingagent_schemas::wire::WireHeader;
-    let h = WireHeader::read(bytes).map_err(|e| e.to_string())?;
-    for i in 0..h.tensor_count as usize + 1 {
-        // Past the count the descriptors are zeroed; reading them must still be safe.
-        if i < drivingagent_schemas::wire::MAX_TENSORS {
-            let _ = h.tensor(i, bytes.len()).map(|v| v.byte_offset + v.byte_len);
-        }
-    }
-    Ok(())
-}
-
-/// Real samples: headers written by the runtime's own layout for the reference shapes.
-fn sample_corpus() -> Vec<Vec<u8>> {
-    use drivingagent_schemas::DType;
-    use drivingagent_schemas::wire::{WireHeader, WireKind, layout};
-    let shapes: [&[(DType, &[u64])]; 4] = [
-        &[(DType::F32, &[1, 8, 64, 64]), (DType::F32, &[1, 1, 64, 64]), (DType::F32, &[1, 3])],
-        &[(DType::F32, &[1, 12])],
-        &[(DType::F32, &[1, 4, 8, 8]), (DType::I64, &[1])],
-        &[(DType::U8, &[300])],
-    ];
-    let mut v = Vec::new();
-    for (k, t) in shapes.iter().enumerate() {
-        let (descs, payload) = layout(t);
-        let mut h = WireHeader::new(if k == 1 { WireKind::Response } else { WireKind::Request }, 7, 42, 1_000_000);
-        h.set_tensors(&descs);
-        let head = bytemuck::bytes_of(&h).to_vec();
-        let mut s = head;
-        // Only the first 4 KiB of payload: the views are bounds-checked against the length.
-        s.resize(std::mem::size_of::<WireHeader>() + payload.min(4096), 0x3f);
-        v.push(s);
-    }
-    v
 }
 
 pub fn bench(o: &Opts) -> anyhow::Result<()> {
@@ -257,49 +43,13 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     let mut rows: Vec<(&str, String, TargetResult)> = Vec::new();
 
     // 1. Contract files.
-    let mut files = Vec::new();
-    files_under(Path::new("schemas/examples"), "ron", &mut files);
-    files_under(Path::new("tests/fixtures"), "ron", &mut files);
-    let corpus: Vec<Vec<u8>> = files.iter().filter_map(|f| std::fs::read(f).ok()).collect();
+    let corpus = contract_corpus();
     anyhow::ensure!(!corpus.is_empty(), "no contract files under schemas/examples (run from the repository root)");
-    let dict: Vec<&[u8]> = vec![
-        b"Some(",
-        b"None",
-        b"NaN",
-        b"inf",
-        b"-inf",
-        b"1e309",
-        b"-1",
-        b"18446744073709551616",
-        b"0x",
-        b"\"\"",
-        b"[]",
-        b"()",
-        b"((((((((((((((((((((",
-        b"[[[[[[[[[[[[[[[[",
-        b"name:",
-        b"shape:",
-        b"dtype:",
-        b"tool:",
-        b"latency_ms:",
-        b"inputs:",
-        b"outputs:",
-        b"Fixed(",
-        b"Symbolic(",
-        b"F32",
-        b"I64",
-        b"#![enable(implicit_some)]",
-        b"/*",
-        b"//",
-        b"r#\"",
-        b"'\\u{0}'",
-        b"\xc3\x28",
-        b"\xf0\x9f\x92\xa9",
-    ];
+    let dict = contract_dict();
     rows.push((
         "contract files (6 kinds, `validate`'s loader)",
         format!("{} files under schemas/examples", corpus.len()),
-        fuzz_target("contracts", &corpus, &dict, o.execs, o.seed, &crashes, parse_contract),
+        fuzz_target("contracts", &corpus, &dict, o.execs, o.seed, &crashes, None, parse_contract),
     ));
 
     // 2. Wire samples.
@@ -307,7 +57,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     rows.push((
         "wire header + tensor views of a sample",
         format!("{} samples laid out by the runtime", corpus.len()),
-        fuzz_target("wire", &corpus, &[], o.execs, o.seed, &crashes, parse_sample),
+        fuzz_target("wire", &corpus, &[], o.execs, o.seed, &crashes, None, parse_sample),
     ));
 
     // 3. The llm policy's answers.
@@ -345,7 +95,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     rows.push((
         "the `llm` policy's model answers",
         format!("{} answers (plain, fenced, extreme values)", corpus.len()),
-        fuzz_target("llm", &corpus, &dict, o.execs, o.seed, &crashes, |b| {
+        fuzz_target("llm", &corpus, &dict, o.execs, o.seed, &crashes, None, |b| {
             let text = String::from_utf8_lossy(b);
             drivingagent_scheduler::llm::parse_answer(&text, &tools, 1_000_000_000, 5.0).map(drop)
         }),
@@ -359,7 +109,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     rows.push((
         "ONNX inspection + import of a model file",
         format!("{} models under schemas/examples", corpus.len()),
-        fuzz_target("onnx", &corpus, &[], o.execs, o.seed, &crashes, |b| {
+        fuzz_target("onnx", &corpus, &[], o.execs, o.seed, &crashes, None, |b| {
             let sig = drivingagent_nn::inspect_bytes(b);
             let imp = drivingagent_nn::import_bytes(b, "fuzz.onnx").map(drop).map_err(|e| e.to_string());
             sig.map(drop).and(imp)
@@ -368,55 +118,16 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
 
     // 5. nuScenes JSON tables, through the loader (a folder per input: a hundredth of the
     // executions; each writes the mutated table and opens the dataset).
-    let nus = dir.join("nuscenes");
-    let _ = std::fs::remove_dir_all(&nus);
-    let specs = vec![drivingagent_world::scene::scene(drivingagent_world::scene::Split::Val, 0)];
-    let root = nus.join("seed");
-    let tables = drivingagent_world::nuscenes::write_dataset(&root, &specs).context("nuScenes fixture")?;
-    let names: Vec<String> = std::fs::read_dir(&tables)?
-        .flatten()
-        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    let corpus: Vec<Vec<u8>> = names.iter().map(|n| std::fs::read(tables.join(n)).unwrap_or_default()).collect();
-    let work = nus.join("work");
-    copy_dir(&root, &work)?;
-    let work_tables = drivingagent_world::nuscenes::table_folder(&work).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let dict: Vec<&[u8]> = vec![
-        b"\"token\"",
-        b"\"\"",
-        b"null",
-        b"[]",
-        b"{}",
-        b"NaN",
-        b"1e309",
-        b"-1",
-        b"\"prev\"",
-        b"\"next\"",
-        b"\"scene_token\"",
-    ];
-    let mut k = 0usize;
-    let res = fuzz_target("nuscenes", &corpus, &dict, (o.execs / 100).max(100), o.seed, &crashes, |b| {
-        // Which table this input came from is unknown after a splice: write it over one of them in turn.
-        let name = &names[k % names.len()];
-        k += 1;
-        let _ = std::fs::write(work_tables.join(name), b);
-        let r = drivingagent_world::nuscenes::NuScenesSource::open(&work).map(drop).map_err(|e| e.to_string());
-        let _ = std::fs::write(work_tables.join(name), &corpus[names.iter().position(|n| n == name).unwrap_or(0)]);
-        r
-    });
-    rows.push((
-        "nuScenes JSON tables, through the loader",
-        format!("{} tables of a written dataset", names.len()),
-        res,
-    ));
+    let (line, res) =
+        fuzz_nuscenes(&dir, (o.execs / 100).max(100), o.seed, &crashes, None).map_err(|e| anyhow::anyhow!(e))?;
+    rows.push(("nuScenes JSON tables, through the loader", line, res));
 
     // 6. Completion messages to a client (any bytes in every field).
     let corpus = completion_corpus();
     rows.push((
         "completion messages, as a client reads them",
         format!("{} failure messages of each status", corpus.len()),
-        fuzz_target("completion", &corpus, &[], o.execs, o.seed, &crashes, |b| {
+        fuzz_target("completion", &corpus, &[], o.execs, o.seed, &crashes, None, |b| {
             let mut c = drivingagent_runtime::protocol::Completion::zeroed();
             let n = b.len().min(std::mem::size_of_val(&c));
             bytemuck::bytes_of_mut(&mut c)[..n].copy_from_slice(&b[..n]);
@@ -430,7 +141,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     rows.push(("commands to a live worker process (and wrong-size messages)", live, res));
 
     let mut md = format!(
-        "### Hostile input, fuzzed\n\n`drivingagent-bench fuzz --execs {} --seed {}`: a seeded, structure-aware mutation loop over real inputs (no coverage guidance — AFL++/`cargo fuzz` need an instrumented or nightly build; *distinct errors* counts the error messages of different shape each target gave, a rough proxy for the paths reached). A panic is a failure; its input is kept in `data/fuzz/crashes/`.\n\n| target | corpus | executions | accepted | rejected with an error | distinct errors | panics | execs/s |\n|---|---|---|---|---|---|---|---|\n",
+        "### Hostile input, fuzzed\n\n`drivingagent-bench fuzz --execs {} --seed {}`: a seeded, structure-aware mutation loop over real inputs (bit flips, interesting bytes, runs deleted / duplicated / inserted, splices, extreme 8-byte words, tokens of each format's own words), unguided here; *distinct errors* counts the error messages of different shape each target gave. The coverage-guided run with the edges reached follows the table. A panic is a failure; its input is kept in `data/fuzz/crashes/`.\n\n| target | corpus | executions | accepted | rejected with an error | distinct errors | panics | execs/s |\n|---|---|---|---|---|---|---|---|\n",
         o.execs, o.seed
     );
     let mut csv = String::from("target,execs,ok,errors,distinct_errors,panics,secs\n");
@@ -462,7 +173,6 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     );
     std::fs::write(o.data.join("fuzz.csv"), csv)?;
     std::fs::write(o.out.join("fuzz.md"), md)?;
-    let _ = std::fs::remove_dir_all(&nus);
     if panics > 0 {
         anyhow::bail!("{panics} panic(s) found; inputs in {}", crashes.display());
     }
@@ -569,7 +279,7 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
     let mut id = 0u64;
     let mut rng = Rng(o.seed ^ 0x11ae);
     let mut garbage_sent = 0u64;
-    let res = fuzz_target("live-worker", &corpus, &[], o.execs.max(1000), o.seed, crashes, |b| {
+    let res = fuzz_target("live-worker", &corpus, &[], o.execs.max(1000), o.seed, crashes, None, |b| {
         let mut c = Command::zeroed();
         let n = b.len().min(std::mem::size_of::<Command>());
         bytemuck::bytes_of_mut(&mut c)[..n].copy_from_slice(&b[..n]);
@@ -579,7 +289,7 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
             c.kind = 3;
         }
         if rng.below(10) == 0 {
-            let _ = garbage.send(&[rng.next(); 5]);
+            let _ = garbage.send(&[rng.next_u64(); 5]);
             garbage_sent += 1;
         }
         cmd.send(&c).map_err(|e| e.to_string())?;
@@ -625,18 +335,4 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
             last.malformed
         ),
     ))
-}
-
-fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {
-    std::fs::create_dir_all(to)?;
-    for e in std::fs::read_dir(from)? {
-        let e = e?;
-        let p = e.path();
-        if p.is_dir() {
-            copy_dir(&p, &to.join(e.file_name()))?;
-        } else {
-            std::fs::copy(&p, to.join(e.file_name()))?;
-        }
-    }
-    Ok(())
 }
