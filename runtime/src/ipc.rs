@@ -389,43 +389,79 @@ impl TensorPublisher {
 /// both ports, so that commits the client's side too):
 /// the memory is then allocated up front, and a full `/dev/shm` is an error here, by name,
 /// instead of a crash later.
-#[derive(Default)]
 pub struct ShmCommit {
+    /// (device, inode) of every file committed, as `/proc/self/maps` names them.
     done: std::collections::HashSet<(u64, u64)>,
+    /// `/proc/self/maps`, read into the same buffer each time (no allocation once it is big
+    /// enough and nothing is new: the worker's zero-allocation serving loop calls this).
+    buf: Vec<u8>,
     /// Bytes committed so far (the files' sizes).
     pub bytes: u64,
+}
+
+impl Default for ShmCommit {
+    fn default() -> Self {
+        ShmCommit { done: std::collections::HashSet::with_capacity(1024), buf: Vec::with_capacity(64 << 10), bytes: 0 }
+    }
 }
 
 impl ShmCommit {
     /// Commit every shared-memory file mapped since the last call. Returns how many were new.
     pub fn commit_new(&mut self) -> Result<usize, TransportError> {
-        use std::os::unix::fs::MetadataExt;
-        let maps = std::fs::read_to_string("/proc/self/maps").map_err(|e| svc_err("commit", "/proc/self/maps", e))?;
+        use std::io::Read;
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        let read = std::fs::File::open("/proc/self/maps").and_then(|mut f| f.read_to_end(&mut buf));
+        let result = match read {
+            Ok(_) => self.commit_listed(&buf),
+            Err(e) => Err(svc_err("commit", "/proc/self/maps", e)),
+        };
+        self.buf = buf;
+        result
+    }
+
+    fn commit_listed(&mut self, maps: &[u8]) -> Result<usize, TransportError> {
         let mut new = 0;
-        for path in maps.lines().filter_map(|l| l.split_whitespace().nth(5)).filter(|p| p.starts_with("/dev/shm/")) {
-            let Ok(file) = std::fs::OpenOptions::new().read(true).write(true).open(path) else { continue };
-            let Ok(meta) = file.metadata() else { continue };
-            if !self.done.insert((meta.dev(), meta.ino())) {
+        for line in maps.split(|&b| b == b'\n') {
+            // address perms offset dev inode path
+            let mut fields = line.split(|&b| b == b' ').filter(|f| !f.is_empty());
+            let (Some(dev), Some(inode), Some(path)) = (fields.nth(3), fields.next(), fields.next()) else { continue };
+            if !path.starts_with(b"/dev/shm/") {
                 continue;
             }
-            let len = meta.len();
+            let key = (parse_dev(dev), parse_dec(inode));
+            if self.done.contains(&key) {
+                continue;
+            }
+            let Ok(path) = std::str::from_utf8(path) else { continue };
+            let Ok(file) = std::fs::OpenOptions::new().read(true).write(true).open(path) else { continue };
+            let len = file.metadata().map(|m| m.len()).unwrap_or(0);
             // SAFETY: fallocate on a descriptor we own; mode 0 allocates the range inside the
             // file's size without changing its contents or size.
             let rc = unsafe { libc::fallocate(std::os::fd::AsRawFd::as_raw_fd(&file), 0, 0, len as libc::off_t) };
             if rc != 0 {
                 let e = std::io::Error::last_os_error();
-                self.done.remove(&(meta.dev(), meta.ino()));
                 return Err(TransportError::Exhausted {
                     name: path.to_string(),
                     bytes: len as usize,
                     message: format!("cannot commit its memory: {e}{}", shm_free_hint()),
                 });
             }
+            self.done.insert(key);
             self.bytes += len;
             new += 1;
         }
         Ok(new)
     }
+}
+
+/// `/proc/<pid>/maps`'s device field, `major:minor` in hex, as one number.
+fn parse_dev(f: &[u8]) -> u64 {
+    f.iter().filter(|&&b| b != b':').fold(0u64, |v, &b| (v << 4) | (b as char).to_digit(16).unwrap_or(0) as u64)
+}
+
+fn parse_dec(f: &[u8]) -> u64 {
+    f.iter().fold(0u64, |v, &b| v.wrapping_mul(10).wrapping_add(b.wrapping_sub(b'0') as u64))
 }
 
 /// The process's one [`ShmCommit`]: commit what this process maps and has not committed yet.

@@ -88,6 +88,12 @@ fn a_call_through_a_worker_allocates_nothing_in_the_worker_after_warm_up() {
     for i in 0..200 {
         call(i);
     }
+    // Warm-up includes the worker's next heartbeats (200 ms), where it commits the shared
+    // memory of the connections the client's first calls made (opening those files allocates).
+    std::thread::sleep(Duration::from_millis(600));
+    for i in 0..10 {
+        call(i);
+    }
     let (before, iceoryx_before) = (ALLOCATIONS.load(Ordering::Relaxed), ICEORYX.load(Ordering::Relaxed));
     TRACE.store(true, Ordering::Relaxed);
     let calls = 500;

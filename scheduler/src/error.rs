@@ -214,3 +214,32 @@ impl std::fmt::Display for PlanError {
 }
 
 impl std::error::Error for PlanError {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bank::ToolRecord;
+
+    #[test]
+    fn shared_memory_exhaustion_degrades_the_frame_and_is_counted_not_disabling() {
+        let too_large = ExecError::Call(CallError::Transport(TransportError::TooLarge {
+            name: "da/s/t/in".into(),
+            bytes: 1 << 20,
+            limit: 1 << 16,
+        }));
+        let exhausted = ExecError::Call(CallError::OutputExhausted { tool: "t".into(), message: "full".into() });
+        let full = ExecError::Call(CallError::Transport(TransportError::Exhausted {
+            name: "da/s/t/in".into(),
+            bytes: 4096,
+            message: "/dev/shm has 0 KiB free".into(),
+        }));
+        let mut r = ToolRecord::default();
+        for e in [&too_large, &exhausted, &full] {
+            assert_eq!(e.cause(), FailureCause::Exhausted, "{e}");
+            assert_eq!(Degradation::of_failure(r.record_failure("t", e)), Degradation::MemoryExhausted);
+        }
+        assert_eq!((r.exhausted, r.failures, r.timeouts, r.worker_losses), (3, 3, 0, 0));
+        assert!(r.disabled.is_none(), "an exhausted call does not disable the tool");
+        assert_eq!(Degradation::MemoryExhausted.as_str(), "shared memory exhausted");
+    }
+}

@@ -30,9 +30,11 @@ const GRAPH: &[(&str, &[&str])] = &[
         ],
     ),
     ("drivingagent-tests", &["drivingagent-nn", "drivingagent-schemas"]),
+    ("drivingagent-fuzz", &["drivingagent-world", "drivingagent-schemas"]),
     (
         "drivingagent-bench",
         &[
+            "drivingagent-fuzz",
             "drivingagent-runner",
             "drivingagent-designer",
             "drivingagent-learn",
