@@ -3,7 +3,8 @@
 //! coverage, in an instrumented build) over a corpus of real inputs, for each parser that takes
 //! bytes from outside: every contract file kind
 //! (the loader `validate` uses), the wire header and tensor views of a sample (frames, outputs),
-//! nuScenes JSON tables (the loader, from a folder), the `llm` policy's model answers, ONNX
+//! nuScenes JSON tables (the loader, from a folder), the `llm` policy's and the design agent's
+//! model answers, ONNX
 //! inspection / import of a corrupt model file, completion messages as a client reads them, and
 //! commands sent to a live worker process (each one waited for: exactly one reply, the same
 //! worker process throughout). A panic is a failure: it is caught, counted, and its input saved
@@ -101,6 +102,41 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         }),
     ));
 
+    // 3b. The design agent's model answers (the LLM generator's parser).
+    let corpus: Vec<Vec<u8>> = [
+        r#"{"candidates":[{"family":"sgate","size":64,"rationale":"gate on the hazard"},{"family":"film","size":32,"rationale":"scale"}]}"#,
+        "Two options:\n```json\n{\"candidates\": [{\"family\": \"Bottleneck\", \"size\": 8, \"rationale\": \"concepts\"}]}\n```",
+        r#"{"candidates":[{"family":"gate","size":18446744073709551615,"rationale":""},{"family":"transformer","size":8}]}"#,
+    ]
+    .iter()
+    .map(|s| s.as_bytes().to_vec())
+    .collect();
+    let dict: Vec<&[u8]> = vec![
+        b"\"candidates\"",
+        b"\"family\"",
+        b"\"size\"",
+        b"\"rationale\"",
+        b"\"sgate\"",
+        b"\"gate\"",
+        b"\"film\"",
+        b"\"bottleneck\"",
+        b"null",
+        b"-1",
+        b"1e999",
+        b"{",
+        b"}",
+        b"[",
+        b"]",
+        b"```",
+    ];
+    rows.push((
+        "the design agent's model answers (LLM generator)",
+        format!("{} answers (plain, fenced, out of range)", corpus.len()),
+        fuzz_target("design-llm", &corpus, &dict, o.execs, o.seed, &crashes, None, |b| {
+            drivingagent_designer::llm::parse_answer(&String::from_utf8_lossy(b)).map(drop)
+        }),
+    ));
+
     // 4. ONNX inspection and import of a corrupt model.
     let mut models = Vec::new();
     files_under(Path::new("schemas/examples"), "onnx", &mut models);
@@ -164,7 +200,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         }
     }
     md += &format!(
-        "\n\n{}\n\nThe live worker target sends each mutated command (request ids kept unique; a mutation to kind 2, Stop, which a worker obeys by design, is sent as kind 3) to a real worker process of a one-tool stack and waits for its one reply: an output sample (*accepted*) or a failure message (*rejected*); a command with no reply, a second reply, or a worker replaced during the run would be a failure (counted as a panic). A completion is a failure by definition, so all of those are *rejected*: what is checked is that any bytes become a typed `CallError` with valid text. One command in ten is preceded by a message of the wrong size, which the worker cannot answer and counts (its health report's `malformed`, checked against the number sent). **Not fuzzed**: the design agent's model answers (the design agent has no LLM generator yet, so nothing parses them), and the frames service end to end (the header and views above are what it parses; `python/tests` send bad frames, each rejected by name).\n",
+        "\n\n{}\n\nThe live worker target sends each mutated command (request ids kept unique; a mutation to kind 2, Stop, which a worker obeys by design, is sent as kind 3) to a real worker process of a one-tool stack and waits for its one reply: an output sample (*accepted*) or a failure message (*rejected*); a command with no reply, a second reply, or a worker replaced during the run would be a failure (counted as a panic). A completion is a failure by definition, so all of those are *rejected*: what is checked is that any bytes become a typed `CallError` with valid text. One command in ten is preceded by a message of the wrong size, which the worker cannot answer and counts (its health report's `malformed`, checked against the number sent). **Not fuzzed**: the frames service end to end (the header and views above are what it parses; `python/tests` send bad frames, each rejected by name).\n",
         if panics == 0 {
             "Zero panics.".to_string()
         } else {

@@ -74,6 +74,12 @@ pub struct Candidate {
 pub enum GenerateError {
     #[error("the generator has nothing to propose for gap `{0}`")]
     Exhausted(String),
+    /// The LLM generator's model could not be asked (its endpoint's words).
+    #[error("the design model could not be asked: {0}")]
+    Model(String),
+    /// The model answered with nothing usable (what was wrong with it).
+    #[error("the design model's answer is not usable: {0}")]
+    BadAnswer(String),
 }
 
 pub trait Generator {
@@ -85,6 +91,11 @@ pub trait Generator {
         round: usize,
         repairs: &[RepairSignal],
     ) -> Result<Vec<Candidate>, GenerateError>;
+
+    /// The last prompt and answer of a generator that asks a model (for the design log).
+    fn last_exchange(&self) -> Option<(String, String)> {
+        None
+    }
 }
 
 /// The built-in generator: round 0 proposes one module of each family; a later round re-sizes

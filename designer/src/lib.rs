@@ -6,7 +6,8 @@
 //! 2. [`gap`] — capabilities that exist but do not reach the planner, ranked with evidence from
 //!    the base stack's per-frame failures on the frames each recipe targets, and the history.
 //! 3. Spec first — a [`drivingagent_schemas::DesignSpec`] per candidate, before its module.
-//! 4. [`generate`] — the built-in generator (a typed family grammar of residual adapters).
+//! 4. [`generate`] — the built-in generator (a typed family grammar of residual adapters);
+//!    [`llm`] — the same grammar chosen by a chat model, through a [`llm::Chat`] the caller gives.
 //! 5. [`verify`] — module against spec and spec against space; violations are repair signals.
 //! 6. [`train`] — the candidate attached to its frozen host, a probe, then the full run.
 //! 7. [`gate`] — admission on `val` with a paired scene-bootstrap interval and budgets.
@@ -14,13 +15,15 @@
 //!
 //! [`design`] runs them end to end, writes the [`log`] as it goes and resumes from it. It reads
 //! the host models from the stack's own ONNX files (never from training code), so it works on
-//! any stack built with the project's model toolchain. Deterministic given the seed.
+//! any stack built with the project's model toolchain. Deterministic given the seed (with the
+//! LLM generator: given the seed and the model's answers, which the log records).
 
 pub mod eval;
 pub mod export;
 pub mod gap;
 pub mod gate;
 pub mod generate;
+pub mod llm;
 pub mod log;
 pub mod recipe;
 pub mod space;
@@ -56,6 +59,14 @@ pub enum DesignError {
     NoSuchGap { wanted: String, available: String },
     #[error("latency probe: {0}")]
     Latency(String),
+    /// The LLM generator could not ask its model at all (first round of a gap): nothing can be
+    /// designed without it, so the run stops here (the log keeps what was done).
+    #[error("gap `{gap}`: {source}")]
+    Generator {
+        gap: String,
+        #[source]
+        source: generate::GenerateError,
+    },
 }
 
 /// How much world and training: `smoke` for tests, `quick` for CI, `full` for the figures.
@@ -195,8 +206,18 @@ fn matches(g: &Gap, want: &str) -> bool {
     [&g.name, &g.field, &g.short, &g.recipe, &g.producer].iter().any(|s| s.as_str() == want)
 }
 
-/// Run the design agent end to end.
+/// Run the design agent end to end with the built-in generator.
 pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignReport, DesignError> {
+    design_with(opts, probe, None)
+}
+
+/// Run the design agent end to end; with `chat`, candidates come from the LLM generator
+/// ([`llm::LlmGenerator`]) instead of the built-in one, and every prompt and answer is logged.
+pub fn design_with(
+    opts: &DesignOptions,
+    probe: &dyn LatencyProbe,
+    chat: Option<&dyn llm::Chat>,
+) -> Result<DesignReport, DesignError> {
     let t0 = Instant::now();
     let mut log = DesignLog::open(&opts.out.join("design-log.jsonl"))?;
     let space = space::DesignSpace::read(&opts.stack)?;
@@ -273,12 +294,23 @@ pub fn design(opts: &DesignOptions, probe: &dyn LatencyProbe) -> Result<DesignRe
     let mut records: Vec<CandidateRecord> = Vec::new();
     for g in gaps.iter().filter(|g| g.measurable) {
         let recipe = recipe::recipe(&g.recipe).expect("registered");
-        let mut generator = Builtin::new(opts.seed);
+        let mut generator: Box<dyn Generator + '_> = match chat {
+            Some(c) => Box::new(llm::LlmGenerator::new(c, opts.seed)),
+            None => Box::new(Builtin::new(opts.seed)),
+        };
         let mut repairs: Vec<RepairSignal> = Vec::new();
         let mut done = false;
         for round in 0..opts.rounds {
-            let candidates = match generator.propose(&space, g, round, &repairs) {
+            let proposed = generator.propose(&space, g, round, &repairs);
+            if let Some((prompt, answer)) = generator.last_exchange() {
+                log.record("model", json!({ "gap": g.name, "round": round, "prompt": prompt, "answer": answer }))?;
+            }
+            let candidates = match proposed {
                 Ok(c) => c,
+                Err(e @ generate::GenerateError::Model(_)) if round == 0 => {
+                    log.record("generator", json!({ "gap": g.name, "round": round, "stopped": e.to_string() }))?;
+                    return Err(DesignError::Generator { gap: g.name.clone(), source: e });
+                }
                 Err(e) => {
                     log.record("generator", json!({ "gap": g.name, "round": round, "stopped": e.to_string() }))?;
                     break;

@@ -326,3 +326,111 @@ fn an_unknown_gap_is_refused_with_the_gaps_there_are() {
     let e = design(&o, &Fixed(0.01)).unwrap_err().to_string();
     assert!(e.contains("no gap `teleportation`") && e.contains("longtail_proposal -> henet-planner (ltp)"), "{e}");
 }
+
+/// A chat model that answers from a list, recording every prompt.
+struct Scripted {
+    answers: std::cell::RefCell<Vec<Result<String, String>>>,
+    prompts: std::cell::RefCell<Vec<String>>,
+}
+
+impl Scripted {
+    fn new(answers: &[Result<&str, &str>]) -> Scripted {
+        Scripted {
+            answers: std::cell::RefCell::new(
+                answers.iter().rev().map(|a| a.map(str::to_string).map_err(str::to_string)).collect(),
+            ),
+            prompts: Default::default(),
+        }
+    }
+}
+
+impl llm::Chat for Scripted {
+    fn complete(&self, system: &str, user: &str, schema: &serde_json::Value) -> Result<String, String> {
+        assert!(system.contains("design agent"));
+        assert_eq!(schema["properties"]["candidates"]["maxItems"], llm::MAX_CANDIDATES);
+        self.prompts.borrow_mut().push(user.to_string());
+        self.answers.borrow_mut().pop().unwrap_or(Err("no more answers".into()))
+    }
+}
+
+#[test]
+fn the_llm_generator_builds_what_the_model_chose_from_a_prompt_with_the_gap_budgets_and_repairs() {
+    use drivingagent_designer::generate::Generator;
+    let space = space();
+    let g = gap(&space, "ltp");
+    let chat = Scripted::new(&[Ok(
+        "Sure:\n```json\n{\"candidates\": [{\"family\": \"FiLM\", \"size\": 16, \"rationale\": \"scale by hazard\"}, {\"family\": \"bottleneck\", \"size\": 4, \"rationale\": \"few concepts\"}, {\"family\": \"transformer\", \"size\": 8, \"rationale\": \"?\"}]}\n```",
+    )]);
+    let mut generator = llm::LlmGenerator::new(&chat, 3);
+    let repair = verify::RepairSignal {
+        candidate: "ltp-gate64".into(),
+        what: "budget".into(),
+        at: "runtime.parameter_budget".into(),
+        expected: "≤ 200000".into(),
+        found: "310000".into(),
+    };
+    let c = generator.propose(&space, &g, 1, std::slice::from_ref(&repair)).unwrap();
+    let families: Vec<&str> = c.iter().map(|c| c.spec.family.as_str()).collect();
+    assert_eq!(families, ["film16", "bottleneck4"], "the unknown family is dropped");
+    // The modules are the grammar's own: they verify like the built-in generator's.
+    for cand in &c {
+        assert_eq!(cand.spec.gap, g.name);
+        assert!(verify::verify(&space, cand).is_empty(), "{}", cand.spec.name);
+    }
+    let prompt: serde_json::Value = serde_json::from_str(&chat.prompts.borrow()[0]).unwrap();
+    assert_eq!(prompt["gap"]["name"], g.name);
+    assert_eq!(prompt["gap"]["external"]["field"], g.field);
+    assert!(prompt["gap"]["external"]["shape"].as_str().is_some(), "{prompt}");
+    assert_eq!(prompt["budgets"]["parameters"], generate::PARAMETER_BUDGET);
+    assert_eq!(prompt["repair_signals"][0]["found"], "310000");
+    assert_eq!(prompt["round"], 1);
+    let (p, a) = generator.last_exchange().unwrap();
+    assert!(p.contains("repair_signals") && a.contains("FiLM"));
+}
+
+#[test]
+fn an_unusable_model_answer_is_a_typed_error_naming_why() {
+    use drivingagent_designer::generate::{GenerateError, Generator};
+    let space = space();
+    let g = gap(&space, "ltp");
+    let chat = Scripted::new(&[
+        Ok("I would add a transformer."),
+        Ok("{\"candidates\": [{\"family\": \"gate\", \"size\": 100000, \"rationale\": \"big\"}]}"),
+        Ok("{\"plan\": []}"),
+        Err("cannot reach `http://127.0.0.1:9/v1/chat/completions`: connection refused"),
+    ]);
+    let mut generator = llm::LlmGenerator::new(&chat, 3);
+    let mut errors = Vec::new();
+    for _ in 0..4 {
+        errors.push(generator.propose(&space, &g, 0, &[]).unwrap_err());
+    }
+    let text: Vec<String> = errors.iter().map(|e| e.to_string()).collect();
+    assert!(matches!(errors[0], GenerateError::BadAnswer(_)) && text[0].contains("not JSON"), "{}", text[0]);
+    assert!(text[1].contains("gate size Some(Number(100000)) is outside 4..=256"), "{}", text[1]);
+    assert!(text[2].contains("no `candidates` array"), "{}", text[2]);
+    assert!(matches!(errors[3], GenerateError::Model(_)) && text[3].contains("connection refused"), "{}", text[3]);
+}
+
+#[test]
+fn a_smoke_design_run_with_the_llm_generator_builds_its_choices_and_logs_every_exchange() {
+    let (out, cache) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let chat = Scripted::new(&[Ok(
+        "{\"candidates\": [{\"family\": \"sgate\", \"size\": 32, \"rationale\": \"gate on the hazard signal\"}]}",
+    )]);
+    let mut o = opts(out.path(), cache.path());
+    o.gaps = vec!["ltp".into()];
+    o.rounds = 1;
+    let r = design_with(&o, &Fixed(0.01), Some(&chat)).unwrap();
+    let names: Vec<&str> = r.candidates.iter().map(|c| c.candidate.as_str()).collect();
+    assert_eq!(names, ["ltp-sgate32"]);
+    let log = std::fs::read_to_string(out.path().join("design-log.jsonl")).unwrap();
+    let model: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["event"] == "model")
+        .collect();
+    assert_eq!(model.len(), 1);
+    assert!(model[0]["answer"].as_str().unwrap().contains("sgate"));
+    assert!(model[0]["prompt"].as_str().unwrap().contains("longtail"), "{}", model[0]["prompt"]);
+    assert_eq!(verdicts(out.path()).len(), 1);
+}

@@ -50,3 +50,32 @@ pub fn summary(r: &DesignReport) -> String {
     }
     s
 }
+
+/// The design agent's [`drivingagent_designer::llm::Chat`] over an OpenAI-compatible endpoint
+/// (`{endpoint}/chat/completions`, the `llm` policy's HTTP client: `http://` only, timeouts, a
+/// non-2xx status named), the answer asked for under the generator's JSON schema.
+pub struct EndpointChat {
+    pub endpoint: String,
+    pub model: String,
+    pub timeout: std::time::Duration,
+}
+
+impl drivingagent_designer::llm::Chat for EndpointChat {
+    fn complete(&self, system: &str, user: &str, schema: &serde_json::Value) -> Result<String, String> {
+        let body = serde_json::json!({
+            "model": self.model,
+            "temperature": 0,
+            "messages": [{"role": "system", "content": system}, {"role": "user", "content": user}],
+            "response_format": {"type": "json_schema", "json_schema": {"name": "design_candidates", "strict": true, "schema": schema}},
+        })
+        .to_string();
+        let url = format!("{}/chat/completions", self.endpoint.trim_end_matches('/'));
+        let text = drivingagent_scheduler::llm::post_json(&url, &body, self.timeout)?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("the endpoint's reply is not JSON: {e}"))?;
+        v.pointer("/choices/0/message/content")
+            .and_then(serde_json::Value::as_str)
+            .map(str::to_string)
+            .ok_or_else(|| "the reply has no choices[0].message.content".to_string())
+    }
+}

@@ -152,9 +152,16 @@ enum Command {
         /// Design only for these gaps (by name, external field, tag or recipe; repeatable).
         #[arg(long)]
         gap: Vec<String>,
-        /// The module generator (only the built-in family grammar so far).
+        /// The module generator: the built-in family grammar, or a chat model choosing in it.
         #[arg(long, value_enum, default_value_t = GeneratorArg::Builtin)]
         generator: GeneratorArg,
+        /// `--generator llm`: an OpenAI-compatible endpoint, e.g. http://127.0.0.1:8080/v1.
+        #[arg(long)]
+        llm_endpoint: Option<String>,
+        #[arg(long, default_value = "default")]
+        llm_model: String,
+        #[arg(long, default_value_t = 60000)]
+        llm_timeout_ms: u64,
         #[arg(long, default_value = ".cache/design")]
         out: PathBuf,
         /// How much world and training.
@@ -229,7 +236,8 @@ enum Command {
 enum GeneratorArg {
     /// Gates, FiLM and concept bottlenecks from the typed family grammar.
     Builtin,
-    /// A model behind an OpenAI-compatible endpoint (not built yet).
+    /// A chat model behind an OpenAI-compatible endpoint chooses families and sizes
+    /// (`--llm-endpoint`); the modules are built, verified and gated as the built-in ones.
     Llm,
 }
 
@@ -400,11 +408,33 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Command::Design { stack, gap, generator, out, size, seed, rounds, cache } => {
-            if generator == GeneratorArg::Llm {
-                eprintln!("error: the llm generator is not built yet; use --generator builtin");
-                return ExitCode::from(2);
-            }
+        Command::Design {
+            stack,
+            gap,
+            generator,
+            llm_endpoint,
+            llm_model,
+            llm_timeout_ms,
+            out,
+            size,
+            seed,
+            rounds,
+            cache,
+        } => {
+            let chat = match (generator, llm_endpoint) {
+                (GeneratorArg::Builtin, _) => None,
+                (GeneratorArg::Llm, Some(endpoint)) => Some(drivingagent_runner::design::EndpointChat {
+                    endpoint,
+                    model: llm_model,
+                    timeout: std::time::Duration::from_millis(llm_timeout_ms),
+                }),
+                (GeneratorArg::Llm, None) => {
+                    eprintln!(
+                        "error: --generator llm needs --llm-endpoint (an OpenAI-compatible endpoint, e.g. http://127.0.0.1:8080/v1)"
+                    );
+                    return ExitCode::from(2);
+                }
+            };
             let opts = drivingagent_designer::DesignOptions {
                 stack,
                 out,
@@ -415,7 +445,8 @@ fn main() -> ExitCode {
                 progress: true,
                 cache,
             };
-            match drivingagent_designer::design(&opts, &drivingagent_runner::design::OrtProbe) {
+            let chat = chat.as_ref().map(|c| c as &dyn drivingagent_designer::llm::Chat);
+            match drivingagent_designer::design_with(&opts, &drivingagent_runner::design::OrtProbe, chat) {
                 Ok(r) => {
                     print!("{}", drivingagent_runner::design::summary(&r));
                     ExitCode::SUCCESS

@@ -56,7 +56,90 @@ fn design_runs_end_to_end_writes_its_log_and_resumes() {
     );
     let o = bin().arg("design").arg(stack()).args(["--generator", "llm", "--out"]).arg(out.path()).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("llm generator is not built yet"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--generator llm needs --llm-endpoint"));
+}
+
+/// Serve one canned chat-completions answer per connection, in order; record the request bodies.
+fn serve(answers: Vec<String>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/v1", listener.local_addr().unwrap());
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let log = seen.clone();
+    std::thread::spawn(move || {
+        for content in answers {
+            let Ok((mut s, _)) = listener.accept() else { return };
+            let mut r = BufReader::new(s.try_clone().unwrap());
+            let mut len = 0usize;
+            loop {
+                let mut line = String::new();
+                r.read_line(&mut line).unwrap();
+                if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                    len = v.trim().parse().unwrap();
+                }
+                if line == "\r\n" {
+                    break;
+                }
+            }
+            let mut body = vec![0u8; len];
+            r.read_exact(&mut body).unwrap();
+            log.lock().unwrap().push(String::from_utf8_lossy(&body).into_owned());
+            let reply =
+                serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
+            let _ = write!(
+                s,
+                "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}",
+                reply.len()
+            );
+        }
+    });
+    (url, seen)
+}
+
+#[test]
+fn design_with_the_llm_generator_asks_the_endpoint_and_builds_what_it_chose() {
+    let out = tempfile::tempdir().unwrap();
+    let cache = tempfile::tempdir().unwrap();
+    let (url, seen) = serve(vec![
+        r#"{"candidates":[{"family":"film","size":8,"rationale":"scale the feature by the hazard"}]}"#.into(),
+    ]);
+    let o = bin()
+        .arg("design")
+        .arg(stack())
+        .args(["--size", "smoke", "--gap", "ltp", "--rounds", "1", "--generator", "llm", "--llm-endpoint", &url])
+        .arg("--out")
+        .arg(out.path())
+        .arg("--cache")
+        .arg(cache.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let log = std::fs::read_to_string(out.path().join("design-log.jsonl")).unwrap();
+    let verdicts: Vec<&str> = log.lines().filter(|l| l.contains("\"event\":\"verdict\"")).collect();
+    assert_eq!(verdicts.len(), 1, "{log}");
+    assert!(verdicts[0].contains("ltp-film8"), "{}", verdicts[0]);
+    // What went over the wire: the chat-completions request, under the generator's schema.
+    let req: serde_json::Value = serde_json::from_str(&seen.lock().unwrap()[0]).unwrap();
+    assert_eq!(req["response_format"]["json_schema"]["name"], "design_candidates");
+    assert!(req["messages"][1]["content"].as_str().unwrap().contains("henet-planner"));
+    // An endpoint that is not there: the run stops, by name, with an error exit.
+    let dead = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let dead_url = format!("http://{}/v1", dead.local_addr().unwrap());
+    drop(dead);
+    let out2 = tempfile::tempdir().unwrap();
+    let o = bin()
+        .arg("design")
+        .arg(stack())
+        .args(["--size", "smoke", "--gap", "ltp", "--rounds", "1", "--generator", "llm", "--llm-endpoint", &dead_url])
+        .arg("--out")
+        .arg(out2.path())
+        .arg("--cache")
+        .arg(cache.path())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("the design model could not be asked") && err.contains(&dead_url), "{err}");
 }
 
 fn verdict() -> Verdict {

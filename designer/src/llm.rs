@@ -1,0 +1,196 @@
+//! Step 4 with a model: the LLM generator. It asks a chat model (any OpenAI-compatible
+//! endpoint; the transport is a [`Chat`] the caller passes in, so this crate makes no network
+//! call of its own) for candidates for one gap, within the same typed family grammar as the
+//! built-in generator: the model chooses families and sizes, with the gap's fields and shapes,
+//! the budgets and the repair signals of earlier rounds in its prompt; the modules themselves are
+//! then built, verified, trained and gated exactly as the built-in ones are. The answer is asked
+//! for under a JSON schema and parsed leniently ([`parse_answer`]: prose or a code fence around
+//! the JSON, unknown families and out-of-range sizes dropped and said so); an answer with nothing
+//! usable is a typed error, not a candidate.
+
+use serde_json::{Value, json};
+
+use crate::gap::Gap;
+use crate::generate::{Candidate, Family, GenerateError, Generator, LATENCY_BUDGET_MS, PARAMETER_BUDGET, build};
+use crate::space::DesignSpace;
+use crate::verify::RepairSignal;
+
+/// One chat completion: the model's message for a system and a user message, the answer asked
+/// for under `schema` (a JSON schema).
+pub trait Chat {
+    fn complete(&self, system: &str, user: &str, schema: &Value) -> Result<String, String>;
+}
+
+pub const SYSTEM: &str = "You are the design agent of an autonomous-driving stack. An external component's output does not \
+reach the planner. Propose adapter modules that connect it: each a residual on the planner's feature that starts as the \
+identity. Choose families and sizes from the grammar given, within the latency and parameter budgets; when earlier \
+candidates failed, use their repair signals. Answer with JSON only.";
+
+/// The most candidates one answer may give (more are dropped, and said so).
+pub const MAX_CANDIDATES: usize = 6;
+
+/// The families the model may choose from: (name, what it is, what its size means, size range).
+const GRAMMAR: [(&str, &str, &str, (usize, usize)); 4] = [
+    (
+        "sgate",
+        "the external tokens alone open a scalar gate (starting nearly shut) on a residual from feature and tokens",
+        "hidden width",
+        (4, 256),
+    ),
+    ("gate", "a learned per-channel sigmoid gate on a residual from feature and tokens", "hidden width", (4, 256)),
+    ("film", "the external tokens scale and shift the feature (FiLM)", "hidden width", (4, 256)),
+    (
+        "bottleneck",
+        "the external tokens squeezed into a few sigmoid concepts, projected back as a residual",
+        "concepts",
+        (2, 64),
+    ),
+];
+
+/// The schema the answer is asked for under.
+pub fn answer_schema() -> Value {
+    json!({
+        "type": "object",
+        "additionalProperties": false,
+        "required": ["candidates"],
+        "properties": {
+            "candidates": {
+                "type": "array",
+                "maxItems": MAX_CANDIDATES,
+                "items": {
+                    "type": "object",
+                    "additionalProperties": false,
+                    "required": ["family", "size", "rationale"],
+                    "properties": {
+                        "family": {"type": "string", "enum": GRAMMAR.iter().map(|g| g.0).collect::<Vec<_>>()},
+                        "size": {"type": "integer", "minimum": 2, "maximum": 256},
+                        "rationale": {"type": "string"}
+                    }
+                }
+            }
+        }
+    })
+}
+
+/// The user message: the gap, its fields as the design space has them, the grammar, the
+/// budgets and the repair signals so far.
+pub fn prompt(space: &DesignSpace, gap: &Gap, round: usize, repairs: &[RepairSignal]) -> Value {
+    let field = |n: &str| {
+        space.field(n).map_or(
+            json!({"field": n}),
+            |v| json!({"field": n, "dtype": v.dtype.to_string(), "shape": v.shape.to_string()}),
+        )
+    };
+    json!({
+        "round": round,
+        "gap": {
+            "name": gap.name,
+            "capability": gap.capability,
+            "recipe": gap.recipe,
+            "external": field(&gap.field),
+            "external_producer": gap.producer,
+            "host": gap.host,
+            "rewrites": field(&gap.rewrites),
+            "evidence": gap.evidence,
+        },
+        "grammar": GRAMMAR.iter().map(|(name, what, size, (lo, hi))| json!({"family": name, "what": what, "size": size, "min": lo, "max": hi})).collect::<Vec<_>>(),
+        "budgets": {"latency_ms": LATENCY_BUDGET_MS, "parameters": PARAMETER_BUDGET},
+        "repair_signals": repairs.iter().map(|r| json!({"candidate": r.candidate, "what": r.what, "at": r.at, "expected": r.expected, "found": r.found})).collect::<Vec<_>>(),
+        "ask": format!("Propose 1 to {MAX_CANDIDATES} candidates as {{\"candidates\": [{{\"family\", \"size\", \"rationale\"}}]}}."),
+    })
+}
+
+/// An answer read: the families to build, and what was dropped from it (and why).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParsedAnswer {
+    pub families: Vec<Family>,
+    pub dropped: Vec<String>,
+}
+
+/// Read the model's message. Lenient where the intent is clear (the JSON inside prose or a
+/// code fence; a family name in any case); strict on what would build a wrong module (an
+/// unknown family, a size outside the grammar's range, a duplicate: dropped and said so). No
+/// usable candidate at all is an error naming why.
+pub fn parse_answer(content: &str) -> Result<ParsedAnswer, String> {
+    let v: Value = match serde_json::from_str(content) {
+        Ok(v) => v,
+        Err(e) => match (content.find('{'), content.rfind('}')) {
+            (Some(a), Some(b)) if a < b => {
+                serde_json::from_str(&content[a..=b]).map_err(|_| format!("the answer is not JSON: {e}"))?
+            }
+            _ => return Err(format!("the answer is not JSON: {e}")),
+        },
+    };
+    let list = v.get("candidates").and_then(Value::as_array).ok_or("the answer has no `candidates` array")?;
+    let mut out = ParsedAnswer { families: Vec::new(), dropped: Vec::new() };
+    for (i, item) in list.iter().enumerate() {
+        if out.families.len() == MAX_CANDIDATES {
+            out.dropped.push(format!("candidates[{i}..]: more than {MAX_CANDIDATES}"));
+            break;
+        }
+        let name = item.get("family").and_then(Value::as_str).map(str::to_ascii_lowercase);
+        let Some((fam, _, _, (lo, hi))) = name.as_deref().and_then(|n| GRAMMAR.iter().find(|g| g.0 == n)) else {
+            out.dropped.push(format!("candidates[{i}]: family {:?} is not in the grammar", item.get("family")));
+            continue;
+        };
+        let size = item.get("size").and_then(Value::as_u64);
+        let Some(size) = size.filter(|s| (*lo as u64..=*hi as u64).contains(s)) else {
+            out.dropped.push(format!("candidates[{i}]: {fam} size {:?} is outside {lo}..={hi}", item.get("size")));
+            continue;
+        };
+        let f = Family::parse(&format!("{fam}{size}")).expect("a grammar family with a size parses");
+        if out.families.contains(&f) {
+            out.dropped.push(format!("candidates[{i}]: {} again", f.label()));
+            continue;
+        }
+        out.families.push(f);
+    }
+    if out.families.is_empty() {
+        return Err(format!(
+            "the answer has no usable candidate{}",
+            if out.dropped.is_empty() { String::new() } else { format!(": {}", out.dropped.join("; ")) }
+        ));
+    }
+    Ok(out)
+}
+
+/// The LLM generator (see the module doc).
+pub struct LlmGenerator<'c> {
+    chat: &'c dyn Chat,
+    seed: u64,
+    /// The last prompt and answer, for the design log.
+    last: Option<(String, String)>,
+}
+
+impl<'c> LlmGenerator<'c> {
+    pub fn new(chat: &'c dyn Chat, seed: u64) -> Self {
+        LlmGenerator { chat, seed, last: None }
+    }
+}
+
+impl Generator for LlmGenerator<'_> {
+    fn propose(
+        &mut self,
+        space: &DesignSpace,
+        gap: &Gap,
+        round: usize,
+        repairs: &[RepairSignal],
+    ) -> Result<Vec<Candidate>, GenerateError> {
+        let user = prompt(space, gap, round, repairs).to_string();
+        let answer = self.chat.complete(SYSTEM, &user, &answer_schema());
+        let answer = match answer {
+            Ok(a) => a,
+            Err(e) => {
+                self.last = Some((user, String::new()));
+                return Err(GenerateError::Model(e));
+            }
+        };
+        self.last = Some((user, answer.clone()));
+        let parsed = parse_answer(&answer).map_err(GenerateError::BadAnswer)?;
+        Ok(parsed.families.iter().map(|f| build(space, gap, *f, self.seed)).collect())
+    }
+
+    fn last_exchange(&self) -> Option<(String, String)> {
+        self.last.clone()
+    }
+}
