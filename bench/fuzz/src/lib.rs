@@ -115,6 +115,9 @@ pub struct TargetResult {
     /// first reached during this target.
     pub corpus_added: usize,
     pub new_edges: usize,
+    /// Of those, the edges first reached in the last tenth of the executions: near zero means
+    /// the target has reached what this mutator reaches from its corpus (a plateau).
+    pub late_edges: usize,
 }
 
 /// Coverage guidance: how many edges have been reached so far (monotonic).
@@ -141,8 +144,12 @@ pub fn fuzz_target(
     let mut errors = std::collections::HashSet::new();
     let edges0 = guide.map_or(0, |g| g());
     let mut edges = edges0;
+    let mut edges_at_90 = None;
     let t0 = Instant::now();
     for i in 0..execs {
+        if i == execs - execs / 10 {
+            edges_at_90 = Some(edges);
+        }
         let input = &corpus[rng.below(corpus.len())];
         // Every 64th input is a corpus input as it is (the parser must still take it).
         if i % 64 == 0 {
@@ -185,6 +192,7 @@ pub fn fuzz_target(
     r.secs = t0.elapsed().as_secs_f64();
     r.distinct_errors = errors.len();
     r.new_edges = edges - edges0;
+    r.late_edges = edges - edges_at_90.unwrap_or(edges0);
     r
 }
 
@@ -402,6 +410,7 @@ mod tests {
         });
         assert_eq!(r.execs, 3000);
         assert_eq!(r.new_edges, seen.lock().unwrap().len());
+        assert!(r.late_edges <= r.new_edges);
         assert!(r.corpus_added > 10 && r.corpus_added <= r.new_edges, "{} added", r.corpus_added);
         assert_eq!(r.ok + r.errors + r.panics, 3000);
         assert!(r.panics > 0, "the seeded run finds the planted panic");

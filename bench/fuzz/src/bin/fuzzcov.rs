@@ -59,26 +59,27 @@ fn main() {
     let total = cov::total();
     let reached = cov::reached();
     let mut md = format!(
-        "#### Coverage-guided\n\n`fuzzcov --execs {execs} --seed {seed}`, built with LLVM's SanitizerCoverage on stable rustc (`-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-trace-pc-guard`, callbacks in `bench/fuzz/src/cov.rs`): an input that reaches an edge no input reached before joins the corpus. **Edges reached: {reached} of {total} instrumented in the binary ({:.1} %)** — the denominator is every crate linked in (serde, ron, serde_json, nalgebra, …), most of it code these parsers never call; {at_start} were reached by start-up before the first input.\n\n| target | seed corpus | executions | accepted | rejected with an error | new edges | inputs added to the corpus | panics | execs/s |\n|---|---|---|---|---|---|---|---|---|\n",
+        "#### Coverage-guided\n\n`fuzzcov --execs {execs} --seed {seed}`, built with LLVM's SanitizerCoverage on stable rustc (`-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-trace-pc-guard`, callbacks in `bench/fuzz/src/cov.rs`): an input that reaches an edge no input reached before joins the corpus. **Edges reached: {reached} of {total} instrumented in the binary ({:.1} %)** — the denominator is every crate linked in (serde, ron, serde_json, nalgebra, …), most of it code these parsers never call; {at_start} were reached by start-up before the first input.\n\nA target whose last tenth of executions found (almost) no new edge has reached what this mutator reaches from its corpus.\n\n| target | seed corpus | executions | accepted | rejected with an error | new edges | of them in the last 10 % of executions | inputs added to the corpus | panics | execs/s |\n|---|---|---|---|---|---|---|---|---|---|\n",
         100.0 * reached as f64 / total.max(1) as f64
     );
-    let mut csv = String::from("target,execs,ok,errors,new_edges,corpus_added,panics,secs\n");
+    let mut csv = String::from("target,execs,ok,errors,new_edges,late_edges,corpus_added,panics,secs\n");
     let mut panics = 0;
     for (name, corpus, r) in &rows {
         panics += r.panics;
         md += &format!(
-            "| {name} | {corpus} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
+            "| {name} | {corpus} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
             r.execs,
             r.ok,
             r.errors,
             r.new_edges,
+            r.late_edges,
             r.corpus_added,
             if r.panics > 0 { format!("**{}**", r.panics) } else { "0".into() },
             r.execs as f64 / r.secs.max(1e-9)
         );
         csv += &format!(
-            "\"{name}\",{},{},{},{},{},{},{:.2}\n",
-            r.execs, r.ok, r.errors, r.new_edges, r.corpus_added, r.panics, r.secs
+            "\"{name}\",{},{},{},{},{},{},{},{:.2}\n",
+            r.execs, r.ok, r.errors, r.new_edges, r.late_edges, r.corpus_added, r.panics, r.secs
         );
         for c in &r.crash_files {
             md += &format!("\n- crash input: `{}`", c.display());
