@@ -27,7 +27,7 @@ pub use check::{LoadedStack, ModelInspector, ModelSignature, load_stack, resolve
 pub use design::{DesignSpec, SpecField, SpecRuntime};
 pub use diag::{Diagnostic, Diagnostics};
 pub use latency::{LatencyEntry, LatencyTable};
-pub use load::{Contract, FileKind, Loaded, detect_kind, load, load_lenient, parse_str, to_ron};
+pub use load::{Contract, FileKind, Loaded, check_any, check_str, detect_kind, load, load_lenient, parse_str, to_ron};
 pub use plan::{Action, SchedulePlan, ToolMode, ToolPlan};
 pub use profile::{
     ActivationPolicy, AgentToolProfile, ExecutionClass, ModelBinding, ModelProfile, OutputValidity, ProfileInputs,

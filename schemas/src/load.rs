@@ -96,7 +96,20 @@ pub fn load_lenient<T: Contract>(path: &Path) -> (Option<Loaded<T>>, Diagnostics
         Ok(t) => t,
         Err(e) => return (None, whole_file(path, Pos { line: 1, col: 1 }, format!("cannot read file: {e}"))),
     };
-    match parse_str::<T>(path, &text) {
+    check_str_lenient::<T>(path, &text)
+}
+
+/// Parse and check a text as contract `T` (its own checks; none across files).
+pub fn check_str<T: Contract>(path: &Path, text: &str) -> Result<Loaded<T>, Diagnostics> {
+    let (loaded, found) = check_str_lenient::<T>(path, text);
+    match loaded {
+        Some(l) => found.into_result(l),
+        None => Err(found),
+    }
+}
+
+fn check_str_lenient<T: Contract>(path: &Path, text: &str) -> (Option<Loaded<T>>, Diagnostics) {
+    match parse_str::<T>(path, text) {
         Err(d) => (None, d),
         Ok(loaded) => {
             let mut found = Diagnostics::default();
@@ -104,6 +117,22 @@ pub fn load_lenient<T: Contract>(path: &Path) -> (Option<Loaded<T>>, Diagnostics
             (Some(loaded), found)
         }
     }
+}
+
+/// A contract file's text as the kind it starts with: kind detection, that kind's typed parse
+/// and its own checks (checks across files need the files it names: `validate` adds them).
+/// What `validate` does first for every file, and what the fuzzer feeds.
+pub fn check_any(path: &Path, text: &str) -> Result<FileKind, Diagnostics> {
+    let kind = detect_kind(path, text)?;
+    match kind {
+        FileKind::Stack => check_str::<Stack>(path, text).map(drop)?,
+        FileKind::Profile => check_str::<AgentToolProfile>(path, text).map(drop)?,
+        FileKind::Blueprint => check_str::<Blueprint>(path, text).map(drop)?,
+        FileKind::LatencyTable => check_str::<LatencyTable>(path, text).map(drop)?,
+        FileKind::Plan => check_str::<SchedulePlan>(path, text).map(drop)?,
+        FileKind::DesignSpec => check_str::<DesignSpec>(path, text).map(drop)?,
+    }
+    Ok(kind)
 }
 
 /// The kinds of contract file, told apart by the struct name the file starts with.

@@ -5,9 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::check::{ModelInspector, check_profile_model, load_stack};
-use crate::{
-    AgentToolProfile, Blueprint, Diagnostic, Diagnostics, FileKind, LatencyTable, SchedulePlan, detect_kind, load,
-};
+use crate::{AgentToolProfile, Diagnostic, Diagnostics, FileKind, check_any, check_str};
 
 /// What validation found: the files that passed (with their kind) and every problem.
 #[derive(Debug, Default)]
@@ -42,19 +40,17 @@ fn check_file(path: &Path, inspector: &dyn ModelInspector) -> Result<FileKind, D
             message: format!("cannot read file: {e}"),
         }])
     })?;
-    let kind = detect_kind(path, &text)?;
+    // The file on its own, then what needs the files it names.
+    let kind = check_any(path, &text)?;
     match kind {
         FileKind::Stack => load_stack(path, Some(inspector)).map(drop)?,
         FileKind::Profile => {
-            let p = load::<AgentToolProfile>(path)?;
+            let p = check_str::<AgentToolProfile>(path, &text)?;
             let mut found = Diagnostics::default();
             check_profile_model(&p, inspector, &mut found);
             found.into_result(())?
         }
-        FileKind::Blueprint => load::<Blueprint>(path).map(drop)?,
-        FileKind::LatencyTable => load::<LatencyTable>(path).map(drop)?,
-        FileKind::Plan => load::<SchedulePlan>(path).map(drop)?,
-        FileKind::DesignSpec => load::<crate::DesignSpec>(path).map(drop)?,
+        FileKind::Blueprint | FileKind::LatencyTable | FileKind::Plan | FileKind::DesignSpec => {}
     }
     Ok(kind)
 }

@@ -207,22 +207,12 @@ pub fn files_under(dir: &Path, ext: &str, out: &mut Vec<PathBuf>) {
     }
 }
 
-/// A contract file's text through the loader `validate` uses: kind detection, then the
-/// typed parse (the stack file's own parse; its cross-file checks read the files it names).
+/// A contract file's text through the loader `validate` uses ([`drivingagent_schemas::check_any`]:
+/// kind detection, the typed parse and the kind's own checks; the cross-file checks read the
+/// files a stack names).
 pub fn parse_contract(bytes: &[u8]) -> Result<(), String> {
-    use drivingagent_schemas::*;
     let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
-    let p = Path::new("fuzz.ron");
-    let kind = detect_kind(p, text).map_err(|d| d.to_string())?;
-    let r = match kind {
-        FileKind::Stack => parse_str::<Stack>(p, text).map(drop),
-        FileKind::Profile => parse_str::<AgentToolProfile>(p, text).map(drop),
-        FileKind::Blueprint => parse_str::<Blueprint>(p, text).map(drop),
-        FileKind::LatencyTable => parse_str::<LatencyTable>(p, text).map(drop),
-        FileKind::Plan => parse_str::<SchedulePlan>(p, text).map(drop),
-        FileKind::DesignSpec => parse_str::<DesignSpec>(p, text).map(drop),
-    };
-    r.map_err(|d| d.to_string())
+    drivingagent_schemas::check_any(Path::new("fuzz.ron"), text).map(drop).map_err(|d| d.to_string())
 }
 
 /// A sample as a worker or the scheduler reads it: the header, then every tensor it names.
