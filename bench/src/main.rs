@@ -29,32 +29,42 @@ struct Cli {
     command: Cmd,
 }
 
+/// Where a benchmark writes: its report section (Markdown + SVG) and its raw data.
+#[derive(clap::Args)]
+struct Dirs {
+    #[arg(long, default_value = "bench/report")]
+    out: PathBuf,
+    #[arg(long, default_value = "bench/report/data")]
+    data: PathBuf,
+}
+
+/// The stack a benchmark runs (the reference stack `run_all.sh` builds).
+#[derive(clap::Args)]
+struct OnStack {
+    #[arg(long, default_value = ".cache/reference/stack.ron")]
+    stack: PathBuf,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Call round trip through an ORT worker vs in-process ORT, bare iceoryx2 and a Unix socket.
     Transport {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
         #[arg(long)]
         quick: bool,
     },
     /// The reference world's baselines on the val split (expert, constant velocity, stop).
     World {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
         #[arg(long)]
         quick: bool,
     },
     /// Train the reference stacks A and B on the world and measure their quality gradient.
     Stack {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
         /// Where trained weights and exported models are cached.
         #[arg(long, default_value = ".cache/models")]
         cache: PathBuf,
@@ -64,36 +74,31 @@ enum Cmd {
     /// The scheduling agent: speed–accuracy per policy and FPS requirement, FPS stability, tool
     /// invocations, scheduler overhead, control-path latency with a background refresh.
     Scheduler {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
-        #[arg(long, default_value = ".cache/reference/stack.ron")]
-        stack: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
+        #[command(flatten)]
+        on: OnStack,
         #[arg(long)]
         quick: bool,
     },
     /// The design agent on the reference stack (the paper's Table 2), then the scheduler on
     /// each extended stack.
     Design {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
-        #[arg(long, default_value = ".cache/reference/stack.ron")]
-        stack: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
+        #[command(flatten)]
+        on: OnStack,
         #[arg(long, default_value = ".cache/models")]
         cache: PathBuf,
         #[arg(long)]
         quick: bool,
     },
     /// Hostile input: a seeded mutation loop over real inputs of every parser that takes
-    /// bytes from outside (contract files, wire samples, llm answers, ONNX, nuScenes tables).
+    /// bytes from outside (contract files, wire samples, model answers, ONNX, nuScenes tables,
+    /// completions) and over commands to a live worker.
     Fuzz {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
         /// Executions per in-memory target (file-based targets run a hundredth).
         #[arg(long, default_value_t = 1_000_000)]
         execs: u64,
@@ -103,12 +108,10 @@ enum Cmd {
     /// Reliability: faults injected into a kernel-mode run (workers killed or hung, the
     /// supervisor killed) and a soak run sampling memory, descriptors, threads and /dev/shm.
     Reliability {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
-        #[arg(long, default_value = ".cache/reference/stack.ron")]
-        stack: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
+        #[command(flatten)]
+        on: OnStack,
         #[arg(long)]
         quick: bool,
         /// Soak length (minutes; 0 skips the soak).
@@ -118,21 +121,17 @@ enum Cmd {
     /// A timeline of kernel-mode frames from `run --trace` (SVG Gantt), and what the
     /// diagnostics service and a reader of it cost the control path.
     Timeline {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
-        #[arg(long, default_value = ".cache/reference/stack.ron")]
-        stack: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
+        #[command(flatten)]
+        on: OnStack,
         #[arg(long)]
         quick: bool,
     },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
-        #[arg(long, default_value = "bench/report")]
-        out: PathBuf,
-        #[arg(long, default_value = "bench/report/data")]
-        data: PathBuf,
+        #[command(flatten)]
+        dirs: Dirs,
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
     },
@@ -168,19 +167,23 @@ enum EchoMode {
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
-        Cmd::Transport { out, data, quick } => transport::run(&transport::Opts { out, data, quick }),
-        Cmd::Stack { out, data, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),
-        Cmd::World { out, data, quick } => world::run(&world::Opts { out, data, quick }),
-        Cmd::Scheduler { out, data, stack, quick } => sched::bench(&sched::Opts { out, data, stack, quick }),
-        Cmd::Design { out, data, stack, cache, quick } => {
+        Cmd::Transport { dirs: Dirs { out, data }, quick } => transport::run(&transport::Opts { out, data, quick }),
+        Cmd::Stack { dirs: Dirs { out, data }, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),
+        Cmd::World { dirs: Dirs { out, data }, quick } => world::run(&world::Opts { out, data, quick }),
+        Cmd::Scheduler { dirs: Dirs { out, data }, on: OnStack { stack }, quick } => {
+            sched::bench(&sched::Opts { out, data, stack, quick })
+        }
+        Cmd::Design { dirs: Dirs { out, data }, on: OnStack { stack }, cache, quick } => {
             design::bench(&design::Opts { out, data, stack, cache, quick })
         }
-        Cmd::Fuzz { out, data, execs, seed } => fuzz::bench(&fuzz::Opts { out, data, execs, seed }),
-        Cmd::Reliability { out, data, stack, quick, minutes } => {
+        Cmd::Fuzz { dirs: Dirs { out, data }, execs, seed } => fuzz::bench(&fuzz::Opts { out, data, execs, seed }),
+        Cmd::Reliability { dirs: Dirs { out, data }, on: OnStack { stack }, quick, minutes } => {
             reliability::bench(&reliability::Opts { out, data, stack, quick, soak_minutes: minutes })
         }
-        Cmd::Timeline { out, data, stack, quick } => timeline::bench(&timeline::Opts { out, data, stack, quick }),
-        Cmd::Idle { out, data, seconds } => idle::run(&idle::Opts { out, data, seconds }),
+        Cmd::Timeline { dirs: Dirs { out, data }, on: OnStack { stack }, quick } => {
+            timeline::bench(&timeline::Opts { out, data, stack, quick })
+        }
+        Cmd::Idle { dirs: Dirs { out, data }, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == EchoMode::Blocking, full_reply),
         Cmd::UdsServer { model, socket, spin } => peers::uds_server(&model, &socket, spin),
     }
