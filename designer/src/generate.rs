@@ -96,6 +96,10 @@ pub trait Generator {
     fn last_exchange(&self) -> Option<(String, String)> {
         None
     }
+
+    /// An answer an earlier run got for the next round: a generator that asks a model uses it
+    /// instead of asking again (a resumed run then decides as the first would have).
+    fn replay(&mut self, _answer: String) {}
 }
 
 /// The built-in generator: round 0 proposes one module of each family; a later round re-sizes

@@ -301,8 +301,14 @@ pub fn design_with(
         let mut repairs: Vec<RepairSignal> = Vec::new();
         let mut done = false;
         for round in 0..opts.rounds {
+            let replayed = log.model_answer(&g.name, round);
+            if let Some(a) = &replayed {
+                generator.replay(a.clone());
+            }
             let proposed = generator.propose(&space, g, round, &repairs);
-            if let Some((prompt, answer)) = generator.last_exchange() {
+            if let Some((prompt, answer)) = generator.last_exchange()
+                && replayed.is_none()
+            {
                 log.record("model", json!({ "gap": g.name, "round": round, "prompt": prompt, "answer": answer }))?;
             }
             let candidates = match proposed {

@@ -160,11 +160,13 @@ pub struct LlmGenerator<'c> {
     seed: u64,
     /// The last prompt and answer, for the design log.
     last: Option<(String, String)>,
+    /// An answer to use for the next round instead of asking (a resumed run's log).
+    replay: Option<String>,
 }
 
 impl<'c> LlmGenerator<'c> {
     pub fn new(chat: &'c dyn Chat, seed: u64) -> Self {
-        LlmGenerator { chat, seed, last: None }
+        LlmGenerator { chat, seed, last: None, replay: None }
     }
 }
 
@@ -177,7 +179,10 @@ impl Generator for LlmGenerator<'_> {
         repairs: &[RepairSignal],
     ) -> Result<Vec<Candidate>, GenerateError> {
         let user = prompt(space, gap, round, repairs).to_string();
-        let answer = self.chat.complete(SYSTEM, &user, &answer_schema());
+        let answer = match self.replay.take() {
+            Some(a) => Ok(a),
+            None => self.chat.complete(SYSTEM, &user, &answer_schema()),
+        };
         let answer = match answer {
             Ok(a) => a,
             Err(e) => {
@@ -192,5 +197,9 @@ impl Generator for LlmGenerator<'_> {
 
     fn last_exchange(&self) -> Option<(String, String)> {
         self.last.clone()
+    }
+
+    fn replay(&mut self, answer: String) {
+        self.replay = Some(answer);
     }
 }

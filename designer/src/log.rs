@@ -57,6 +57,17 @@ impl DesignLog {
         self.past.iter().find(|v| v["event"] == "verdict" && v["candidate"] == candidate)
     }
 
+    /// The design model's answer for a gap's round, recorded by an earlier run (a resumed run
+    /// replays it instead of asking again, so it decides exactly as the first one would have).
+    pub fn model_answer(&self, gap: &str, round: usize) -> Option<String> {
+        self.past
+            .iter()
+            .rev()
+            .find(|v| v["event"] == "model" && v["gap"] == gap && v["round"] == round && v["answer"] != "")
+            .and_then(|v| v["answer"].as_str())
+            .map(str::to_string)
+    }
+
     /// Rejections recorded for a gap by earlier runs (the design history).
     pub fn rejections(&self, gap: &str) -> usize {
         self.past.iter().filter(|v| v["event"] == "verdict" && v["gap"] == gap && v["admitted"] == false).count()

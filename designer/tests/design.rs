@@ -433,4 +433,14 @@ fn a_smoke_design_run_with_the_llm_generator_builds_its_choices_and_logs_every_e
     assert!(model[0]["answer"].as_str().unwrap().contains("sgate"));
     assert!(model[0]["prompt"].as_str().unwrap().contains("longtail"), "{}", model[0]["prompt"]);
     assert_eq!(verdicts(out.path()).len(), 1);
+    // Resumed into the same folder with a model that has nothing more to say: the logged answer
+    // is replayed (the model is not asked), and the candidate is read back, not redone.
+    let silent = Scripted::new(&[]);
+    let again = design_with(&o, &Fixed(0.01), Some(&silent)).unwrap();
+    assert!(silent.prompts.borrow().is_empty(), "the model was asked again");
+    assert_eq!(again.candidates.len(), 1);
+    assert!(again.candidates[0].resumed);
+    let log = std::fs::read_to_string(out.path().join("design-log.jsonl")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains("\"event\":\"model\"")).count(), 1);
+    assert_eq!(verdicts(out.path()).len(), 1);
 }
