@@ -176,7 +176,7 @@ pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate 
     let feat = field(&gap.rewrites);
     let ext = field(&gap.field);
     let (d, e) = (feat.shape.elements_with(1) as usize, ext.shape.elements_with(1) as usize);
-    let out_field = format!("{}_{}", gap.rewrites, name.replace('-', "_"));
+    let out_field = output_field(gap, &name);
     let (fi, xi, o) = (feat.field.as_str(), ext.field.as_str(), out_field.as_str());
     let lin = |a, b| Op::Linear { in_features: a, out_features: b };
     let mut zero = Vec::new();
@@ -253,13 +253,20 @@ pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate 
             }
         }
     }
-    let spec = DesignSpec {
-        name: name.clone(),
+    let spec = spec_for(gap, &name, f.label(), feat, ext, out_field);
+    Candidate { spec, module, init }
+}
+
+/// The spec of a candidate `name` for `gap`: the adapter reads the host's feature and the
+/// external field at `pre_planning` and writes `out_field` (the feature's replacement).
+fn spec_for(gap: &Gap, name: &str, family: String, feat: SpecField, ext: SpecField, out_field: String) -> DesignSpec {
+    DesignSpec {
+        name: name.to_string(),
         gap: gap.name.clone(),
         recipe: gap.recipe.clone(),
         attachment_point: "pre_planning".into(),
         host_tool: gap.host.clone(),
-        family: f.label(),
+        family,
         required_inputs: vec![feat.clone()],
         optional_inputs: vec![ext],
         rewrites: feat.field.clone(),
@@ -272,7 +279,47 @@ pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate 
             parameter_budget: PARAMETER_BUDGET,
         },
         margin: 0.05,
+    }
+}
+
+/// The output field of a candidate `name` that rewrites `gap`'s feature.
+pub fn output_field(gap: &Gap, name: &str) -> String {
+    format!("{}_{}", gap.rewrites, name.replace('-', "_"))
+}
+
+/// A candidate whose module a generator wrote itself (the LLM generator): `nodes` read the
+/// host's feature and the external field by their field names and write `out` (renamed to the
+/// candidate's output field); the spec is the gap's, as for the grammar's families; weights
+/// start from the toolchain's initialisation. Whether the nodes fit is verification's to say
+/// (repair signals), not this function's.
+pub fn build_module(space: &DesignSpace, gap: &Gap, name: &str, mut nodes: Vec<NodeDef>, seed: u64) -> Candidate {
+    let field = |n: &str| {
+        let v = space.field(n).expect("gap fields come from the space");
+        SpecField { field: n.to_string(), dtype: v.dtype, shape: v.shape.clone() }
     };
+    let (feat, ext) = (field(&gap.rewrites), field(&gap.field));
+    let out_field = output_field(gap, name);
+    for n in &mut nodes {
+        if n.output == "out" {
+            n.output = out_field.clone();
+        }
+        for i in &mut n.inputs {
+            if i == "out" {
+                *i = out_field.clone();
+            }
+        }
+    }
+    let module = ModelDef {
+        name: name.to_string(),
+        inputs: vec![
+            (feat.field.clone(), feat.dtype, feat.shape.clone()),
+            (ext.field.clone(), ext.dtype, ext.shape.clone()),
+        ],
+        nodes,
+        outputs: vec![(out_field.clone(), DType::F32, feat.shape.clone())],
+    };
+    let init = module.init_weights(seed);
+    let spec = spec_for(gap, name, "module".into(), feat, ext, out_field);
     Candidate { spec, module, init }
 }
 

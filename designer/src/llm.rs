@@ -1,19 +1,25 @@
 //! Step 4 with a model: the LLM generator. It asks a chat model (any OpenAI-compatible
 //! endpoint; the transport is a [`Chat`] the caller passes in, so this crate makes no network
-//! call of its own) for candidates for one gap, within the same typed family grammar as the
-//! built-in generator: the model chooses families and sizes, with the gap's fields and shapes,
-//! the budgets and the repair signals of earlier rounds in its prompt; the modules themselves are
-//! then built, verified, trained and gated exactly as the built-in ones are. The answer is asked
-//! for under a JSON schema and parsed leniently ([`parse_answer`]: prose or a code fence around
-//! the JSON, unknown families and out-of-range sizes dropped and said so); an answer with nothing
-//! usable is a typed error, not a candidate.
+//! call of its own) for candidates for one gap, with the gap's fields and shapes, the budgets
+//! and the repair signals of earlier rounds in its prompt. The model may choose families and
+//! sizes of the built-in typed grammar (`candidates`), and may write modules of its own in the
+//! toolchain's model-definition format (`modules`: nodes of `tools/nn` ops, serialised as JSON,
+//! reading the two fields by name and writing `out`). Either way the candidate is then
+//! verified, trained and gated exactly as the built-in ones are: a module of its own that does
+//! not fit is a repair signal, which goes back into the next round's prompt. The answer is
+//! asked for under a JSON schema and parsed leniently ([`parse_answer`]: prose or a code fence
+//! around the JSON; unknown families, out-of-range sizes and unreadable modules dropped and said
+//! so); an answer with nothing usable is a typed error, not a candidate.
 
 use serde_json::{Value, json};
 
 use crate::gap::Gap;
-use crate::generate::{Candidate, Family, GenerateError, Generator, LATENCY_BUDGET_MS, PARAMETER_BUDGET, build};
+use crate::generate::{
+    Candidate, Family, GenerateError, Generator, LATENCY_BUDGET_MS, PARAMETER_BUDGET, build, build_module,
+};
 use crate::space::DesignSpace;
 use crate::verify::RepairSignal;
+use drivingagent_nn::NodeDef;
 
 /// One chat completion: the model's message for a system and a user message, the answer asked
 /// for under `schema` (a JSON schema).
@@ -28,6 +34,8 @@ candidates failed, use their repair signals. Answer with JSON only.";
 
 /// The most candidates one answer may give (more are dropped, and said so).
 pub const MAX_CANDIDATES: usize = 6;
+/// The most nodes a module of the model's own may have.
+pub const MAX_NODES: usize = 32;
 
 /// The families the model may choose from: (name, what it is, what its size means, size range).
 const GRAMMAR: [(&str, &str, &str, (usize, usize)); 4] = [
@@ -52,8 +60,22 @@ pub fn answer_schema() -> Value {
     json!({
         "type": "object",
         "additionalProperties": false,
-        "required": ["candidates"],
+        "required": ["candidates", "modules"],
         "properties": {
+            "modules": {
+                "type": "array",
+                "maxItems": MAX_CANDIDATES,
+                "items": {
+                    "type": "object",
+                    "additionalProperties": false,
+                    "required": ["name", "nodes", "rationale"],
+                    "properties": {
+                        "name": {"type": "string"},
+                        "nodes": {"type": "array", "maxItems": MAX_NODES, "items": {"type": "object"}},
+                        "rationale": {"type": "string"}
+                    }
+                }
+            },
             "candidates": {
                 "type": "array",
                 "maxItems": MAX_CANDIDATES,
@@ -95,8 +117,15 @@ pub fn prompt(space: &DesignSpace, gap: &Gap, round: usize, repairs: &[RepairSig
         },
         "grammar": GRAMMAR.iter().map(|(name, what, size, (lo, hi))| json!({"family": name, "what": what, "size": size, "min": lo, "max": hi})).collect::<Vec<_>>(),
         "budgets": {"latency_ms": LATENCY_BUDGET_MS, "parameters": PARAMETER_BUDGET},
+        "modules": {
+            "reads": [gap.rewrites, gap.field],
+            "writes": {"name": "out", "shape": space.field(&gap.rewrites).map(|v| v.shape.to_string())},
+            "node": {"name": "unique node name", "op": "one of ops", "inputs": ["tensor names"], "output": "tensor name"},
+            "ops": ["Relu", "Tanh", "Sigmoid", "Add", "Mul", "Identity", {"Linear": {"in_features": 64, "out_features": 64}}, {"Concat": {"axis": 1}}, {"Flatten": {"axis": 1}}],
+            "note": "a residual on the feature whose last layer starts near zero keeps the host as it was until trained",
+        },
         "repair_signals": repairs.iter().map(|r| json!({"candidate": r.candidate, "what": r.what, "at": r.at, "expected": r.expected, "found": r.found})).collect::<Vec<_>>(),
-        "ask": format!("Propose 1 to {MAX_CANDIDATES} candidates as {{\"candidates\": [{{\"family\", \"size\", \"rationale\"}}]}}."),
+        "ask": format!("Propose 1 to {MAX_CANDIDATES} candidates as {{\"candidates\": [{{\"family\", \"size\", \"rationale\"}}], \"modules\": [{{\"name\", \"nodes\", \"rationale\"}}]}} (either list may be empty)."),
     })
 }
 
@@ -104,6 +133,8 @@ pub fn prompt(space: &DesignSpace, gap: &Gap, round: usize, repairs: &[RepairSig
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParsedAnswer {
     pub families: Vec<Family>,
+    /// Modules of the model's own: (name, nodes).
+    pub modules: Vec<(String, Vec<NodeDef>)>,
     pub dropped: Vec<String>,
 }
 
@@ -121,8 +152,13 @@ pub fn parse_answer(content: &str) -> Result<ParsedAnswer, String> {
             _ => return Err(format!("the answer is not JSON: {e}")),
         },
     };
-    let list = v.get("candidates").and_then(Value::as_array).ok_or("the answer has no `candidates` array")?;
-    let mut out = ParsedAnswer { families: Vec::new(), dropped: Vec::new() };
+    let list = v.get("candidates").and_then(Value::as_array);
+    let modules = v.get("modules").and_then(Value::as_array);
+    if list.is_none() && modules.is_none() {
+        return Err("the answer has no `candidates` or `modules` array".into());
+    }
+    let list = list.map_or(&[][..], Vec::as_slice);
+    let mut out = ParsedAnswer { families: Vec::new(), modules: Vec::new(), dropped: Vec::new() };
     for (i, item) in list.iter().enumerate() {
         if out.families.len() == MAX_CANDIDATES {
             out.dropped.push(format!("candidates[{i}..]: more than {MAX_CANDIDATES}"));
@@ -145,7 +181,46 @@ pub fn parse_answer(content: &str) -> Result<ParsedAnswer, String> {
         }
         out.families.push(f);
     }
-    if out.families.is_empty() {
+    for (i, item) in modules.map_or(&[][..], Vec::as_slice).iter().enumerate() {
+        if out.modules.len() == MAX_CANDIDATES {
+            out.dropped.push(format!("modules[{i}..]: more than {MAX_CANDIDATES}"));
+            break;
+        }
+        // A name fit for files and services: letters, digits and '-', at most 24.
+        let raw = item.get("name").and_then(Value::as_str).unwrap_or("");
+        let name: String = raw
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' })
+            .take(24)
+            .collect::<String>()
+            .trim_matches('-')
+            .to_string();
+        if name.is_empty() {
+            out.dropped.push(format!("modules[{i}]: no usable name ({raw:?})"));
+            continue;
+        }
+        let nodes = match item.get("nodes").map(|n| serde_json::from_value::<Vec<NodeDef>>(n.clone())) {
+            Some(Ok(n)) if !n.is_empty() && n.len() <= MAX_NODES => n,
+            Some(Ok(n)) => {
+                out.dropped.push(format!("modules[{i}] `{name}`: {} nodes (1..={MAX_NODES})", n.len()));
+                continue;
+            }
+            Some(Err(e)) => {
+                out.dropped.push(format!("modules[{i}] `{name}`: its nodes are not the model-definition format: {e}"));
+                continue;
+            }
+            None => {
+                out.dropped.push(format!("modules[{i}] `{name}`: no `nodes`"));
+                continue;
+            }
+        };
+        if out.modules.iter().any(|(n, _)| *n == name) {
+            out.dropped.push(format!("modules[{i}]: `{name}` again"));
+            continue;
+        }
+        out.modules.push((name, nodes));
+    }
+    if out.families.is_empty() && out.modules.is_empty() {
         return Err(format!(
             "the answer has no usable candidate{}",
             if out.dropped.is_empty() { String::new() } else { format!(": {}", out.dropped.join("; ")) }
@@ -192,7 +267,11 @@ impl Generator for LlmGenerator<'_> {
         };
         self.last = Some((user, answer.clone()));
         let parsed = parse_answer(&answer).map_err(GenerateError::BadAnswer)?;
-        Ok(parsed.families.iter().map(|f| build(space, gap, *f, self.seed)).collect())
+        let mut out: Vec<Candidate> = parsed.families.iter().map(|f| build(space, gap, *f, self.seed)).collect();
+        for (name, nodes) in parsed.modules {
+            out.push(build_module(space, gap, &format!("{}-llm-{name}", gap.short), nodes, self.seed));
+        }
+        Ok(out)
     }
 
     fn last_exchange(&self) -> Option<(String, String)> {

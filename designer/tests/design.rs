@@ -407,7 +407,7 @@ fn an_unusable_model_answer_is_a_typed_error_naming_why() {
     let text: Vec<String> = errors.iter().map(|e| e.to_string()).collect();
     assert!(matches!(errors[0], GenerateError::BadAnswer(_)) && text[0].contains("not JSON"), "{}", text[0]);
     assert!(text[1].contains("gate size Some(Number(100000)) is outside 4..=256"), "{}", text[1]);
-    assert!(text[2].contains("no `candidates` array"), "{}", text[2]);
+    assert!(text[2].contains("no `candidates` or `modules` array"), "{}", text[2]);
     assert!(matches!(errors[3], GenerateError::Model(_)) && text[3].contains("connection refused"), "{}", text[3]);
 }
 
@@ -443,4 +443,52 @@ fn a_smoke_design_run_with_the_llm_generator_builds_its_choices_and_logs_every_e
     let log = std::fs::read_to_string(out.path().join("design-log.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"event\":\"model\"")).count(), 1);
     assert_eq!(verdicts(out.path()).len(), 1);
+}
+
+#[test]
+fn the_llm_generator_takes_modules_the_model_wrote_and_verification_answers_for_them() {
+    use drivingagent_designer::generate::Generator;
+    let space = space();
+    let g = gap(&space, "ltp");
+    let (d, e) = (
+        space.field(&g.rewrites).unwrap().shape.elements_with(1),
+        space.field(&g.field).unwrap().shape.elements_with(1),
+    );
+    let node = |name: &str, op: serde_json::Value, inputs: &[&str], output: &str| serde_json::json!({"name": name, "op": op, "inputs": inputs, "output": output});
+    let residual = vec![
+        node("cat", serde_json::json!({"Concat": {"axis": 1}}), &[&g.rewrites, &g.field], "h0"),
+        node("fc", serde_json::json!({"Linear": {"in_features": d + e, "out_features": 16}}), &["h0"], "h1"),
+        node("act", serde_json::json!("Relu"), &["h1"], "h2"),
+        node("delta", serde_json::json!({"Linear": {"in_features": 16, "out_features": d}}), &["h2"], "h3"),
+        node("sum", serde_json::json!("Add"), &[&g.rewrites, "h3"], "out"),
+    ];
+    // The same, but its first layer sized for the feature alone: it does not fit.
+    let mut wrong = residual.clone();
+    wrong[1] = node("fc", serde_json::json!({"Linear": {"in_features": d, "out_features": 16}}), &["h0"], "h1");
+    let answer = serde_json::json!({
+        "candidates": [],
+        "modules": [
+            {"name": "My Residual", "nodes": residual, "rationale": "concat then residual"},
+            {"name": "narrow", "nodes": wrong, "rationale": "smaller"},
+            {"name": "alien", "nodes": [{"name": "x", "op": {"Conv3d": {}}, "inputs": [], "output": "out"}], "rationale": "?"}
+        ]
+    })
+    .to_string();
+    let chat = Scripted::new(&[Ok(answer.as_str())]);
+    let mut generator = llm::LlmGenerator::new(&chat, 3);
+    let c = generator.propose(&space, &g, 0, &[]).unwrap();
+    let names: Vec<&str> = c.iter().map(|c| c.spec.name.as_str()).collect();
+    assert_eq!(names, ["ltp-llm-my-residual", "ltp-llm-narrow"], "the unknown op's module is dropped");
+    assert_eq!(c[0].spec.family, "module");
+    assert!(verify::verify(&space, &c[0]).is_empty(), "{:?}", verify::verify(&space, &c[0]));
+    let signals = verify::verify(&space, &c[1]);
+    assert!(!signals.is_empty(), "a module that does not fit is a repair signal");
+    assert!(signals.iter().all(|r| r.candidate == "ltp-llm-narrow"), "{signals:?}");
+    // The parser says what it dropped and why.
+    let parsed = llm::parse_answer(&answer).unwrap();
+    assert!(
+        parsed.dropped.iter().any(|d| d.contains("`alien`") && d.contains("model-definition format")),
+        "{:?}",
+        parsed.dropped
+    );
 }

@@ -60,14 +60,14 @@ fn design_runs_end_to_end_writes_its_log_and_resumes() {
 }
 
 /// Serve one canned chat-completions answer per connection, in order; record the request bodies.
-fn serve(answers: Vec<String>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
+fn serve(answers: Vec<(std::time::Duration, String)>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
     use std::io::{BufRead, BufReader, Read, Write};
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let url = format!("http://{}/v1", listener.local_addr().unwrap());
     let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let log = seen.clone();
     std::thread::spawn(move || {
-        for content in answers {
+        for (delay, content) in answers {
             let Ok((mut s, _)) = listener.accept() else { return };
             let mut r = BufReader::new(s.try_clone().unwrap());
             let mut len = 0usize;
@@ -84,6 +84,7 @@ fn serve(answers: Vec<String>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<S
             let mut body = vec![0u8; len];
             r.read_exact(&mut body).unwrap();
             log.lock().unwrap().push(String::from_utf8_lossy(&body).into_owned());
+            std::thread::sleep(delay);
             let reply =
                 serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
             let _ = write!(
@@ -100,9 +101,10 @@ fn serve(answers: Vec<String>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<S
 fn design_with_the_llm_generator_asks_the_endpoint_and_builds_what_it_chose() {
     let out = tempfile::tempdir().unwrap();
     let cache = tempfile::tempdir().unwrap();
-    let (url, seen) = serve(vec![
+    let (url, seen) = serve(vec![(
+        std::time::Duration::ZERO,
         r#"{"candidates":[{"family":"film","size":8,"rationale":"scale the feature by the hazard"}]}"#.into(),
-    ]);
+    )]);
     let o = bin()
         .arg("design")
         .arg(stack())
@@ -140,6 +142,22 @@ fn design_with_the_llm_generator_asks_the_endpoint_and_builds_what_it_chose() {
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("the design model could not be asked") && err.contains(&dead_url), "{err}");
+    // An endpoint slower than --llm-timeout-ms: the same, naming the timeout.
+    let (slow, _) = serve(vec![(std::time::Duration::from_secs(5), r#"{"candidates":[]}"#.into())]);
+    let out3 = tempfile::tempdir().unwrap();
+    let o = bin()
+        .arg("design")
+        .arg(stack())
+        .args(["--size", "smoke", "--gap", "ltp", "--rounds", "1", "--generator", "llm", "--llm-endpoint", &slow])
+        .args(["--llm-timeout-ms", "300", "--out"])
+        .arg(out3.path())
+        .arg("--cache")
+        .arg(cache.path())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no answer within 300ms"), "{err}");
 }
 
 fn verdict() -> Verdict {

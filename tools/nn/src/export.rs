@@ -38,7 +38,10 @@ impl SplitMix {
 }
 
 /// A layer or operator. Parameterised ops own weights named `<node>.weight`, `<node>.bias`.
-#[derive(Clone, Debug, PartialEq)]
+/// Serialised (serde) as `"Relu"` or `{"Linear": {"in_features": 8, "out_features": 4}}`: the
+/// model-definition format a generator (the design agent's LLM generator) writes.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub enum Op {
     /// `y = x · W + b` over the last axis; W is `[in_features, out_features]`.
     Linear {
@@ -73,7 +76,8 @@ pub enum Op {
     },
 }
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct NodeDef {
     pub name: String,
     pub op: Op,
