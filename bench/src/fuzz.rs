@@ -107,6 +107,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         r#"{"candidates":[{"family":"sgate","size":64,"rationale":"gate on the hazard"},{"family":"film","size":32,"rationale":"scale"}]}"#,
         "Two options:\n```json\n{\"candidates\": [{\"family\": \"Bottleneck\", \"size\": 8, \"rationale\": \"concepts\"}]}\n```",
         r#"{"candidates":[{"family":"gate","size":18446744073709551615,"rationale":""},{"family":"transformer","size":8}]}"#,
+        r#"{"candidates":[],"modules":[{"name":"Res 1","nodes":[{"name":"fc","op":{"Linear":{"in_features":80,"out_features":16}},"inputs":["h0"],"output":"h1"},{"name":"a","op":"Relu","inputs":["h1"],"output":"out"}],"rationale":"r"}]}"#,
     ]
     .iter()
     .map(|s| s.as_bytes().to_vec())
@@ -120,6 +121,11 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         b"\"gate\"",
         b"\"film\"",
         b"\"bottleneck\"",
+        b"\"modules\"",
+        b"\"nodes\"",
+        b"\"op\"",
+        b"{\"Linear\":{\"in_features\":",
+        b"\"Concat\"",
         b"null",
         b"-1",
         b"1e999",
@@ -131,7 +137,7 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
     ];
     rows.push((
         "the design agent's model answers (LLM generator)",
-        format!("{} answers (plain, fenced, out of range)", corpus.len()),
+        format!("{} answers (plain, fenced, out of range, a module of its own)", corpus.len()),
         fuzz_target("design-llm", &corpus, &dict, o.execs, o.seed, &crashes, None, |b| {
             drivingagent_designer::llm::parse_answer(&String::from_utf8_lossy(b)).map(drop)
         }),
