@@ -349,9 +349,15 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
     let report = h.join().map_err(|_| anyhow!("the soak run panicked"))?.map_err(|e| anyhow!("soak: {e}"))?;
     let access = access.unwrap_or_else(|| access_check(me));
     // The last samples can fall after the last frame, while the stack stops (the run thread
-    // has not returned yet but its workers are exiting): they measure the shutdown, not the
-    // steady state. Drop the trailing samples with fewer workers than the run had.
+    // has not returned yet but its workers are exiting, closing descriptors and segments
+    // before the processes go): they measure the shutdown, not the steady state. Keep the
+    // samples from the first with every worker up to the paced run's length after it, and
+    // none with fewer workers than the run had at the end.
     let most = rows.iter().map(|r| r.workers).max().unwrap_or(0);
+    if let Some(up) = rows.iter().find(|r| r.workers == most).map(|r| r.t_s) {
+        let end = up + frames as f64 / RATE_HZ;
+        rows.retain(|r| r.t_s <= end);
+    }
     while rows.last().is_some_and(|r| r.workers < most) {
         rows.pop();
     }
