@@ -11,7 +11,6 @@ use anyhow::{Result, anyhow};
 use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
 use drivingagent_runtime::ipc::{self, SampleMeta, TensorPublisher};
 use drivingagent_runtime::protocol::Names;
-use drivingagent_runtime::supervisor::Supervisor;
 use drivingagent_runtime::worker::{frames_sizing, stream_readers};
 use drivingagent_runtime::{Client, ClientSettings, Input};
 use drivingagent_schemas::{DType, load_stack};
@@ -56,16 +55,7 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
     let name = format!("bench{}fanout", std::process::id());
     let path = write_stack(dir, &name, &tools, &StackOpts { spin_us: 0, ..Default::default() })?;
     let stack = load_stack(&path, None).map_err(|d| anyhow!("{d}"))?;
-    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
-    let sink = lines.clone();
-    let mut sup = Supervisor::new(
-        &stack,
-        &path,
-        crate::transport::drivingagent_exe()?,
-        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
-    )
-    .map_err(|e| anyhow!(e))?;
-    sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
+    let (mut sup, lines) = crate::transport::start_supervised(&stack, &path)?;
     let settings = ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() };
     let mut client = Client::connect(&stack, settings)?;
     client.wait_ready(Duration::from_secs(30))?;

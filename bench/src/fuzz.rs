@@ -253,7 +253,6 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
     use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, write_stack};
     use drivingagent_runtime::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, TensorPublisher, TensorSubscriber};
     use drivingagent_runtime::protocol::{Command, CommandKind, Completion, Health, Names, SOURCE_CLIENT, WorkerState};
-    use drivingagent_runtime::supervisor::Supervisor;
     use drivingagent_runtime::worker::{input_sizing, stack_sizing};
     use drivingagent_schemas::DType;
     use std::time::Duration;
@@ -264,16 +263,7 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
     let defs = [ToolDef { name: "relu".into(), kind: Kind::Relu, input_field: "x0".into(), output_field: "y0".into() }];
     let path = write_stack(&sdir, &name, &defs, &StackOpts::default())?;
     let stack = drivingagent_schemas::load_stack(&path, None).map_err(|d| anyhow::anyhow!("{d}"))?;
-    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
-    let sink = lines.clone();
-    let mut sup = Supervisor::new(
-        &stack,
-        &path,
-        crate::transport::drivingagent_exe()?,
-        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
-    )
-    .map_err(|e| anyhow::anyhow!(e))?;
-    sup.start(Duration::from_secs(60)).map_err(|e| anyhow::anyhow!("{e}\n{}", lines.borrow()))?;
+    let (mut sup, _lines) = crate::transport::start_supervised(&stack, &path)?;
     let names = Names::new(&name);
     let node = ipc::node(&format!("{name}-fuzzer"))?;
     let health = MsgSubscriber::<Health>::open(&node, &names.health("relu"), 4, 1)?;

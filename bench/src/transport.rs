@@ -135,6 +135,25 @@ fn spawn_peer(args: &[&str], pin: &[usize]) -> Result<Child> {
     Ok(cmd.spawn()?)
 }
 
+/// A supervisor in this process for the stack at `path`, started (every worker ready), its
+/// report lines kept for the benchmark's log (and for the error when it does not start).
+pub(crate) fn start_supervised(
+    stack: &drivingagent_schemas::LoadedStack,
+    path: &std::path::Path,
+) -> Result<(Supervisor, std::rc::Rc<std::cell::RefCell<String>>)> {
+    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
+    let sink = lines.clone();
+    let mut sup = Supervisor::new(
+        stack,
+        path,
+        drivingagent_exe()?,
+        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
+    )
+    .map_err(|e| anyhow!(e))?;
+    sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
+    Ok((sup, lines))
+}
+
 pub(crate) fn drivingagent_exe() -> Result<PathBuf> {
     let exe = std::env::current_exe()?.with_file_name("drivingagent");
     if exe.is_file() {
@@ -173,16 +192,7 @@ fn start(dir: &Path, name: &str, tools: &[ToolDef], mode: Mode, log: &mut String
     let opts = StackOpts { spin_us, cpu_pin: worker_cores, ..Default::default() };
     let path = write_stack(dir, name, tools, &opts)?;
     let stack = load_stack(&path, None).map_err(|d| anyhow!("{d}"))?;
-    let lines = std::rc::Rc::new(std::cell::RefCell::new(String::new()));
-    let sink = lines.clone();
-    let mut sup = Supervisor::new(
-        &stack,
-        &path,
-        drivingagent_exe()?,
-        Box::new(move |l: &str| sink.borrow_mut().push_str(&format!("{l}\n"))),
-    )
-    .map_err(|e| anyhow!(e))?;
-    sup.start(Duration::from_secs(60)).map_err(|e| anyhow!("{e}\n{}", lines.borrow()))?;
+    let (sup, lines) = start_supervised(&stack, &path)?;
     let settings = match mode {
         Mode::Spin => ClientSettings { spin: Duration::from_secs(2), ..Default::default() },
         Mode::Block => ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() },

@@ -169,12 +169,7 @@ fn node(name: &str, op: Op, inputs: &[&str], output: &str) -> NodeDef {
 /// The spec and module of family `f` for `gap`.
 pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate {
     let name = candidate_name(gap, f);
-    let field = |n: &str| {
-        let v = space.field(n).expect("gap fields come from the space");
-        SpecField { field: n.to_string(), dtype: v.dtype, shape: v.shape.clone() }
-    };
-    let feat = field(&gap.rewrites);
-    let ext = field(&gap.field);
+    let (feat, ext) = gap_fields(space, gap);
     let (d, e) = (feat.shape.elements_with(1) as usize, ext.shape.elements_with(1) as usize);
     let out_field = output_field(gap, &name);
     let (fi, xi, o) = (feat.field.as_str(), ext.field.as_str(), out_field.as_str());
@@ -282,6 +277,16 @@ fn spec_for(gap: &Gap, name: &str, family: String, feat: SpecField, ext: SpecFie
     }
 }
 
+/// The two fields every adapter for `gap` reads, as the space has them: the host's feature it
+/// rewrites, and the external field.
+fn gap_fields(space: &DesignSpace, gap: &Gap) -> (SpecField, SpecField) {
+    let field = |n: &str| {
+        let v = space.field(n).expect("gap fields come from the space");
+        SpecField { field: n.to_string(), dtype: v.dtype, shape: v.shape.clone() }
+    };
+    (field(&gap.rewrites), field(&gap.field))
+}
+
 /// The output field of a candidate `name` that rewrites `gap`'s feature.
 pub fn output_field(gap: &Gap, name: &str) -> String {
     format!("{}_{}", gap.rewrites, name.replace('-', "_"))
@@ -293,11 +298,7 @@ pub fn output_field(gap: &Gap, name: &str) -> String {
 /// start from the toolchain's initialisation. Whether the nodes fit is verification's to say
 /// (repair signals), not this function's.
 pub fn build_module(space: &DesignSpace, gap: &Gap, name: &str, mut nodes: Vec<NodeDef>, seed: u64) -> Candidate {
-    let field = |n: &str| {
-        let v = space.field(n).expect("gap fields come from the space");
-        SpecField { field: n.to_string(), dtype: v.dtype, shape: v.shape.clone() }
-    };
-    let (feat, ext) = (field(&gap.rewrites), field(&gap.field));
+    let (feat, ext) = gap_fields(space, gap);
     let out_field = output_field(gap, name);
     for n in &mut nodes {
         if n.output == "out" {
