@@ -422,24 +422,46 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
     let mut trd = csv::Reader::from_path(dir.join("timing.csv")).context("soak timing.csv")?;
     let cp: Vec<f64> = trd.records().filter_map(|r| r.ok()?.get(1)?.parse().ok()).collect();
     let chunk = ((60.0 * RATE_HZ) as usize).min((cp.len() / 10).max(1));
-    let mut p99s = Vec::new();
+    let (mut p50s, mut p99s) = (Vec::new(), Vec::new());
     for (i, c) in cp.chunks(chunk).enumerate() {
         if c.len() < chunk / 2 {
             break;
         }
         let mut v = c.to_vec();
         v.sort_by(f64::total_cmp);
-        let p99 = v[((v.len() as f64 * 0.99) as usize).min(v.len() - 1)];
-        p99s.push(((i * chunk) as f64 / RATE_HZ / 60.0, p99 / 1e3));
+        let at = |q: f64| v[((v.len() as f64 * q) as usize).min(v.len() - 1)] / 1e3;
+        let t_min = (i * chunk) as f64 / RATE_HZ / 60.0;
+        p50s.push((t_min, at(0.5)));
+        p99s.push((t_min, at(0.99)));
     }
-    let first_p99 = p99s.iter().find(|p| p.0 * 60.0 >= warm_s).or(p99s.last()).map_or(0.0, |p| p.1);
+    // Drift = a trend, not one slow slice: the Theil-Sen slope of the slices' p99 after
+    // warm-up (the median of every pairwise slope, so one noisy slice cannot make or hide
+    // it), as the change it makes over the run relative to the median p99.
+    let settled: Vec<(f64, f64)> = p99s.iter().copied().filter(|p| p.0 * 60.0 >= warm_s).collect();
+    let drift = soak_drift(&settled);
+    let first_p99 = settled.first().or(p99s.last()).map_or(0.0, |p| p.1);
     let last_p99 = p99s.last().map_or(0.0, |p| p.1);
     md += &format!(
-        "\nControl path p99 per {:.1}-min slice: first after warm-up {:.2} ms, last {:.2} ms (ratio {:.2}); every slice in `soak_p99.svg`.\n\n{}\n\n",
+        "\nControl path per {:.1}-min slice (`soak_p99.svg`, p50 and p99): p99 first after warm-up {:.2} ms, last {:.2} ms, median {:.2} ms; {}\n\n{}\n\n",
         chunk as f64 / RATE_HZ / 60.0,
         first_p99,
         last_p99,
-        if first_p99 > 0.0 { last_p99 / first_p99 } else { f64::NAN },
+        drift.map_or(0.0, |d| d.median_ms),
+        match drift {
+            Some(d) if d.relative.abs() <= DRIFT_TOL => format!(
+                "trend (Theil-Sen) {:+.3} ms/min, {:+.0} % over the run: **no drift** (within ±{:.0} %).",
+                d.slope_ms_per_min,
+                d.relative * 100.0,
+                DRIFT_TOL * 100.0
+            ),
+            Some(d) => format!(
+                "trend (Theil-Sen) {:+.3} ms/min, {:+.0} % over the run: **it drifts** (beyond ±{:.0} %).",
+                d.slope_ms_per_min,
+                d.relative * 100.0,
+                DRIFT_TOL * 100.0
+            ),
+            None => "too few slices after warm-up for a trend.".into(),
+        },
         if all_flat { "Every quantity stayed flat." } else { "**Not every quantity stayed flat** (marked above)." }
     );
     let series = |f: &dyn Fn(&SoakRow, usize) -> f64| -> Vec<Series> {
@@ -473,7 +495,12 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
     )?;
     std::fs::write(
         o.out.join("soak_p99.svg"),
-        linear("control path p99 per slice", "minutes", "ms", &[Series { name: "p99".into(), points: p99s }]),
+        linear(
+            "control path per slice",
+            "minutes",
+            "ms",
+            &[Series { name: "p50".into(), points: p50s }, Series { name: "p99".into(), points: p99s }],
+        ),
     )?;
     md += "![RSS](soak_rss.svg)\n![fds](soak_fds.svg)\n![threads](soak_threads.svg)\n![shm](soak_shm.svg)\n![p99](soak_p99.svg)\n\n";
     md += &access;
@@ -661,4 +688,61 @@ pub fn bench(o: &Opts) -> anyhow::Result<()> {
     }
     std::fs::write(o.out.join("reliability.md"), md)?;
     Ok(())
+}
+
+/// How far the soak's control-path p99 may trend over the run (relative to its median) and
+/// still count as not drifting.
+const DRIFT_TOL: f64 = 0.25;
+
+#[derive(Clone, Copy, Debug)]
+struct Drift {
+    slope_ms_per_min: f64,
+    median_ms: f64,
+    /// slope × the slices' time span / median.
+    relative: f64,
+}
+
+/// The Theil-Sen trend of `(minute, ms)` points; `None` with fewer than three.
+fn soak_drift(points: &[(f64, f64)]) -> Option<Drift> {
+    if points.len() < 3 {
+        return None;
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
+    };
+    let mut slopes = Vec::new();
+    for (i, a) in points.iter().enumerate() {
+        for b in &points[i + 1..] {
+            if b.0 > a.0 {
+                slopes.push((b.1 - a.1) / (b.0 - a.0));
+            }
+        }
+    }
+    let slope = median(slopes);
+    let median_ms = median(points.iter().map(|p| p.1).collect());
+    let span = points[points.len() - 1].0 - points[0].0;
+    Some(Drift {
+        slope_ms_per_min: slope,
+        median_ms,
+        relative: if median_ms > 0.0 { slope * span / median_ms } else { 0.0 },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_slow_slice_is_not_a_drift_but_a_trend_is() {
+        let flat: Vec<(f64, f64)> =
+            (0..8).map(|i| (i as f64, if i == 7 { 20.0 } else { 9.0 + (i % 2) as f64 })).collect();
+        let d = soak_drift(&flat).unwrap();
+        assert!(d.relative.abs() <= DRIFT_TOL, "{d:?}");
+        let rising: Vec<(f64, f64)> = (0..8).map(|i| (i as f64, 9.0 + i as f64)).collect();
+        let d = soak_drift(&rising).unwrap();
+        assert!((d.slope_ms_per_min - 1.0).abs() < 1e-9 && d.relative > DRIFT_TOL, "{d:?}");
+        assert!(soak_drift(&rising[..2]).is_none());
+    }
 }
