@@ -5,8 +5,11 @@
 //! (the external tokens scale and shift the planner's feature) and a **concept bottleneck** (the
 //! external tokens squeezed into a few sigmoid concepts, projected back as a residual). Every
 //! family is a residual whose last layer starts at zero, so an untrained adapter leaves the host
-//! exactly as it was. Cross-attention and credit routers need operators the toolchain does not
-//! have yet (MatMul of two activations, Softmax, Reshape); they are not generated.
+//! exactly as it was. Two families attend: **cross-attention** (two queries from the planner's
+//! feature attend over four tokens projected from the external field: `Reshape`, `Transpose`,
+//! `MatMul` of two activations, `Softmax`, `LayerNorm`) and a **credit router** (the planner's
+//! feature assigns softmax credit over `k` routes read from the external field, and the
+//! credited mix is the residual).
 
 use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
 use drivingagent_schemas::{DType, DesignSpec, ExecutionClass, Shape, SpecField, SpecRuntime};
@@ -26,7 +29,19 @@ pub enum Family {
     Gate(usize),
     Film(usize),
     Bottleneck(usize),
+    /// Cross-attention of [`XATTN_QUERIES`] planner queries over [`XATTN_TOKENS`] external
+    /// tokens, each of this width.
+    CrossAttention(usize),
+    /// A credit router over this many external routes (each [`ROUTE_WIDTH`] wide).
+    Router(usize),
 }
+
+/// Queries a cross-attention adapter draws from the planner's feature.
+pub const XATTN_QUERIES: usize = 2;
+/// Tokens a cross-attention adapter projects the external field into.
+pub const XATTN_TOKENS: usize = 4;
+/// Width of each route of a credit router.
+pub const ROUTE_WIDTH: usize = 16;
 
 impl Family {
     pub fn label(self) -> String {
@@ -35,6 +50,32 @@ impl Family {
             Family::Gate(h) => format!("gate{h}"),
             Family::Film(h) => format!("film{h}"),
             Family::Bottleneck(k) => format!("bottleneck{k}"),
+            Family::CrossAttention(h) => format!("xattn{h}"),
+            Family::Router(k) => format!("router{k}"),
+        }
+    }
+
+    /// The family's size: hidden width, concepts, attention width or routes.
+    pub fn size(self) -> usize {
+        match self {
+            Family::SignalGate(n)
+            | Family::Gate(n)
+            | Family::Film(n)
+            | Family::Bottleneck(n)
+            | Family::CrossAttention(n)
+            | Family::Router(n) => n,
+        }
+    }
+
+    /// The same family at size `n`.
+    pub fn with_size(self, n: usize) -> Family {
+        match self {
+            Family::SignalGate(_) => Family::SignalGate(n),
+            Family::Gate(_) => Family::Gate(n),
+            Family::Film(_) => Family::Film(n),
+            Family::Bottleneck(_) => Family::Bottleneck(n),
+            Family::CrossAttention(_) => Family::CrossAttention(n),
+            Family::Router(_) => Family::Router(n),
         }
     }
 
@@ -47,17 +88,15 @@ impl Family {
             "gate" => Some(Family::Gate(n)),
             "film" => Some(Family::Film(n)),
             "bottleneck" => Some(Family::Bottleneck(n)),
+            "xattn" => Some(Family::CrossAttention(n)),
+            "router" => Some(Family::Router(n)),
             _ => None,
         }
     }
 
     fn shrink(self) -> Family {
-        match self {
-            Family::SignalGate(h) => Family::SignalGate((h / 2).max(4)),
-            Family::Gate(h) => Family::Gate((h / 2).max(4)),
-            Family::Film(h) => Family::Film((h / 2).max(4)),
-            Family::Bottleneck(k) => Family::Bottleneck((k / 2).max(2)),
-        }
+        let floor = if matches!(self, Family::Bottleneck(_) | Family::Router(_)) { 2 } else { 4 };
+        self.with_size((self.size() / 2).max(floor))
     }
 }
 
@@ -112,12 +151,19 @@ pub struct Builtin {
 
 impl Builtin {
     pub fn new(seed: u64) -> Builtin {
-        Builtin {
-            seed,
-            families: vec![Family::SignalGate(64), Family::Bottleneck(16), Family::Gate(64), Family::Film(32)],
-        }
+        Builtin { seed, families: BUILTIN_FAMILIES.to_vec() }
     }
 }
+
+/// What the built-in generator proposes in round 0, in this order.
+pub const BUILTIN_FAMILIES: [Family; 6] = [
+    Family::SignalGate(64),
+    Family::Bottleneck(16),
+    Family::Gate(64),
+    Family::Film(32),
+    Family::CrossAttention(16),
+    Family::Router(8),
+];
 
 pub const LATENCY_BUDGET_MS: f64 = 1.0;
 pub const PARAMETER_BUDGET: u64 = 200_000;
@@ -138,12 +184,7 @@ impl Generator for Builtin {
                 if mine.iter().any(|r| r.what == "budget") {
                     next.push(f.shrink());
                 } else if mine.iter().any(|r| r.what == "no_improvement") {
-                    next.push(match *f {
-                        Family::SignalGate(h) => Family::SignalGate(h * 2),
-                        Family::Gate(h) => Family::Gate(h * 2),
-                        Family::Film(h) => Family::Film(h * 2),
-                        Family::Bottleneck(k) => Family::Bottleneck(k * 2),
-                    });
+                    next.push(f.with_size(f.size() * 2));
                 } else if mine.is_empty() {
                     next.push(*f);
                 }
@@ -223,6 +264,63 @@ pub fn build(space: &DesignSpace, gap: &Gap, f: Family, seed: u64) -> Candidate 
                 node("adapter.concepts", lin(e, k), &[xi], "adapter/c_logit"),
                 node("adapter.sig", Op::Sigmoid, &["adapter/c_logit"], "adapter/c"),
                 node("adapter.up", lin(k, d), &["adapter/c"], "adapter/delta"),
+                node("adapter.sum", Op::Add, &[fi, "adapter/delta"], o),
+            ]
+        }
+        Family::CrossAttention(h) => {
+            zero.push("adapter.delta");
+            let (q, t) = (XATTN_QUERIES, XATTN_TOKENS);
+            let split = |n: usize| Op::Reshape { shape: vec![0, n as i64, h as i64] };
+            vec![
+                node("adapter.q", lin(d, q * h), &[fi], "adapter/q_flat"),
+                node("adapter.q_split", split(q), &["adapter/q_flat"], "adapter/q"),
+                node("adapter.tok", lin(e, t * h), &[xi], "adapter/tok_flat"),
+                node("adapter.tok_split", split(t), &["adapter/tok_flat"], "adapter/tok"),
+                node("adapter.k", lin(h, h), &["adapter/tok"], "adapter/k"),
+                node("adapter.v", lin(h, h), &["adapter/tok"], "adapter/v"),
+                node("adapter.kt", Op::Transpose { perm: vec![0, 2, 1] }, &["adapter/k"], "adapter/kt"),
+                node("adapter.scores", Op::MatMul, &["adapter/q", "adapter/kt"], "adapter/logits"),
+                node("adapter.softmax", Op::Softmax { axis: -1 }, &["adapter/logits"], "adapter/att"),
+                node("adapter.mix", Op::MatMul, &["adapter/att", "adapter/v"], "adapter/ctx"),
+                node("adapter.ctx_flat", Op::Reshape { shape: vec![0, -1] }, &["adapter/ctx"], "adapter/ctx_flat"),
+                node(
+                    "adapter.norm",
+                    Op::LayerNorm { features: q * h, epsilon: 1e-5 },
+                    &["adapter/ctx_flat"],
+                    "adapter/ctx_n",
+                ),
+                node("adapter.delta", lin(q * h, d), &["adapter/ctx_n"], "adapter/delta"),
+                node("adapter.sum", Op::Add, &[fi, "adapter/delta"], o),
+            ]
+        }
+        Family::Router(k) => {
+            zero.push("adapter.delta");
+            let w = ROUTE_WIDTH;
+            vec![
+                node("adapter.routes", lin(e, k * w), &[xi], "adapter/routes_flat"),
+                node(
+                    "adapter.routes_split",
+                    Op::Reshape { shape: vec![0, k as i64, w as i64] },
+                    &["adapter/routes_flat"],
+                    "adapter/routes",
+                ),
+                node("adapter.credit", lin(d, k), &[fi], "adapter/credit_logit"),
+                node("adapter.softmax", Op::Softmax { axis: -1 }, &["adapter/credit_logit"], "adapter/credit"),
+                node(
+                    "adapter.credit_row",
+                    Op::Reshape { shape: vec![0, 1, k as i64] },
+                    &["adapter/credit"],
+                    "adapter/credit_row",
+                ),
+                node("adapter.mix", Op::MatMul, &["adapter/credit_row", "adapter/routes"], "adapter/mixed"),
+                node(
+                    "adapter.mixed_flat",
+                    Op::Reshape { shape: vec![0, -1] },
+                    &["adapter/mixed"],
+                    "adapter/mixed_flat",
+                ),
+                node("adapter.act", Op::Relu, &["adapter/mixed_flat"], "adapter/a"),
+                node("adapter.delta", lin(w, d), &["adapter/a"], "adapter/delta"),
                 node("adapter.sum", Op::Add, &[fi, "adapter/delta"], o),
             ]
         }
@@ -319,7 +417,10 @@ pub fn build_module(space: &DesignSpace, gap: &Gap, name: &str, mut nodes: Vec<N
         nodes,
         outputs: vec![(out_field.clone(), DType::F32, feat.shape.clone())],
     };
-    let init = module.init_weights(seed);
+    // Weights only for a module within the parameter budget: a model's answer may declare a
+    // layer of 10^18 weights, which verification refuses by its count (a budget signal)
+    // without anything allocating them.
+    let init = if module.parameter_count() <= PARAMETER_BUDGET { module.init_weights(seed) } else { Weights::new() };
     let spec = spec_for(gap, name, "module".into(), feat, ext, out_field);
     Candidate { spec, module, init }
 }

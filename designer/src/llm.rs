@@ -38,7 +38,7 @@ pub const MAX_CANDIDATES: usize = 6;
 pub const MAX_NODES: usize = 32;
 
 /// The families the model may choose from: (name, what it is, what its size means, size range).
-const GRAMMAR: [(&str, &str, &str, (usize, usize)); 4] = [
+const GRAMMAR: [(&str, &str, &str, (usize, usize)); 6] = [
     (
         "sgate",
         "the external tokens alone open a scalar gate (starting nearly shut) on a residual from feature and tokens",
@@ -51,6 +51,18 @@ const GRAMMAR: [(&str, &str, &str, (usize, usize)); 4] = [
         "bottleneck",
         "the external tokens squeezed into a few sigmoid concepts, projected back as a residual",
         "concepts",
+        (2, 64),
+    ),
+    (
+        "xattn",
+        "two queries from the feature attend (softmax) over four tokens projected from the external field; layer-normed, projected back as a residual",
+        "attention width",
+        (4, 128),
+    ),
+    (
+        "router",
+        "the feature assigns softmax credit over routes read from the external field; the credited mix, projected back, is the residual",
+        "routes",
         (2, 64),
     ),
 ];
@@ -121,7 +133,7 @@ pub fn prompt(space: &DesignSpace, gap: &Gap, round: usize, repairs: &[RepairSig
             "reads": [gap.rewrites, gap.field],
             "writes": {"name": "out", "shape": space.field(&gap.rewrites).map(|v| v.shape.to_string())},
             "node": {"name": "unique node name", "op": "one of ops", "inputs": ["tensor names"], "output": "tensor name"},
-            "ops": ["Relu", "Tanh", "Sigmoid", "Add", "Mul", "Identity", {"Linear": {"in_features": 64, "out_features": 64}}, {"Concat": {"axis": 1}}, {"Flatten": {"axis": 1}}],
+            "ops": ["Relu", "Tanh", "Sigmoid", "Add", "Mul", "Max", "MatMul", "Identity", {"Linear": {"in_features": 64, "out_features": 64}}, {"Concat": {"axis": 1}}, {"Flatten": {"axis": 1}}, {"Reshape": {"shape": [0, 4, -1]}}, {"Transpose": {"perm": [0, 2, 1]}}, {"Softmax": {"axis": -1}}, {"LayerNorm": {"features": 64, "epsilon": 1e-5}}, {"Gather": {"axis": 1, "indices": [0]}}],
             "note": "a residual on the feature whose last layer starts near zero keeps the host as it was until trained",
         },
         "repair_signals": repairs.iter().map(|r| json!({"candidate": r.candidate, "what": r.what, "at": r.at, "expected": r.expected, "found": r.found})).collect::<Vec<_>>(),

@@ -38,6 +38,9 @@ pub fn estimated_ms(c: &Candidate) -> f64 {
     c.module.parameter_count() as f64 * 2.0 / 1e9 * 1e3 + c.module.nodes.len() as f64 * 0.005
 }
 
+/// The most values any one tensor of a module may hold for 2 samples (16 MiB of f32).
+pub const MAX_TENSOR_VALUES: usize = 1 << 22;
+
 pub fn verify(space: &DesignSpace, c: &Candidate) -> Vec<RepairSignal> {
     let spec = &c.spec;
     let out = std::cell::RefCell::new(Vec::new());
@@ -147,6 +150,36 @@ pub fn verify(space: &DesignSpace, c: &Candidate) -> Vec<RepairSignal> {
             format!("{:?}", m.outputs.iter().map(|o| &o.0).collect::<Vec<_>>()),
         );
     }
+    // Sizes before anything runs: the parameter count, and every tensor's shape inferred
+    // from the definition for 2 samples (a module a generator wrote could otherwise ask for
+    // more memory than the machine has).
+    let params = m.parameter_count();
+    if params > spec.runtime.parameter_budget {
+        sig("budget", "parameters", format!("≤ {}", spec.runtime.parameter_budget), params.to_string());
+    }
+    let batch = |s: &drivingagent_schemas::Shape| {
+        let mut d = vec![2usize];
+        d.extend(s.0.iter().skip(1).map(|x| match x {
+            drivingagent_schemas::Dim::Fixed(n) => *n as usize,
+            drivingagent_schemas::Dim::Symbol(_) => 1,
+        }));
+        d
+    };
+    match m.infer_shapes(&m.inputs.iter().map(|(_, _, s)| batch(s)).collect::<Vec<_>>()) {
+        Err(e) => sig("module", "shapes", "a module whose shapes fit".into(), e.to_string()),
+        Ok(shapes) => {
+            if let Some((t, d)) = shapes.iter().find(|(_, d)| {
+                d.iter().try_fold(1usize, |a, &x| a.checked_mul(x)).is_none_or(|n| n > MAX_TENSOR_VALUES)
+            }) {
+                sig(
+                    "budget",
+                    &format!("tensor `{t}`"),
+                    format!("≤ {MAX_TENSOR_VALUES} values for 2 samples"),
+                    format!("{d:?}"),
+                );
+            }
+        }
+    }
     if out.borrow().is_empty() {
         match Model::new(m.clone(), &c.init).and_then(|model| {
             let zeros: Vec<Vec<f32>> =
@@ -163,10 +196,6 @@ pub fn verify(space: &DesignSpace, c: &Candidate) -> Vec<RepairSignal> {
             ),
             Ok(_) => {}
         }
-    }
-    let params = m.parameter_count();
-    if params > spec.runtime.parameter_budget {
-        sig("budget", "parameters", format!("≤ {}", spec.runtime.parameter_budget), params.to_string());
     }
     let est = estimated_ms(c);
     if est > spec.runtime.latency_budget_ms {

@@ -86,7 +86,14 @@ fn every_family_verifies_and_starts_as_the_identity_on_the_feature() {
     let s = space();
     for short in ["ltp", "rr"] {
         let g = gap(&s, short);
-        for f in [Family::SignalGate(16), Family::Gate(16), Family::Film(8), Family::Bottleneck(4)] {
+        for f in [
+            Family::SignalGate(16),
+            Family::Gate(16),
+            Family::Film(8),
+            Family::Bottleneck(4),
+            Family::CrossAttention(8),
+            Family::Router(4),
+        ] {
             let c = build(&s, &g, f, 3);
             assert_eq!(verify::verify(&s, &c), vec![], "{}", c.spec.name);
             let m = Model::new(c.module.clone(), &c.init).unwrap();
@@ -484,6 +491,38 @@ fn the_llm_generator_takes_modules_the_model_wrote_and_verification_answers_for_
     let signals = verify::verify(&space, &c[1]);
     assert!(!signals.is_empty(), "a module that does not fit is a repair signal");
     assert!(signals.iter().all(|r| r.candidate == "ltp-llm-narrow"), "{signals:?}");
+    assert!(
+        signals.iter().any(|r| r.what == "module" && r.at == "shapes" && r.found.contains("node `fc`")),
+        "the misfit is named by node before anything runs: {signals:?}"
+    );
+    // Hostile sizes: a layer of 10^24 weights, a tensor of 2^80 values, a tensor of 2^30 — each
+    // a signal from the definition alone, nothing allocated.
+    let hostile = |nodes: Vec<serde_json::Value>| {
+        let a = serde_json::json!({"modules": [{"name": "h", "nodes": nodes}]}).to_string();
+        let chat = Scripted::new(&[Ok(a.as_str())]);
+        let c = llm::LlmGenerator::new(&chat, 3).propose(&space, &g, 0, &[]).unwrap();
+        verify::verify(&space, &c[0])
+    };
+    let giant = hostile(vec![node(
+        "fc",
+        serde_json::json!({"Linear": {"in_features": 1_000_000_000_000u64, "out_features": 1_000_000_000_000u64}}),
+        &[&g.rewrites],
+        "out",
+    )]);
+    assert!(giant.iter().any(|r| r.what == "budget" && r.at == "parameters"), "{giant:?}");
+    let overflow = hostile(vec![
+        node("wide", serde_json::json!({"Expand": {"shape": [1u64 << 40, 1u64 << 40, 1, 1]}}), &[&g.rewrites], "w"),
+        node("sum", serde_json::json!({"ReduceSum": {"axes": [0, 1], "keepdims": false}}), &["w"], "out"),
+    ]);
+    assert!(
+        overflow.iter().any(|r| r.at == "shapes" && r.found.contains("more values than can be counted")),
+        "{overflow:?}"
+    );
+    let big = hostile(vec![
+        node("wide", serde_json::json!({"Expand": {"shape": [1 << 14, 1 << 15, 1, 1]}}), &[&g.rewrites], "w"),
+        node("sum", serde_json::json!({"ReduceSum": {"axes": [0, 1], "keepdims": false}}), &["w"], "out"),
+    ]);
+    assert!(big.iter().any(|r| r.what == "budget" && r.at == "tensor `w`"), "{big:?}");
     // The parser says what it dropped and why.
     let parsed = llm::parse_answer(&answer).unwrap();
     assert!(

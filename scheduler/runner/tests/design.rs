@@ -44,13 +44,14 @@ fn design_runs_end_to_end_writes_its_log_and_resumes() {
     assert!(text.contains("gap longtail_proposal -> henet-planner [ltp]"), "{text}");
     let log = std::fs::read_to_string(out.path().join("design-log.jsonl")).unwrap();
     let verdicts = log.lines().filter(|l| l.contains("\"event\":\"verdict\"")).count();
-    assert_eq!(verdicts, 4, "one verdict per candidate of round 0:\n{log}");
+    let round0 = drivingagent_designer::generate::BUILTIN_FAMILIES.len();
+    assert_eq!(verdicts, round0, "one verdict per candidate of round 0:\n{log}");
     assert!(log.contains("\"event\":\"space\"") && log.contains("\"event\":\"gaps\""));
     // Rerun: every candidate read back from the log.
     let o = go();
     assert!(o.status.success());
     assert!(
-        String::from_utf8_lossy(&o.stdout).contains("4 read back from the log"),
+        String::from_utf8_lossy(&o.stdout).contains(&format!("{round0} read back from the log")),
         "{}",
         String::from_utf8_lossy(&o.stdout)
     );
@@ -284,7 +285,11 @@ fn a_design_run_killed_midway_resumes_without_redoing_or_duplicating_verdicts() 
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains(&format!("{} read back from the log", before.len())), "{text}");
     let after = verdicts();
-    assert_eq!(after.len(), 4, "one verdict per candidate of round 0, none twice: {after:?}");
+    assert_eq!(
+        after.len(),
+        drivingagent_designer::generate::BUILTIN_FAMILIES.len(),
+        "one verdict per candidate of round 0, none twice: {after:?}"
+    );
     let mut unique = after.clone();
     unique.sort();
     unique.dedup();

@@ -47,6 +47,43 @@ pub fn planner() -> ModelDef {
     }
 }
 
+/// Cross-attention of two queries from `feat [B,8]` over three tokens of `ext [B,12]`, with
+/// every operator an attention module needs: `Reshape`, `Transpose`, `MatMul` of two computed
+/// tensors, `Softmax`, `LayerNorm`, `Gather` and `Max`. Outputs the attended, projected feature
+/// `y [B,8]` and the attention weights `att [B,2,3]`. (Not part of the demo stack: the
+/// toolchain's check that candle and ONNX Runtime agree on these operators, and that they
+/// train.)
+pub fn attention() -> ModelDef {
+    let lin = |i, o| Op::Linear { in_features: i, out_features: o };
+    ModelDef {
+        name: "demo-attention".into(),
+        inputs: vec![
+            ("feat".into(), DType::F32, Shape(vec![b(), Dim::Fixed(8)])),
+            ("ext".into(), DType::F32, Shape(vec![b(), Dim::Fixed(12)])),
+        ],
+        nodes: vec![
+            node("q", lin(8, 8), &["feat"], "q_flat"),
+            node("q_split", Op::Reshape { shape: vec![0, 2, 4] }, &["q_flat"], "queries"),
+            node("tok", Op::Reshape { shape: vec![0, 3, -1] }, &["ext"], "tokens"),
+            node("k", lin(4, 4), &["tokens"], "keys"),
+            node("v", lin(4, 4), &["tokens"], "values"),
+            node("kt", Op::Transpose { perm: vec![0, 2, 1] }, &["keys"], "keys_t"),
+            node("scores", Op::MatMul, &["queries", "keys_t"], "logits"),
+            node("softmax", Op::Softmax { axis: -1 }, &["logits"], "att"),
+            node("mix", Op::MatMul, &["att", "values"], "ctx"),
+            node("norm", Op::LayerNorm { features: 4, epsilon: 1e-5 }, &["ctx"], "ctx_n"),
+            node("pick", Op::Gather { axis: 1, indices: vec![1, 0, -1] }, &["ctx_n"], "picked"),
+            node("flat", Op::Reshape { shape: vec![0, -1] }, &["picked"], "picked_flat"),
+            node("max", Op::Max, &["picked_flat", "ext"], "m"),
+            node("out", lin(12, 8), &["m"], "y"),
+        ],
+        outputs: vec![
+            ("y".into(), DType::F32, Shape(vec![b(), Dim::Fixed(8)])),
+            ("att".into(), DType::F32, Shape(vec![b(), Dim::Fixed(2), Dim::Fixed(3)])),
+        ],
+    }
+}
+
 /// (file name, ONNX bytes) of every demo model, with fixed seeds.
 pub fn demo_models() -> Result<Vec<(&'static str, Vec<u8>)>, NnError> {
     let e = encoder();

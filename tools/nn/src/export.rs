@@ -74,6 +74,38 @@ pub enum Op {
     Expand {
         shape: Vec<i64>,
     },
+    /// Matrix product of two computed tensors (ONNX `MatMul`, numpy broadcasting over the
+    /// leading axes): `[.., n, k] · [.., k, m] → [.., n, m]`. A product with a learned weight is
+    /// a [`Op::Linear`].
+    MatMul,
+    /// Softmax along `axis` (negative counts from the last).
+    Softmax {
+        axis: i64,
+    },
+    /// Permute the axes: output axis `i` is input axis `perm[i]`.
+    Transpose {
+        perm: Vec<i64>,
+    },
+    /// ONNX `Reshape`: a 0 keeps the input's dimension at that position, one -1 is inferred
+    /// (so `[0, 4, -1]` splits a `[B, n]` batch into 4 tokens whatever B is).
+    Reshape {
+        shape: Vec<i64>,
+    },
+    /// Layer normalisation over the last axis of size `features`, with a learned scale
+    /// (`<node>.weight`, starts at 1) and shift (`<node>.bias`, starts at 0); ONNX
+    /// `LayerNormalization` (opset 17).
+    LayerNorm {
+        features: usize,
+        epsilon: f32,
+    },
+    /// Take the entries `indices` (constants; negative counts from the end) along `axis`: the
+    /// output has `indices.len()` entries there (ONNX `Gather` with 1-D indices).
+    Gather {
+        axis: i64,
+        indices: Vec<i64>,
+    },
+    /// Element-wise maximum of two tensors (broadcasting).
+    Max,
 }
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -138,6 +170,7 @@ struct NodeNames {
     bias: String,
     axes: String,
     shape: String,
+    indices: String,
     mm_out: String,
     mm_name: String,
     add_name: String,
@@ -148,24 +181,43 @@ impl ModelDef {
     pub fn parameters(&self) -> Vec<(String, Vec<usize>)> {
         let mut p = Vec::new();
         for n in &self.nodes {
-            if let Op::Linear { in_features, out_features } = n.op {
-                p.push((format!("{}.weight", n.name), vec![in_features, out_features]));
-                p.push((format!("{}.bias", n.name), vec![out_features]));
+            match n.op {
+                Op::Linear { in_features, out_features } => {
+                    p.push((format!("{}.weight", n.name), vec![in_features, out_features]));
+                    p.push((format!("{}.bias", n.name), vec![out_features]));
+                }
+                Op::LayerNorm { features, .. } => {
+                    p.push((format!("{}.weight", n.name), vec![features]));
+                    p.push((format!("{}.bias", n.name), vec![features]));
+                }
+                _ => {}
             }
         }
         p
     }
 
+    /// The number of weights (saturating: a hostile definition's count cannot overflow).
     pub fn parameter_count(&self) -> u64 {
-        self.parameters().iter().map(|(_, s)| s.iter().product::<usize>() as u64).sum()
+        self.parameters()
+            .iter()
+            .map(|(_, s)| s.iter().fold(1u64, |acc, &d| acc.saturating_mul(d as u64)))
+            .fold(0u64, u64::saturating_add)
     }
 
-    /// Deterministic initial weights: uniform in ±1/√fan_in from a seeded generator.
+    /// Deterministic initial weights: uniform in ±1/√fan_in from a seeded generator; a layer
+    /// norm starts as the identity normalisation (scale 1, shift 0).
     pub fn init_weights(&self, seed: u64) -> Weights {
         let mut rng = SplitMix::new(seed);
+        let norms: Vec<&str> =
+            self.nodes.iter().filter(|n| matches!(n.op, Op::LayerNorm { .. })).map(|n| n.name.as_str()).collect();
         self.parameters()
             .into_iter()
             .map(|(name, shape)| {
+                if let Some((node, part)) = name.rsplit_once('.')
+                    && norms.contains(&node)
+                {
+                    return (name.clone(), vec![if part == "weight" { 1.0 } else { 0.0 }; shape[0]]);
+                }
                 let bound = 1.0 / (shape[0] as f64).sqrt();
                 let n: usize = shape.iter().product();
                 let v = (0..n).map(|_| ((rng.unit() * 2.0 - 1.0) * bound) as f32).collect();
@@ -187,7 +239,7 @@ impl ModelDef {
                 }
             }
             let arity = match n.op {
-                Op::Add | Op::Mul => Some(2),
+                Op::Add | Op::Mul | Op::MatMul | Op::Max => Some(2),
                 Op::Concat { .. } => None,
                 _ => Some(1),
             };
@@ -228,6 +280,7 @@ impl ModelDef {
                 weight: format!("{}.weight", n.name),
                 bias: format!("{}.bias", n.name),
                 axes: format!("{}.axes", n.name),
+                indices: format!("{}.indices", n.name),
                 shape: format!("{}.shape", n.name),
                 mm_out: format!("{}/matmul_out", n.name),
                 mm_name: format!("{}/matmul", n.name),
@@ -305,6 +358,60 @@ impl ModelDef {
                     initializer.push(TensorProto::from_i64(nm.axes.as_str(), vec![axes.len() as i64], axes.clone()));
                     let mut node = simple(OpType::ReduceSum, vec![int_attr("keepdims", *keepdims as i64)]);
                     node.input.push(nm.axes.as_str());
+                    nodes.push(node);
+                }
+                Op::MatMul => nodes.push(simple(OpType::MatMul, vec![])),
+                Op::Max => nodes.push(simple(OpType::Max, vec![])),
+                Op::Softmax { axis } => nodes.push(simple(OpType::Softmax, vec![int_attr("axis", *axis)])),
+                Op::Transpose { perm } => nodes.push(simple(
+                    OpType::Transpose,
+                    vec![Attribute {
+                        name: "perm",
+                        r#type: AttributeType::Ints,
+                        ints: perm.clone(),
+                        ..Default::default()
+                    }],
+                )),
+                Op::Reshape { shape } => {
+                    initializer.push(TensorProto::from_i64(nm.shape.as_str(), vec![shape.len() as i64], shape.clone()));
+                    let mut node = simple(OpType::Reshape, vec![]);
+                    node.input.push(nm.shape.as_str());
+                    nodes.push(node);
+                }
+                Op::Gather { axis, indices } => {
+                    initializer.push(TensorProto::from_i64(
+                        nm.indices.as_str(),
+                        vec![indices.len() as i64],
+                        indices.clone(),
+                    ));
+                    let mut node = simple(OpType::Gather, vec![int_attr("axis", *axis)]);
+                    node.input.push(nm.indices.as_str());
+                    nodes.push(node);
+                }
+                Op::LayerNorm { features, epsilon } => {
+                    initializer.push(TensorProto::from_f32(
+                        nm.weight.as_str(),
+                        vec![*features as i64],
+                        weights[&nm.weight].clone(),
+                    ));
+                    initializer.push(TensorProto::from_f32(
+                        nm.bias.as_str(),
+                        vec![*features as i64],
+                        weights[&nm.bias].clone(),
+                    ));
+                    let mut node = simple(
+                        OpType::LayerNormalization,
+                        vec![
+                            int_attr("axis", -1),
+                            Attribute {
+                                name: "epsilon",
+                                r#type: AttributeType::Float,
+                                f: *epsilon,
+                                ..Default::default()
+                            },
+                        ],
+                    );
+                    node.input.extend([nm.weight.as_str(), nm.bias.as_str()]);
                     nodes.push(node);
                 }
             }

@@ -47,7 +47,9 @@ pub fn import_bytes(bytes: &[u8], origin: &str) -> Result<(ModelDef, Weights), N
                 output,
             })
         };
+        let constant = |k: usize| n.input.get(k).is_some_and(|t| init.contains_key(t));
         let def = match &n.op_type {
+            OpType::MatMul if !constant(0) && !constant(1) => one(Op::MatMul)?,
             OpType::MatMul => {
                 // Linear: MatMul(x, W) → Add(·, b), named `<node>/matmul` and `<node>/bias_add`.
                 let w = n.input.get(1).and_then(|w| init.get(w).map(|t| (w, t)));
@@ -107,6 +109,54 @@ pub fn import_bytes(bytes: &[u8], origin: &str) -> Result<(ModelDef, Weights), N
                 let axes = n.input.get(1).and_then(|s| i64s(s)).ok_or_else(|| at("axes are not a constant"))?;
                 let keepdims = attr_i(n, "keepdims").unwrap_or(1) != 0;
                 let mut d = one(Op::ReduceSum { axes, keepdims })?;
+                d.inputs.truncate(1);
+                d
+            }
+            OpType::Max if n.input.len() == 2 => one(Op::Max)?,
+            OpType::Max => return Err(at("only the maximum of two tensors is supported")),
+            OpType::Softmax => one(Op::Softmax { axis: attr_i(n, "axis").unwrap_or(-1) })?,
+            OpType::Transpose => {
+                let perm = attr_ints(n, "perm").ok_or_else(|| at("no perm (the default reversal is not supported)"))?;
+                one(Op::Transpose { perm })?
+            }
+            OpType::Reshape => {
+                if attr_i(n, "allowzero").unwrap_or(0) != 0 {
+                    return Err(at("allowzero = 1 is not supported"));
+                }
+                let shape = n.input.get(1).and_then(|s| i64s(s)).ok_or_else(|| at("shape is not a constant"))?;
+                let mut d = one(Op::Reshape { shape })?;
+                d.inputs.truncate(1);
+                d
+            }
+            OpType::Gather => {
+                let indices = n.input.get(1).and_then(|s| i64s(s)).ok_or_else(|| at("indices are not a constant"))?;
+                if init.get(n.input[1]).is_some_and(|t| t.dims().len() != 1) {
+                    return Err(at("only 1-D indices are supported"));
+                }
+                let mut d = one(Op::Gather { axis: attr_i(n, "axis").unwrap_or(0), indices })?;
+                d.inputs.truncate(1);
+                d
+            }
+            OpType::LayerNormalization => {
+                if attr_i(n, "axis").unwrap_or(-1) != -1 {
+                    return Err(at("only normalisation over the last axis is supported"));
+                }
+                let epsilon = n
+                    .attribute
+                    .iter()
+                    .find(|a| a.name == "epsilon" && a.r#type == AttributeType::Float)
+                    .map_or(1e-5, |a| a.f);
+                let (scale, bias) = (n.input.get(1).and_then(|s| f32s(s)), n.input.get(2).and_then(|s| f32s(s)));
+                let (Some(scale), Some(bias)) = (scale, bias) else {
+                    return Err(at("the scale and the bias must be f32 constants"));
+                };
+                if scale.len() != bias.len() {
+                    return Err(at(&format!("scale has {} values, bias {}", scale.len(), bias.len())));
+                }
+                let features = scale.len();
+                weights.insert(format!("{}.weight", n.name), scale);
+                weights.insert(format!("{}.bias", n.name), bias);
+                let mut d = one(Op::LayerNorm { features, epsilon })?;
                 d.inputs.truncate(1);
                 d
             }
@@ -175,7 +225,7 @@ mod tests {
 
     #[test]
     fn an_exported_model_imports_to_the_same_definition_and_weights() {
-        for (def, seed) in [(demo::encoder(), 1), (demo::planner(), 2), (every_op(), 3)] {
+        for (def, seed) in [(demo::encoder(), 1), (demo::planner(), 2), (every_op(), 3), (demo::attention(), 4)] {
             let w = def.init_weights(seed);
             let bytes = def.to_onnx(&w).unwrap();
             let (back, wb) = import_bytes(&bytes, "mem").unwrap();

@@ -11,6 +11,7 @@ mod export;
 pub mod fixtures;
 mod import;
 mod inspect;
+mod shape;
 pub mod train;
 
 pub use export::{ModelDef, NodeDef, Op, Weights};

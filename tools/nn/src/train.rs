@@ -11,6 +11,7 @@ use candle_core::{DType as CDType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use sha2::{Digest, Sha256};
 
+use crate::shape::{expand_dims, reshape_dims, resolve_axis};
 use crate::{ModelDef, NnError, Op, Weights};
 
 fn cerr(model: &str) -> impl Fn(candle_core::Error) -> NnError + '_ {
@@ -20,6 +21,8 @@ fn cerr(model: &str) -> impl Fn(candle_core::Error) -> NnError + '_ {
 /// Run a definition forward with candle, parameters looked up by name.
 pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]) -> Result<Vec<Tensor>, NnError> {
     let e = cerr(&def.name);
+    let bad =
+        |node: &str, m: String| NnError::Definition { model: def.name.clone(), message: format!("node `{node}`: {m}") };
     let mut values: HashMap<&str, Tensor> = HashMap::new();
     for ((name, _, _), t) in def.inputs.iter().zip(inputs) {
         values.insert(name.as_str(), t.clone());
@@ -64,6 +67,59 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
                 })?;
                 x.broadcast_as(to).map_err(&e)?
             }
+            Op::MatMul => arg(0)?.broadcast_matmul(arg(1)?).map_err(&e)?,
+            Op::Max => arg(0)?.broadcast_maximum(arg(1)?).map_err(&e)?,
+            Op::Softmax { axis } => {
+                let x = arg(0)?;
+                let a = resolve_axis(*axis, x.rank()).map_err(|m| bad(&n.name, m))?;
+                candle_nn::ops::softmax(x, a).map_err(&e)?
+            }
+            Op::Transpose { perm } => {
+                let x = arg(0)?;
+                let p = perm
+                    .iter()
+                    .map(|&a| resolve_axis(a, x.rank()))
+                    .collect::<Result<Vec<usize>, String>>()
+                    .map_err(|m| bad(&n.name, m))?;
+                x.permute(p).and_then(|t| t.contiguous()).map_err(&e)?
+            }
+            Op::Reshape { shape } => {
+                let x = arg(0)?;
+                let to = reshape_dims(x.dims(), shape).map_err(|m| bad(&n.name, m))?;
+                x.contiguous().and_then(|t| t.reshape(to)).map_err(&e)?
+            }
+            Op::LayerNorm { epsilon, .. } => {
+                let x = arg(0)?;
+                let last =
+                    x.rank().checked_sub(1).ok_or_else(|| bad(&n.name, "a scalar has no axis to normalise".into()))?;
+                let w = param(&format!("{}.weight", n.name));
+                let b = param(&format!("{}.bias", n.name));
+                (|| {
+                    let centred = x.broadcast_sub(&x.mean_keepdim(last)?)?;
+                    let var = centred.sqr()?.mean_keepdim(last)?;
+                    centred.broadcast_div(&(var + *epsilon as f64)?.sqrt()?)?.broadcast_mul(&w)?.broadcast_add(&b)
+                })()
+                .map_err(&e)?
+            }
+            Op::Gather { axis, indices } => {
+                let x = arg(0)?;
+                let a = resolve_axis(*axis, x.rank()).map_err(|m| bad(&n.name, m))?;
+                let size = x.dim(a).map_err(&e)? as i64;
+                let idx = indices
+                    .iter()
+                    .map(|&i| {
+                        let j = if i < 0 { i + size } else { i };
+                        if (0..size).contains(&j) {
+                            Ok(j as u32)
+                        } else {
+                            Err(format!("index {i} is outside axis {a} of size {size}"))
+                        }
+                    })
+                    .collect::<Result<Vec<u32>, String>>()
+                    .map_err(|m| bad(&n.name, m))?;
+                let idx = Tensor::from_vec(idx, indices.len(), x.device()).map_err(&e)?;
+                x.index_select(&idx, a).map_err(&e)?
+            }
             Op::ReduceSum { axes, keepdims } => {
                 let mut x = arg(0)?.clone();
                 let mut sorted = axes.clone();
@@ -83,20 +139,6 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
                 model: def.name.clone(),
                 message: format!("output `{o}` is produced by no node"),
             })
-        })
-        .collect()
-}
-
-/// The output shape of ONNX `Expand`: `dims` and `shape` broadcast together, right-aligned.
-fn expand_dims(dims: &[usize], shape: &[i64]) -> Result<Vec<usize>, String> {
-    let rank = dims.len().max(shape.len());
-    let at = |v: &[usize], i: usize| if i + v.len() >= rank { v[i + v.len() - rank] } else { 1 };
-    let shape: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
-    (0..rank)
-        .map(|i| match (at(dims, i), at(&shape, i)) {
-            (a, b) if a == b || b == 1 => Ok(a),
-            (1, b) => Ok(b),
-            (a, b) => Err(format!("cannot expand dimension {i} of size {a} to {b}")),
         })
         .collect()
 }
@@ -468,17 +510,4 @@ pub fn train_cached_frozen(
     candle_core::safetensors::save(&tensors, &tmp).map_err(&e)?;
     std::fs::rename(&tmp, &path).map_err(|source| NnError::Write { path: path.display().to_string(), source })?;
     Ok((model.weights()?, Some(report), path))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::expand_dims;
-
-    #[test]
-    fn expand_broadcasts_right_aligned_and_names_a_mismatch() {
-        assert_eq!(expand_dims(&[2, 1], &[1, 3]), Ok(vec![2, 3]));
-        assert_eq!(expand_dims(&[1, 1], &[4, 1, 5]), Ok(vec![4, 1, 5]));
-        assert_eq!(expand_dims(&[3], &[2, 1]), Ok(vec![2, 3]));
-        assert_eq!(expand_dims(&[2, 3], &[1, 4]), Err("cannot expand dimension 1 of size 3 to 4".to_string()));
-    }
 }
