@@ -11,4 +11,8 @@ tests/reference/provision-venv.sh >/dev/null
 # The shipped Python client (`pip install ./python`), in its own git-ignored venv; idempotent.
 python/provision-venv.sh >/dev/null
 if [[ $# -eq 0 ]]; then set -- --workspace; fi
-exec cargo test --locked "$@"
+# Release: the benchmark suite builds the same profile, so a machine that runs both (CI does)
+# compiles the dependencies once; and the tests that train (the design agent's, the stacks')
+# run at the speed they are meant to. The workspace's code has no debug-only checks to lose
+# (no debug_assert on a path a test relies on; the fuzzers run release builds too).
+exec cargo test --locked --release "$@"
