@@ -434,34 +434,36 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
         p50s.push((t_min, at(0.5)));
         p99s.push((t_min, at(0.99)));
     }
-    // Drift = a trend, not one slow slice: the Theil-Sen slope of the slices' p99 after
-    // warm-up (the median of every pairwise slope, so one noisy slice cannot make or hide
-    // it), as the change it makes over the run relative to the median p99.
+    // Drift = the tail growing over the run. A minute's p99 is its 6th-worst frame, so one
+    // busy minute moves it by half (the full run at b2b643c: 7.5 ... 17.9 ms with no order);
+    // the verdict pools the frames after warm-up into two halves (each p99 then rests on
+    // ~24 frames) and compares them. The Theil-Sen trend of the slices is shown beside it.
     let settled: Vec<(f64, f64)> = p99s.iter().copied().filter(|p| p.0 * 60.0 >= warm_s).collect();
-    let drift = soak_drift(&settled);
-    let first_p99 = settled.first().or(p99s.last()).map_or(0.0, |p| p.1);
-    let last_p99 = p99s.last().map_or(0.0, |p| p.1);
+    let trend = soak_drift(&settled);
+    let after_warm = &cp[((warm_s * RATE_HZ) as usize).min(cp.len())..];
+    let growth = tail_growth(after_warm);
     md += &format!(
-        "\nControl path per {:.1}-min slice (`soak_p99.svg`, p50 and p99): p99 first after warm-up {:.2} ms, last {:.2} ms, median {:.2} ms; {}\n\n{}\n\n",
-        chunk as f64 / RATE_HZ / 60.0,
-        first_p99,
-        last_p99,
-        drift.map_or(0.0, |d| d.median_ms),
-        match drift {
-            Some(d) if d.relative.abs() <= DRIFT_TOL => format!(
-                "trend (Theil-Sen) {:+.3} ms/min, {:+.0} % over the run: **no drift** (within ±{:.0} %).",
-                d.slope_ms_per_min,
-                d.relative * 100.0,
-                DRIFT_TOL * 100.0
-            ),
-            Some(d) => format!(
-                "trend (Theil-Sen) {:+.3} ms/min, {:+.0} % over the run: **it drifts** (beyond ±{:.0} %).",
-                d.slope_ms_per_min,
-                d.relative * 100.0,
-                DRIFT_TOL * 100.0
-            ),
-            None => "too few slices after warm-up for a trend.".into(),
+        "\nControl path after warm-up, in two halves of {} frames: p50 {:.2} → {:.2} ms, p99 {:.2} → {:.2} ms (× {:.2}): {}. Per {:.1}-min slice (`soak_p99.svg`, p50 and p99) the p99 ranges {:.2} … {:.2} ms, trend (Theil-Sen) {}.\n\n{}\n\n",
+        after_warm.len() / 2,
+        growth.p50.0,
+        growth.p50.1,
+        growth.p99.0,
+        growth.p99.1,
+        growth.ratio(),
+        if growth.ratio() <= 1.0 + DRIFT_TOL {
+            format!("**the tail does not grow** (within × {:.2})", 1.0 + DRIFT_TOL)
+        } else {
+            format!("**the tail grows** (beyond × {:.2})", 1.0 + DRIFT_TOL)
         },
+        chunk as f64 / RATE_HZ / 60.0,
+        settled.iter().map(|p| p.1).fold(f64::INFINITY, f64::min),
+        settled.iter().map(|p| p.1).fold(0.0, f64::max),
+        trend.map_or("— (too few slices)".into(), |d| format!(
+            "{:+.3} ms/min, {:+.0} % of the median ({:.2} ms) over the run",
+            d.slope_ms_per_min,
+            d.relative * 100.0,
+            d.median_ms
+        )),
         if all_flat { "Every quantity stayed flat." } else { "**Not every quantity stayed flat** (marked above)." }
     );
     let series = |f: &dyn Fn(&SoakRow, usize) -> f64| -> Vec<Series> {
@@ -690,9 +692,32 @@ pub fn bench(o: &Opts) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// How far the soak's control-path p99 may trend over the run (relative to its median) and
-/// still count as not drifting.
+/// How much the soak's control-path p99 may grow from the first half of the run (after
+/// warm-up) to the second and still count as not drifting.
 const DRIFT_TOL: f64 = 0.25;
+
+/// The control path's p50 and p99 (ms) in the first and the second half of `us`.
+#[derive(Clone, Copy, Debug)]
+struct TailGrowth {
+    p50: (f64, f64),
+    p99: (f64, f64),
+}
+
+impl TailGrowth {
+    fn ratio(&self) -> f64 {
+        if self.p99.0 > 0.0 { self.p99.1 / self.p99.0 } else { f64::NAN }
+    }
+}
+
+fn tail_growth(us: &[f64]) -> TailGrowth {
+    let q = |v: &[f64], q: f64| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v.get(((v.len() as f64 * q) as usize).min(v.len().saturating_sub(1))).map_or(0.0, |x| x / 1e3)
+    };
+    let (a, b) = us.split_at(us.len() / 2);
+    TailGrowth { p50: (q(a, 0.5), q(b, 0.5)), p99: (q(a, 0.99), q(b, 0.99)) }
+}
 
 #[derive(Clone, Copy, Debug)]
 struct Drift {
@@ -733,6 +758,17 @@ fn soak_drift(points: &[(f64, f64)]) -> Option<Drift> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tail_grows_only_when_the_second_half_is_slower() {
+        let flat: Vec<f64> = (0..2000).map(|i| if i % 50 == 0 { 15_000.0 } else { 5_000.0 + (i % 7) as f64 }).collect();
+        let g = tail_growth(&flat);
+        assert!((g.ratio() - 1.0).abs() < 0.05, "{g:?}");
+        let mut worse = flat.clone();
+        worse[1000..].iter_mut().step_by(20).for_each(|x| *x = 30_000.0);
+        let g = tail_growth(&worse);
+        assert!(g.ratio() > 1.0 + DRIFT_TOL && (g.p50.0 - g.p50.1).abs() < 1.0, "{g:?}");
+    }
 
     #[test]
     fn one_slow_slice_is_not_a_drift_but_a_trend_is() {
