@@ -58,7 +58,8 @@ pub enum CallError {
 
 /// The one-scheduler-per-stack lock: an exclusive `flock` on a file named for the stack, held
 /// as long as the [`Client`] lives and dropped by the kernel when its process dies (even by
-/// SIGKILL), so no stale lock outlives a crash. The file holds the holder's pid, for the error.
+/// SIGKILL), so no stale lock outlives a crash. The file holds the holder's pid, for the error;
+/// a holder that stops normally removes it (one killed leaves it, free, for the next to take).
 pub struct StackLock {
     _file: std::fs::File,
     pub path: std::path::PathBuf,
@@ -75,31 +76,52 @@ impl StackLock {
     pub fn acquire(stack: &str) -> Result<StackLock, CallError> {
         use std::io::{Read, Seek, Write};
         use std::os::fd::AsRawFd;
-        use std::os::unix::fs::OpenOptionsExt;
+        use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
         let path = Self::path(stack);
         let err = |message: String| CallError::Lock { stack: stack.to_string(), lock: path.clone(), message };
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .mode(0o600)
-            .open(&path)
-            .map_err(|e| err(e.to_string()))?;
-        // SAFETY: flock on a descriptor this function owns.
-        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let e = std::io::Error::last_os_error();
-            if e.raw_os_error() != Some(libc::EWOULDBLOCK) {
-                return Err(err(e.to_string()));
+        // The holder removes the file when it lets go (else every stack name ever run would
+        // leave one behind; the benchmarks name stacks by pid). So a lock taken on a file that
+        // its holder removed meanwhile is a lock on nothing: check that the path is still the
+        // file locked, else start again.
+        for _ in 0..100 {
+            let mut file = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .mode(0o600)
+                .open(&path)
+                .map_err(|e| err(e.to_string()))?;
+            // SAFETY: flock on a descriptor this function owns.
+            if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+                let e = std::io::Error::last_os_error();
+                if e.raw_os_error() != Some(libc::EWOULDBLOCK) {
+                    return Err(err(e.to_string()));
+                }
+                let mut text = String::new();
+                let _ = file.read_to_string(&mut text);
+                let pid = text.trim().parse().unwrap_or(0);
+                return Err(CallError::StackInUse { stack: stack.to_string(), pid, lock: path });
             }
-            let mut text = String::new();
-            let _ = file.read_to_string(&mut text);
-            let pid = text.trim().parse().unwrap_or(0);
-            return Err(CallError::StackInUse { stack: stack.to_string(), pid, lock: path });
+            let held = file.metadata().map_err(|e| err(e.to_string()))?;
+            match std::fs::metadata(&path) {
+                Ok(now) if now.dev() == held.dev() && now.ino() == held.ino() => {}
+                _ => continue,
+            }
+            file.set_len(0).and_then(|_| file.rewind()).map_err(|e| err(e.to_string()))?;
+            write!(file, "{}", std::process::id()).and_then(|_| file.flush()).map_err(|e| err(e.to_string()))?;
+            return Ok(StackLock { _file: file, path });
         }
-        file.set_len(0).and_then(|_| file.rewind()).map_err(|e| err(e.to_string()))?;
-        write!(file, "{}", std::process::id()).and_then(|_| file.flush()).map_err(|e| err(e.to_string()))?;
-        Ok(StackLock { _file: file, path })
+        Err(err("the lock file kept being replaced while it was taken".into()))
+    }
+}
+
+impl Drop for StackLock {
+    /// Remove the file while still holding the lock (a process that opened it meanwhile sees
+    /// that its path is gone or another file, and opens again), then let the lock go with the
+    /// descriptor.
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
     }
 }
 

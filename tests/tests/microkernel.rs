@@ -265,29 +265,38 @@ fn a_second_scheduler_of_one_stack_is_refused_and_the_lock_dies_with_its_holder(
     let text = Client::connect(&loaded, ClientSettings::default()).err().unwrap().to_string();
     assert!(text.contains("already has a scheduler") && text.contains(&name), "{text}");
     drop(first);
+    let path = drivingagent_runtime::client::StackLock::path(&name);
+    assert!(!path.exists(), "a client that stops removes its lock file");
     let second =
         Client::connect(&loaded, ClientSettings::default()).expect("the lock is free once the first client is gone");
     drop(second);
+    assert!(!path.exists());
 
     // Another process holds the same lock (flock(1) takes the same flock(2) lock on a descriptor
-    // the shell then hands to `sleep` by exec: one process), then dies by SIGKILL.
+    // the shell then hands to `sleep` by exec: one process), then dies by SIGKILL. Nothing
+    // connects while it starts (a client that lets go removes the file, and flock(1) does not
+    // check that the file it locked is still the one at the path).
     let lock = drivingagent_runtime::client::StackLock::path(&name);
+    let ready = lock.with_extension("ready");
+    let _ = std::fs::remove_file(&ready);
     let mut holder = std::process::Command::new("sh")
         .arg("-c")
-        .arg(format!("exec 9>>'{}'; flock 9; exec sleep 60", lock.display()))
+        .arg(format!("exec 9>>'{}'; flock 9; : > '{}'; exec sleep 60", lock.display(), ready.display()))
         .spawn()
         .unwrap();
     let t0 = Instant::now();
-    loop {
-        match Client::connect(&loaded, ClientSettings::default()) {
-            Err(CallError::StackInUse { .. }) => break,
-            Ok(c) => drop(c),
-            Err(e) => panic!("{e}"),
-        }
+    while !ready.exists() {
         assert!(t0.elapsed() < T, "flock(1) never took the lock");
         std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = std::fs::remove_file(&ready);
+    match Client::connect(&loaded, ClientSettings::default()) {
+        Err(CallError::StackInUse { .. }) => {}
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("the lock another process holds was not seen"),
     }
     holder.kill().unwrap();
     holder.wait().unwrap();
     Client::connect(&loaded, ClientSettings::default()).expect("a SIGKILLed holder leaves no stale lock");
+    assert!(!lock.exists(), "the file a killed holder left is removed by the next holder");
 }
