@@ -143,6 +143,16 @@ fn run_all(o: &Opts) -> anyhow::Result<()> {
         }),
     ));
 
+    // 3c. Model definitions a generator writes (the toolchain's operators as JSON), through
+    // static shape inference and, where every tensor is small, a forward pass: a module that
+    // parses must never panic, however its sizes, axes and permutations are chosen.
+    let (corpus, dict) = module_corpus();
+    rows.push((
+        "model definitions (shape inference, then a forward pass)",
+        format!("{} modules using every operator", corpus.len()),
+        fuzz_target("modules", &corpus, &dict, o.execs, o.seed, &crashes, None, module_through_toolchain),
+    ));
+
     // 4. ONNX inspection and import of a corrupt model.
     let mut models = Vec::new();
     files_under(Path::new("schemas/examples"), "onnx", &mut models);
@@ -367,4 +377,102 @@ fn live_worker(o: &Opts, dir: &Path, crashes: &Path) -> anyhow::Result<(TargetRe
             last.malformed
         ),
     ))
+}
+
+/// The module target's corpus (every operator, in two modules) and dictionary.
+fn module_corpus() -> (Vec<Vec<u8>>, Vec<&'static [u8]>) {
+    let corpus: Vec<Vec<u8>> = [
+        r#"{"dims":[[8],[12]],"nodes":[{"name":"q","op":{"Linear":{"in_features":8,"out_features":8}},"inputs":["x0"],"output":"q1"},{"name":"s","op":{"Reshape":{"shape":[0,2,4]}},"inputs":["q1"],"output":"q2"},{"name":"t","op":{"Reshape":{"shape":[0,3,-1]}},"inputs":["x1"],"output":"k"},{"name":"kt","op":{"Transpose":{"perm":[0,2,1]}},"inputs":["k"],"output":"kt"},{"name":"m","op":"MatMul","inputs":["q2","kt"],"output":"l"},{"name":"sm","op":{"Softmax":{"axis":-1}},"inputs":["l"],"output":"a"},{"name":"v","op":"MatMul","inputs":["a","k"],"output":"c"},{"name":"n","op":{"LayerNorm":{"features":4,"epsilon":1e-5}},"inputs":["c"],"output":"cn"},{"name":"g","op":{"Gather":{"axis":1,"indices":[1,0,-1]}},"inputs":["cn"],"output":"gc"},{"name":"f","op":{"Reshape":{"shape":[0,-1]}},"inputs":["gc"],"output":"ff"},{"name":"x","op":"Max","inputs":["ff","x1"],"output":"out"}]}"#,
+        r#"{"dims":[[2,4,4],[3]],"nodes":[{"name":"p","op":{"AvgPool":{"k":2}},"inputs":["x0"],"output":"p"},{"name":"f","op":{"Flatten":{"axis":1}},"inputs":["p"],"output":"f"},{"name":"c","op":{"Concat":{"axis":1}},"inputs":["f","x1"],"output":"c"},{"name":"r","op":{"ReduceSum":{"axes":[1],"keepdims":true}},"inputs":["c"],"output":"r"},{"name":"e","op":{"Expand":{"shape":[1,5]}},"inputs":["r"],"output":"e"},{"name":"s","op":"Sigmoid","inputs":["e"],"output":"out"}]}"#,
+    ]
+    .iter()
+    .map(|s| s.as_bytes().to_vec())
+    .collect();
+    let dict: Vec<&'static [u8]> = vec![
+        b"\"Reshape\"",
+        b"\"Transpose\"",
+        b"\"perm\"",
+        b"\"MatMul\"",
+        b"\"Softmax\"",
+        b"\"LayerNorm\"",
+        b"\"Gather\"",
+        b"\"indices\"",
+        b"\"Max\"",
+        b"\"Expand\"",
+        b"\"AvgPool\"",
+        b"\"Concat\"",
+        b"\"axis\"",
+        b"\"shape\"",
+        b"-1",
+        b"0",
+        b"9223372036854775807",
+        b"-9223372036854775808",
+        b"65536",
+    ];
+    (corpus, dict)
+}
+
+/// One fuzzed module: `{"dims": [per input, its dims after the batch], "nodes": [...]}` read
+/// as a definition over inputs `x0`, `x1`, … writing `out`; shapes inferred for 2 samples,
+/// then run with candle when every tensor holds at most 4096 values.
+fn module_through_toolchain(b: &[u8]) -> Result<(), String> {
+    use drivingagent_schemas::{DType, Dim, Shape};
+    let v: serde_json::Value = serde_json::from_slice(b).map_err(|e| e.to_string())?;
+    let m_dims: Vec<Vec<u32>> = serde_json::from_value(v["dims"].clone()).map_err(|e| e.to_string())?;
+    let nodes: Vec<drivingagent_nn::NodeDef> = serde_json::from_value(v["nodes"].clone()).map_err(|e| e.to_string())?;
+    if m_dims.len() > 4 || m_dims.iter().any(|d| d.len() > 4) || nodes.len() > 32 {
+        return Err("too large for this target".into());
+    }
+    let inputs: Vec<(String, DType, Shape)> = m_dims
+        .iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let mut s = vec![Dim::Symbol("B".into())];
+            s.extend(d.iter().map(|&n| Dim::Fixed(n as u64)));
+            (format!("x{i}"), DType::F32, Shape(s))
+        })
+        .collect();
+    let def = drivingagent_nn::ModelDef {
+        name: "fuzz".into(),
+        inputs,
+        nodes,
+        outputs: vec![("out".into(), DType::F32, Shape(vec![]))],
+    };
+    let dims: Vec<Vec<usize>> =
+        m_dims.iter().map(|d| std::iter::once(2usize).chain(d.iter().map(|&n| n as usize)).collect()).collect();
+    let shapes = def.infer_shapes(&dims).map_err(|e| e.to_string())?;
+    let small = |d: &[usize]| d.iter().try_fold(1usize, |a, &x| a.checked_mul(x)).is_some_and(|n| n <= 4096);
+    if !shapes.iter().all(|(_, d)| small(d)) || def.parameter_count() > 1 << 16 {
+        return Ok(());
+    }
+    let model =
+        drivingagent_designer::eval::Model::new(def.clone(), &def.init_weights(1)).map_err(|e| e.to_string())?;
+    let data: Vec<Vec<f32>> = dims.iter().map(|d| vec![0.5; d.iter().product()]).collect();
+    let args: Vec<&[f32]> = data.iter().map(Vec::as_slice).collect();
+    let out = model.run(2, &args).map_err(|e| e.to_string())?;
+    let want = shapes.iter().find(|(n, _)| n == "out").map(|(_, d)| d.iter().product::<usize>());
+    // A disagreement is the toolchain's bug, not the input's: a crash for the fuzzer.
+    assert!(
+        want.is_none_or(|w| out[0].len() == w),
+        "shape inference said {want:?} values, the forward pass made {}",
+        out[0].len()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fuzzed_modules_never_panic_the_toolchain() {
+        let (corpus, dict) = module_corpus();
+        for c in &corpus {
+            module_through_toolchain(c).expect("every corpus module runs");
+        }
+        let crashes = tempfile::tempdir().unwrap();
+        let r = fuzz_target("modules", &corpus, &dict, 20_000, 3, crashes.path(), None, module_through_toolchain);
+        assert_eq!(r.panics, 0, "panicking inputs saved as {:?}", r.crash_files);
+        assert!(r.ok > 0 && r.errors > 0, "{} ok, {} errors", r.ok, r.errors);
+    }
 }

@@ -29,8 +29,8 @@ impl Model {
             let w = weights
                 .get(&name)
                 .ok_or_else(|| DesignError::Model(format!("`{}`: missing weight `{name}`", def.name)))?;
-            let t =
-                Tensor::from_slice(w, shape.as_slice(), &Device::Cpu).map_err(|e| DesignError::Model(e.to_string()))?;
+            let t = Tensor::from_slice(w, shape.as_slice(), &Device::Cpu)
+                .map_err(|e| DesignError::Model(drivingagent_nn::train::candle_message(&e)))?;
             params.insert(name, t);
         }
         Ok(Model { def, params })
@@ -38,7 +38,9 @@ impl Model {
 
     /// Forward `n` samples; inputs flat per sample in the definition's input order.
     pub fn run(&self, n: usize, inputs: &[&[f32]]) -> Result<Vec<Vec<f32>>, DesignError> {
-        let e = |e: candle_core::Error| DesignError::Model(format!("`{}`: {e}", self.def.name));
+        let e = |e: candle_core::Error| {
+            DesignError::Model(format!("`{}`: {}", self.def.name, drivingagent_nn::train::candle_message(&e)))
+        };
         let mut xs = Vec::new();
         for ((name, _, shape), v) in self.def.inputs.iter().zip(inputs) {
             let mut dims = vec![n];

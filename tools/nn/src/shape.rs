@@ -120,7 +120,10 @@ impl ModelDef {
                 Op::Relu | Op::Tanh | Op::Sigmoid | Op::Identity => arg(0)?.clone(),
                 Op::Softmax { axis } => {
                     let x = arg(0)?;
-                    resolve_axis(*axis, x.len()).map_err(&e)?;
+                    let a = resolve_axis(*axis, x.len()).map_err(&e)?;
+                    if x[a] == 0 {
+                        return Err(e(format!("a softmax over an empty axis ({x:?})")));
+                    }
                     x.clone()
                 }
                 Op::Add | Op::Mul | Op::Max => broadcast(arg(0)?, arg(1)?)
@@ -164,6 +167,9 @@ impl ModelDef {
                     let x = arg(0)?;
                     let axes =
                         axes.iter().map(|&a| resolve_axis(a, x.len())).collect::<Result<Vec<_>, _>>().map_err(&e)?;
+                    if (1..axes.len()).any(|i| axes[..i].contains(&axes[i])) {
+                        return Err(e(format!("axes {axes:?} name an axis twice")));
+                    }
                     let mut o = Vec::new();
                     for (i, &d) in x.iter().enumerate() {
                         if !axes.contains(&i) {
@@ -269,5 +275,18 @@ mod tests {
         huge.nodes[1].op = Op::Expand { shape: vec![1 << 40, 1 << 40, 1, 1] };
         let e = huge.infer_shapes(&[vec![5, 8], vec![5, 12]]).unwrap_err().to_string();
         assert!(e.contains("more values than can be counted"), "{e}");
+        let one = |op: Op, dims: Vec<usize>| {
+            ModelDef {
+                name: "one".into(),
+                inputs: vec![("x".into(), drivingagent_schemas::DType::F32, drivingagent_schemas::Shape(vec![]))],
+                nodes: vec![crate::NodeDef { name: "n".into(), op, inputs: vec!["x".into()], output: "y".into() }],
+                outputs: vec![],
+            }
+            .infer_shapes(&[dims])
+        };
+        let e = one(Op::ReduceSum { axes: vec![1, -1], keepdims: false }, vec![2, 3]).unwrap_err().to_string();
+        assert!(e.contains("name an axis twice"), "{e}");
+        let e = one(Op::Softmax { axis: 1 }, vec![2, 0]).unwrap_err().to_string();
+        assert!(e.contains("empty axis"), "{e}");
     }
 }

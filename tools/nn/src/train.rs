@@ -15,7 +15,14 @@ use crate::shape::{expand_dims, reshape_dims, resolve_axis};
 use crate::{ModelDef, NnError, Op, Weights};
 
 fn cerr(model: &str) -> impl Fn(candle_core::Error) -> NnError + '_ {
-    move |e| NnError::Definition { model: model.to_string(), message: format!("candle: {e}") }
+    move |e| NnError::Definition { model: model.to_string(), message: format!("candle: {}", candle_message(&e)) }
+}
+
+/// A candle error's message without the backtrace candle appends to it when `RUST_BACKTRACE`
+/// is set (it would land in design logs and repair signals as forty lines of frames).
+pub fn candle_message(e: &candle_core::Error) -> String {
+    let text = e.to_string();
+    text.lines().next().unwrap_or_default().to_string()
 }
 
 /// Run a definition forward with candle, parameters looked up by name.
