@@ -59,7 +59,10 @@ pub fn bench(opts: &Opts) -> Result<()> {
     let d = DesignOptions {
         stack: opts.stack.clone(),
         out: out.clone(),
-        gaps: vec![],
+        // Quick (CI): one gap, the top-ranked of the reference stack (rule compliance from the
+        // knowledge retrieval), which is what keeps the suite from rotting; full: every
+        // measurable gap.
+        gaps: if opts.quick { vec!["rr".into()] } else { vec![] },
         size,
         seed: 7,
         rounds: 2,
