@@ -441,7 +441,7 @@ fn module_through_toolchain(b: &[u8]) -> Result<(), String> {
     let dims: Vec<Vec<usize>> =
         m_dims.iter().map(|d| std::iter::once(2usize).chain(d.iter().map(|&n| n as usize)).collect()).collect();
     let shapes = def.infer_shapes(&dims).map_err(|e| e.to_string())?;
-    let small = |d: &[usize]| d.iter().try_fold(1usize, |a, &x| a.checked_mul(x)).is_some_and(|n| n <= 4096);
+    let small = |d: &[usize]| drivingagent_nn::elements(d).is_some_and(|n| n <= 4096);
     if !shapes.iter().all(|(_, d)| small(d)) || def.parameter_count() > 1 << 16 {
         return Ok(());
     }

@@ -429,7 +429,7 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
         }
         let mut v = c.to_vec();
         v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((v.len() as f64 * q) as usize).min(v.len() - 1)] / 1e3;
+        let at = |q: f64| quantile_ms(&v, q);
         let t_min = (i * chunk) as f64 / RATE_HZ / 60.0;
         p50s.push((t_min, at(0.5)));
         p99s.push((t_min, at(0.99)));
@@ -709,11 +709,16 @@ impl TailGrowth {
     }
 }
 
+/// Quantile `q` of sorted microseconds, in ms (0 for none).
+fn quantile_ms(sorted: &[f64], q: f64) -> f64 {
+    sorted.get(((sorted.len() as f64 * q) as usize).min(sorted.len().saturating_sub(1))).map_or(0.0, |x| x / 1e3)
+}
+
 fn tail_growth(us: &[f64]) -> TailGrowth {
     let q = |v: &[f64], q: f64| {
         let mut v = v.to_vec();
         v.sort_by(f64::total_cmp);
-        v.get(((v.len() as f64 * q) as usize).min(v.len().saturating_sub(1))).map_or(0.0, |x| x / 1e3)
+        quantile_ms(&v, q)
     };
     let (a, b) = us.split_at(us.len() / 2);
     TailGrowth { p50: (q(a, 0.5), q(b, 0.5)), p99: (q(a, 0.99), q(b, 0.99)) }

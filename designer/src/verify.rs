@@ -159,18 +159,15 @@ pub fn verify(space: &DesignSpace, c: &Candidate) -> Vec<RepairSignal> {
     }
     let batch = |s: &drivingagent_schemas::Shape| {
         let mut d = vec![2usize];
-        d.extend(s.0.iter().skip(1).map(|x| match x {
-            drivingagent_schemas::Dim::Fixed(n) => *n as usize,
-            drivingagent_schemas::Dim::Symbol(_) => 1,
-        }));
+        d.extend(crate::space::sample_dims(s));
         d
     };
     match m.infer_shapes(&m.inputs.iter().map(|(_, _, s)| batch(s)).collect::<Vec<_>>()) {
         Err(e) => sig("module", "shapes", "a module whose shapes fit".into(), e.to_string()),
         Ok(shapes) => {
-            if let Some((t, d)) = shapes.iter().find(|(_, d)| {
-                d.iter().try_fold(1usize, |a, &x| a.checked_mul(x)).is_none_or(|n| n > MAX_TENSOR_VALUES)
-            }) {
+            if let Some((t, d)) =
+                shapes.iter().find(|(_, d)| drivingagent_nn::elements(d).is_none_or(|n| n > MAX_TENSOR_VALUES))
+            {
                 sig(
                     "budget",
                     &format!("tensor `{t}`"),

@@ -164,6 +164,12 @@ fn value_info<'a>(name: &'a str, dtype: DType, shape: &'a Shape) -> ValueInfo<'a
     }
 }
 
+/// The initializer of a learned parameter `name` (its values from `weights`; `check` made
+/// sure it is there with the right size).
+fn learned<'a>(name: &'a str, dims: Vec<i64>, weights: &Weights) -> TensorProto<'a> {
+    TensorProto::from_f32(name, dims, weights[name].clone())
+}
+
 /// Names a node needs, owned, so the borrowed ONNX AST can point at them.
 struct NodeNames {
     weight: String,
@@ -303,16 +309,8 @@ impl ModelDef {
                 |name: &'static str, i: i64| Attribute { name, r#type: AttributeType::Int, i, ..Default::default() };
             match &n.op {
                 Op::Linear { in_features, out_features } => {
-                    initializer.push(TensorProto::from_f32(
-                        nm.weight.as_str(),
-                        vec![*in_features as i64, *out_features as i64],
-                        weights[&nm.weight].clone(),
-                    ));
-                    initializer.push(TensorProto::from_f32(
-                        nm.bias.as_str(),
-                        vec![*out_features as i64],
-                        weights[&nm.bias].clone(),
-                    ));
+                    initializer.push(learned(&nm.weight, vec![*in_features as i64, *out_features as i64], weights));
+                    initializer.push(learned(&nm.bias, vec![*out_features as i64], weights));
                     nodes.push(Node {
                         name: nm.mm_name.as_str(),
                         op_type: OpType::MatMul,
@@ -389,16 +387,8 @@ impl ModelDef {
                     nodes.push(node);
                 }
                 Op::LayerNorm { features, epsilon } => {
-                    initializer.push(TensorProto::from_f32(
-                        nm.weight.as_str(),
-                        vec![*features as i64],
-                        weights[&nm.weight].clone(),
-                    ));
-                    initializer.push(TensorProto::from_f32(
-                        nm.bias.as_str(),
-                        vec![*features as i64],
-                        weights[&nm.bias].clone(),
-                    ));
+                    initializer.push(learned(&nm.weight, vec![*features as i64], weights));
+                    initializer.push(learned(&nm.bias, vec![*features as i64], weights));
                     let mut node = simple(
                         OpType::LayerNormalization,
                         vec![

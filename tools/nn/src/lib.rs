@@ -17,6 +17,7 @@ pub mod train;
 pub use export::{ModelDef, NodeDef, Op, Weights};
 pub use import::{import_bytes, import_file};
 pub use inspect::{OnnxInspector, inspect_bytes, inspect_file};
+pub use shape::elements;
 
 /// What can go wrong building or reading a model file.
 #[derive(Debug, thiserror::Error)]

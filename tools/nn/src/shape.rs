@@ -17,8 +17,37 @@ pub(crate) fn resolve_axis(axis: i64, rank: usize) -> Result<usize, String> {
     }
 }
 
-/// The product of `dims`, `None` past `usize`.
-fn elements(dims: &[usize]) -> Option<usize> {
+/// `perm` (ONNX axes, negative from the last) as axis indices of a rank-`rank` tensor, when it
+/// names each of its axes once.
+pub(crate) fn permutation(perm: &[i64], rank: usize) -> Result<Vec<usize>, String> {
+    let p = perm.iter().map(|&a| resolve_axis(a, rank)).collect::<Result<Vec<_>, _>>()?;
+    let mut seen = p.clone();
+    seen.sort_unstable();
+    seen.dedup();
+    if p.len() != rank || seen.len() != p.len() {
+        return Err(format!("{perm:?} is not a permutation of the {rank} axes"));
+    }
+    Ok(p)
+}
+
+/// Gather's `indices` (negative from the end) as positions on axis `axis` of size `size`.
+pub(crate) fn gather_positions(indices: &[i64], axis: usize, size: usize) -> Result<Vec<usize>, String> {
+    let size = size as i64;
+    indices
+        .iter()
+        .map(|&i| {
+            let j = if i < 0 { i + size } else { i };
+            if (0..size).contains(&j) {
+                Ok(j as usize)
+            } else {
+                Err(format!("index {i} is outside axis {axis} of size {size}"))
+            }
+        })
+        .collect()
+}
+
+/// The number of values of a tensor of `dims`, `None` past `usize`.
+pub fn elements(dims: &[usize]) -> Option<usize> {
     dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d))
 }
 
@@ -191,23 +220,13 @@ impl ModelDef {
                 Op::Reshape { shape } => reshape_dims(arg(0)?, shape).map_err(&e)?,
                 Op::Transpose { perm } => {
                     let x = arg(0)?;
-                    let p =
-                        perm.iter().map(|&a| resolve_axis(a, x.len())).collect::<Result<Vec<_>, _>>().map_err(&e)?;
-                    let mut seen = p.clone();
-                    seen.sort_unstable();
-                    seen.dedup();
-                    if p.len() != x.len() || seen.len() != p.len() {
-                        return Err(e(format!("{perm:?} is not a permutation of the {} axes of {x:?}", x.len())));
-                    }
+                    let p = permutation(perm, x.len()).map_err(|m| e(format!("{m} of {x:?}")))?;
                     p.iter().map(|&i| x[i]).collect()
                 }
                 Op::Gather { axis, indices } => {
                     let x = arg(0)?;
                     let a = resolve_axis(*axis, x.len()).map_err(&e)?;
-                    let size = x[a] as i64;
-                    if let Some(bad) = indices.iter().find(|&&i| !(-size..size).contains(&i)) {
-                        return Err(e(format!("index {bad} is outside axis {a} of size {size}")));
-                    }
+                    gather_positions(indices, a, x[a]).map_err(&e)?;
                     let mut o = x.clone();
                     o[a] = indices.len();
                     o

@@ -11,7 +11,7 @@ use candle_core::{DType as CDType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use sha2::{Digest, Sha256};
 
-use crate::shape::{expand_dims, reshape_dims, resolve_axis};
+use crate::shape::{expand_dims, gather_positions, permutation, reshape_dims, resolve_axis};
 use crate::{ModelDef, NnError, Op, Weights};
 
 fn cerr(model: &str) -> impl Fn(candle_core::Error) -> NnError + '_ {
@@ -83,11 +83,7 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
             }
             Op::Transpose { perm } => {
                 let x = arg(0)?;
-                let p = perm
-                    .iter()
-                    .map(|&a| resolve_axis(a, x.rank()))
-                    .collect::<Result<Vec<usize>, String>>()
-                    .map_err(|m| bad(&n.name, m))?;
+                let p = permutation(perm, x.rank()).map_err(|m| bad(&n.name, m))?;
                 x.permute(p).and_then(|t| t.contiguous()).map_err(&e)?
             }
             Op::Reshape { shape } => {
@@ -111,19 +107,11 @@ pub fn forward(def: &ModelDef, param: &dyn Fn(&str) -> Tensor, inputs: &[Tensor]
             Op::Gather { axis, indices } => {
                 let x = arg(0)?;
                 let a = resolve_axis(*axis, x.rank()).map_err(|m| bad(&n.name, m))?;
-                let size = x.dim(a).map_err(&e)? as i64;
-                let idx = indices
-                    .iter()
-                    .map(|&i| {
-                        let j = if i < 0 { i + size } else { i };
-                        if (0..size).contains(&j) {
-                            Ok(j as u32)
-                        } else {
-                            Err(format!("index {i} is outside axis {a} of size {size}"))
-                        }
-                    })
-                    .collect::<Result<Vec<u32>, String>>()
-                    .map_err(|m| bad(&n.name, m))?;
+                let idx: Vec<u32> = gather_positions(indices, a, x.dim(a).map_err(&e)?)
+                    .map_err(|m| bad(&n.name, m))?
+                    .into_iter()
+                    .map(|j| j as u32)
+                    .collect();
                 let idx = Tensor::from_vec(idx, indices.len(), x.device()).map_err(&e)?;
                 x.index_select(&idx, a).map_err(&e)?
             }
