@@ -86,6 +86,16 @@ mkdir -p "$report/data"
 
 cores=$(nproc)
 load_start=$(cut -d' ' -f1 /proc/loadavg)
+# Whether something else used the machine: the CPU time all processes used during the run
+# (/proc/stat) minus what this script's own children (the benchmarks, reaped) used. The load
+# average cannot say it: the benchmarks load the machine themselves.
+cpu_busy_s() { awk -v hz="$(getconf CLK_TCK)" '/^cpu / { print ($2 + $3 + $4 + $7 + $8 + $9) / hz }' /proc/stat; }
+# `times` must run in this shell (in a $(...) subshell it reports the subshell's children).
+children_cpu_s() { times >"$report/data/times.txt"; awk 'NR == 2 { s = 0; for (i = 1; i <= 2; i++) { split($i, p, /[ms]/); s += p[1] * 60 + p[2] } print s }' "$report/data/times.txt"; }
+busy_start=$(cpu_busy_s)
+children_cpu_s >"$report/data/ours.txt"
+ours_start=$(cat "$report/data/ours.txt")
+wall_start=$SECONDS
 failed=()
 sections=()
 
@@ -227,13 +237,17 @@ for name in "${selected[@]}"; do
 done
 
 load_end=$(cut -d' ' -f1 /proc/loadavg)
+# Other processes' CPU, as a share of one core over the run's wall time.
+children_cpu_s >"$report/data/ours.txt"
+other=$(awk -v b0="$busy_start" -v b1="$(cpu_busy_s)" -v o0="$ours_start" -v o1="$(cat "$report/data/ours.txt")" \
+  -v w="$(( SECONDS - wall_start ))" 'BEGIN { x = (b1 - b0) - (o1 - o0); if (x < 0) x = 0; printf "%.1f", (w > 0 ? 100 * x / w : 0) }')
 cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//' || true)
 governor=$(cat /sys/devices/system/cpu/cpu0/cpufreq/scaling_governor 2>/dev/null || echo "not readable")
 ort=$("$bin/drivingagent" info --ort-version 2>/dev/null || echo "unknown")
 commit=$(git rev-parse --short HEAD 2>/dev/null || echo "unknown")
 # The report itself (written into bench/report/) and the README's generated block do not count.
 dirty=$([[ -n "$(git status --porcelain -- . ':!bench/report' ':!README.md' 2>/dev/null)" ]] && echo " (with uncommitted changes)" || true)
-busy=$(awk -v a="$load_start" -v b="$load_end" -v c="$cores" 'BEGIN { m = (a > b ? a : b); print (m > 0.5 * c ? "yes" : "no") }')
+busy=$(awk -v o="$other" 'BEGIN { print (o > 10 ? "yes" : "no") }')
 
 {
   echo "# DrivingAgent benchmark report"
@@ -247,10 +261,11 @@ busy=$(awk -v a="$load_start" -v b="$load_end" -v c="$cores" 'BEGIN { m = (a > b
   echo "| governor | $governor |"
   echo "| ONNX Runtime | $ort |"
   echo "| commit | $commit$dirty |"
-  echo "| load average (1 min) at start / end | $load_start / $load_end |"
+  echo "| load average (1 min) at start / end | $load_start / $load_end (the benchmarks' own load included) |"
+  echo "| CPU used by other processes during the run | $other % of one core |"
   echo
   if [[ "$busy" == yes ]]; then
-    echo "> **This machine was busy during the run** (load average above half the cores): expect wide spreads; each table shows min–max."
+    echo "> **This machine was busy during the run** (other processes used $other % of one core): expect wide spreads; each table shows min–max."
     echo
   fi
   if [[ ${#failed[@]} -gt 0 ]]; then
