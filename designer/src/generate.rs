@@ -43,16 +43,81 @@ pub const XATTN_TOKENS: usize = 4;
 /// Width of each route of a credit router.
 pub const ROUTE_WIDTH: usize = 16;
 
+/// What the design agent knows of a family, in one place: the name its labels start with
+/// (`film32` is FiLM at size 32), what it is and what its size means (the LLM generator's
+/// grammar shows both), the sizes a model may ask for, and how to make one.
+pub struct FamilyInfo {
+    pub name: &'static str,
+    pub what: &'static str,
+    pub size_means: &'static str,
+    /// Inclusive range of sizes an answer may name.
+    pub sizes: (usize, usize),
+    pub make: fn(usize) -> Family,
+}
+
+/// Every family, in the order the LLM generator's grammar lists them.
+pub const FAMILIES: [FamilyInfo; 6] = [
+    FamilyInfo {
+        name: "sgate",
+        what: "the external tokens alone open a scalar gate (starting nearly shut) on a residual from feature and tokens",
+        size_means: "hidden width",
+        sizes: (4, 256),
+        make: Family::SignalGate,
+    },
+    FamilyInfo {
+        name: "gate",
+        what: "a learned per-channel sigmoid gate on a residual from feature and tokens",
+        size_means: "hidden width",
+        sizes: (4, 256),
+        make: Family::Gate,
+    },
+    FamilyInfo {
+        name: "film",
+        what: "the external tokens scale and shift the feature (FiLM)",
+        size_means: "hidden width",
+        sizes: (4, 256),
+        make: Family::Film,
+    },
+    FamilyInfo {
+        name: "bottleneck",
+        what: "the external tokens squeezed into a few sigmoid concepts, projected back as a residual",
+        size_means: "concepts",
+        sizes: (2, 64),
+        make: Family::Bottleneck,
+    },
+    FamilyInfo {
+        name: "xattn",
+        what: "two queries from the feature attend (softmax) over four tokens projected from the external field; layer-normed, projected back as a residual",
+        size_means: "attention width",
+        sizes: (4, 128),
+        make: Family::CrossAttention,
+    },
+    FamilyInfo {
+        name: "router",
+        what: "the feature assigns softmax credit over routes read from the external field; the credited mix, projected back, is the residual",
+        size_means: "routes",
+        sizes: (2, 64),
+        make: Family::Router,
+    },
+];
+
 impl Family {
+    /// This family's entry in [`FAMILIES`].
+    pub fn info(self) -> &'static FamilyInfo {
+        let i = match self {
+            Family::SignalGate(_) => 0,
+            Family::Gate(_) => 1,
+            Family::Film(_) => 2,
+            Family::Bottleneck(_) => 3,
+            Family::CrossAttention(_) => 4,
+            Family::Router(_) => 5,
+        };
+        &FAMILIES[i]
+    }
+
+    /// The family's name and size: `sgate64`, `film32`, `xattn16`.
     pub fn label(self) -> String {
-        match self {
-            Family::SignalGate(h) => format!("sgate{h}"),
-            Family::Gate(h) => format!("gate{h}"),
-            Family::Film(h) => format!("film{h}"),
-            Family::Bottleneck(k) => format!("bottleneck{k}"),
-            Family::CrossAttention(h) => format!("xattn{h}"),
-            Family::Router(k) => format!("router{k}"),
-        }
+        format!("{}{}", self.info().name, self.size())
     }
 
     /// The family's size: hidden width, concepts, attention width or routes.
@@ -69,29 +134,14 @@ impl Family {
 
     /// The same family at size `n`.
     pub fn with_size(self, n: usize) -> Family {
-        match self {
-            Family::SignalGate(_) => Family::SignalGate(n),
-            Family::Gate(_) => Family::Gate(n),
-            Family::Film(_) => Family::Film(n),
-            Family::Bottleneck(_) => Family::Bottleneck(n),
-            Family::CrossAttention(_) => Family::CrossAttention(n),
-            Family::Router(_) => Family::Router(n),
-        }
+        (self.info().make)(n)
     }
 
-    /// Parse `gate64` / `film32` / `bottleneck8`.
+    /// Parse a label (`gate64`, `film32`, `bottleneck8`).
     pub fn parse(s: &str) -> Option<Family> {
         let split = s.find(|c: char| c.is_ascii_digit())?;
         let n: usize = s[split..].parse().ok()?;
-        match &s[..split] {
-            "sgate" => Some(Family::SignalGate(n)),
-            "gate" => Some(Family::Gate(n)),
-            "film" => Some(Family::Film(n)),
-            "bottleneck" => Some(Family::Bottleneck(n)),
-            "xattn" => Some(Family::CrossAttention(n)),
-            "router" => Some(Family::Router(n)),
-            _ => None,
-        }
+        FAMILIES.iter().find(|f| f.name == &s[..split]).map(|f| (f.make)(n))
     }
 
     fn shrink(self) -> Family {

@@ -15,7 +15,7 @@ use serde_json::{Value, json};
 
 use crate::gap::Gap;
 use crate::generate::{
-    Candidate, Family, GenerateError, Generator, LATENCY_BUDGET_MS, PARAMETER_BUDGET, build, build_module,
+    Candidate, FAMILIES, Family, GenerateError, Generator, LATENCY_BUDGET_MS, PARAMETER_BUDGET, build, build_module,
 };
 use crate::space::DesignSpace;
 use crate::verify::RepairSignal;
@@ -36,36 +36,6 @@ candidates failed, use their repair signals. Answer with JSON only.";
 pub const MAX_CANDIDATES: usize = 6;
 /// The most nodes a module of the model's own may have.
 pub const MAX_NODES: usize = 32;
-
-/// The families the model may choose from: (name, what it is, what its size means, size range).
-const GRAMMAR: [(&str, &str, &str, (usize, usize)); 6] = [
-    (
-        "sgate",
-        "the external tokens alone open a scalar gate (starting nearly shut) on a residual from feature and tokens",
-        "hidden width",
-        (4, 256),
-    ),
-    ("gate", "a learned per-channel sigmoid gate on a residual from feature and tokens", "hidden width", (4, 256)),
-    ("film", "the external tokens scale and shift the feature (FiLM)", "hidden width", (4, 256)),
-    (
-        "bottleneck",
-        "the external tokens squeezed into a few sigmoid concepts, projected back as a residual",
-        "concepts",
-        (2, 64),
-    ),
-    (
-        "xattn",
-        "two queries from the feature attend (softmax) over four tokens projected from the external field; layer-normed, projected back as a residual",
-        "attention width",
-        (4, 128),
-    ),
-    (
-        "router",
-        "the feature assigns softmax credit over routes read from the external field; the credited mix, projected back, is the residual",
-        "routes",
-        (2, 64),
-    ),
-];
 
 /// The schema the answer is asked for under.
 pub fn answer_schema() -> Value {
@@ -96,7 +66,7 @@ pub fn answer_schema() -> Value {
                     "additionalProperties": false,
                     "required": ["family", "size", "rationale"],
                     "properties": {
-                        "family": {"type": "string", "enum": GRAMMAR.iter().map(|g| g.0).collect::<Vec<_>>()},
+                        "family": {"type": "string", "enum": FAMILIES.iter().map(|f| f.name).collect::<Vec<_>>()},
                         "size": {"type": "integer", "minimum": 2, "maximum": 256},
                         "rationale": {"type": "string"}
                     }
@@ -127,7 +97,7 @@ pub fn prompt(space: &DesignSpace, gap: &Gap, round: usize, repairs: &[RepairSig
             "rewrites": field(&gap.rewrites),
             "evidence": gap.evidence,
         },
-        "grammar": GRAMMAR.iter().map(|(name, what, size, (lo, hi))| json!({"family": name, "what": what, "size": size, "min": lo, "max": hi})).collect::<Vec<_>>(),
+        "grammar": FAMILIES.iter().map(|f| json!({"family": f.name, "what": f.what, "size": f.size_means, "min": f.sizes.0, "max": f.sizes.1})).collect::<Vec<_>>(),
         "budgets": {"latency_ms": LATENCY_BUDGET_MS, "parameters": PARAMETER_BUDGET},
         "modules": {
             "reads": [gap.rewrites, gap.field],
@@ -177,16 +147,21 @@ pub fn parse_answer(content: &str) -> Result<ParsedAnswer, String> {
             break;
         }
         let name = item.get("family").and_then(Value::as_str).map(str::to_ascii_lowercase);
-        let Some((fam, _, _, (lo, hi))) = name.as_deref().and_then(|n| GRAMMAR.iter().find(|g| g.0 == n)) else {
+        let Some(fam) = name.as_deref().and_then(|n| FAMILIES.iter().find(|f| f.name == n)) else {
             out.dropped.push(format!("candidates[{i}]: family {:?} is not in the grammar", item.get("family")));
             continue;
         };
         let size = item.get("size").and_then(Value::as_u64);
-        let Some(size) = size.filter(|s| (*lo as u64..=*hi as u64).contains(s)) else {
-            out.dropped.push(format!("candidates[{i}]: {fam} size {:?} is outside {lo}..={hi}", item.get("size")));
+        let (lo, hi) = fam.sizes;
+        let Some(size) = size.filter(|s| (lo as u64..=hi as u64).contains(s)) else {
+            out.dropped.push(format!(
+                "candidates[{i}]: {} size {:?} is outside {lo}..={hi}",
+                fam.name,
+                item.get("size")
+            ));
             continue;
         };
-        let f = Family::parse(&format!("{fam}{size}")).expect("a grammar family with a size parses");
+        let f = (fam.make)(size as usize);
         if out.families.contains(&f) {
             out.dropped.push(format!("candidates[{i}]: {} again", f.label()));
             continue;

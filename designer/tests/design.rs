@@ -108,6 +108,23 @@ fn every_family_verifies_and_starts_as_the_identity_on_the_feature() {
 }
 
 #[test]
+fn every_family_of_the_table_makes_itself_and_parses_back_from_its_label() {
+    use drivingagent_designer::generate::FAMILIES;
+    for info in &FAMILIES {
+        let (lo, hi) = info.sizes;
+        for n in [lo, hi] {
+            let f = (info.make)(n);
+            assert_eq!(f.info().name, info.name, "{} makes a family whose entry is {}", info.name, f.info().name);
+            assert_eq!((f.size(), f.with_size(n + 1).size()), (n, n + 1));
+            assert_eq!(Family::parse(&f.label()), Some(f), "{}", f.label());
+        }
+    }
+    let names: std::collections::HashSet<_> = FAMILIES.iter().map(|f| f.name).collect();
+    assert_eq!(names.len(), FAMILIES.len(), "two families share a name");
+    assert_eq!(Family::parse("attention8"), None);
+}
+
+#[test]
 fn verification_returns_repair_signals_naming_what_where_expected_and_found() {
     let s = space();
     let g = gap(&s, "ltp");
