@@ -299,6 +299,72 @@ fn proc_sample(pid: u32) -> Option<ProcSample> {
     Some(ProcSample { rss_kib: field("VmRSS:"), fds, threads: field("Threads:") })
 }
 
+/// What a process holds: its threads' names and its descriptors' targets, sorted.
+fn holdings(pid: u32) -> (Vec<String>, Vec<String>) {
+    let names = |dir: String, f: &dyn Fn(&std::path::Path) -> Option<String>| -> Vec<String> {
+        let mut v: Vec<String> =
+            std::fs::read_dir(dir).into_iter().flatten().flatten().filter_map(|e| f(&e.path())).collect();
+        v.sort();
+        v
+    };
+    let threads = names(format!("/proc/{pid}/task"), &|p| {
+        std::fs::read_to_string(p.join("comm")).ok().map(|s| s.trim().to_string())
+    });
+    let fds = names(format!("/proc/{pid}/fd"), &|p| std::fs::read_link(p).ok().map(|l| l.display().to_string()));
+    (threads, fds)
+}
+
+/// The entries of `now` beyond those of `then` (multisets, both sorted), counted by name.
+fn beyond(then: &[String], now: &[String]) -> String {
+    let mut extra: Vec<(String, usize)> = Vec::new();
+    let mut rest = then.to_vec();
+    for n in now {
+        if let Some(i) = rest.iter().position(|t| t == n) {
+            rest.swap_remove(i);
+        } else if let Some(e) = extra.iter_mut().find(|e| e.0 == *n) {
+            e.1 += 1;
+        } else {
+            extra.push((n.clone(), 1));
+        }
+    }
+    let gone = rest.len();
+    let mut words: Vec<String> =
+        extra.iter().map(|(n, k)| if *k > 1 { format!("`{n}` ×{k}") } else { format!("`{n}`") }).collect();
+    if gone > 0 {
+        words.push(format!("{gone} of the earlier gone"));
+    }
+    if words.is_empty() { "none by name".into() } else { words.join(", ") }
+}
+
+/// A process's counts and what it holds by name ([`holdings`]) at the reference moment.
+type Held = (ProcSample, Vec<String>, Vec<String>);
+
+/// A process that held more threads or descriptors than at the reference moment.
+struct Transient {
+    t_s: f64,
+    pid: u32,
+    who: String,
+    threads: (u64, u64),
+    fds: (u64, u64),
+    new_threads: String,
+    new_fds: String,
+}
+
+/// A process of the stack in a few words: `worker <tool>`, `supervisor`, `scheduler`.
+fn role_of(cmdline: &str, is_me: bool) -> String {
+    let words: Vec<&str> = cmdline.split_whitespace().collect();
+    let after = |flag: &str| words.iter().position(|w| *w == flag).and_then(|i| words.get(i + 1));
+    match (is_me, words.get(1).copied()) {
+        (true, _) => "scheduler".into(),
+        (false, Some("worker")) => format!("worker {}", after("--tool").unwrap_or(&"?")),
+        (false, Some("up")) => "supervisor".into(),
+        _ => words.iter().take(3).copied().collect::<Vec<_>>().join(" "),
+    }
+}
+
+/// Transients recorded at most (each one reads the process's descriptors).
+const MAX_TRANSIENTS: usize = 20;
+
 struct SoakRow {
     t_s: f64,
     /// Per role (scheduler = this process, supervisor, workers summed).
@@ -319,6 +385,12 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
     let mut rows: Vec<SoakRow> = Vec::new();
     let mut next = t0;
     let mut access: Option<String> = None;
+    // Every process's threads and descriptors by name, once the stack has settled: a sample
+    // above them names what is new (a count alone cannot say what grew).
+    let planned_s = o.soak_minutes * 60.0;
+    let reference_s = (planned_s * 0.2).max(30.0).min(planned_s * 0.5);
+    let mut reference: Option<(f64, std::collections::HashMap<u32, Held>)> = None;
+    let mut transients: Vec<Transient> = Vec::new();
     while !h.is_finished() {
         if access.is_none() && t0.elapsed() > Duration::from_secs(8) {
             access = Some(access_check(me));
@@ -340,7 +412,39 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
                 workers += (role == 2) as usize;
             }
         }
-        rows.push(SoakRow { t_s: t0.elapsed().as_secs_f64(), roles, workers, shm_bytes: shm_usage().1 });
+        let t_s = t0.elapsed().as_secs_f64();
+        let pids: Vec<u32> = std::iter::once(me).chain(descendants(me).into_iter().map(|(p, _)| p)).collect();
+        match &reference {
+            None if t_s >= reference_s => {
+                let held = pids
+                    .iter()
+                    .filter_map(|&p| {
+                        let (th, fd) = holdings(p);
+                        proc_sample(p).map(|s| (p, (s, th, fd)))
+                    })
+                    .collect();
+                reference = Some((t_s, held));
+            }
+            Some((_, held)) => {
+                for &p in &pids {
+                    let (Some((r, th0, fd0)), Some(now)) = (held.get(&p), proc_sample(p)) else { continue };
+                    if (now.threads > r.threads || now.fds > r.fds) && transients.len() < MAX_TRANSIENTS {
+                        let (th, fd) = holdings(p);
+                        transients.push(Transient {
+                            t_s,
+                            pid: p,
+                            who: role_of(&cmdline(p), p == me),
+                            threads: (r.threads, now.threads),
+                            fds: (r.fds, now.fds),
+                            new_threads: beyond(th0, &th),
+                            new_fds: beyond(fd0, &fd),
+                        });
+                    }
+                }
+            }
+            None => {}
+        }
+        rows.push(SoakRow { t_s, roles, workers, shm_bytes: shm_usage().1 });
         next += Duration::from_secs(1);
         if let Some(w) = next.checked_duration_since(Instant::now()) {
             std::thread::sleep(w);
@@ -466,6 +570,29 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
         )),
         if all_flat { "Every quantity stayed flat." } else { "**Not every quantity stayed flat** (marked above)." }
     );
+    md += &match (&reference, transients.is_empty()) {
+        (None, _) => "No reference of what each process holds was taken (the run ended first).\n\n".to_string(),
+        (Some((t_ref, _)), true) => format!(
+            "No process of the stack ever held more threads or descriptors than at {t_ref:.0} s (each one's threads and descriptors listed by name then).\n\n"
+        ),
+        (Some((t_ref, _)), false) => {
+            let mut m = format!(
+                "Samples where a process held more threads or descriptors than at {t_ref:.0} s, with what was new by name (threads by `comm`, descriptors by target){}:\n\n| t (s) | process | threads | fds | new threads | new descriptors |\n|---|---|---|---|---|---|\n",
+                if transients.len() == MAX_TRANSIENTS {
+                    format!(", the first {MAX_TRANSIENTS}")
+                } else {
+                    String::new()
+                }
+            );
+            for t in &transients {
+                m += &format!(
+                    "| {:.0} | `{}` (pid {}) | {} → {} | {} → {} | {} | {} |\n",
+                    t.t_s, t.who, t.pid, t.threads.0, t.threads.1, t.fds.0, t.fds.1, t.new_threads, t.new_fds
+                );
+            }
+            m + "\n"
+        }
+    };
     let series = |f: &dyn Fn(&SoakRow, usize) -> f64| -> Vec<Series> {
         (0..3)
             .map(|k| Series { name: ROLES[k].into(), points: rows.iter().map(|r| (r.t_s / 60.0, f(r, k))).collect() })
@@ -762,6 +889,27 @@ fn soak_drift(points: &[(f64, f64)]) -> Option<Drift> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn beyond_names_what_is_new_and_counts_repeats() {
+        let v = |xs: &[&str]| xs.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        let then = v(&["a", "b", "b"]);
+        assert_eq!(beyond(&then, &v(&["a", "b", "b", "c", "c", "d"])), "`c` ×2, `d`");
+        assert_eq!(beyond(&then, &v(&["a", "b", "b", "b"])), "`b`");
+        assert_eq!(beyond(&then, &then), "none by name");
+        assert_eq!(beyond(&then, &v(&["a"])), "2 of the earlier gone");
+    }
+
+    #[test]
+    fn a_process_is_named_by_its_role() {
+        assert_eq!(
+            role_of("/x/drivingagent worker --stack /s.ron --tool henet-planner", false),
+            "worker henet-planner"
+        );
+        assert_eq!(role_of("/x/drivingagent up /s.ron", false), "supervisor");
+        assert_eq!(role_of("/x/drivingagent-bench reliability", true), "scheduler");
+    }
+
     use super::*;
 
     #[test]
