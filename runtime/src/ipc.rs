@@ -385,8 +385,9 @@ impl TensorPublisher {
 /// between two ports), whose pages are allocated on first write — and a write to a page the
 /// full tmpfs cannot allocate is a SIGBUS, not an error. `commit_new` reads `/proc/self/maps`
 /// and `fallocate`s every `/dev/shm` file mapped since its last call (connections appear when
-/// ports first meet, so the worker calls it each heartbeat — a connection's file is shared by
-/// both ports, so that commits the client's side too):
+/// ports first meet, so the worker looks at each heartbeat, through
+/// [`ShmCommit::commit_if_mapped`] — a connection's file is shared by both ports, so that
+/// commits the client's side too):
 /// the memory is then allocated up front, and a full `/dev/shm` is an error here, by name,
 /// instead of a crash later.
 pub struct ShmCommit {
@@ -397,18 +398,69 @@ pub struct ShmCommit {
     buf: Vec<u8>,
     /// Bytes committed so far (the files' sizes).
     pub bytes: u64,
+    /// The process's `VmSize` (kB) at the last scan, and the looks since that skipped one
+    /// ([`ShmCommit::commit_if_mapped`]).
+    vm_kb: u64,
+    skipped: u32,
+    /// Scans of `/proc/self/maps` so far.
+    pub scans: u64,
 }
 
 impl Default for ShmCommit {
     fn default() -> Self {
-        ShmCommit { done: std::collections::HashSet::with_capacity(1024), buf: Vec::with_capacity(64 << 10), bytes: 0 }
+        ShmCommit {
+            done: std::collections::HashSet::with_capacity(1024),
+            buf: Vec::with_capacity(64 << 10),
+            bytes: 0,
+            vm_kb: 0,
+            skipped: 0,
+            scans: 0,
+        }
     }
 }
 
+/// A look that finds the address space unchanged skips the scan, except every this many looks
+/// (see [`ShmCommit::commit_if_mapped`]).
+pub const COMMIT_RESCAN_EVERY: u32 = 25;
+
 impl ShmCommit {
+    /// [`ShmCommit::commit_new`], if the process may have mapped something since the last scan:
+    /// its `VmSize` (`/proc/self/status`, a few microseconds) changed, or the last
+    /// [`COMMIT_RESCAN_EVERY`] looks skipped. A worker looks at every heartbeat, and reading
+    /// `/proc/self/maps` costs far more than the status file in a worker of the reference stack
+    /// (over a thousand mappings). The rescan covers a mapping that
+    /// replaced one of the same size between two looks (a reconnection): it is committed at
+    /// most that many heartbeats late. Returns how many files were new (0 when skipped).
+    pub fn commit_if_mapped(&mut self) -> Result<usize, TransportError> {
+        let vm_kb = self.vm_size_kb();
+        if vm_kb.is_some_and(|kb| kb == self.vm_kb) && self.skipped + 1 < COMMIT_RESCAN_EVERY {
+            self.skipped += 1;
+            return Ok(0);
+        }
+        self.skipped = 0;
+        self.vm_kb = vm_kb.unwrap_or(0);
+        self.commit_new()
+    }
+
+    /// `VmSize` of `/proc/self/status` in kB, read into the scan's buffer (no allocation).
+    fn vm_size_kb(&mut self) -> Option<u64> {
+        use std::io::Read;
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        let read = std::fs::File::open("/proc/self/status").and_then(|mut f| f.read_to_end(&mut buf));
+        let kb = read.ok().and_then(|_| {
+            let line = buf.split(|&b| b == b'\n').find(|l| l.starts_with(b"VmSize:"))?;
+            let value = line[7..].iter().filter(|b| b.is_ascii_digit()).fold(0u64, |v, &b| v * 10 + (b - b'0') as u64);
+            Some(value)
+        });
+        self.buf = buf;
+        kb
+    }
+
     /// Commit every shared-memory file mapped since the last call. Returns how many were new.
     pub fn commit_new(&mut self) -> Result<usize, TransportError> {
         use std::io::Read;
+        self.scans += 1;
         let mut buf = std::mem::take(&mut self.buf);
         buf.clear();
         let read = std::fs::File::open("/proc/self/maps").and_then(|mut f| f.read_to_end(&mut buf));
@@ -468,9 +520,19 @@ fn parse_dec(f: &[u8]) -> u64 {
 /// The worker calls it before it announces anything and at every heartbeat, the client when
 /// its workers are ready, and a publisher whenever a larger sample made it map a new segment.
 pub fn commit_shared_memory() -> Result<usize, TransportError> {
+    with_commit(ShmCommit::commit_new)
+}
+
+/// [`commit_shared_memory`] at a periodic look (the worker's heartbeat): skips the scan while
+/// the address space is unchanged ([`ShmCommit::commit_if_mapped`]).
+pub fn commit_shared_memory_if_mapped() -> Result<usize, TransportError> {
+    with_commit(ShmCommit::commit_if_mapped)
+}
+
+fn with_commit(f: impl FnOnce(&mut ShmCommit) -> Result<usize, TransportError>) -> Result<usize, TransportError> {
     static COMMIT: std::sync::Mutex<Option<ShmCommit>> = std::sync::Mutex::new(None);
     let mut guard = COMMIT.lock().unwrap_or_else(|p| p.into_inner());
-    guard.get_or_insert_with(ShmCommit::default).commit_new()
+    f(guard.get_or_insert_with(ShmCommit::default))
 }
 
 /// Loans a tensor publisher may hold at once (one being written, one spare).
@@ -780,4 +842,73 @@ fn precise_timed_wait(listener: &Listener<Svc>, timeout: Duration) {
     // timeout just returns: the caller re-checks its condition either way.
     unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
     let _ = listener.try_wait(|_| {});
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::MetadataExt;
+
+    /// A sparse file of `len` bytes in `/dev/shm`, mapped shared (unmapped and removed on drop).
+    struct Mapped {
+        path: std::path::PathBuf,
+        ptr: *mut libc::c_void,
+        len: usize,
+    }
+
+    impl Mapped {
+        fn new(len: usize) -> Mapped {
+            let path = std::path::PathBuf::from(format!("/dev/shm/drivingagent-commit-test-{}", std::process::id()));
+            let file =
+                std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&path).unwrap();
+            file.set_len(len as u64).unwrap();
+            // SAFETY: a fresh shared mapping of a file we own, `len` bytes, never touched here.
+            let ptr = unsafe {
+                libc::mmap(
+                    std::ptr::null_mut(),
+                    len,
+                    libc::PROT_READ | libc::PROT_WRITE,
+                    libc::MAP_SHARED,
+                    std::os::fd::AsRawFd::as_raw_fd(&file),
+                    0,
+                )
+            };
+            assert_ne!(ptr, libc::MAP_FAILED);
+            Mapped { path, ptr, len }
+        }
+
+        fn allocated(&self) -> u64 {
+            std::fs::metadata(&self.path).unwrap().blocks() * 512
+        }
+    }
+
+    impl Drop for Mapped {
+        fn drop(&mut self) {
+            // SAFETY: the mapping made in `new`, unmapped once.
+            unsafe { libc::munmap(self.ptr, self.len) };
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+
+    #[test]
+    fn the_periodic_look_scans_only_when_something_was_mapped_and_commits_it() {
+        let mut commit = ShmCommit::default();
+        commit.commit_if_mapped().unwrap(); // the first look scans (no baseline yet)
+        let scans = commit.scans;
+        commit.commit_if_mapped().unwrap();
+        assert_eq!(commit.scans, scans, "nothing was mapped between two looks, yet the second scanned");
+
+        let file = Mapped::new(4 << 20);
+        assert_eq!(file.allocated(), 0, "the test file should start sparse");
+        assert_eq!(commit.commit_if_mapped().unwrap(), 1, "a file mapped since the last look is committed");
+        assert_eq!(commit.scans, scans + 1);
+        assert!(file.allocated() >= 4 << 20, "committed: {} bytes allocated of {}", file.allocated(), 4 << 20);
+
+        // Unchanged, it still rescans once every COMMIT_RESCAN_EVERY looks (a mapping that
+        // replaced one of the same size is not seen in VmSize).
+        for _ in 0..COMMIT_RESCAN_EVERY {
+            commit.commit_if_mapped().unwrap();
+        }
+        assert_eq!(commit.scans, scans + 2);
+    }
 }

@@ -508,7 +508,7 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
         });
         health.malformed = cmd_sub.malformed().min(u32::MAX as u64) as u32;
         if last_beat.elapsed() >= beat {
-            if let Err(e) = ipc::commit_shared_memory() {
+            if let Err(e) = ipc::commit_shared_memory_if_mapped() {
                 tracing::warn!(tool = %spec.tool, "worker: {e}");
                 health.set_message(&e.to_string());
             }
