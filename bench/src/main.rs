@@ -128,6 +128,16 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// The runtime's cost over a monolith alone (a part of `scheduler`): stack A's inline chain
+    /// through the workers vs the same models chained in one process, every waiting mode; the
+    /// markdown table on stdout.
+    Monolith {
+        #[command(flatten)]
+        on: OnStack,
+        /// 300 frames instead of 2000.
+        #[arg(long)]
+        quick: bool,
+    },
     /// CPU used by a supervisor and 4 idle workers.
     Idle {
         #[command(flatten)]
@@ -182,6 +192,10 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Timeline { dirs: Dirs { out, data }, on: OnStack { stack }, quick } => {
             timeline::bench(&timeline::Opts { out, data, stack, quick })
+        }
+        Cmd::Monolith { on: OnStack { stack }, quick } => {
+            print!("{}", monolith::section(&stack, quick)?);
+            Ok(())
         }
         Cmd::Idle { dirs: Dirs { out, data }, seconds } => idle::run(&idle::Opts { out, data, seconds }),
         Cmd::Echo { id, mode, full_reply } => peers::echo_server(&id, mode == EchoMode::Blocking, full_reply),

@@ -799,18 +799,35 @@ pub fn listener(node: &Node<Svc>, name: &str) -> Result<Listener<Svc>, Transport
     event_service(node, name)?.listener_builder().create().map_err(|e| svc_err("listener", name, e))
 }
 
+/// How long a spinning wait polls without giving its core away (see [`wait_for`]).
+pub const TIGHT_SPIN: Duration = Duration::from_micros(5);
+
 /// Wait for work: spin on `ready()` for `spin`, then block on the listener for at most
 /// `block`. Returns true if `ready()` became true.
+///
+/// The spin is tight (a pause instruction between polls) for its first [`TIGHT_SPIN`], then
+/// polite: it yields the core between polls (`sched_yield`, which returns at once when nothing
+/// else is runnable there). A process spinning for work holds a core that, on a machine with
+/// fewer cores than busy processes, the process it waits for may need: a worker spinning
+/// after its reply held the core the next tool of an inline chain computed on.
 pub fn wait_for(listener: &Listener<Svc>, spin: Duration, block: Duration, mut ready: impl FnMut() -> bool) -> bool {
     if ready() {
         return true;
     }
     let t0 = std::time::Instant::now();
-    while t0.elapsed() < spin {
+    loop {
+        let waited = t0.elapsed();
+        if waited >= spin {
+            break;
+        }
         if ready() {
             return true;
         }
-        std::hint::spin_loop();
+        if waited < TIGHT_SPIN {
+            std::hint::spin_loop();
+        } else {
+            std::thread::yield_now();
+        }
     }
     // Consume stale wake-ups first, re-check, then block: a notification sent between the
     // check and the wait is not lost (it stays pending in the listener).
