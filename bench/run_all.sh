@@ -90,11 +90,15 @@ load_start=$(cut -d' ' -f1 /proc/loadavg)
 # (/proc/stat) minus what this script's own children (the benchmarks, reaped) used. The load
 # average cannot say it: the benchmarks load the machine themselves.
 cpu_busy_s() { awk -v hz="$(getconf CLK_TCK)" '/^cpu / { print ($2 + $3 + $4 + $7 + $8 + $9) / hz }' /proc/stat; }
-# `times` must run in this shell (in a $(...) subshell it reports the subshell's children).
-children_cpu_s() { times >"$report/data/times.txt"; awk 'NR == 2 { s = 0; for (i = 1; i <= 2; i++) { split($i, p, /[ms]/); s += p[1] * 60 + p[2] } print s }' "$report/data/times.txt"; }
+# Sets `ours`: CPU seconds of this script's reaped children. `times` must run in this shell (in a
+# $(...) subshell it reports the subshell's children), so it writes a file that awk then reads.
+children_cpu_s() {
+  times >"$report/data/times.txt"
+  ours=$(awk 'NR == 2 { s = 0; for (i = 1; i <= 2; i++) { split($i, p, /[ms]/); s += p[1] * 60 + p[2] } print s }' "$report/data/times.txt")
+}
 busy_start=$(cpu_busy_s)
-children_cpu_s >"$report/data/ours.txt"
-ours_start=$(cat "$report/data/ours.txt")
+children_cpu_s
+ours_start=$ours
 wall_start=$SECONDS
 failed=()
 sections=()
@@ -238,8 +242,8 @@ done
 
 load_end=$(cut -d' ' -f1 /proc/loadavg)
 # Other processes' CPU, as a share of one core over the run's wall time.
-children_cpu_s >"$report/data/ours.txt"
-other=$(awk -v b0="$busy_start" -v b1="$(cpu_busy_s)" -v o0="$ours_start" -v o1="$(cat "$report/data/ours.txt")" \
+children_cpu_s
+other=$(awk -v b0="$busy_start" -v b1="$(cpu_busy_s)" -v o0="$ours_start" -v o1="$ours" \
   -v w="$(( SECONDS - wall_start ))" 'BEGIN { x = (b1 - b0) - (o1 - o0); if (x < 0) x = 0; printf "%.1f", (w > 0 ? 100 * x / w : 0) }')
 cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//' || true)
 governor=$(cat /sys/devices/system/cpu/cpu0/cpufreq/scaling_governor 2>/dev/null || echo "not readable")

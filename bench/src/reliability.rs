@@ -314,7 +314,7 @@ fn holdings(pid: u32) -> (Vec<String>, Vec<String>) {
     (threads, fds)
 }
 
-/// The entries of `now` beyond those of `then` (multisets, both sorted), counted by name.
+/// The entries of `now` beyond those of `then` (multisets; in `now`'s order), counted by name.
 fn beyond(then: &[String], now: &[String]) -> String {
     let mut extra: Vec<(String, usize)> = Vec::new();
     let mut rest = then.to_vec();
@@ -402,32 +402,30 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
             a.fds += b.fds;
             a.threads += b.threads;
         };
-        if let Some(s) = proc_sample(me) {
-            add(&mut roles[0], s);
-        }
-        for (p, pp) in descendants(me) {
-            let role = if pp == me { 1 } else { 2 };
-            if let Some(s) = proc_sample(p) {
-                add(&mut roles[role], s);
-                workers += (role == 2) as usize;
-            }
+        // Each process of the stack, read once a sample: (pid, role, its counts).
+        let procs: Vec<(u32, usize, ProcSample)> = std::iter::once((me, 0))
+            .chain(descendants(me).into_iter().map(|(p, pp)| (p, if pp == me { 1 } else { 2 })))
+            .filter_map(|(p, role)| proc_sample(p).map(|s| (p, role, s)))
+            .collect();
+        for &(_, role, s) in &procs {
+            add(&mut roles[role], s);
+            workers += (role == 2) as usize;
         }
         let t_s = t0.elapsed().as_secs_f64();
-        let pids: Vec<u32> = std::iter::once(me).chain(descendants(me).into_iter().map(|(p, _)| p)).collect();
         match &reference {
             None if t_s >= reference_s => {
-                let held = pids
+                let held = procs
                     .iter()
-                    .filter_map(|&p| {
+                    .map(|&(p, _, s)| {
                         let (th, fd) = holdings(p);
-                        proc_sample(p).map(|s| (p, (s, th, fd)))
+                        (p, (s, th, fd))
                     })
                     .collect();
                 reference = Some((t_s, held));
             }
             Some((_, held)) => {
-                for &p in &pids {
-                    let (Some((r, th0, fd0)), Some(now)) = (held.get(&p), proc_sample(p)) else { continue };
+                for &(p, _, now) in &procs {
+                    let Some((r, th0, fd0)) = held.get(&p) else { continue };
                     if (now.threads > r.threads || now.fds > r.fds) && transients.len() < MAX_TRANSIENTS {
                         let (th, fd) = holdings(p);
                         transients.push(Transient {
@@ -889,6 +887,7 @@ fn soak_drift(points: &[(f64, f64)]) -> Option<Drift> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     #[test]
     fn beyond_names_what_is_new_and_counts_repeats() {
@@ -909,8 +908,6 @@ mod tests {
         assert_eq!(role_of("/x/drivingagent up /s.ron", false), "supervisor");
         assert_eq!(role_of("/x/drivingagent-bench reliability", true), "scheduler");
     }
-
-    use super::*;
 
     #[test]
     fn the_tail_grows_only_when_the_second_half_is_slower() {

@@ -517,8 +517,9 @@ fn parse_dec(f: &[u8]) -> u64 {
 }
 
 /// The process's one [`ShmCommit`]: commit what this process maps and has not committed yet.
-/// The worker calls it before it announces anything and at every heartbeat, the client when
-/// its workers are ready, and a publisher whenever a larger sample made it map a new segment.
+/// The worker calls it before it announces anything (at its heartbeats it calls
+/// [`commit_shared_memory_if_mapped`]), the client when its workers are ready, and a publisher
+/// whenever a larger sample made it map a new segment.
 pub fn commit_shared_memory() -> Result<usize, TransportError> {
     with_commit(ShmCommit::commit_new)
 }
@@ -802,12 +803,22 @@ pub fn listener(node: &Node<Svc>, name: &str) -> Result<Listener<Svc>, Transport
 /// How long a spinning wait polls without giving its core away (see [`wait_for`]).
 pub const TIGHT_SPIN: Duration = Duration::from_micros(5);
 
+/// Between two polls of a spinning wait that has waited `waited`: a pause instruction while
+/// under `tight`, then a yield of the core (`sched_yield`, which returns at once when nothing
+/// else is runnable there).
+pub fn pause(waited: Duration, tight: Duration) {
+    if waited < tight {
+        std::hint::spin_loop();
+    } else {
+        std::thread::yield_now();
+    }
+}
+
 /// Wait for work: spin on `ready()` for `spin`, then block on the listener for at most
 /// `block`. Returns true if `ready()` became true.
 ///
-/// The spin is tight (a pause instruction between polls) for its first [`TIGHT_SPIN`], then
-/// polite: it yields the core between polls (`sched_yield`, which returns at once when nothing
-/// else is runnable there). A process spinning for work holds a core that, on a machine with
+/// The spin is tight for its first [`TIGHT_SPIN`], then polite: it yields the core between
+/// polls ([`pause`]). A process spinning for work holds a core that, on a machine with
 /// fewer cores than busy processes, the process it waits for may need: a worker spinning
 /// after its reply held the core the next tool of an inline chain computed on.
 pub fn wait_for(listener: &Listener<Svc>, spin: Duration, block: Duration, mut ready: impl FnMut() -> bool) -> bool {
@@ -823,11 +834,7 @@ pub fn wait_for(listener: &Listener<Svc>, spin: Duration, block: Duration, mut r
         if ready() {
             return true;
         }
-        if waited < TIGHT_SPIN {
-            std::hint::spin_loop();
-        } else {
-            std::thread::yield_now();
-        }
+        pause(waited, TIGHT_SPIN);
     }
     // Consume stale wake-ups first, re-check, then block: a notification sent between the
     // check and the wait is not lost (it stays pending in the listener).

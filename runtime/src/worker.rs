@@ -251,11 +251,7 @@ impl Serving<'_> {
             };
             let t0 = Instant::now();
             while in_flight(sub) && t0.elapsed() < DELIVERY_GRACE {
-                if t0.elapsed() < DELIVERY_SPIN {
-                    std::hint::spin_loop();
-                } else {
-                    std::thread::yield_now();
-                }
+                ipc::pause(t0.elapsed(), DELIVERY_SPIN);
                 let _ = sub.drain();
             }
         }
