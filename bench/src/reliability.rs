@@ -336,6 +336,12 @@ fn beyond(then: &[String], now: &[String]) -> String {
     if words.is_empty() { "none by name".into() } else { words.join(", ") }
 }
 
+/// What is new by name ([`beyond`]), or that the extra entries were gone again when they were
+/// listed (a moment after the count saw them): `count` is the reference's.
+fn named_or_gone(then: &[String], now: &[String], count: u64) -> String {
+    if now.len() as u64 <= count { "gone again before they could be listed".into() } else { beyond(then, now) }
+}
+
 /// A process's counts and what it holds by name ([`holdings`]) at the reference moment.
 type Held = (ProcSample, Vec<String>, Vec<String>);
 
@@ -434,8 +440,8 @@ fn soak(o: &Opts, dir: &Path) -> anyhow::Result<String> {
                             who: role_of(&cmdline(p), p == me),
                             threads: (r.threads, now.threads),
                             fds: (r.fds, now.fds),
-                            new_threads: beyond(th0, &th),
-                            new_fds: beyond(fd0, &fd),
+                            new_threads: named_or_gone(th0, &th, r.threads),
+                            new_fds: named_or_gone(fd0, &fd, r.fds),
                         });
                     }
                 }
@@ -897,6 +903,8 @@ mod tests {
         assert_eq!(beyond(&then, &v(&["a", "b", "b", "b"])), "`b`");
         assert_eq!(beyond(&then, &then), "none by name");
         assert_eq!(beyond(&then, &v(&["a"])), "2 of the earlier gone");
+        assert_eq!(named_or_gone(&then, &then, 3), "gone again before they could be listed");
+        assert_eq!(named_or_gone(&then, &v(&["a", "b", "b", "c"]), 3), "`c`");
     }
 
     #[test]
