@@ -176,6 +176,8 @@ enum EchoMode {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any thread: the stacks and in-process models this starts inherit it.
+    drivingagent_runtime::keep_telemetry_off();
     match Cli::parse().command {
         Cmd::Transport { dirs: Dirs { out, data }, quick } => transport::run(&transport::Opts { out, data, quick }),
         Cmd::Stack { dirs: Dirs { out, data }, cache, quick } => stack::bench(&stack::Opts { out, data, cache, quick }),

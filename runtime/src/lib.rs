@@ -17,6 +17,6 @@ pub mod up;
 pub mod worker;
 
 pub use client::{CallError, CallOutput, Client, ClientSettings, Input, Ticket};
-pub use onnx::{OrtError, OrtInspector, OrtModel, environment, find_library};
+pub use onnx::{OrtError, OrtInspector, OrtModel, environment, find_library, keep_telemetry_off};
 pub use supervisor::Supervisor;
 pub use worker::{WorkerSpec, serve};

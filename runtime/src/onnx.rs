@@ -84,15 +84,49 @@ pub fn find_library_in(explicit: Option<PathBuf>, roots: &[PathBuf]) -> Result<P
 
 static ENVIRONMENT: OnceLock<Result<Environment, OrtError>> = OnceLock::new();
 
-/// The process-wide ONNX Runtime environment, loading the library on first use.
+/// ONNX Runtime's own switch for its telemetry, read once when the library starts.
+///
+/// The PyPI wheel (1.29 on; 1.32 here) ships 1DS telemetry on Linux, on by default: every
+/// process that loads the library starts an uploader thread that resolves and posts to
+/// `mobile.events.data.microsoft.com` every few tens of seconds (each try a burst of three
+/// threads and two sockets, seen in the soak as a worker's thread count jumping by 3 for one
+/// sample), queues its events in an SQLite file under `~/.cache/Microsoft/DeveloperTools/
+/// .onnxruntime/` that every process of a stack writes, and keeps a device id there. The C
+/// API's `DisableTelemetryEvents` (`ort`'s `with_telemetry(false)`) only drops events; the
+/// uploader, the file and the id stay. Only this variable, set before the library is loaded,
+/// turns all of it off.
+pub const TELEMETRY_SWITCH: &str = "ORT_DISABLE_TELEMETRY";
+
+/// Keep ONNX Runtime's telemetry off in this process and the processes it starts: sets
+/// [`TELEMETRY_SWITCH`] to `1` unless the user set it (any value stands: `0` lets telemetry
+/// run). Returns whether telemetry stays off. [`environment`] calls it before it loads the
+/// library; the binaries call it first thing in `main`, while they are one thread.
+pub fn keep_telemetry_off() -> bool {
+    match std::env::var_os(TELEMETRY_SWITCH) {
+        // SAFETY: `set_var` is unsound only against a concurrent read of the environment
+        // outside Rust's own lock. The binaries call this before they start a thread;
+        // [`environment`] calls it once (under its `OnceLock`) before ONNX Runtime, the only
+        // C library here that reads the environment on its own threads, is loaded.
+        None => unsafe {
+            std::env::set_var(TELEMETRY_SWITCH, "1");
+            true
+        },
+        Some(v) => v == "1",
+    }
+}
+
+/// The process-wide ONNX Runtime environment, loading the library on first use (with its
+/// telemetry off: [`keep_telemetry_off`]).
 pub fn environment() -> Result<&'static Environment, OrtError> {
     ENVIRONMENT
         .get_or_init(|| {
+            let quiet = keep_telemetry_off();
             let path = find_library()?;
             let load = |message: String| OrtError::Load { path: path.display().to_string(), message };
             ort::init_from(&path)
                 .map_err(|e| load(e.to_string()))?
                 .with_name("drivingagent")
+                .with_telemetry(!quiet)
                 .build()
                 .map_err(|e| load(e.to_string()))
         })

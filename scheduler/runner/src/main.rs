@@ -248,6 +248,8 @@ enum SplitArg {
 }
 
 fn main() -> ExitCode {
+    // Before any thread: the workers and in-process models this starts inherit it.
+    drivingagent_runtime::keep_telemetry_off();
     let cli = Cli::parse();
     // Library diagnostics (a disabled tool, a transport hiccup) go to stderr through
     // `tracing`; RUST_LOG chooses how much (default: warnings and errors).

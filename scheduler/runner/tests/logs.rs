@@ -1,6 +1,8 @@
-//! The run's logs under a bad `--out`: a folder that cannot be made fails the run at start with
-//! a clear error; a log that fails mid-run (a full disk: here `frames.csv` is `/dev/full`) stops
-//! at that frame, named on stderr and in the summary, while the run and the other log go on.
+//! Where a run writes. Nothing outside its `--out` folder: ONNX Runtime's telemetry, which
+//! would keep a device id and an event queue in the home folder, stays off. Under a bad
+//! `--out`: a folder that cannot be made fails the run at start with a clear error; a log that
+//! fails mid-run (a full disk: here `frames.csv` is `/dev/full`) stops at that frame, named on
+//! stderr and in the summary, while the run and the other log go on.
 
 mod common;
 
@@ -51,4 +53,58 @@ fn a_log_that_fills_the_disk_stops_by_name_and_the_run_goes_on() {
         .expect("the totals row");
     let timing = std::fs::read_to_string(out.path().join("timing.csv")).unwrap();
     assert_eq!(timing.lines().count(), frames + 1, "{summary}");
+}
+
+/// A run with `HOME` and `XDG_CACHE_HOME` in a fresh folder, the CI markers ONNX Runtime reads
+/// removed (it keeps quiet under CI on its own) and `ORT_DISABLE_TELEMETRY` as given.
+fn run_in_fresh_home(home: &std::path::Path, switch: Option<&str>, extra: &[&str]) -> std::process::Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_drivingagent"));
+    c.arg("run").arg(stack()).args(["--source", "world:val:0..2"]).args(extra);
+    for v in ["CI", "TF_BUILD", "GITHUB_ACTIONS", "GITLAB_CI", "CIRCLECI", "ORT_DISABLE_TELEMETRY"] {
+        c.env_remove(v);
+    }
+    if let Some(v) = switch {
+        c.env("ORT_DISABLE_TELEMETRY", v);
+    }
+    c.env("HOME", home).env("XDG_CACHE_HOME", home.join(".cache")).output().unwrap()
+}
+
+fn files_under(dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            if e.file_type().unwrap().is_dir() {
+                todo.push(e.path());
+            } else {
+                found.push(e.path());
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn a_run_writes_nothing_outside_its_out_folder_and_onnx_runtime_telemetry_stays_off() {
+    // The control: ONNX Runtime's telemetry, let run, leaves its device id and event queue in
+    // the home folder, so this test sees it where it is not switched off.
+    let home = tempfile::tempdir().unwrap();
+    let o = run_in_fresh_home(home.path(), Some("0"), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let left = files_under(home.path());
+    assert!(
+        left.iter().any(|p| p.ends_with("Microsoft/DeveloperTools/.onnxruntime/deviceid")),
+        "with ORT_DISABLE_TELEMETRY=0 ONNX Runtime's telemetry should have written its device id; found {left:?}"
+    );
+    // By default: in-process models, and a kernel run's supervisor and workers, write nothing.
+    for mode in [&[][..], &["--kernel"][..]] {
+        let home = tempfile::tempdir().unwrap();
+        let out = tempfile::tempdir().unwrap();
+        let mut extra = mode.to_vec();
+        extra.extend(["--out", out.path().to_str().unwrap()]);
+        let o = run_in_fresh_home(home.path(), None, &extra);
+        assert!(o.status.success(), "{mode:?}: {}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(files_under(home.path()), Vec::<PathBuf>::new(), "{mode:?} wrote into the home folder");
+        assert!(out.path().join("frames.csv").is_file(), "{mode:?}");
+    }
 }
