@@ -6,6 +6,8 @@
 
 mod common;
 
+use drivingagent_runtime::onnx::TELEMETRY_SWITCH;
+
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -60,11 +62,11 @@ fn a_log_that_fills_the_disk_stops_by_name_and_the_run_goes_on() {
 fn run_in_fresh_home(home: &std::path::Path, switch: Option<&str>, extra: &[&str]) -> std::process::Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_drivingagent"));
     c.arg("run").arg(stack()).args(["--source", "world:val:0..2"]).args(extra);
-    for v in ["CI", "TF_BUILD", "GITHUB_ACTIONS", "GITLAB_CI", "CIRCLECI", "ORT_DISABLE_TELEMETRY"] {
+    for v in ["CI", "TF_BUILD", "GITHUB_ACTIONS", "GITLAB_CI", "CIRCLECI", TELEMETRY_SWITCH] {
         c.env_remove(v);
     }
     if let Some(v) = switch {
-        c.env("ORT_DISABLE_TELEMETRY", v);
+        c.env(TELEMETRY_SWITCH, v);
     }
     c.env("HOME", home).env("XDG_CACHE_HOME", home.join(".cache")).output().unwrap()
 }
