@@ -5,12 +5,22 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 runtime/provision-ort.sh
-# The Python reference implementations the differential tests compare against (OpenCV,
-# skimage, the nuScenes devkit), in a git-ignored venv; idempotent.
-tests/reference/provision-venv.sh >/dev/null
-# The shipped Python client (`pip install ./python`), in its own git-ignored venv; idempotent.
-python/provision-venv.sh >/dev/null
 if [[ $# -eq 0 ]]; then set -- --workspace; fi
+# The Python reference implementations the differential tests compare against (OpenCV,
+# skimage, the nuScenes devkit), and the shipped Python client (`pip install ./python`), each
+# in a git-ignored venv; idempotent. On a fresh machine pip fetches and unpacks for ~1.5 min
+# while cargo compiles, so they provision beside the build instead of before it.
+(tests/reference/provision-venv.sh >/dev/null && python/provision-venv.sh >/dev/null) &
+venvs=$!
+built=0
+cargo test --locked --release --no-run "$@" || built=$?
+venv_rc=0
+wait "$venvs" || venv_rc=$?
+[[ $built -eq 0 ]] || exit "$built"
+if [[ $venv_rc -ne 0 ]]; then
+  echo "tests/run.sh: provisioning the Python venvs failed (exit $venv_rc; pip's message is above)" >&2
+  exit "$venv_rc"
+fi
 # Release: the benchmark suite builds the same profile, so a machine that runs both (CI does)
 # compiles the dependencies once; and the tests that train (the design agent's, the stacks')
 # run at the speed they are meant to. The workspace's code has no debug-only checks to lose

@@ -172,7 +172,8 @@ fn wait_snapshot(
 
 fn fault_case(o: &Opts, stack_name: &str, case: &Case, dir: &Path) -> anyhow::Result<Outcome> {
     let warm = 40usize;
-    let after = if o.quick { 60 } else { 120 };
+    // Frames after the fault: a hang is detected and its worker replaced in ~1.4 s (14 frames).
+    let after = if o.quick { 45 } else { 120 };
     let expected = warm + after;
     let (shm_files0, _) = shm_usage();
     let mut reader = DiagnosticsReader::open(stack_name).map_err(|e| anyhow!("{e}"))?;

@@ -17,7 +17,9 @@ x right, y forward, so a point (x, y) is (-y, x) there and a heading turns by +p
                "objects": [[[x, y, yaw, length, width, cls], ...] * 6]}]}
                                                         -> per-step collision flags
 Output (JSON on stdout): {"ego_rc": [[r, c], ...], "boxes": [{"corners": ..., "cells": [...]}],
-  "quads": [[cells]], "frames": [[flag * 6]]}, cells as flat indices row * 200 + col.
+  "quads": [[cells]], "frames": [[flag * 6]]}, cells as runs of flat indices row * 200 + col:
+  [start, length, start, length, ...] (the painted cells, exactly; as a list of every index the
+  answer for 6,000 polygons was 83 MB of JSON and most of the test's time).
 """
 import json
 import sys
@@ -100,6 +102,17 @@ def evaluate_single_coll(traj, segmentation):
     return collision
 
 
+def runs(img):
+    """The painted cells of img as [start, length, ...] over flat indices, in order."""
+    cells = np.flatnonzero(img)
+    if cells.size == 0:
+        return []
+    gaps = np.flatnonzero(np.diff(cells) != 1)
+    starts = np.concatenate([cells[:1], cells[gaps + 1]])
+    ends = np.concatenate([cells[gaps], cells[-1:]])
+    return np.stack([starts, ends - starts + 1], axis=1).ravel().tolist()
+
+
 def to_lidar_traj(points):
     return np.array([[-y, x] for x, y in points], dtype=np.float32)
 
@@ -111,11 +124,11 @@ def main():
         corners = get_poly_region_in_image(lidar_param(box))
         img = np.zeros((bev_dimension[0], bev_dimension[1]))
         cv2.fillPoly(img, [corners], 1.0)
-        out["boxes"].append({"corners": corners.tolist(), "cells": np.flatnonzero(img).tolist()})
+        out["boxes"].append({"corners": corners.tolist(), "cells": runs(img)})
     for quad in req.get("quads", []):
         img = np.zeros((bev_dimension[0], bev_dimension[1]))
         cv2.fillPoly(img, [np.array(quad, dtype=np.int32)], 1.0)
-        out["quads"].append(np.flatnonzero(img).tolist())
+        out["quads"].append(runs(img))
     for frame in req.get("frames", []):
         T = len(frame["objects"])
         segmentation = np.zeros((T, bev_dimension[0], bev_dimension[1]))

@@ -19,7 +19,7 @@ use serde_json::{Value, json};
 mod common;
 use common::{python, root};
 
-fn reference(req: &Value) -> Value {
+fn start_reference(req: &Value) -> std::process::Child {
     let mut child = Command::new(python())
         .arg(root().join("tests/reference/vad_metric.py"))
         .stdin(Stdio::piped())
@@ -27,10 +27,28 @@ fn reference(req: &Value) -> Value {
         .stderr(Stdio::inherit())
         .spawn()
         .expect("start the reference script");
+    // The script reads all of its input before it writes: no deadlock on the two pipes.
     child.stdin.take().unwrap().write_all(req.to_string().as_bytes()).unwrap();
+    child
+}
+
+fn answer(child: std::process::Child) -> Value {
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success(), "the reference script failed");
     serde_json::from_slice(&out.stdout).expect("the reference prints JSON")
+}
+
+fn reference(req: &Value) -> Value {
+    answer(start_reference(req))
+}
+
+/// VAD's per-step flags for each frame, in order. VAD's Python takes ~90 µs a box (8,000
+/// frames: ~45 s on one core), so the frames are split over one reference process per core.
+fn reference_frames(frames: &[Value]) -> Vec<Value> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = frames.len().div_ceil(cores).max(1);
+    let children: Vec<_> = frames.chunks(chunk).map(|c| start_reference(&json!({ "frames": c }))).collect();
+    children.into_iter().flat_map(|c| answer(c)["frames"].as_array().unwrap().clone()).collect()
 }
 
 fn painted(pts: &[(i32, i32)]) -> Vec<u64> {
@@ -39,8 +57,11 @@ fn painted(pts: &[(i32, i32)]) -> Vec<u64> {
     (0..cells.len()).filter(|&i| cells[i] != 0).map(|i| i as u64).collect()
 }
 
+/// The cells of the reference's answer, which comes as runs `[start, length, ...]`.
 fn cells_of(v: &Value) -> Vec<u64> {
-    v.as_array().unwrap().iter().map(|c| c.as_u64().unwrap()).collect()
+    let runs: Vec<u64> = v.as_array().unwrap().iter().map(|c| c.as_u64().unwrap()).collect();
+    assert_eq!(runs.len() % 2, 0, "runs come as start, length pairs");
+    runs.chunks(2).flat_map(|r| r[0]..r[0] + r[1]).collect()
 }
 
 fn class_name(c: Class) -> &'static str {
@@ -185,8 +206,7 @@ fn collision_flags_equal_vads_code_on_the_val_world_and_on_near_misses() {
             .collect();
         push(plan, &gt, &objects);
     }
-    let out = reference(&json!({ "frames": frames }));
-    let theirs = out["frames"].as_array().unwrap();
+    let theirs = reference_frames(&frames);
     assert_eq!(theirs.len(), ours.len());
     let mut differ = 0;
     let mut colliding = 0;
