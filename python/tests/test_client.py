@@ -2,7 +2,7 @@
 here for >= 1000 frames in both start orders and both modes; bad frames named; a service
 created with other settings named by the runtime.
 
-Needs `$DRIVINGAGENT` (the binary; `tests/tests/python_client.rs` sets it) and the installed
+Needs `$DRIVINGAGENT` (the binary; `tests/tests/kernel/python_client.rs` sets it) and the installed
 package (`python/provision-venv.sh`). Run: `python -m unittest discover -s python/tests -v`.
 """
 

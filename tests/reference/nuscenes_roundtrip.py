@@ -1,7 +1,7 @@
 """Load a nuScenes dataroot with the official devkit (nuscenes-devkit, pinned in
 requirements.txt) and print, per key-frame sample in scene order, what the devkit reads: the
 LIDAR_TOP ego pose, every annotation's box (NuScenes.get_box) and velocity
-(NuScenes.box_velocity). Used by tools/world/tests/nuscenes_devkit.rs.
+(NuScenes.box_velocity). Used by tools/world/tests/world/nuscenes_devkit.rs.
 
 usage: nuscenes_roundtrip.py DATAROOT VERSION  ->  JSON on stdout
 """

@@ -1,5 +1,5 @@
 """VAD's open-loop collision check, line by line from its reference code, for the differential
-tests (tools/world/tests/vad_reference.rs).
+tests (tools/world/tests/world/vad_reference.rs).
 
 Source: hustvl/VAD, projects/mmdet3d_plugin/VAD/planner/metric_stp3.py (PlanningMetric:
 __init__, gen_dx_bx, calculate_birds_eye_view_parameters, _get_poly_region_in_image,

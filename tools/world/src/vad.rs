@@ -193,7 +193,7 @@ const NIL: usize = usize::MAX;
 /// polygon's edges are drawn as 8-connected lines, then its inside is filled scan line by scan
 /// line in 16.16 fixed point (OpenCV 4.10 `CollectPolyEdges` + `FillEdgeCollection`, ported
 /// statement by statement; checked cell for cell against OpenCV itself by the differential
-/// test `tools/world/tests/vad_reference.rs` against the pinned `opencv-python-headless`).
+/// test `tools/world/tests/world/vad_reference.rs` against the pinned `opencv-python-headless`).
 /// Points are (x = column, y = row).
 pub fn fill_poly(mask: &mut Mask, pts: &[(i32, i32)]) {
     if pts.is_empty() {

@@ -16,8 +16,7 @@ use drivingagent_world::sim::Class;
 use drivingagent_world::vad::{EGO_COLS, EGO_ROWS, Mask, SIZE, VadOccupancy, box_corners, fill_poly};
 use serde_json::{Value, json};
 
-mod common;
-use common::{python, root};
+use crate::common::{python, root};
 
 fn start_reference(req: &Value) -> std::process::Child {
     let mut child = Command::new(python())

@@ -10,8 +10,7 @@ use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::stream::FrameSource;
 use serde_json::Value;
 
-mod common;
-use common::{python, root};
+use crate::common::{python, root};
 
 fn close(a: f64, b: f64, what: &str) {
     assert!((a - b).abs() < 1e-6, "{what}: {a} vs {b}");

@@ -1,27 +1,25 @@
 //! The scheduler's per-frame rules, its determinism, forks, plans and the FPS calculator, on a
 //! small stack in theoretical mode (tools in-process, charged the latency table).
 
-mod common;
-
 use std::time::Duration;
 
-use common::{Shared, fixture, frames};
+use crate::common::{Shared, fixture, frames};
 use drivingagent_scheduler::log::{FrameLog, Summary};
 use drivingagent_scheduler::policy::{Fixed, PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
 use drivingagent_scheduler::{Degradation, InProcess, Outcome, ResolvedPlan, Scheduler, Settings, predicted_fps};
 use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
 
-fn settings(f: &common::Fixture) -> Settings {
+fn settings(f: &crate::common::Fixture) -> Settings {
     Settings::from_stack(&f.stack.stack.value.scheduler)
 }
 
-fn idx(f: &common::Fixture, name: &str) -> usize {
+fn idx(f: &crate::common::Fixture, name: &str) -> usize {
     f.graph.tool(name).unwrap()
 }
 
 /// Run `frames` through a scheduler; the deterministic log and the summary.
 fn run(
-    f: &common::Fixture,
+    f: &crate::common::Fixture,
     policy: Box<dyn PlanPolicy>,
     stream: &[drivingagent_scheduler::StreamFrame],
     pause: Option<Duration>,

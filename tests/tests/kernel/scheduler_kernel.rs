@@ -2,12 +2,10 @@
 //! killed mid-run: every frame still gets its control output, the tool degrades (reuse, then
 //! skip), the supervisor restarts it and the scheduler uses it again.
 
-mod common;
-
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use common::{connect, frame};
+use crate::common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::policy::Fixed;
 use drivingagent_scheduler::{Graph, Outcome, Scheduler, Settings};

@@ -2,14 +2,12 @@
 //! answer is used, a repairable one is repaired, an invalid or late one is counted and the last
 //! valid plan stays. The control path never waits for it.
 
-mod common;
-
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpListener;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use common::{fixture, frames};
+use crate::common::{fixture, frames};
 use drivingagent_scheduler::llm::{Llm, LlmSettings, parse_answer};
 use drivingagent_scheduler::{InProcess, Scheduler, Settings};
 use drivingagent_schemas::Action;

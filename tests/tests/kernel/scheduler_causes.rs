@@ -5,12 +5,10 @@
 //! - a dead worker's tool is not offered until the supervisor reports a new process ready;
 //! - a rejected shape disables the tool for the run (a stack error, named), never retried.
 
-mod common;
-
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use common::{connect, frame};
+use crate::common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::exec::call_deadline;
 use drivingagent_scheduler::policy::Fixed;

@@ -85,7 +85,7 @@ fn each_crate_lives_in_the_folder_its_name_ends_with_and_depends_only_downwards(
             .map(|d| d["name"].as_str().unwrap())
             .collect();
         let Some(want) = expected.get(name) else {
-            panic!("crate `{name}` is not in the README's crate table (tests/tests/layout.rs GRAPH)")
+            panic!("crate `{name}` is not in the README's crate table (tests/tests/kernel/layout.rs GRAPH)")
         };
         assert_eq!(&ours, want, "crate `{name}`: its dependencies on our crates differ from the README's table");
     }

@@ -1,0 +1,6 @@
+//! The reference stacks' integration tests, one binary (four links instead of one).
+
+mod clearance;
+mod externals;
+mod reference;
+mod split;
