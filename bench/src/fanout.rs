@@ -58,19 +58,25 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
     let (mut sup, lines) = crate::transport::start_supervised(&stack, &path)?;
     let settings = ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() };
     let mut client = Client::connect(&stack, settings)?;
+    let ready_t0 = Instant::now();
     client.wait_ready(Duration::from_secs(30))?;
+    eprintln!("  fan-out: {max} workers ready after {:.1} s", ready_t0.elapsed().as_secs_f64());
     let node = ipc::node(&format!("{name}-frames"))?;
     let sizing = frames_sizing(stream_readers(&stack));
     // The frames grow from 8 B to the largest size measured: no growth limit below that.
-    let largest = SIZES.iter().max().copied().unwrap_or(0);
+    // Quick (CI): up to 4 MiB. The first 16 MiB row grows every reader's shared memory and took
+    // 14 of the quick suite's 31 s here; the larger frames take the same code path.
+    let sizes: &[usize] = if quick { &SIZES[..SIZES.len() - 1] } else { &SIZES };
+    let largest = sizes.iter().max().copied().unwrap_or(0);
     let mut frames =
         TensorPublisher::open(&node, &Names::new(&name).frames(), sizing, 4096)?.with_limit(largest + (1 << 20));
     let mut rows = Vec::new();
-    for bytes in SIZES {
+    for &bytes in sizes {
         let n = (bytes / 4).max(2);
         let data: Vec<f32> = (0..n).map(|i| (i % 13) as f32 * 0.25 - 1.0).collect();
         let dims = [1u64, n as u64];
         for readers in READERS {
+            let row_t0 = Instant::now();
             let iters = iterations(bytes, quick);
             let warm = (iters / 10).max(3);
             let mut row = FanoutRow {
@@ -122,12 +128,13 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
                 }
             }
             eprintln!(
-                "  fan-out {:>8} × {readers}: by reference {} us ({} copies), copied {} us ({} copies)",
+                "  fan-out {:>8} × {readers}: by reference {} us ({} copies), copied {} us ({} copies); {:.1} s",
                 human_bytes(bytes),
                 us(row.shared.p50),
                 row.shared_copies,
                 us(row.copied.p50),
-                row.copied_copies
+                row.copied_copies,
+                row_t0.elapsed().as_secs_f64()
             );
             rows.push(row);
         }

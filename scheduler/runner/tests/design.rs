@@ -13,7 +13,12 @@ use drivingagent_runner::{Mode, RunOpts, Source, run};
 use drivingagent_scheduler::policy::PolicyKind;
 use drivingagent_world::scene::Split;
 
+// Its raw-reply half serves the `llm` policy's tests, not these.
+#[allow(dead_code)]
+#[path = "../../../tests/support/chat_server.rs"]
+mod chat_server;
 mod common;
+use chat_server::serve;
 
 fn stack() -> PathBuf {
     common::smoke_stack("design-reference")
@@ -60,44 +65,6 @@ fn design_runs_end_to_end_writes_its_log_and_resumes() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--generator llm needs --llm-endpoint"));
 }
 
-/// Serve one canned chat-completions answer per connection, in order; record the request bodies.
-fn serve(answers: Vec<(std::time::Duration, String)>) -> (String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
-    use std::io::{BufRead, BufReader, Read, Write};
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}/v1", listener.local_addr().unwrap());
-    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-    let log = seen.clone();
-    std::thread::spawn(move || {
-        for (delay, content) in answers {
-            let Ok((mut s, _)) = listener.accept() else { return };
-            let mut r = BufReader::new(s.try_clone().unwrap());
-            let mut len = 0usize;
-            loop {
-                let mut line = String::new();
-                r.read_line(&mut line).unwrap();
-                if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
-                    len = v.trim().parse().unwrap();
-                }
-                if line == "\r\n" {
-                    break;
-                }
-            }
-            let mut body = vec![0u8; len];
-            r.read_exact(&mut body).unwrap();
-            log.lock().unwrap().push(String::from_utf8_lossy(&body).into_owned());
-            std::thread::sleep(delay);
-            let reply =
-                serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
-            let _ = write!(
-                s,
-                "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}",
-                reply.len()
-            );
-        }
-    });
-    (url, seen)
-}
-
 #[test]
 fn design_with_the_llm_generator_asks_the_endpoint_and_builds_what_it_chose() {
     let out = tempfile::tempdir().unwrap();
@@ -122,7 +89,7 @@ fn design_with_the_llm_generator_asks_the_endpoint_and_builds_what_it_chose() {
     assert_eq!(verdicts.len(), 1, "{log}");
     assert!(verdicts[0].contains("ltp-film8"), "{}", verdicts[0]);
     // What went over the wire: the chat-completions request, under the generator's schema.
-    let req: serde_json::Value = serde_json::from_str(&seen.lock().unwrap()[0]).unwrap();
+    let req: serde_json::Value = serde_json::from_str(&seen.lock().unwrap()[0].body).unwrap();
     assert_eq!(req["response_format"]["json_schema"]["name"], "design_candidates");
     assert!(req["messages"][1]["content"].as_str().unwrap().contains("henet-planner"));
     // An endpoint that is not there: the run stops, by name, with an error exit.

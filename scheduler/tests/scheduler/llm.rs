@@ -2,54 +2,14 @@
 //! answer is used, a repairable one is repaired, an invalid or late one is counted and the last
 //! valid plan stays. The control path never waits for it.
 
-use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpListener;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use crate::chat_server::{serve, serve_raw};
 use crate::common::{fixture, frames};
 use drivingagent_scheduler::llm::{Llm, LlmSettings, parse_answer};
 use drivingagent_scheduler::{InProcess, Scheduler, Settings};
 use drivingagent_schemas::Action;
-
-/// Serve one canned chat-completions answer per connection, in order; record the requests.
-fn serve(answers: Vec<(Duration, String)>) -> (String, Arc<Mutex<Vec<String>>>) {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}/v1", listener.local_addr().unwrap());
-    let seen = Arc::new(Mutex::new(Vec::new()));
-    let log = seen.clone();
-    std::thread::spawn(move || {
-        for (delay, content) in answers {
-            let Ok((mut s, _)) = listener.accept() else { return };
-            let mut r = BufReader::new(s.try_clone().unwrap());
-            let mut len = 0usize;
-            let mut head = String::new();
-            loop {
-                let mut line = String::new();
-                r.read_line(&mut line).unwrap();
-                if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
-                    len = v.trim().parse().unwrap();
-                }
-                head.push_str(&line);
-                if line == "\r\n" {
-                    break;
-                }
-            }
-            let mut body = vec![0u8; len];
-            r.read_exact(&mut body).unwrap();
-            log.lock().unwrap().push(format!("{head}{}", String::from_utf8_lossy(&body)));
-            std::thread::sleep(delay);
-            let reply =
-                serde_json::json!({"choices": [{"message": {"role": "assistant", "content": content}}]}).to_string();
-            let _ = write!(
-                s,
-                "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}",
-                reply.len()
-            );
-        }
-    });
-    (url, seen)
-}
 
 #[test]
 fn the_llm_policy_uses_repairs_or_ignores_each_answer_and_keeps_the_last_valid_plan() {
@@ -88,9 +48,10 @@ fn the_llm_policy_uses_repairs_or_ignores_each_answer_and_keeps_the_last_valid_p
     let why = s.state.bank.long.last_rejection.clone().unwrap().to_string();
     assert!(why.contains("late") || why.contains("reading from"), "{why}");
     let first = seen.lock().unwrap()[0].clone();
-    assert!(first.starts_with("POST /v1/chat/completions HTTP/1.1"), "{first}");
-    assert!(first.contains("\"response_format\"") && first.contains("json_schema"), "{first}");
-    assert!(first.contains("require 10 FPS") && first.contains("\\\"slow\\\""), "{first}");
+    assert!(first.head.starts_with("POST /v1/chat/completions HTTP/1.1"), "{first:?}");
+    let body = &first.body;
+    assert!(body.contains("\"response_format\"") && body.contains("json_schema"), "{body}");
+    assert!(body.contains("require 10 FPS") && body.contains("\\\"slow\\\""), "{body}");
 }
 
 #[test]
@@ -108,34 +69,6 @@ fn answers_are_parsed_strictly_and_repairs_are_named() {
     assert!(e.contains("names no known tool"), "{e}");
     let e = drivingagent_scheduler::llm::post_json("https://x/v1", "{}", Duration::from_millis(10)).unwrap_err();
     assert!(e.contains("only http://"), "{e}");
-}
-
-/// One raw HTTP reply per connection (the test writes the bytes itself).
-fn serve_raw(reply: Vec<u8>, delay: Duration) -> String {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}/v1/chat/completions", listener.local_addr().unwrap());
-    std::thread::spawn(move || {
-        let Ok((mut s, _)) = listener.accept() else { return };
-        let mut r = BufReader::new(s.try_clone().unwrap());
-        let mut len = 0usize;
-        loop {
-            let mut line = String::new();
-            if r.read_line(&mut line).unwrap_or(0) == 0 {
-                return;
-            }
-            if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
-                len = v.trim().parse().unwrap();
-            }
-            if line == "\r\n" {
-                break;
-            }
-        }
-        let mut body = vec![0u8; len];
-        let _ = r.read_exact(&mut body);
-        std::thread::sleep(delay);
-        let _ = s.write_all(&reply);
-    });
-    url
 }
 
 #[test]
