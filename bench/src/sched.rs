@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Result, anyhow};
 use drivingagent_nn::OnnxInspector;
@@ -18,7 +18,7 @@ use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
 use drivingagent_world::scene::Split;
 use drivingagent_world::stream::{FrameSource, WorldSource};
 
-use crate::stats::Recorder;
+use crate::stats::{Laps, Recorder};
 use crate::svg::{Series, linear};
 
 pub struct Opts {
@@ -64,13 +64,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             "The `llm` policy needs an OpenAI-compatible endpoint: set `DA_LLM_ENDPOINT=http://HOST:PORT/v1` (and `DA_LLM_MODEL`) to add its rows; none was set, so it is **missing** from this run (its test runs against a local endpoint)."
         }
     );
-    // Each section's wall time goes to the log (bench/report/data/scheduler.log), so a slow
-    // benchmark says where its time went.
-    let mut clock = Instant::now();
-    let mut took = |what: &str| {
-        eprintln!("scheduler: {what} took {:.1} s", clock.elapsed().as_secs_f64());
-        clock = Instant::now();
-    };
+    let mut laps = Laps::start("scheduler");
     let mut reports: Vec<(String, f64, RunReport)> = Vec::new();
     let policies: Vec<&str> = POLICIES.iter().copied().chain(llm.as_ref().map(|_| "llm")).collect();
     for &p in &policies {
@@ -160,14 +154,14 @@ pub fn bench(opts: &Opts) -> Result<()> {
         ),
     )?;
     md += "\nEach point is one policy at one requirement (2, 5, 8 FPS from left to right for the adaptive policies):\n\n![FPS vs collision](scheduler-fps-collision.svg)\n![FPS vs L2](scheduler-fps-l2.svg)\n\n";
-    took("the open-loop runs");
+    laps.lap("the open-loop runs");
     // Quick: half the scenes in closed loop (its 14 runs were the quick suite's longest part);
     // the run still covers every policy, requirement and stack-alone row.
     let closed_scenes = if opts.quick { 0..3 } else { scenes.clone() };
     md += &crate::closed::section(&opts.stack, &opts.out, &opts.data, closed_scenes, &POLICIES, &REQUIRE)?;
-    took("the closed loop");
+    laps.lap("the closed loop");
     md += &crate::learned::section(&opts.stack, &opts.out, &opts.data, opts.quick, scenes.clone(), &reports, &REQUIRE)?;
-    took("the learned policy's ablation");
+    laps.lap("the learned policy's ablation");
 
     // The appendix table: invocations per tool, per policy and requirement.
     let g = reports[0].2.graph.clone();
@@ -211,9 +205,9 @@ pub fn bench(opts: &Opts) -> Result<()> {
     );
 
     md += &control_path(opts)?;
-    took("the control path with a background refresh");
+    laps.lap("the control path with a background refresh");
     md += &crate::monolith::section(&opts.stack, opts.quick)?;
-    took("the monolith comparison");
+    laps.lap("the monolith comparison");
     std::fs::write(opts.out.join("scheduler.md"), md)?;
     Ok(())
 }

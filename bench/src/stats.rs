@@ -1,6 +1,27 @@
 //! Latency summaries from hdrhistogram (nanosecond samples).
 
+use std::time::Instant;
+
 use hdrhistogram::Histogram;
+
+/// A benchmark's wall time per section, written to its log as each section ends
+/// (`bench/report/data/NAME.log`), so a slow benchmark says where its time went.
+pub struct Laps {
+    bench: &'static str,
+    since: Instant,
+}
+
+impl Laps {
+    pub fn start(bench: &'static str) -> Laps {
+        Laps { bench, since: Instant::now() }
+    }
+
+    /// Log the section that ends now and start the next one.
+    pub fn lap(&mut self, section: &str) {
+        eprintln!("{}: {section} took {:.1} s", self.bench, self.since.elapsed().as_secs_f64());
+        self.since = Instant::now();
+    }
+}
 
 pub struct Recorder {
     pub hist: Histogram<u64>,

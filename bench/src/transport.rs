@@ -13,7 +13,7 @@ use drivingagent_schemas::{DType, load_stack};
 use ort::value::TensorRef;
 
 use crate::peers::{BareClient, UdsClient};
-use crate::stats::{Recorder, Summary, human_bytes, us};
+use crate::stats::{Laps, Recorder, Summary, human_bytes, us};
 use crate::svg::{Series, loglog};
 use drivingagent_nn::fixtures::{Kind, StackOpts, ToolDef, WALK_BYTES, write_stack};
 
@@ -419,16 +419,11 @@ pub fn run(opts: &Opts) -> Result<()> {
     let mut log = String::new();
     let mut rows = Vec::new();
     let mut walk = Vec::new();
-    // Each phase's wall time goes to the log (bench/report/data/transport.log).
-    let mut clock = Instant::now();
-    let mut took = |what: &str| {
-        eprintln!("transport: {what} took {:.1} s", clock.elapsed().as_secs_f64());
-        clock = Instant::now();
-    };
+    let mut laps = Laps::start("transport");
     // Each phase runs alone, so that no spinning peer steals the core of the one measured.
     for mode in Mode::ALL {
         walk.extend(measure_walk(tmp.path(), mode, opts.quick, &mut log)?);
-        took(&format!("{} walk", mode.name()));
+        laps.lap(&format!("{} walk", mode.name()));
         for kind in [Kind::ReduceSum, Kind::Relu] {
             let mut run = start_single(tmp.path(), mode, kind, &mut log)?;
             let dir = run.dir.clone();
@@ -480,7 +475,7 @@ pub fn run(opts: &Opts) -> Result<()> {
                 drop(uds);
                 let _ = peer.wait();
             }
-            took(&format!("{} {}", mode.name(), kind.name()));
+            laps.lap(&format!("{} {}", mode.name(), kind.name()));
             for r in &rows[first..] {
                 eprintln!(
                     "  {:>8}: ours p50 {} us, in-process {} us, per-call overhead {} us, bare {} us{}",
@@ -496,10 +491,10 @@ pub fn run(opts: &Opts) -> Result<()> {
     }
     eprintln!("transport: chain");
     let chain = measure_chain(&tmp.path().join("chain"), opts.quick, &mut log)?;
-    took("the chain");
+    laps.lap("the chain");
     eprintln!("transport: one frame, N readers");
     let fanout = crate::fanout::measure(&tmp.path().join("fanout"), opts.quick, &mut log)?;
-    took("the fan-out");
+    laps.lap("the fan-out");
     write_report(opts, &rows, &walk, &chain)?;
     let (md, csv) = crate::fanout::report(&fanout);
     std::fs::write(opts.data.join("transport_fanout.csv"), csv)?;
