@@ -1,6 +1,7 @@
 //! The runtime's integration tests, one binary (each file was its own: four links of
-//! iceoryx2 and ONNX Runtime's bindings instead of one). worker_alloc.rs stays alone: it
-//! installs a counting global allocator.
+//! iceoryx2 and ONNX Runtime's bindings instead of one). Alone, each in its own binary:
+//! `worker_alloc.rs` (a counting global allocator) and `shm_commit.rs` (it watches the
+//! process's address space, which other tests' threads change).
 
 mod hold_window;
 mod ort_known_values;
