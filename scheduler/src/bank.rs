@@ -34,8 +34,12 @@ impl ShmRef {
 /// One field of the memory bank.
 #[derive(Clone, Debug)]
 pub struct Entry {
-    /// The value (in-process mode, stream fields and the control output in every mode).
+    /// A tool output's value (in-process mode; the control output in every mode). Read any
+    /// field's value through [`Entry::values`].
     pub data: Vec<f32>,
+    /// A stream field's value: the frame's own buffer, held by reference (never copied), so a
+    /// Reuse of a frame field is free.
+    pub stream: Option<crate::sched::FieldValues>,
     /// Kernel mode: the output sample holding it.
     pub shm: Option<ShmRef>,
     pub present: bool,
@@ -48,6 +52,14 @@ pub struct Entry {
 }
 
 impl Entry {
+    /// The field's current value: the held frame buffer of a stream field, else `data`.
+    pub fn values(&self) -> &[f32] {
+        match &self.stream {
+            Some(v) => v.as_slice(),
+            None => &self.data,
+        }
+    }
+
     /// Whether the value itself may be used for a frame at event time `now` under `rule`
     /// (present, not computed for a later frame, young enough). An `UntilInputsChange` rule
     /// also needs the producer's inputs unchanged: [`LongTerm::outputs_valid`] checks that.
@@ -219,6 +231,7 @@ impl MemoryBank {
             .iter()
             .map(|f| Entry {
                 data: vec![0.0; f.elements],
+                stream: None,
                 shm: None,
                 present: false,
                 computed_for_ns: 0,
@@ -261,11 +274,11 @@ impl MemoryBank {
 
     /// Update the ego-motion and scene-change signals from this frame's stream fields.
     pub fn observe_stream(&mut self, g: &Graph, first_of_scene: bool) {
-        let speed = g.field("speed").map(|f| self.long.entries[f].data[0]).unwrap_or(0.0);
+        let speed = g.field("speed").and_then(|f| self.long.entries[f].values().first().copied()).unwrap_or(0.0);
         self.short.ego_accel = if first_of_scene { 0.0 } else { speed - self.short.ego_speed };
         self.short.ego_speed = speed;
         if let Some(&big) = g.stream.iter().max_by_key(|&&f| g.fields[f].elements) {
-            let cur = &self.long.entries[big].data;
+            let cur = self.long.entries[big].values();
             let n = cur.len().max(1);
             let mut sum = 0.0f32;
             let stride = scene_stride(cur.len());

@@ -90,10 +90,11 @@ pub trait Executor {
     ) -> Result<InFlight, ExecError>;
     /// Land finished refreshes into the bank (appending to `out`), judged at event time `now_ns`.
     fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>);
-    /// Make this frame's stream fields readable by the tools where they run (kernel mode:
-    /// publish the frame once on the stack's frames service, or adopt the sample it arrived
-    /// in, and point the bank's stream entries at it). In-process: nothing to do.
-    fn publish_stream(&mut self, _g: &Graph, _now: Now, _fields: &[Vec<f32>], _long: &mut LongTerm) {}
+    /// Make this frame's stream fields (the bank's stream entries, just stored) readable by
+    /// the tools where they run (kernel mode: publish the frame once on the stack's frames
+    /// service, or adopt the sample it arrived in, and point the bank's stream entries at it).
+    /// In-process: nothing to do.
+    fn publish_stream(&mut self, _g: &Graph, _now: Now, _long: &mut LongTerm) {}
     /// The next frame arrived as sample `sequence` of the stack's frames service (from an
     /// external process): it is handed on by reference, not published again.
     fn frame_arrived_as(&mut self, _sequence: u64) {}
@@ -181,7 +182,7 @@ impl InProcess {
         let mut inputs: [(&str, &[u64], &[f32]); N] = [("", &[], &[]); N];
         for (slot, i) in inputs.iter_mut().zip(&t.inputs) {
             let f = &g.fields[i.field];
-            let data: &[f32] = if avail[i.field] { &long.entries[i.field].data } else { &self.zeros[..f.elements] };
+            let data: &[f32] = if avail[i.field] { long.entries[i.field].values() } else { &self.zeros[..f.elements] };
             *slot = (i.tensor.as_str(), &self.dims[i.field], data);
         }
         let t0 = Instant::now();
@@ -308,9 +309,9 @@ fn input_for<'a>(
         (true, Some(r)) if r.tool == ShmRef::FRAMES && frames_by_reference => {
             Input::Frame { sequence: r.sequence, tensor: r.tensor }
         }
-        (true, Some(r)) if r.tool == ShmRef::FRAMES => Input::f32(dims, &e.data),
+        (true, Some(r)) if r.tool == ShmRef::FRAMES => Input::f32(dims, e.values()),
         (true, Some(r)) => Input::Output { tool: r.tool, sequence: r.sequence, tensor: r.tensor },
-        (true, None) => Input::f32(dims, &e.data),
+        (true, None) => Input::f32(dims, e.values()),
         (false, _) => Input::f32(dims, &zeros[..g.fields[field].elements]),
     }
 }
@@ -377,7 +378,7 @@ impl Kernel {
     }
 
     /// Write the frame's stream fields once into a sample of the stack's frames service.
-    fn publish_frame(&mut self, g: &Graph, now: Now, fields: &[Vec<f32>]) -> Result<u64, ipc::TransportError> {
+    fn publish_frame(&mut self, g: &Graph, now: Now, long: &LongTerm) -> Result<u64, ipc::TransportError> {
         const N: usize = drivingagent_schemas::wire::MAX_TENSORS;
         if self.frames.is_none() {
             let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
@@ -393,7 +394,7 @@ impl Kernel {
         }
         let meta = ipc::SampleMeta::request(0, now.frame, now.event_time_ns);
         let seq = publisher.publish(meta, &shapes[..g.stream.len().min(N)], |k, dst| {
-            dst.copy_from_slice(bytemuck::cast_slice(&fields[k]))
+            dst.copy_from_slice(bytemuck::cast_slice(long.entries[g.stream[k]].values()))
         })?;
         self.frames_published += 1;
         Ok(seq)
@@ -513,13 +514,13 @@ impl Executor for Kernel {
         Ok(f)
     }
 
-    fn publish_stream(&mut self, g: &Graph, now: Now, fields: &[Vec<f32>], long: &mut LongTerm) {
+    fn publish_stream(&mut self, g: &Graph, now: Now, long: &mut LongTerm) {
         let sequence = match self.arrived.take() {
             Some(seq) => {
                 self.frames_adopted += 1;
                 seq
             }
-            None => match self.publish_frame(g, now, fields) {
+            None => match self.publish_frame(g, now, long) {
                 Ok(seq) => seq,
                 Err(e) => {
                     // The frame still reaches the tools: each call writes it (the copy path).

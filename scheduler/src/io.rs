@@ -163,7 +163,7 @@ impl FrameInput {
         out.frame_id = h.frame_id;
         out.event_time_ns = h.event_time_ns;
         out.first_of_scene = first_of_scene;
-        out.fields.resize_with(g.stream.len(), Vec::new);
+        out.set_field_count(g.stream.len());
         for (k, &f) in g.stream.iter().enumerate() {
             let info = &g.fields[f];
             let (view, bytes) = match sample.tensor(k) {
@@ -182,8 +182,7 @@ impl FrameInput {
                     info.name, view.dtype, view.dims, info.dims
                 ));
             }
-            let dst = &mut out.fields[k];
-            dst.clear();
+            let dst = out.field_mut(k);
             dst.extend_from_slice(bytemuck::cast_slice(bytes));
             // A NaN or an infinity in a stream field would reach every model that reads it
             // (and the control output): the frame is rejected, named and counted. The check
@@ -228,7 +227,7 @@ impl FramePublisher {
         meta.flags = if frame.first_of_scene { FLAG_FIRST_OF_SCENE } else { 0 };
         let shapes: Vec<(DType, &[u64])> = dims.iter().map(|d| (DType::F32, *d)).collect();
         self.publisher
-            .publish(meta, &shapes, |k, dst| dst.copy_from_slice(bytemuck::cast_slice(&frame.fields[k])))
+            .publish(meta, &shapes, |k, dst| dst.copy_from_slice(bytemuck::cast_slice(frame.fields[k].as_slice())))
             .map(|_| ())
             .map_err(terr)
     }

@@ -37,14 +37,73 @@ use crate::graph::Graph;
 use crate::plan::ResolvedPlan;
 use crate::policy::{PlanPolicy, PolicyContext, Reply};
 
+/// One field's values for one frame, shared by reference between the source that filled it
+/// and the memory bank that keeps it (for reuse, the gates, the scene-change signal): a frame
+/// is never copied into the bank.
+pub type FieldValues = Arc<Vec<f32>>;
+
 /// One frame of the stream, its fields in the graph's stream order.
-#[derive(Clone, Debug, Default, PartialEq)]
+///
+/// The bank holds the last frame's buffers after [`Scheduler::step`]; a source that fills one
+/// `StreamFrame` frame after frame through [`StreamFrame::field_mut`] gets the buffers the bank
+/// has let go of back to refill, so a stream allocates nothing per frame either.
+#[derive(Clone, Debug, Default)]
 pub struct StreamFrame {
     pub frame_id: u64,
     pub event_time_ns: u64,
     /// The first frame of a scene (a new stream): cached outputs are forgotten.
     pub first_of_scene: bool,
-    pub fields: Vec<Vec<f32>>,
+    pub fields: Vec<FieldValues>,
+    /// The buffers of the frame before, per field (the bank lets go of them when the next
+    /// frame arrives): [`StreamFrame::field_mut`] refills them.
+    spare: Vec<FieldValues>,
+}
+
+impl PartialEq for StreamFrame {
+    /// Same frame, same values (where the buffers live does not matter).
+    fn eq(&self, o: &StreamFrame) -> bool {
+        self.frame_id == o.frame_id
+            && self.event_time_ns == o.event_time_ns
+            && self.first_of_scene == o.first_of_scene
+            && self.fields.len() == o.fields.len()
+            && self.fields.iter().zip(&o.fields).all(|(a, b)| a[..] == b[..])
+    }
+}
+
+impl StreamFrame {
+    pub fn new(frame_id: u64, event_time_ns: u64, first_of_scene: bool, fields: Vec<Vec<f32>>) -> StreamFrame {
+        let spare = fields.iter().map(|_| FieldValues::default()).collect();
+        StreamFrame {
+            frame_id,
+            event_time_ns,
+            first_of_scene,
+            fields: fields.into_iter().map(Arc::new).collect(),
+            spare,
+        }
+    }
+
+    /// Make room for `n` fields (in the graph's stream order).
+    pub fn set_field_count(&mut self, n: usize) {
+        self.fields.resize_with(n, FieldValues::default);
+        self.spare.resize_with(n, FieldValues::default);
+    }
+
+    /// Field `k`'s buffer, emptied, to fill with the next frame's values: this frame's buffer
+    /// when nothing else holds it, else the frame before's (which the bank let go of), else a
+    /// new one (a fork or a caller still holds both).
+    pub fn field_mut(&mut self, k: usize) -> &mut Vec<f32> {
+        if Arc::get_mut(&mut self.fields[k]).is_none() {
+            if k < self.spare.len() {
+                std::mem::swap(&mut self.fields[k], &mut self.spare[k]);
+            }
+            if Arc::get_mut(&mut self.fields[k]).is_none() {
+                self.fields[k] = Arc::new(Vec::with_capacity(self.fields[k].len()));
+            }
+        }
+        let v = Arc::get_mut(&mut self.fields[k]).expect("unique: made so above");
+        v.clear();
+        v
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -352,16 +411,29 @@ impl Scheduler {
         let long = &mut self.state.bank.long;
         for (k, &f) in g.stream.iter().enumerate() {
             let e = &mut long.entries[f];
-            if !e.present || (g.watched[f] && e.data != frame.fields[k]) {
+            let values = &frame.fields[k];
+            assert_eq!(
+                values.len(),
+                g.fields[f].elements,
+                "stream field `{}` of frame {}: the stack declares {} values (sources check this)",
+                g.fields[f].name,
+                frame.frame_id,
+                g.fields[f].elements
+            );
+            // Only the fields an `UntilInputsChange` output depends on are compared, and not
+            // at all when it is the very buffer the bank already holds.
+            let same_buffer = e.stream.as_ref().is_some_and(|held| Arc::ptr_eq(held, values));
+            if !e.present || (g.watched[f] && !same_buffer && e.values() != values.as_slice()) {
                 e.changed_ns = now.event_time_ns;
             }
-            e.data.copy_from_slice(&frame.fields[k]);
+            // By reference: the frame's own buffer (the previous one is let go of here).
+            e.stream = Some(values.clone());
             e.present = true;
             e.shm = None;
             e.frame = now.frame;
             e.computed_for_ns = now.event_time_ns;
         }
-        exec.publish_stream(g, now, &frame.fields, long);
+        exec.publish_stream(g, now, long);
         self.state.bank.observe_stream(g, frame.first_of_scene);
         self.state.bank.short.event_time_ns = now.event_time_ns;
         self.state.bank.short.frame = now.frame;
@@ -438,7 +510,7 @@ impl Scheduler {
         // The profile's activation policy: refresh only while the signal says so.
         let gated = due
             && tool.gate.is_some_and(|(f, threshold)| {
-                !(avail[f] && long.entries[f].data.first().is_some_and(|&v| v >= threshold))
+                !(avail[f] && long.entries[f].values().first().is_some_and(|&v| v >= threshold))
             });
         if gated {
             long.tools[t].gated += 1;
@@ -546,14 +618,14 @@ impl Scheduler {
         rec.nonfinite_control = false;
         rec.control_field = g.control.iter().copied().find(|&c| {
             avail[c] && {
-                let finite = long.entries[c].data.iter().all(|v| v.is_finite());
+                let finite = long.entries[c].values().iter().all(|v| v.is_finite());
                 rec.nonfinite_control |= !finite;
                 finite
             }
         });
         match rec.control_field {
             Some(c) => {
-                let data = &long.entries[c].data;
+                let data = long.entries[c].values();
                 rec.control[..data.len()].copy_from_slice(data);
                 self.state.last_control[..data.len()].copy_from_slice(data);
             }

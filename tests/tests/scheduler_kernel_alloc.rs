@@ -1,7 +1,8 @@
-//! Kernel mode: after warm-up, a frame through the workers (submit, wait, reply, routing, the
-//! memory bank) allocates nothing of ours in the scheduler's process. iceoryx2 0.10 itself
-//! allocates one small `Arc` per loaned sample (`SampleMutUninit::new`); those allocations are
-//! told apart by their backtrace and counted separately.
+//! Kernel mode: after warm-up, a frame through the workers (a source refilling the frame,
+//! submit, wait, reply, routing, the memory bank) allocates nothing of ours in the scheduler's
+//! process. iceoryx2 0.10 itself allocates one small `Arc` per loaned sample
+//! (`SampleMutUninit::new`); those allocations are told apart by their backtrace and counted
+//! separately.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Arc;
@@ -71,16 +72,19 @@ fn a_frame_through_the_workers_allocates_nothing_after_warm_up() {
     st.min_plan_interval_ns = u64::MAX / 4; // one plan, asked before the first frame
     let mut s = Scheduler::new(g.clone(), st, Box::new(Fixed { actions, label: "fixed" }));
     let mut rec = s.record();
-    let mut frame =
-        StreamFrame { frame_id: 0, event_time_ns: 0, first_of_scene: true, fields: vec![vec![0.1; 8], vec![5.0]] };
+    let mut x = vec![0.1; 8];
+    let mut frame = StreamFrame::new(0, 0, true, vec![x.clone(), vec![5.0]]);
     let mut counted = Vec::new();
     for i in 0..80u64 {
+        TRACE.store(i >= 30, Ordering::Relaxed);
+        let before = ALLOCS.load(Ordering::Relaxed);
         frame.frame_id = i;
         frame.event_time_ns = i * 500_000_000;
         frame.first_of_scene = i == 0;
-        frame.fields[0][(i % 8) as usize] += 0.01;
-        TRACE.store(i >= 30, Ordering::Relaxed);
-        let before = ALLOCS.load(Ordering::Relaxed);
+        // As a source does, and counted with the step: refill the frame's buffer (the one
+        // the bank let go of when the last frame arrived).
+        x[(i % 8) as usize] += 0.01;
+        frame.field_mut(0).extend_from_slice(&x);
         s.step(&mut exec, &frame, &mut rec);
         let n = ALLOCS.load(Ordering::Relaxed) - before;
         TRACE.store(false, Ordering::Relaxed);

@@ -28,12 +28,12 @@ fn frames() -> (Vec<StreamFrame>, Vec<usize>) {
     let (mut f, mut scene) = (Vec::new(), Vec::new());
     for s in 0..3 {
         for i in 0..24 {
-            f.push(StreamFrame {
-                frame_id: (s * 24 + i) as u64,
-                event_time_ns: (s * 100 + i) as u64 * 500_000_000,
-                first_of_scene: i == 0,
-                fields: vec![(0..8).map(|j| (((i * (s + 1) + j) % 7) as f32 * 0.1).sin()).collect(), vec![5.0]],
-            });
+            f.push(StreamFrame::new(
+                (s * 24 + i) as u64,
+                (s * 100 + i) as u64 * 500_000_000,
+                i == 0,
+                vec![(0..8).map(|j| (((i * (s + 1) + j) % 7) as f32 * 0.1).sin()).collect(), vec![5.0]],
+            ));
             scene.push(s);
         }
     }

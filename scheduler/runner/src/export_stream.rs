@@ -97,7 +97,7 @@ pub fn export_stream(stack: &Path, source: &Source, out: &Path, max_frames: Opti
         let Some(f) = frames.next_frame().map_err(|e| e.to_string())? else { break };
         crate::to_stream(&g, &f, &mut sf)?;
         for (w, v) in fields.iter_mut().zip(&sf.fields) {
-            w.row(bytemuck::cast_slice(v))?;
+            w.row(bytemuck::cast_slice(v.as_slice()))?;
         }
         ids.row(&sf.frame_id.to_le_bytes())?;
         times.row(&sf.event_time_ns.to_le_bytes())?;

@@ -31,11 +31,10 @@ pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), Stri
     out.frame_id = f.index as u64;
     out.event_time_ns = f.event_time_ns;
     out.first_of_scene = f.index == 0;
-    out.fields.resize_with(g.stream.len(), Vec::new);
+    out.set_field_count(g.stream.len());
     for (k, &field) in g.stream.iter().enumerate() {
         let info = &g.fields[field];
-        let dst = &mut out.fields[k];
-        dst.clear();
+        let dst = out.field_mut(k);
         drivingagent_stack::stream_field(&info.name, f, dst).map_err(|e| e.to_string())?;
         if dst.len() != info.elements {
             return Err(format!(

@@ -27,15 +27,15 @@ pub fn frames(n: usize, per_scene: usize) -> Vec<StreamFrame> {
     (0..n)
         .map(|i| {
             let (scene, k) = (i / per_scene, i % per_scene);
-            StreamFrame {
-                frame_id: k as u64,
-                event_time_ns: scene as u64 * 100_000_000_000 + k as u64 * 500_000_000,
-                first_of_scene: k == 0,
-                fields: vec![
+            StreamFrame::new(
+                k as u64,
+                scene as u64 * 100_000_000_000 + k as u64 * 500_000_000,
+                k == 0,
+                vec![
                     (0..8).map(|j| ((i * 7 + j * 3) % 11) as f32 / 11.0 - 0.5).collect(),
                     vec![(k as f32 * 0.7) % 15.0],
                 ],
-            }
+            )
         })
         .collect()
 }

@@ -10,12 +10,12 @@ use drivingagent_scheduler::{Graph, InProcess, Scheduler, Settings, StreamFrame}
 use drivingagent_schemas::load_stack;
 
 fn frame(i: usize, x: f32) -> StreamFrame {
-    StreamFrame {
-        frame_id: i as u64,
-        event_time_ns: i as u64 * 500_000_000,
-        first_of_scene: i == 0,
-        fields: vec![(0..8).map(|j| x + j as f32 * 0.01).collect(), vec![5.0]],
-    }
+    StreamFrame::new(
+        i as u64,
+        i as u64 * 500_000_000,
+        i == 0,
+        vec![(0..8).map(|j| x + j as f32 * 0.01).collect(), vec![5.0]],
+    )
 }
 
 #[test]

@@ -291,7 +291,7 @@ fn an_output_valid_until_its_inputs_change_is_reused_until_they_do() {
     let mut stream = frames(12, 12);
     for fr in stream.iter_mut() {
         if fr.frame_id < 8 {
-            fr.fields[0] = vec![0.5; 8];
+            fr.fields[0] = vec![0.5; 8].into();
         }
     }
     s.step(&mut exec, &stream[0], &mut rec); // everything refreshed, slow dispatched
@@ -337,4 +337,60 @@ fn a_tool_is_refreshed_only_while_its_activation_signal_reaches_the_threshold() 
         }
     }
     assert!(s.state.bank.long.tools[det].gated > 0);
+}
+
+/// The memory bank keeps a frame's stream fields by reference: after a step it holds the very
+/// buffers the source filled, and a source that refills one `StreamFrame` gets back the
+/// buffers the bank let go of (two buffers per field, in turn; nothing copied or allocated).
+#[test]
+fn the_bank_holds_the_frames_own_buffers_and_the_source_refills_the_ones_let_go_of() {
+    let f = fixture();
+    let g = &f.graph;
+    let mut exec = InProcess::new(&f.stack, g).unwrap();
+    let mut s = Scheduler::new(g.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    let stream = frames(6, 6);
+    let mut sf = drivingagent_scheduler::StreamFrame::default();
+    let mut seen = std::collections::HashSet::new();
+    for fr in &stream {
+        sf.frame_id = fr.frame_id;
+        sf.event_time_ns = fr.event_time_ns;
+        sf.first_of_scene = fr.first_of_scene;
+        sf.set_field_count(fr.fields.len());
+        for (k, v) in fr.fields.iter().enumerate() {
+            sf.field_mut(k).extend_from_slice(v);
+        }
+        seen.insert(sf.fields[0].as_ptr() as usize);
+        s.step(&mut exec, &sf, &mut rec);
+        for (k, &field) in g.stream.iter().enumerate() {
+            let held = s.state.bank.long.entries[field].stream.as_ref().expect("a stream field is held");
+            assert!(std::sync::Arc::ptr_eq(held, &sf.fields[k]), "field {k}: the bank holds a copy, not the frame");
+            assert_eq!(s.state.bank.long.entries[field].values(), &fr.fields[k][..]);
+        }
+    }
+    // Frame 0 allocates a buffer, frame 1 a second; from then on the two alternate.
+    assert_eq!(seen.len(), 2, "the source's buffers for field 0: {seen:?}");
+    // The same frame stepped by a second scheduler (a fork, a comparison) is shared, not moved.
+    let mut t = Scheduler::new(g.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rt = t.record();
+    let mut exec2 = InProcess::new(&f.stack, g).unwrap();
+    t.step(&mut exec2, &stream[0], &mut rt);
+    s.step(&mut exec, &stream[0], &mut rec);
+    let field = g.stream[0];
+    assert!(std::sync::Arc::ptr_eq(
+        t.state.bank.long.entries[field].stream.as_ref().unwrap(),
+        s.state.bank.long.entries[field].stream.as_ref().unwrap()
+    ));
+}
+
+/// A frame whose field does not have the declared number of values is a caller's error, named.
+#[test]
+#[should_panic(expected = "stream field `x` of frame 0: the stack declares 8 values")]
+fn a_stream_field_of_the_wrong_length_is_named() {
+    let f = fixture();
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f), Box::new(ZeroShot::default()));
+    let mut rec = s.record();
+    let bad = drivingagent_scheduler::StreamFrame::new(0, 0, true, vec![vec![0.0; 5], vec![5.0]]);
+    s.step(&mut exec, &bad, &mut rec);
 }

@@ -10,12 +10,12 @@ use drivingagent_tests::Up;
 /// Frame `i` of the fixture stack (`write_sched_stack`): `x` (8 values that change every
 /// frame) and `speed` 5, 0.5 s apart.
 pub fn frame(i: usize) -> StreamFrame {
-    StreamFrame {
-        frame_id: i as u64,
-        event_time_ns: i as u64 * 500_000_000,
-        first_of_scene: i == 0,
-        fields: vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
-    }
+    StreamFrame::new(
+        i as u64,
+        i as u64 * 500_000_000,
+        i == 0,
+        vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
+    )
 }
 
 /// A kernel executor on the stack `up` runs, once every worker is ready (else the panic shows

@@ -39,12 +39,7 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
     for i in 0..12u64 {
         let bad = i == 5;
         let x: Vec<f32> = (0..if bad { 4 } else { 8 }).map(|j| (i + j) as f32 * 0.1).collect();
-        let frame = StreamFrame {
-            frame_id: i,
-            event_time_ns: i * 500_000_000,
-            first_of_scene: i == 0,
-            fields: vec![x, vec![3.0]],
-        };
+        let frame = StreamFrame::new(i, i * 500_000_000, i == 0, vec![x, vec![3.0]]);
         let xd: &[u64] = if bad { &[1, 4] } else { &[1, 8] };
         publisher.publish(&frame, &[xd, &[1, 1]]).unwrap();
         // Wait for this frame's control output (or, for the bad one, for a moment).
@@ -59,20 +54,10 @@ fn frames_in_controls_out_and_a_malformed_frame_is_named() {
         }
     }
     // Event time going backwards within a scene: rejected by name, the stream goes on.
-    let back = StreamFrame {
-        frame_id: 12,
-        event_time_ns: 1_000_000_000,
-        first_of_scene: false,
-        fields: vec![vec![0.5; 8], vec![3.0]],
-    };
+    let back = StreamFrame::new(12, 1_000_000_000, false, vec![vec![0.5; 8], vec![3.0]]);
     publisher.publish(&back, &[&[1, 8], &[1, 1]]).unwrap();
     // A frame id lower than the last, event time fine: rejected by name too.
-    let lower = StreamFrame {
-        frame_id: 3,
-        event_time_ns: 9_000_000_000,
-        first_of_scene: false,
-        fields: vec![vec![0.5; 8], vec![3.0]],
-    };
+    let lower = StreamFrame::new(3, 9_000_000_000, false, vec![vec![0.5; 8], vec![3.0]]);
     publisher.publish(&lower, &[&[1, 8], &[1, 1]]).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     publisher.end().unwrap();
