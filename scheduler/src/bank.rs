@@ -224,6 +224,29 @@ fn scene_stride(elements: usize) -> usize {
     if elements >= 4096 { SCENE_STRIDE } else { 1 }
 }
 
+/// Σ |cur[j·stride] − prev[j]| over the sampled values, and `prev` updated to them. Eight
+/// lanes of partial sums, added at the end: one chain of dependent additions over the
+/// reference stack's 4096 samples took ~5 µs, most of the frame's scheduler time.
+fn sampled_change(prev: &mut [f32], cur: &[f32], stride: usize) -> f32 {
+    const LANES: usize = 8;
+    let mut acc = [0.0f32; LANES];
+    let blocks = prev.len().min(cur.len() / (LANES * stride));
+    let (head, tail) = prev.split_at_mut(blocks * LANES);
+    for (p, c) in head.chunks_exact_mut(LANES).zip(cur.chunks_exact(LANES * stride)) {
+        for i in 0..LANES {
+            let v = c[i * stride];
+            acc[i] += (v - p[i]).abs();
+            p[i] = v;
+        }
+    }
+    let mut sum = acc.iter().sum::<f32>();
+    for (p, &v) in tail.iter_mut().zip(cur[blocks * LANES * stride..].iter().step_by(stride)) {
+        sum += (v - *p).abs();
+        *p = v;
+    }
+    sum
+}
+
 impl MemoryBank {
     pub fn new(g: &Graph, plan: ResolvedPlan) -> MemoryBank {
         let entries = g
@@ -280,13 +303,8 @@ impl MemoryBank {
         if let Some(&big) = g.stream.iter().max_by_key(|&&f| g.fields[f].elements) {
             let cur = self.long.entries[big].values();
             let n = cur.len().max(1);
-            let mut sum = 0.0f32;
             let stride = scene_stride(cur.len());
-            for (p, &c) in self.prev_stream.iter_mut().zip(cur.iter().step_by(stride)) {
-                sum += (c - *p).abs();
-                *p = c;
-            }
-            let change = sum / n.div_ceil(stride) as f32;
+            let change = sampled_change(&mut self.prev_stream, cur, stride) / n.div_ceil(stride) as f32;
             let s = &mut self.short;
             if first_of_scene {
                 s.scene_change = 0.0;
@@ -297,6 +315,30 @@ impl MemoryBank {
                     if s.scene_baseline > 0.0 { 0.95 * s.scene_baseline + 0.05 * change } else { change };
                 s.scene_novelty = if s.scene_baseline > 0.0 { change / s.scene_baseline - 1.0 } else { 0.0 };
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lane sums give the plain sum (to rounding) and leave `prev` at the sampled values,
+    /// at every length and stride, with or without a partial last block.
+    #[test]
+    fn the_sampled_change_is_the_plain_sum_over_the_sampled_values() {
+        for (len, stride) in
+            [(0usize, 1usize), (5, 1), (64, 1), (67, 1), (4096, 8), (32768, 8), (32768 + 24, 8), (4100, 8)]
+        {
+            let cur: Vec<f32> = (0..len).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013).collect();
+            let n = len.div_ceil(stride);
+            let mut prev: Vec<f32> = (0..n).map(|j| (j % 7) as f32 * 0.1).collect();
+            let plain: f64 =
+                prev.iter().zip(cur.iter().step_by(stride)).map(|(&p, &c)| (c as f64 - p as f64).abs()).sum();
+            let got = sampled_change(&mut prev, &cur, stride) as f64;
+            assert!((got - plain).abs() <= 1e-5 * plain.max(1.0), "len {len} stride {stride}: {got} vs {plain}");
+            let sampled: Vec<f32> = cur.iter().step_by(stride).copied().collect();
+            assert_eq!(prev, sampled, "len {len} stride {stride}: prev not updated to the sampled values");
         }
     }
 }
