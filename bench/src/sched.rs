@@ -193,11 +193,12 @@ pub fn bench(opts: &Opts) -> Result<()> {
     }
     md += "\n\n";
 
-    // Scheduler overhead (routing + memory bank + policy, tool calls excluded).
+    // Scheduler overhead (routing, memory bank, FPS calculator; tool calls and the plan
+    // policy's decisions excluded, as `FrameRecord::overhead_ns` counts it).
     let mut over: Vec<u64> =
         reports.iter().filter(|r| r.0 != "oracle").flat_map(|r| r.2.overhead_ns.iter().copied()).collect();
     md += &format!(
-        "### Scheduler overhead per frame\n\nRouting, memory bank, FPS calculator and plan-policy calls, tool compute excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n\n",
+        "### Scheduler overhead per frame\n\nRouting, memory bank and FPS calculator; tool calls and the plan policy's own decision time excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n\n",
         over.len(),
         pct(&mut over, 0.5),
         pct(&mut over, 0.99),

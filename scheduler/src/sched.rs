@@ -148,7 +148,8 @@ pub struct FrameRecord {
     pub measured_ms: f64,
     /// Wall time from the frame's arrival to its control output (ns).
     pub control_path_ns: u64,
-    /// Scheduler time of the frame excluding tool calls (routing + memory bank), ns.
+    /// Scheduler time of the frame excluding tool calls and the plan policy's decisions after
+    /// the control output (routing, memory bank, FPS calculator), ns.
     pub overhead_ns: u64,
     /// The FPS calculator's prediction for the active plan.
     pub predicted_fps: f64,
