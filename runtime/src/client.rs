@@ -336,6 +336,13 @@ impl Client {
         self.tools[tool].overdue.len()
     }
 
+    /// [`Client::is_ready`] and [`Client::overdue`] from one read of the tool's reports (a
+    /// scheduler asks both of every due tool every frame).
+    pub fn readiness(&mut self, tool: usize) -> (bool, usize) {
+        let ready = self.is_ready(tool);
+        (ready, self.tools[tool].overdue.len())
+    }
+
     /// Whether the tool's worker reports Ready and, where a supervisor watches the stack, the
     /// supervisor knows that very process as running (a report left by a dead worker, or by a
     /// process whose PID was reused, does not count). Without a supervisor the worker's own
@@ -499,10 +506,18 @@ impl Client {
         Ok(())
     }
 
-    /// Collect completions, expire deadlines, notice dead workers. Never blocks.
+    /// Collect completions, expire deadlines, notice dead workers. Never blocks. Only the
+    /// tools something is expected from are read: a call pending, or a timed-out call whose
+    /// late reply would clear it (two receives each; reading all of a stack's tools every
+    /// frame was ~14 µs of the kernel-mode scheduler's time). Anything else a worker sent
+    /// waits in its queue and is read, and dropped as a reply to no call, with the tool's
+    /// next call.
     pub fn poll(&mut self) {
         for ti in 0..self.tools.len() {
-            collect(&mut self.tools[ti], ti, &mut self.pending, &mut self.stats, self.next_request);
+            let expected = !self.tools[ti].overdue.is_empty() || self.pending.iter().any(|p| p.ticket.tool == ti);
+            if expected {
+                collect(&mut self.tools[ti], ti, &mut self.pending, &mut self.stats, self.next_request);
+            }
         }
         let now = Instant::now();
         for ti in 0..self.tools.len() {

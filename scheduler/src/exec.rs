@@ -472,13 +472,10 @@ impl Executor for Kernel {
     }
 
     fn availability(&mut self, tool: usize) -> Availability {
-        let ci = self.index[tool];
-        if !self.client.is_ready(ci) {
-            Availability::NotReady
-        } else if self.client.overdue(ci) > 0 {
-            Availability::Overdue
-        } else {
-            Availability::Ready
+        match self.client.readiness(self.index[tool]) {
+            (false, _) => Availability::NotReady,
+            (true, overdue) if overdue > 0 => Availability::Overdue,
+            (true, _) => Availability::Ready,
         }
     }
 
