@@ -281,6 +281,12 @@ pub struct Kernel {
     /// Frames published on the frames service, and frames handed on as they arrived.
     pub frames_published: u64,
     pub frames_adopted: u64,
+    /// Per graph tool: whether its background refreshes name their frame on the frames
+    /// service (true until one found its frame gone from the worker's window; then it gets
+    /// its own copy of the frame's fields for the rest of the run).
+    frames_by_reference: Vec<bool>,
+    /// Tools that fell back to copies that way (each logged once).
+    pub frame_copy_fallbacks: u32,
     /// Client tool index per graph tool.
     index: Vec<usize>,
     tickets: Vec<Option<(Ticket, InFlight)>>,
@@ -289,12 +295,13 @@ pub struct Kernel {
     timeout: Vec<Duration>,
 }
 
-/// How a call gets one input. A stream field is named on the frames service for an inline
-/// call (served within the frame, while its sample is among the newest); an async refresh gets
-/// its own copy (`frames_by_reference` false): its worker may pick the command up only after
-/// the frames window moved on — in a replay faster than real time the scheduler publishes
-/// more than the window's 8 frames within the worker's wake-up — and a frame that left the
-/// window would fail the refresh.
+/// How a call gets one input. A stream field is named on the frames service: an inline call
+/// is served within the frame, while its sample is among the newest, and a background refresh
+/// is picked up by its worker right after the control output, normally long before 8 newer
+/// frames arrive. A refresh whose worker picked it up later than that (a replay far faster
+/// than real time on a loaded machine) finds its frame gone, fails with `InputMissing`, and
+/// that tool's later refreshes get their own copy (`frames_by_reference` false; see
+/// `Kernel`'s `land`).
 fn input_for<'a>(
     g: &Graph,
     field: usize,
@@ -369,6 +376,8 @@ impl Kernel {
             arrived: None,
             frames_published: 0,
             frames_adopted: 0,
+            frames_by_reference: vec![true; g.tools.len()],
+            frame_copy_fallbacks: 0,
             index,
             tickets: vec![None; g.tools.len()],
             zeros: vec![0.0; biggest],
@@ -410,11 +419,12 @@ impl Kernel {
     ) -> Result<Ticket, CallError> {
         let t = &g.tools[tool];
         let inline = t.class == drivingagent_schemas::profile::ExecutionClass::Inline;
+        let frames_by_reference = inline || self.frames_by_reference[tool];
         // A fixed array (no allocation per call); only the first `t.inputs.len()` are sent.
         let placeholder = Input::Published { sequence: 0, tensor: 0 };
         let mut inputs = [placeholder; drivingagent_runtime::protocol::MAX_INPUTS];
         for (k, i) in t.inputs.iter().enumerate() {
-            inputs[k] = input_for(g, i.field, long, avail, &self.zeros, &self.dims[i.field], inline);
+            inputs[k] = input_for(g, i.field, long, avail, &self.zeros, &self.dims[i.field], frames_by_reference);
         }
         self.client.submit(
             self.index[tool],
@@ -574,7 +584,21 @@ impl Executor for Kernel {
                     measured_ms: o.compute_ns as f64 / 1e6,
                     worker: Some(worker_span(&o)),
                 }),
-                Err(e) => Err(e.into()),
+                Err(e) => {
+                    // The worker took the command up after its frame had left the window: from
+                    // now on this tool's refreshes carry their own copy of the frame.
+                    let reads_stream = g.tools[tool].inputs.iter().any(|i| g.stream.contains(&i.field));
+                    if matches!(e, CallError::InputMissing { .. }) && reads_stream && self.frames_by_reference[tool] {
+                        self.frames_by_reference[tool] = false;
+                        self.frame_copy_fallbacks += 1;
+                        tracing::warn!(
+                            tool = %g.tools[tool].name,
+                            "background refresh of `{}` found its frame gone from the frames window ({e}); its refreshes now carry their own copy of the frame",
+                            g.tools[tool].name
+                        );
+                    }
+                    Err(e.into())
+                }
             };
             out.push(Landed { tool, frame: f.frame, result });
         }

@@ -4,6 +4,8 @@
 //!   until its late reply came or its process was replaced;
 //! - a dead worker's tool is not offered until the supervisor reports a new process ready;
 //! - a rejected shape disables the tool for the run (a stack error, named), never retried.
+//! - a background refresh names its frame; one whose frame left the window before its worker
+//!   took it up fails `InputMissing`, and that tool's refreshes then carry their own copy.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -158,6 +160,9 @@ fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
     assert_eq!(rec.outcome[enc].1, Some(Degradation::Rejected), "{:?}", rec.outcome);
     let submitted = exec.client.stats.submitted;
     for i in 1..10 {
+        // Paced a little, so that `slow` takes its command up while its frame is among the
+        // newest 8 (else it first fails `InputMissing`, as the window test below shows).
+        std::thread::sleep(Duration::from_millis(10));
         s.step(&mut exec, &frame(i), &mut rec);
         assert_eq!(rec.outcome[enc].1, Some(Degradation::Rejected), "frame {i}");
     }
@@ -185,4 +190,71 @@ fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
             .map(|t| (t.failures, t.last_error.as_ref().map(|e| e.to_string())))
             .collect::<Vec<_>>()
     );
+}
+
+/// A background refresh names its frame on the frames service like an inline call: the
+/// scheduler writes no tensor into any tool's input sample. When a refresh's worker takes the
+/// command up only after its frame has left the window (here: stopped while 12 newer frames
+/// are published, then continued within its deadline), the refresh fails with
+/// `InputMissing`, that tool's later refreshes carry their own copy, and they succeed.
+#[test]
+fn a_background_refresh_names_its_frame_and_falls_back_to_a_copy_when_the_frame_left_the_window() {
+    let r = start("cause-window");
+    let g = Arc::new(Graph::new(&r.stack, None).unwrap());
+    let mut exec = connect(&r.stack, &g, &r.up);
+    let slow = g.tool("slow").unwrap();
+    let mut s = scheduler(&g, &r.stack);
+    let mut rec = s.record();
+    // Until `slow` has landed twice: every input named, none written.
+    let mut i = 0;
+    let t0 = Instant::now();
+    while s.state.bank.long.tools[slow].completions < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(20), "slow did not land twice");
+        s.step(&mut exec, &frame(i), &mut rec);
+        std::thread::sleep(Duration::from_millis(5));
+        i += 1;
+    }
+    assert_eq!(exec.client.stats.tensors_written, 0, "a tensor was copied into an input sample");
+    assert_eq!(s.state.bank.long.tools[slow].failures, 0);
+    // Stop slow's worker right after a dispatch. Whether or not it took that command up, the
+    // command it has not taken up yet (that one, or the next, dispatched when that one's reply
+    // lands) names a frame that 20 frames later has left the window.
+    let worker = exec.client.tool_index("slow").unwrap();
+    let pid = exec.client.health(worker).unwrap().pid;
+    while rec.outcome[slow].0 != Some(Outcome::Dispatched) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "slow not dispatched again");
+        std::thread::sleep(Duration::from_millis(5));
+        s.step(&mut exec, &frame(i), &mut rec);
+        i += 1;
+    }
+    signal(pid, libc::SIGSTOP);
+    let dispatched_at = Instant::now();
+    for _ in 0..20 {
+        s.step(&mut exec, &frame(i), &mut rec);
+        i += 1;
+    }
+    let deadline = call_deadline(&r.stack, &g, slow);
+    assert!(dispatched_at.elapsed() < deadline / 2, "too slow to test before the deadline");
+    signal(pid, libc::SIGCONT);
+    while s.state.bank.long.tools[slow].failures == 0 {
+        assert!(dispatched_at.elapsed() < deadline, "the stale refresh's failure did not land");
+        std::thread::sleep(Duration::from_millis(5));
+        s.step(&mut exec, &frame(i), &mut rec);
+        i += 1;
+    }
+    let why = s.state.bank.long.tools[slow].last_error.as_ref().unwrap().to_string();
+    assert!(why.contains("not held"), "{why}");
+    assert_eq!(exec.frame_copy_fallbacks, 1);
+    assert!(s.state.bank.long.tools[slow].disabled.is_none(), "a frame that left the window is no stack error");
+    // The next refreshes carry their copy (one tensor per dispatch: `x`) and land.
+    let landed = s.state.bank.long.tools[slow].completions;
+    let t1 = Instant::now();
+    while s.state.bank.long.tools[slow].completions < landed + 2 {
+        assert!(t1.elapsed() < Duration::from_secs(20), "slow did not land again");
+        std::thread::sleep(Duration::from_millis(5));
+        s.step(&mut exec, &frame(i), &mut rec);
+        i += 1;
+    }
+    assert!(exec.client.stats.tensors_written >= 2, "the fallback copies");
+    assert_eq!(s.state.bank.long.tools[slow].failures, 1);
 }
