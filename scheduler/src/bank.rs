@@ -252,8 +252,11 @@ impl MemoryBank {
         let entries = g
             .fields
             .iter()
-            .map(|f| Entry {
-                data: vec![0.0; f.elements],
+            .enumerate()
+            .map(|(i, f)| Entry {
+                // A stream field's value is the frame's own buffer (`stream`): no space here,
+                // and a fork of the bank does not copy one.
+                data: if g.stream.contains(&i) { Vec::new() } else { vec![0.0; f.elements] },
                 stream: None,
                 shm: None,
                 present: false,
