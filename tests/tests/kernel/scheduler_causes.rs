@@ -14,7 +14,7 @@ use crate::common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::exec::call_deadline;
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{Degradation, FailureCause, Graph, Outcome, Scheduler, Settings};
+use drivingagent_scheduler::{Degradation, FailureCause, FrameRecord, Graph, Kernel, Outcome, Scheduler, Settings};
 use drivingagent_schemas::{Action, LoadedStack, load_stack};
 use drivingagent_tests::{Up, unique_name, up_stack};
 
@@ -192,9 +192,28 @@ fn a_rejected_shape_disables_the_tool_with_the_reason_and_it_is_not_retried() {
     );
 }
 
+/// Step frames 5 ms apart, from frame `*i` on, until `done` holds; fail naming `what` once
+/// `until` has passed.
+fn step_until(
+    s: &mut Scheduler,
+    exec: &mut Kernel,
+    rec: &mut FrameRecord,
+    i: &mut usize,
+    until: Instant,
+    what: &str,
+    done: impl Fn(&Scheduler, &FrameRecord) -> bool,
+) {
+    while !done(s, rec) {
+        assert!(Instant::now() < until, "{what}");
+        std::thread::sleep(Duration::from_millis(5));
+        s.step(exec, &frame(*i), rec);
+        *i += 1;
+    }
+}
+
 /// A background refresh names its frame on the frames service like an inline call: the
 /// scheduler writes no tensor into any tool's input sample. When a refresh's worker takes the
-/// command up only after its frame has left the window (here: stopped while 12 newer frames
+/// command up only after its frame has left the window (here: stopped while 20 newer frames
 /// are published, then continued within its deadline), the refresh fails with
 /// `InputMissing`, that tool's later refreshes carry their own copy, and they succeed.
 #[test]
@@ -205,28 +224,23 @@ fn a_background_refresh_names_its_frame_and_falls_back_to_a_copy_when_the_frame_
     let slow = g.tool("slow").unwrap();
     let mut s = scheduler(&g, &r.stack);
     let mut rec = s.record();
-    // Until `slow` has landed twice: every input named, none written.
+    let tools = |s: &Scheduler| s.state.bank.long.tools[slow].clone();
     let mut i = 0;
-    let t0 = Instant::now();
-    while s.state.bank.long.tools[slow].completions < 2 {
-        assert!(t0.elapsed() < Duration::from_secs(20), "slow did not land twice");
-        s.step(&mut exec, &frame(i), &mut rec);
-        std::thread::sleep(Duration::from_millis(5));
-        i += 1;
-    }
+    let soon = || Instant::now() + Duration::from_secs(20);
+    // Until `slow` has landed twice: every input named, none written.
+    step_until(&mut s, &mut exec, &mut rec, &mut i, soon(), "slow did not land twice", |s, _| {
+        tools(s).completions >= 2
+    });
     assert_eq!(exec.client.stats.tensors_written, 0, "a tensor was copied into an input sample");
-    assert_eq!(s.state.bank.long.tools[slow].failures, 0);
+    assert_eq!(tools(&s).failures, 0);
     // Stop slow's worker right after a dispatch. Whether or not it took that command up, the
     // command it has not taken up yet (that one, or the next, dispatched when that one's reply
     // lands) names a frame that 20 frames later has left the window.
     let worker = exec.client.tool_index("slow").unwrap();
     let pid = exec.client.health(worker).unwrap().pid;
-    while rec.outcome[slow].0 != Some(Outcome::Dispatched) {
-        assert!(t0.elapsed() < Duration::from_secs(20), "slow not dispatched again");
-        std::thread::sleep(Duration::from_millis(5));
-        s.step(&mut exec, &frame(i), &mut rec);
-        i += 1;
-    }
+    step_until(&mut s, &mut exec, &mut rec, &mut i, soon(), "slow not dispatched again", |_, rec| {
+        rec.outcome[slow].0 == Some(Outcome::Dispatched)
+    });
     signal(pid, libc::SIGSTOP);
     let dispatched_at = Instant::now();
     for _ in 0..20 {
@@ -236,25 +250,19 @@ fn a_background_refresh_names_its_frame_and_falls_back_to_a_copy_when_the_frame_
     let deadline = call_deadline(&r.stack, &g, slow);
     assert!(dispatched_at.elapsed() < deadline / 2, "too slow to test before the deadline");
     signal(pid, libc::SIGCONT);
-    while s.state.bank.long.tools[slow].failures == 0 {
-        assert!(dispatched_at.elapsed() < deadline, "the stale refresh's failure did not land");
-        std::thread::sleep(Duration::from_millis(5));
-        s.step(&mut exec, &frame(i), &mut rec);
-        i += 1;
-    }
-    let why = s.state.bank.long.tools[slow].last_error.as_ref().unwrap().to_string();
+    let by_deadline = dispatched_at + deadline;
+    step_until(&mut s, &mut exec, &mut rec, &mut i, by_deadline, "the stale refresh's failure did not land", |s, _| {
+        tools(s).failures > 0
+    });
+    let why = tools(&s).last_error.unwrap().to_string();
     assert!(why.contains("not held"), "{why}");
     assert_eq!(exec.frame_copy_fallbacks, 1);
-    assert!(s.state.bank.long.tools[slow].disabled.is_none(), "a frame that left the window is no stack error");
+    assert!(tools(&s).disabled.is_none(), "a frame that left the window is no stack error");
     // The next refreshes carry their copy (one tensor per dispatch: `x`) and land.
-    let landed = s.state.bank.long.tools[slow].completions;
-    let t1 = Instant::now();
-    while s.state.bank.long.tools[slow].completions < landed + 2 {
-        assert!(t1.elapsed() < Duration::from_secs(20), "slow did not land again");
-        std::thread::sleep(Duration::from_millis(5));
-        s.step(&mut exec, &frame(i), &mut rec);
-        i += 1;
-    }
+    let landed = tools(&s).completions;
+    step_until(&mut s, &mut exec, &mut rec, &mut i, soon(), "slow did not land again", |s, _| {
+        tools(s).completions >= landed + 2
+    });
     assert!(exec.client.stats.tensors_written >= 2, "the fallback copies");
-    assert_eq!(s.state.bank.long.tools[slow].failures, 1);
+    assert_eq!(tools(&s).failures, 1);
 }
