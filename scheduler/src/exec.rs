@@ -587,8 +587,10 @@ impl Executor for Kernel {
                 Err(e) => {
                     // The worker took the command up after its frame had left the window: from
                     // now on this tool's refreshes carry their own copy of the frame.
-                    let reads_stream = g.tools[tool].inputs.iter().any(|i| g.stream.contains(&i.field));
-                    if matches!(e, CallError::InputMissing { .. }) && reads_stream && self.frames_by_reference[tool] {
+                    if matches!(e, CallError::InputMissing { .. })
+                        && g.reads_stream(tool)
+                        && self.frames_by_reference[tool]
+                    {
                         self.frames_by_reference[tool] = false;
                         self.frame_copy_fallbacks += 1;
                         tracing::warn!(

@@ -224,7 +224,12 @@ impl Graph {
     /// How many tools read at least one stream field (the frames service's readers; the same
     /// count as `drivingagent_runtime::worker::stream_readers` from the stack).
     pub fn stream_readers(&self) -> usize {
-        self.tools.iter().filter(|t| t.inputs.iter().any(|i| self.stream.contains(&i.field))).count()
+        (0..self.tools.len()).filter(|&t| self.reads_stream(t)).count()
+    }
+
+    /// Whether tool `t` reads at least one stream field.
+    pub fn reads_stream(&self, t: usize) -> bool {
+        self.tools[t].inputs.iter().any(|i| self.stream.contains(&i.field))
     }
 
     pub fn tool(&self, name: &str) -> Option<usize> {
