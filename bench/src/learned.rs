@@ -53,17 +53,23 @@ fn paired(a: &[(usize, f64, f64)], b: &[(usize, f64, f64)]) -> (Diff, Diff) {
     (scene_bootstrap(&l2), scene_bootstrap(&col))
 }
 
-/// The ablation section (Markdown); `reports` are the speed–accuracy runs of the other
-/// policies (zero-shot is variant A).
+/// One run of the scheduler benchmark: policy (or variant) name, FPS requirement, its report.
+pub type Run = (String, f64, RunReport);
+
+/// The paper's per-decision latency of its scheduler LLM (appendix table, ms).
+pub const PAPER_POLICY_MS: f64 = 651.45;
+
+/// The ablation section (Markdown) and variant D's runs (named `learned D`, for the appendix
+/// table); `reports` are the speed–accuracy runs of the other policies (zero-shot is A).
 pub fn section(
     stack: &Path,
     out: &Path,
     data: &Path,
     quick: bool,
     scenes: std::ops::Range<usize>,
-    reports: &[(String, f64, RunReport)],
+    reports: &[Run],
     require: &[f64],
-) -> Result<String> {
+) -> Result<(String, Vec<Run>)> {
     let train_scenes = if quick { 0..4 } else { 0..60 };
     let base = GrpoSettings { epochs: if quick { 1 } else { 2 }, ..GrpoSettings::default() };
     let variants: [(&str, &str, GrpoSettings); 3] = [
@@ -203,7 +209,7 @@ pub fn section(
             }
             times.sort_by(f64::total_cmp);
             md += &format!(
-                "\nDecision latency of the learned policy on this machine (2000 calls after warm-up, one ONNX Runtime call and the constrained decoding): p50 {:.1} µs, p99 {:.1} µs — the paper's scheduler LLM takes 651 ms per decision. (Not yet charged in theoretical FPS for any policy.)\n",
+                "\nDecision latency of the learned policy on this machine (2000 calls after warm-up, one ONNX Runtime call and the constrained decoding): p50 {:.1} µs, p99 {:.1} µs — the paper's scheduler LLM takes {PAPER_POLICY_MS} ms per decision. Every run above charges each decision of its policy its measured wall time (the appendix table below gives the mean per run).\n",
                 times[times.len() / 2],
                 times[times.len() * 99 / 100]
             );
@@ -239,5 +245,54 @@ pub fn section(
         "Settings of D (RON, `drivingagent train-policy --settings`):\n\n```ron\n{}\n```\n\n",
         ron::ser::to_string_pretty(&variants[2].2, Default::default()).map_err(|e| anyhow!("{e}"))?
     );
+    md += &paper_charge(stack, data, scenes, require)?;
+    let d = runs.into_iter().filter(|x| x.0 == "D").map(|x| ("learned D".to_string(), x.1, x.2)).collect();
+    Ok((md, d))
+}
+
+/// A and D again with each decision charged the paper's scheduler LLM latency
+/// (`--policy-latency-ms 651.45`): what a policy as slow as the paper's costs in theoretical
+/// FPS, and whether D's FPS-calculator feedback makes up for it.
+fn paper_charge(stack: &Path, data: &Path, scenes: std::ops::Range<usize>, require: &[f64]) -> Result<String> {
+    let model = data.join("policy").join("D").join("policy.onnx");
+    let mut md = format!(
+        "#### Charged as the paper's scheduler LLM\n\nA and D again, each plan-policy decision charged {PAPER_POLICY_MS} ms (`--policy-latency-ms {PAPER_POLICY_MS}`) instead of its measured wall time; same scenes, same latency table. The paper's appendix table shows this cost: its zero-shot scheduler at require 2 FPS reaches 0.502 FPS.\n\n| variant | require FPS | decisions | avg FPS | FPS error | σ/μ per 16-frame window | L2 avg | Col avg (%) |\n|---|---|---|---|---|---|---|---|\n"
+    );
+    let mut csv = String::from("variant,require_fps,decisions,avg_fps,fps_error,cv_window,l2_avg,col_avg\n");
+    for (id, kind) in [("A", PolicyKind::ZeroShot), ("D", PolicyKind::Learned)] {
+        if kind == PolicyKind::Learned && !model.is_file() {
+            return Err(anyhow!("no trained D at `{}`", model.display()));
+        }
+        for &f in require {
+            let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });
+            o.policy = Some(kind);
+            o.policy_model = (kind == PolicyKind::Learned).then(|| model.clone());
+            o.fps = Some(f);
+            o.policy_latency_ms = Some(PAPER_POLICY_MS);
+            o.out = Some(data.join("scheduler").join(format!("paper-charge-{id}-{f}")));
+            eprintln!("scheduler: {id} at {f} FPS, decisions charged {PAPER_POLICY_MS} ms");
+            let r = run(&o).map_err(|e| anyhow!("{id} at {f} FPS charged {PAPER_POLICY_MS} ms: {e}"))?;
+            let s = &r.summary;
+            let (l2, col) = s.open_loop();
+            let (l2a, cola) = (l2.iter().sum::<f64>() / 3.0, col.iter().sum::<f64>() / 3.0);
+            let err = s.avg_fps() / f - 1.0;
+            md += &format!(
+                "| {id} | {f} | {} | {:.3} | {:+.1} % | {:.3} | {l2a:.3} | {cola:.3} |\n",
+                s.policy_calls,
+                s.avg_fps(),
+                err * 100.0,
+                s.cv_windowed()
+            );
+            csv += &format!(
+                "{id},{f},{},{:.4},{:.4},{:.4},{l2a:.4},{cola:.4}\n",
+                s.policy_calls,
+                s.avg_fps(),
+                err,
+                s.cv_windowed()
+            );
+        }
+    }
+    std::fs::write(data.join("scheduler_paper_charge.csv"), csv)?;
+    md += "\nD was trained with decisions charged 0 ms in its rollouts (`policy_latency_ms` of its settings), so this is its response to a cost it never saw in training: through the FPS calculator's measured rate in its context only.\n\n";
     Ok(md)
 }

@@ -53,7 +53,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
     });
     let mut md = String::from("## The scheduling agent\n\n");
     md += &format!(
-        "Command: `drivingagent-bench scheduler{}` (each run is `drivingagent run {} --source world:val:{}..{} --policy P --fps F`). Theoretical mode: the tools run in-process through ONNX Runtime and each call is charged the paper's A100 latency (`latency_a100.ron`), so FPS is *theoretical compute FPS* as in the paper (frames / Σ per-frame latency of every tool invoked, inline and background). Quality: VAD protocol on the world's val split. The oracle sees the ground truth (evaluation only). {}\n\n",
+        "Command: `drivingagent-bench scheduler{}` (each run is `drivingagent run {} --source world:val:{}..{} --policy P --fps F`). Theoretical mode: the tools run in-process through ONNX Runtime and each call is charged the paper's A100 latency (`latency_a100.ron`), so FPS is *theoretical compute FPS* as in the paper (frames / Σ per-frame latency of every tool invoked, inline and background, and of the plan policy's decisions: each is charged its measured wall time on this machine, as the paper's latency table has a row for its scheduler LLM). Quality: VAD protocol on the world's val split. The oracle sees the ground truth (evaluation only). {}\n\n",
         if opts.quick { " --quick" } else { "" },
         opts.stack.display(),
         scenes.start,
@@ -79,9 +79,9 @@ pub fn bench(opts: &Opts) -> Result<()> {
             reports.push((p.to_string(), f, r));
         }
     }
-    md += "### Speed–accuracy (the paper's Figure 3 and Table 3)\n\n| policy | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 1/2/3 s (m) | L2 avg | Col 1/2/3 s (%) | Col avg | Col avg, exact rule | policy calls |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "### Speed–accuracy (the paper's Figure 3 and Table 3)\n\n| policy | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 1/2/3 s (m) | L2 avg | Col 1/2/3 s (%) | Col avg | Col avg, exact rule | policy calls | policy ms / call |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     let mut csv = String::from(
-        "policy,require_fps,frames,avg_fps,fps_error,cv_frame,cv_window,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,col_exact_avg,policy_calls\n",
+        "policy,require_fps,frames,avg_fps,fps_error,cv_frame,cv_window,l2_1s,l2_2s,l2_3s,l2_avg,col_1s,col_2s,col_3s,col_avg,col_exact_avg,policy_calls,policy_ms\n",
     );
     for (p, f, r) in &reports {
         let s = &r.summary;
@@ -90,7 +90,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
         let exacta = s.collision_exact().iter().sum::<f64>() / 3.0;
         let err = s.avg_fps() / f - 1.0;
         md += &format!(
-            "| {p} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {l2a:.3} | {:.3} / {:.3} / {:.3} | {cola:.3} | {exacta:.3} | {} |\n",
+            "| {p} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {l2a:.3} | {:.3} / {:.3} / {:.3} | {cola:.3} | {exacta:.3} | {} | {:.4} |\n",
             s.avg_fps(),
             err * 100.0,
             s.cv_per_frame(),
@@ -101,10 +101,11 @@ pub fn bench(opts: &Opts) -> Result<()> {
             col[0],
             col[1],
             col[2],
-            s.policy_calls
+            s.policy_calls,
+            s.policy_ms_per_call()
         );
         csv += &format!(
-            "{p},{f},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{:.4},{:.4},{:.4},{cola:.4},{exacta:.4},{}\n",
+            "{p},{f},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{:.4},{:.4},{:.4},{cola:.4},{exacta:.4},{},{:.6}\n",
             s.frames,
             s.avg_fps(),
             err,
@@ -116,7 +117,8 @@ pub fn bench(opts: &Opts) -> Result<()> {
             col[0],
             col[1],
             col[2],
-            s.policy_calls
+            s.policy_calls,
+            s.policy_ms
         );
     }
     std::fs::write(opts.data.join("scheduler_speed_accuracy.csv"), csv)?;
@@ -160,17 +162,29 @@ pub fn bench(opts: &Opts) -> Result<()> {
     let closed_scenes = if opts.quick { 0..3 } else { scenes.clone() };
     md += &crate::closed::section(&opts.stack, &opts.out, &opts.data, closed_scenes, &POLICIES, &REQUIRE)?;
     laps.lap("the closed loop");
-    md += &crate::learned::section(&opts.stack, &opts.out, &opts.data, opts.quick, scenes.clone(), &reports, &REQUIRE)?;
+    let (learned_md, learned_d) =
+        crate::learned::section(&opts.stack, &opts.out, &opts.data, opts.quick, scenes.clone(), &reports, &REQUIRE)?;
+    md += &learned_md;
     laps.lap("the learned policy's ablation");
 
-    // The appendix table: invocations per tool, per policy and requirement.
+    // The appendix table: invocations per tool, per policy and requirement, the learned D
+    // beside them, and the plan policy's own row first (as the paper's).
     let g = reports[0].2.graph.clone();
-    md += "### Tool invocations (the paper's appendix table)\n\n| tool | latency (ms) |";
+    let reports: Vec<&crate::learned::Run> = reports.iter().chain(&learned_d).collect();
+    md += "### Tool invocations (the paper's appendix table)\n\nThe plan policy's row: its decisions, and what one was charged on average (ms; its measured wall time). The oracle's decisions are the plans it installs; its search over candidates with the ground truth is not charged (evaluation only). *learned D*: the learned policy, variant D above.\n\n| tool | latency (ms) |";
     for (p, f, _) in &reports {
         md += &format!(" {p} {f} |");
     }
     md += "\n|---|---|";
     md += &"---|".repeat(reports.len());
+    md += "\n| plan policy: decisions | |";
+    for (_, _, r) in &reports {
+        md += &format!(" {} |", r.summary.policy_calls);
+    }
+    md += "\n| plan policy: ms per decision | |";
+    for (_, _, r) in &reports {
+        md += &format!(" {:.4} |", r.summary.policy_ms_per_call());
+    }
     md += "\n";
     for (t, tool) in g.tools.iter().enumerate() {
         md += &format!("| {} | {:.2} |", tool.name, tool.latency_ms);
@@ -179,11 +193,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
         }
         md += "\n";
     }
-    md += "| plan-policy calls | |";
-    for (_, _, r) in &reports {
-        md += &format!(" {} |", r.summary.policy_calls);
-    }
-    md += "\n| total frames | |";
+    md += "| total frames | |";
     for (_, _, r) in &reports {
         md += &format!(" {} |", r.summary.frames);
     }
@@ -195,8 +205,11 @@ pub fn bench(opts: &Opts) -> Result<()> {
 
     // Scheduler overhead (routing, memory bank, FPS calculator; tool calls and the plan
     // policy's decisions excluded, as `FrameRecord::overhead_ns` counts it).
-    let mut over: Vec<u64> =
-        reports.iter().filter(|r| r.0 != "oracle").flat_map(|r| r.2.overhead_ns.iter().copied()).collect();
+    let mut over: Vec<u64> = reports
+        .iter()
+        .filter(|r| r.0 != "oracle" && !r.0.starts_with("learned"))
+        .flat_map(|r| r.2.overhead_ns.iter().copied())
+        .collect();
     md += &format!(
         "### Scheduler overhead per frame\n\nRouting, memory bank and FPS calculator; tool calls and the plan policy's own decision time excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n\n",
         over.len(),

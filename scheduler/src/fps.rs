@@ -102,6 +102,14 @@ impl LatencyWindow {
         self.len = (self.len + 1).min(FPS_WINDOW);
         fps_of(self.len, self.values[..self.len].iter().sum())
     }
+
+    /// Add to the latency of the frame pushed last (nothing if none was).
+    fn add_to_last(&mut self, ms: f64) {
+        if self.len > 0 {
+            let last = (self.pos + FPS_WINDOW - 1) % FPS_WINDOW;
+            self.values[last] += ms;
+        }
+    }
 }
 
 /// The rate over the last window: what the latency table charged, and what was measured.
@@ -128,5 +136,12 @@ impl FpsWindows {
     /// Record one frame's theoretical (latency-table) and measured compute latency.
     pub fn push(&mut self, theoretical_ms: f64, measured_ms: f64) -> WindowFps {
         WindowFps { theoretical: self.theoretical.push(theoretical_ms), measured: self.measured.push(measured_ms) }
+    }
+
+    /// Add compute charged after the frame was pushed (a plan-policy decision made after the
+    /// FPS feedback) to the last frame's latencies.
+    pub fn add_to_last(&mut self, theoretical_ms: f64, measured_ms: f64) {
+        self.theoretical.add_to_last(theoretical_ms);
+        self.measured.add_to_last(measured_ms);
     }
 }

@@ -35,4 +35,4 @@ pub use fps::predicted_fps;
 pub use graph::Graph;
 pub use plan::ResolvedPlan;
 pub use policy::{PlanPolicy, PolicyContext, Reply};
-pub use sched::{FieldValues, FrameRecord, Outcome, Scheduler, Settings, State, StreamFrame};
+pub use sched::{FieldValues, FrameRecord, Outcome, PolicyCharge, Scheduler, Settings, State, StreamFrame};

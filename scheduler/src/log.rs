@@ -2,12 +2,15 @@
 //!
 //! Two files per run: `frames.csv` holds the decisions and what is charged from the latency
 //! table — deterministic, byte-identical for the same stream at any replay speed in theoretical
-//! mode — and `timing.csv` holds what was measured (wall clock), which is not.
+//! mode with a fixed plan-policy charge — and `timing.csv` holds what was measured (wall clock), which is not.
 //!
 //! FPS definitions (all *theoretical compute FPS*, from the fixed latency table, as the paper):
 //! a frame's compute latency ℓ is the sum of the table latencies of every tool invoked for it
 //! (inline and background); the run's average FPS is `frames / Σℓ`; σ/μ is given per frame
 //! (FPS_t = 1/ℓ_t over all frames) and over windows of [`WINDOW`] frames (FPS_w = W / Σ_w ℓ).
+//! ℓ includes what the frame's plan-policy decisions were charged (`policy_ms`, see
+//! [`crate::sched::PolicyCharge`]); frames.csv is byte-identical between runs when that charge
+//! is fixed (`--policy-latency-ms`), since a measured charge is the decisions' wall time.
 
 use std::fmt::Write as _;
 use std::io::Write;
@@ -60,6 +63,7 @@ impl FrameLog {
             "predicted_fps",
             "window_fps",
             "policy_called",
+            "policy_ms",
             "plan_activated",
             "landed",
             "failures",
@@ -78,7 +82,14 @@ impl FrameLog {
             "control",
         ]);
         frames.write_record(&header)?;
-        timing.write_record(["frame", "control_path_us", "overhead_us", "measured_ms", "measured_window_fps"])?;
+        timing.write_record([
+            "frame",
+            "control_path_us",
+            "overhead_us",
+            "measured_ms",
+            "measured_window_fps",
+            "policy_us",
+        ])?;
         Ok(FrameLog { frames, timing, field: String::with_capacity(512), stopped: [None, None] })
     }
 
@@ -120,6 +131,7 @@ impl FrameLog {
         put(w, b, format_args!("{:.4}", r.predicted_fps))?;
         put(w, b, format_args!("{:.4}", r.window_fps))?;
         put(w, b, format_args!("{}", r.policy_called as u8))?;
+        put(w, b, format_args!("{:.3}", r.policy_ms))?;
         put(w, b, format_args!("{}", r.plan_activated as u8))?;
         put(w, b, format_args!("{}", r.landed))?;
         put(w, b, format_args!("{}", r.failures))?;
@@ -160,6 +172,7 @@ impl FrameLog {
         put(t, b, format_args!("{:.2}", r.overhead_ns as f64 / 1e3))?;
         put(t, b, format_args!("{:.4}", r.measured_ms))?;
         put(t, b, format_args!("{:.4}", r.measured_window_fps))?;
+        put(t, b, format_args!("{:.2}", r.policy_wall_us))?;
         t.write_record(None::<&[u8]>)
     }
 
@@ -194,6 +207,10 @@ pub struct Summary {
     /// Frames whose control output was non-finite and not published (the held one was).
     pub nonfinite_controls: u64,
     pub policy_calls: u64,
+    /// Charged to the plan policy's decisions in all (ms of theoretical compute latency, inside
+    /// `frame_ms`), and their measured wall time (µs).
+    pub policy_ms: f64,
+    pub policy_wall_us: f64,
     pub plans_rejected: u64,
     pub failures: u64,
     pub metric_frames: u64,
@@ -242,7 +259,9 @@ impl Summary {
         self.frame_ms.push(r.theoretical_ms);
         self.fallbacks += r.control_field.is_none() as u64;
         self.nonfinite_controls += r.nonfinite_control as u64;
-        self.policy_calls += r.policy_called as u64;
+        self.policy_calls += r.policy_calls as u64;
+        self.policy_ms += r.policy_ms;
+        self.policy_wall_us += r.policy_wall_us;
         self.plans_rejected += r.plan_rejected.is_some() as u64;
         self.failures += r.failures as u64;
         if let Some(m) = metric {
@@ -291,9 +310,22 @@ impl Summary {
         self.collision_exact.map(|v| v / n * 100.0)
     }
 
-    /// The paper's appendix table for this run, as Markdown rows: tool, latency, invocations.
-    pub fn tool_rows(&self, g: &Graph) -> String {
+    /// Mean charge of one plan-policy decision (ms; NaN before the first).
+    pub fn policy_ms_per_call(&self) -> f64 {
+        if self.policy_calls == 0 { f64::NAN } else { self.policy_ms / self.policy_calls as f64 }
+    }
+
+    /// The paper's appendix table for this run, as Markdown rows: the plan policy (named
+    /// `policy`; its mean charge per decision and its calls), then each tool: latency,
+    /// invocations, reuses, skips, degradations.
+    pub fn tool_rows(&self, g: &Graph, policy: &str) -> String {
         let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "| plan policy `{policy}` | {:.3} | {} | – | – | – |",
+            self.policy_ms_per_call(),
+            self.policy_calls
+        );
         for (t, tool) in g.tools.iter().enumerate() {
             let _ = writeln!(
                 s,

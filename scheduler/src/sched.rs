@@ -157,6 +157,13 @@ pub struct FrameRecord {
     pub window_fps: f64,
     pub measured_window_fps: f64,
     pub policy_called: bool,
+    /// Plan-policy calls made this frame (the first frame can have two: the initial plan and a
+    /// renewal).
+    pub policy_calls: u32,
+    /// What plan-policy decisions were charged this frame (ms; included in `theoretical_ms`),
+    /// and their measured wall time (µs; included in `measured_ms`).
+    pub policy_ms: f64,
+    pub policy_wall_us: f64,
     pub plan_activated: bool,
     pub plan_rejected: Option<PlanError>,
     pub landed: u32,
@@ -203,6 +210,32 @@ pub struct Settings {
     /// The short-term counts of recent degradations and fallbacks decay as a window of this
     /// many frames (`count × (w − 1) / w + this frame's`). Default 8.
     pub recent_window_frames: u32,
+    /// What a plan-policy decision costs in theoretical compute latency (the paper's latency
+    /// table has a row for its scheduler LLM). Default [`PolicyCharge::Measured`].
+    pub policy_charge: PolicyCharge,
+}
+
+/// What each plan-policy decision is charged in a frame's theoretical compute latency (and so
+/// in theoretical FPS and the FPS calculator's achieved rate), like a tool's latency-table row.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PolicyCharge {
+    /// Its measured wall time on this machine: a synchronous policy's `request`, an
+    /// asynchronous one's round trip from the request to its answer. Theoretical-mode logs
+    /// are then not byte-identical between runs (the decisions' wall times differ).
+    Measured,
+    /// A fixed cost per decision (ms), e.g. the paper's scheduler LLM at 651.45 ms. With it,
+    /// theoretical mode is deterministic.
+    Fixed(f64),
+}
+
+impl PolicyCharge {
+    /// The charge (ms) of a decision that took `measured` of wall time.
+    pub fn ms(self, measured: std::time::Duration) -> f64 {
+        match self {
+            PolicyCharge::Measured => measured.as_secs_f64() * 1e3,
+            PolicyCharge::Fixed(ms) => ms,
+        }
+    }
 }
 
 impl Settings {
@@ -219,6 +252,7 @@ impl Settings {
             observed_latency_gain: 0.2,
             cost_ratio_gain: 0.1,
             recent_window_frames: 8,
+            policy_charge: PolicyCharge::Measured,
         }
     }
 }
@@ -235,6 +269,8 @@ pub struct State {
     last_control: Vec<f32>,
     /// A plan-policy call is waiting for its answer.
     policy_pending: bool,
+    /// When the pending call was made (its round trip is charged when the answer comes).
+    policy_asked_at: Option<Instant>,
     last_policy_ns: Option<u64>,
     /// Ego speed and cost ratio when the pending or active plan was made (staleness triggers).
     plan_speed: f32,
@@ -245,6 +281,8 @@ pub struct State {
     dispatch: Vec<usize>,
     /// Refreshes landed this frame (scratch).
     landed: Vec<Landed>,
+    /// This frame is in the FPS calculator's window already (scratch).
+    fps_pushed: bool,
     pub policy_calls: u64,
 }
 
@@ -266,12 +304,14 @@ impl Scheduler {
             fps: FpsWindows::default(),
             last_control: vec![0.0; control_len],
             policy_pending: false,
+            policy_asked_at: None,
             last_policy_ns: None,
             plan_speed: 0.0,
             plan_cost_ratio: 1.0,
             avail: vec![false; g.fields.len()],
             dispatch: Vec::with_capacity(g.tools.len()),
             landed: Vec::with_capacity(g.tools.len()),
+            fps_pushed: false,
             policy_calls: 0,
         };
         Scheduler { g, settings, state, policy }
@@ -318,6 +358,7 @@ impl Scheduler {
     pub fn set_policy(&mut self, policy: Box<dyn PlanPolicy>) {
         self.policy = policy;
         self.state.policy_pending = false;
+        self.state.policy_asked_at = None;
         self.state.last_policy_ns = None;
     }
 
@@ -358,11 +399,15 @@ impl Scheduler {
         rec.theoretical_ms = 0.0;
         rec.measured_ms = 0.0;
         rec.policy_called = false;
+        rec.policy_calls = 0;
+        rec.policy_ms = 0.0;
+        rec.policy_wall_us = 0.0;
         rec.plan_activated = false;
         rec.plan_rejected = None;
         rec.failures = 0;
         rec.outcome.iter_mut().for_each(|o| *o = (None, None));
         rec.trace.calls.clear();
+        self.state.fps_pushed = false;
         if frame.first_of_scene {
             self.state.bank.clear_cache();
         }
@@ -455,6 +500,10 @@ impl Scheduler {
             && let Some(answer) = self.policy.poll()
         {
             self.state.policy_pending = false;
+            // The round trip, answered or failed, is what the decision cost.
+            if let Some(asked) = self.state.policy_asked_at.take() {
+                self.charge_policy(asked.elapsed(), rec);
+            }
             self.accept(answer, now_ns, rec);
         }
         let long = &mut self.state.bank.long;
@@ -683,6 +732,7 @@ impl Scheduler {
         let g = &*self.g;
         let bank = &mut self.state.bank;
         let window = self.state.fps.push(rec.theoretical_ms, rec.measured_ms);
+        self.state.fps_pushed = true;
         let predicted = fps::predicted_fps_with_evidence(g, &bank.long.active, &bank.long);
         let s = &mut bank.short;
         s.predicted_fps = predicted;
@@ -694,8 +744,10 @@ impl Scheduler {
         // The latency table's estimation error; theoretical mode charges the table, so it is
         // exactly 1 there.
         if mode == ExecMode::Kernel {
-            s.cost_ratio =
-                fps::next_cost_ratio(s.cost_ratio, rec.measured_ms, rec.theoretical_ms, self.settings.cost_ratio_gain);
+            // The tools' estimation error only: a plan-policy decision charged at a fixed cost
+            // is not a latency-table entry the tools' measurements could correct.
+            let (measured, charged) = (rec.measured_ms - rec.policy_wall_us / 1e3, rec.theoretical_ms - rec.policy_ms);
+            s.cost_ratio = fps::next_cost_ratio(s.cost_ratio, measured, charged, self.settings.cost_ratio_gain);
         }
         s.plan_age_frames += 1;
         s.background_in_flight = bank.long.tools.iter().filter(|t| t.in_flight.is_some()).count() as u32;
@@ -764,6 +816,7 @@ impl Scheduler {
         self.state.policy_calls += 1;
         self.state.last_policy_ns = Some(now_ns);
         rec.policy_called = true;
+        rec.policy_calls += 1;
         let reply = {
             let cx = PolicyContext {
                 g: &self.g,
@@ -774,11 +827,33 @@ impl Scheduler {
                 short: &self.state.bank.short,
                 long: &self.state.bank.long,
             };
-            self.policy.request(&cx)
+            let asked = Instant::now();
+            (self.policy.request(&cx), asked)
         };
         match reply {
-            Reply::Plan(p) => self.accept(Ok(p), now_ns, rec),
-            Reply::Pending => self.state.policy_pending = true,
+            (Reply::Plan(p), asked) => {
+                self.charge_policy(asked.elapsed(), rec);
+                self.accept(Ok(p), now_ns, rec)
+            }
+            (Reply::Pending, asked) => {
+                self.state.policy_pending = true;
+                self.state.policy_asked_at = Some(asked);
+            }
+        }
+    }
+
+    /// Charge a decision that took `wall` to this frame: its charge (see [`PolicyCharge`]) to
+    /// the theoretical compute latency, its wall time to the measured one, both also to the FPS
+    /// calculator's window when the frame is already in it (a call after the FPS feedback).
+    fn charge_policy(&mut self, wall: std::time::Duration, rec: &mut FrameRecord) {
+        let ms = self.settings.policy_charge.ms(wall);
+        let wall_ms = wall.as_secs_f64() * 1e3;
+        rec.policy_ms += ms;
+        rec.policy_wall_us += wall_ms * 1e3;
+        rec.theoretical_ms += ms;
+        rec.measured_ms += wall_ms;
+        if self.state.fps_pushed {
+            self.state.fps.add_to_last(ms, wall_ms);
         }
     }
 

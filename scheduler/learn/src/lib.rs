@@ -37,7 +37,7 @@ use drivingagent_scheduler::learned::{Decoded, FEATURES, INPUT, K, OUTPUT, Polic
 use drivingagent_scheduler::log::FrameMetric;
 use drivingagent_scheduler::oracle;
 use drivingagent_scheduler::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
-use drivingagent_scheduler::{Executor, Graph, Scheduler, Settings, StreamFrame};
+use drivingagent_scheduler::{Executor, Graph, PolicyCharge, Scheduler, Settings, StreamFrame};
 use drivingagent_schemas::{Action, DType, Dim, Shape};
 use serde::{Deserialize, Serialize};
 
@@ -75,6 +75,10 @@ pub struct GrpoSettings {
     pub calibration: Vec<f64>,
     /// The FPS calculator's feedback in the context (the paper's variant D).
     pub feedback: bool,
+    /// What each plan-policy decision of a rollout and of a calibration run is charged (ms of
+    /// theoretical compute). Fixed so that training is deterministic; 0 (the default) scores a
+    /// plan by its tools' compute alone, the paper's ℓ_comp from the fixed latency table.
+    pub policy_latency_ms: f64,
     pub hidden: usize,
     pub seed: u64,
     pub checkpoint_every: usize,
@@ -98,6 +102,7 @@ impl Default for GrpoSettings {
             requirements: vec![2.0, 5.0, 8.0],
             calibration: vec![1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0],
             feedback: true,
+            policy_latency_ms: 0.0,
             hidden: 64,
             seed: 11,
             checkpoint_every: 20,
@@ -424,6 +429,13 @@ pub fn train(
             set.group, set.horizon
         )));
     }
+    if !(set.policy_latency_ms.is_finite() && set.policy_latency_ms >= 0.0) {
+        return Err(LearnError::Setup(format!(
+            "policy_latency_ms must be a finite number ≥ 0, got {}",
+            set.policy_latency_ms
+        )));
+    }
+    let base = &Settings { policy_charge: PolicyCharge::Fixed(set.policy_latency_ms), ..base.clone() };
     let space = PolicySpace::of(g);
     let def = policy_model(&space, set.hidden);
     let ckpt_path = out.join("checkpoint.json");

@@ -206,6 +206,10 @@ fn a_bad_checkpoint_or_a_model_for_another_stack_is_named() {
     let other = GrpoSettings { hidden: 8, ..small() };
     let e = train(&g, &base, &mut exec, &stream, &other, out.path(), false, None).unwrap_err().to_string();
     assert!(e.contains("other settings"), "{e}");
+    // A decision charge that is not a cost.
+    let bad = GrpoSettings { policy_latency_ms: -1.0, ..small() };
+    let e = train(&g, &base, &mut exec, &stream, &bad, out.path(), false, None).unwrap_err().to_string();
+    assert!(e.contains("policy_latency_ms must be a finite number ≥ 0, got -1"), "{e}");
     // A model whose I/O does not fit the stack is refused at load.
     let e = Learned::load(&dir.path().join("models/enc.onnx"), &g, true).err().expect("must fail");
     assert!(e.contains("does not fit this stack") && e.contains("context"), "{e}");

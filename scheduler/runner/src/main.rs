@@ -75,6 +75,11 @@ enum Command {
         /// The FPS requirement ("require N FPS"; default: the stack file's).
         #[arg(long)]
         fps: Option<f64>,
+        /// Charge each plan-policy decision this many ms of theoretical compute, e.g. 651.45
+        /// for the paper's scheduler LLM (default: each decision's measured wall time, the
+        /// round trip for llm). A fixed charge makes theoretical mode byte-identical.
+        #[arg(long, value_name = "MS")]
+        policy_latency_ms: Option<f64>,
         /// Run through the stack's workers (started here) instead of in-process theoretical mode.
         #[arg(long)]
         kernel: bool,
@@ -312,6 +317,7 @@ fn main() -> ExitCode {
             policy,
             policy_model,
             fps,
+            policy_latency_ms,
             kernel,
             latency,
             out,
@@ -343,6 +349,7 @@ fn main() -> ExitCode {
             opts.policy = policy;
             opts.policy_model = policy_model;
             opts.fps = fps;
+            opts.policy_latency_ms = policy_latency_ms;
             opts.mode = if kernel { Mode::Kernel } else { Mode::Theoretical };
             opts.latency = latency;
             opts.out = out;

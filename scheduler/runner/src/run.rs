@@ -14,7 +14,7 @@ use drivingagent_scheduler::llm::{Llm, LlmSettings};
 use drivingagent_scheduler::log::{FrameLog, FrameMetric, Summary};
 use drivingagent_scheduler::policy::{AllOn, FixedRate, PlanPolicy, PolicyKind, PolicyStats, ZeroShot};
 use drivingagent_scheduler::{
-    Executor, FrameRecord, Graph, InProcess, Kernel, Scheduler, Settings, StreamFrame, oracle,
+    Executor, FrameRecord, Graph, InProcess, Kernel, PolicyCharge, Scheduler, Settings, StreamFrame, oracle,
 };
 use drivingagent_schemas::{LatencyTable, LoadedStack, load, load_stack};
 use drivingagent_world::Frame;
@@ -84,6 +84,9 @@ pub struct RunOpts {
     /// Default: the stack file's.
     pub policy: Option<PolicyKind>,
     pub fps: Option<f64>,
+    /// Charge each plan-policy decision this many ms of theoretical compute (default: its
+    /// measured wall time; see [`PolicyCharge`]).
+    pub policy_latency_ms: Option<f64>,
     pub mode: Mode,
     /// Charge this latency table instead of the stack's own.
     pub latency: Option<PathBuf>,
@@ -123,6 +126,7 @@ impl RunOpts {
             source,
             policy: None,
             fps: None,
+            policy_latency_ms: None,
             mode: Mode::Theoretical,
             latency: None,
             out: None,
@@ -148,6 +152,8 @@ pub struct RunReport {
     pub policy: PolicyKind,
     pub policy_stats: PolicyStats,
     pub fps_requirement: f64,
+    /// What each plan-policy decision was charged.
+    pub policy_charge: PolicyCharge,
     pub mode: Mode,
     /// Control-path wall latency (ns) and scheduler overhead (ns) per frame.
     pub control_path_ns: Vec<u64>,
@@ -311,6 +317,12 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         }
         settings.fps_requirement = f;
     }
+    if let Some(ms) = opts.policy_latency_ms {
+        if !(ms.is_finite() && ms >= 0.0) {
+            return Err(format!("--policy-latency-ms must be a finite number ≥ 0 (ms per decision), got {ms}"));
+        }
+        settings.policy_charge = PolicyCharge::Fixed(ms);
+    }
     if let Some(hz) = opts.rate_hz
         && !(hz.is_finite() && hz > 0.0)
     {
@@ -447,6 +459,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         summary: sinks.summary,
         policy: policy_name,
         fps_requirement: settings.fps_requirement,
+        policy_charge: settings.policy_charge,
         mode: opts.mode,
         control_path_ns: sinks.control_path_ns,
         overhead_ns: sinks.overhead_ns,
@@ -620,13 +633,21 @@ pub fn summary_md(r: &RunReport) -> String {
     let g = &r.graph;
     let (l2, col) = s.open_loop();
     let mut md = format!(
-        "Policy `{}`, require {} FPS, {} mode, latency table: {}.\n\n| tool | latency (ms) | invoked | reused | skipped | degraded |\n|---|---|---|---|---|---|\n",
+        "Policy `{}`, require {} FPS, {} mode, latency table: {}; each plan-policy decision charged {}.\n\n| tool | latency (ms) | invoked | reused | skipped | degraded |\n|---|---|---|---|---|---|\n",
         r.policy,
         r.fps_requirement,
         if r.mode == Mode::Theoretical { "theoretical" } else { "kernel" },
-        g.latency_device
+        g.latency_device,
+        match r.policy_charge {
+            PolicyCharge::Measured => format!(
+                "its measured wall time (mean {:.3} ms over {} decisions)",
+                s.policy_ms_per_call(),
+                s.policy_calls
+            ),
+            PolicyCharge::Fixed(ms) => format!("a fixed {ms} ms (--policy-latency-ms)"),
+        }
     );
-    md += &s.tool_rows(g);
+    md += &s.tool_rows(g, r.policy.name());
     md += &format!(
         "\n| total frames | avg FPS | FPS error | σ/μ per frame | σ/μ per {}-frame window | policy calls | plans rejected | fallbacks | failures |\n|---|---|---|---|---|---|---|---|---|\n| {} | {:.3} | {:+.1} % | {:.3} | {:.3} | {} | {} | {} | {} |\n",
         drivingagent_scheduler::log::WINDOW,

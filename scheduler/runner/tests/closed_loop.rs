@@ -19,6 +19,8 @@ fn opts(policy: PolicyKind, scenes: std::ops::Range<usize>, out: &Path) -> RunOp
     let mut o = RunOpts::new(stack(), Source::World { split: Split::Val, scenes });
     o.policy = Some(policy);
     o.fps = Some(5.0);
+    // A fixed charge per plan-policy decision: a measured one is wall time, never the same twice.
+    o.policy_latency_ms = Some(0.01);
     o.closed_loop = true;
     o.out = Some(out.to_path_buf());
     o

@@ -1,6 +1,7 @@
 //! `run --repeat` replays a world source again from its start each time it ends (a soak run),
-//! until `--max-frames`; `--rate HZ` paces frames at a sensor's rate of wall time; bad values
-//! are refused by name.
+//! until `--max-frames`; `--rate HZ` paces frames at a sensor's rate of wall time;
+//! `--policy-latency-ms MS` charges each plan-policy decision a fixed cost; bad values are
+//! refused by name.
 
 mod common;
 
@@ -64,9 +65,53 @@ fn a_bad_rate_or_repeating_a_live_source_is_refused_by_name() {
         (vec!["--source", "world:val:0..1", "--rate", "0"], "--rate must be > 0"),
         (vec!["--source", "world:val:0..1", "--rate", "NaN"], "--rate must be > 0"),
         (vec!["--source", "iceoryx", "--repeat"], "--repeat replays a world or recording source"),
+        (
+            vec!["--source", "world:val:0..1", "--policy-latency-ms=-1"],
+            "--policy-latency-ms must be a finite number ≥ 0",
+        ),
+        (
+            vec!["--source", "world:val:0..1", "--policy-latency-ms", "NaN"],
+            "--policy-latency-ms must be a finite number ≥ 0",
+        ),
     ] {
         let o = run(&args, out.path());
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{args:?}: {err}");
     }
+}
+
+#[test]
+fn policy_latency_ms_charges_each_decision_that_fixed_cost_and_the_summary_says_so() {
+    let (fixed, measured) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let args = ["--source", "world:val:0..1", "--policy", "zero-shot", "--fps", "5"];
+    let o = run(&[&args[..], &["--policy-latency-ms", "651.45"]].concat(), fixed.path());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&args, measured.path());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Per frame: the charge in `policy_ms`, inside `theoretical_ms`.
+    let rows = |dir: &Path| -> Vec<(bool, f64, f64)> {
+        let mut rd = csv::Reader::from_path(dir.join("frames.csv")).unwrap();
+        let h = rd.headers().unwrap().clone();
+        let col = |n: &str| h.iter().position(|x| x == n).unwrap();
+        let (called, charged, total) = (col("policy_called"), col("policy_ms"), col("theoretical_ms"));
+        rd.records()
+            .map(|r| {
+                let r = r.unwrap();
+                (&r[called] == "1", r[charged].parse().unwrap(), r[total].parse().unwrap())
+            })
+            .collect()
+    };
+    let (f, m) = (rows(fixed.path()), rows(measured.path()));
+    assert!(f.iter().any(|r| r.0), "the policy was asked");
+    for (called, charged, total) in &f {
+        assert_eq!(*charged, if *called { 651.45 } else { 0.0 });
+        assert!(total >= charged);
+    }
+    // Measured: a zero-shot decision is microseconds, charged on its frame only.
+    assert!(m.iter().all(|r| r.1 < 50.0 && (r.1 > 0.0) <= r.0), "{m:?}");
+    let summary = std::fs::read_to_string(fixed.path().join("summary.md")).unwrap();
+    assert!(summary.contains("each plan-policy decision charged a fixed 651.45 ms"), "{summary}");
+    assert!(summary.contains("| plan policy `zero-shot` | 651.450 |"), "{summary}");
+    let summary = std::fs::read_to_string(measured.path().join("summary.md")).unwrap();
+    assert!(summary.contains("charged its measured wall time (mean"), "{summary}");
 }

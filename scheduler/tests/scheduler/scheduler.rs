@@ -6,11 +6,15 @@ use std::time::Duration;
 use crate::common::{Shared, fixture, frames};
 use drivingagent_scheduler::log::{FrameLog, Summary};
 use drivingagent_scheduler::policy::{Fixed, PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
-use drivingagent_scheduler::{Degradation, InProcess, Outcome, ResolvedPlan, Scheduler, Settings, predicted_fps};
+use drivingagent_scheduler::{
+    Degradation, InProcess, Outcome, PolicyCharge, ResolvedPlan, Scheduler, Settings, predicted_fps,
+};
 use drivingagent_schemas::{Action, SchedulePlan, ToolPlan};
 
+/// The stack's settings with each plan-policy decision charged a fixed 0.01 ms, so that runs
+/// are deterministic (a measured charge is wall time; see `charging` below).
 fn settings(f: &crate::common::Fixture) -> Settings {
-    Settings::from_stack(&f.stack.stack.value.scheduler)
+    Settings { policy_charge: PolicyCharge::Fixed(0.01), ..Settings::from_stack(&f.stack.stack.value.scheduler) }
 }
 
 fn idx(f: &crate::common::Fixture, name: &str) -> usize {
@@ -244,8 +248,16 @@ fn the_fps_calculator_predicts_from_the_latency_table_and_the_modes() {
         .collect();
     // 10 + 10 + 40/2 + 300/4 = 115 ms per frame.
     assert!((predicted_fps(g, &p) - 1000.0 / 115.0).abs() < 1e-9);
-    // And the run charges exactly that on average once the periods have cycled.
-    let (_, sum) = run(&f, Box::new(Fixed { actions: p.actions.clone(), label: "fixed" }), &frames(41, 41), None);
+    // And the run charges exactly that on average once the periods have cycled (its policy's
+    // decisions charged nothing here).
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let st = Settings { policy_charge: PolicyCharge::Fixed(0.0), ..settings(&f) };
+    let mut s = Scheduler::new(f.graph.clone(), st, Box::new(Fixed { actions: p.actions.clone(), label: "fixed" }));
+    let (mut rec, mut sum) = (s.record(), Summary::new(g));
+    for fr in &frames(41, 41) {
+        s.step(&mut exec, fr, &mut rec);
+        sum.add(&rec, None);
+    }
     let steady: f64 = sum.frame_ms[1..41].iter().sum::<f64>() / 40.0;
     assert!((steady - 115.0).abs() < 1e-9, "{steady}");
 }

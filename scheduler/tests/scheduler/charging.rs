@@ -1,0 +1,158 @@
+//! Every plan-policy decision is charged in the frame's theoretical compute latency (the
+//! paper's latency table has a row for its scheduler LLM): a fixed charge exactly, a measured
+//! one at the decision's wall time, an asynchronous policy at its round trip, on the frame its
+//! answer arrives; and the FPS calculator's window sees it.
+
+use std::time::{Duration, Instant};
+
+use crate::common::{fixture, frames};
+use drivingagent_scheduler::log::Summary;
+use drivingagent_scheduler::policy::{AllOn, PlanPolicy, PolicyContext, PolicyStats, Reply};
+use drivingagent_scheduler::{FrameRecord, InProcess, PolicyCharge, Scheduler, Settings};
+use drivingagent_schemas::SchedulePlan;
+
+fn settings(f: &crate::common::Fixture, charge: PolicyCharge) -> Settings {
+    let mut s = Settings::from_stack(&f.stack.stack.value.scheduler);
+    s.policy_charge = charge;
+    s.min_plan_interval_ns = 0; // ask whenever the plan is stale
+    s.max_plan_age_intervals = 0; // …which is every frame the budget allows
+    s
+}
+
+/// The profiles' defaults, made now.
+fn plan(cx: &PolicyContext) -> SchedulePlan {
+    SchedulePlan {
+        made_at_ns: cx.now_ns,
+        effective_from_ns: cx.now_ns + 1,
+        fps_requirement: None,
+        tools: Vec::new(),
+        rationale: None,
+    }
+}
+
+/// A policy that takes `think` to answer.
+struct Slow {
+    think: Duration,
+}
+
+impl PlanPolicy for Slow {
+    fn name(&self) -> &'static str {
+        "slow"
+    }
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        std::thread::sleep(self.think);
+        Reply::Plan(plan(cx))
+    }
+    fn stats(&self) -> PolicyStats {
+        PolicyStats::default()
+    }
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        None
+    }
+}
+
+/// Answers through `poll`, `delay` after each request.
+struct Remote {
+    asked: Option<(Instant, SchedulePlan)>,
+    delay: Duration,
+}
+
+impl PlanPolicy for Remote {
+    fn name(&self) -> &'static str {
+        "remote"
+    }
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        self.asked = Some((Instant::now(), plan(cx)));
+        Reply::Pending
+    }
+    fn poll(&mut self) -> Option<Result<SchedulePlan, String>> {
+        match &self.asked {
+            Some((at, _)) if at.elapsed() >= self.delay => self.asked.take().map(|(_, p)| Ok(p)),
+            _ => None,
+        }
+    }
+    fn stats(&self) -> PolicyStats {
+        PolicyStats::default()
+    }
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        None
+    }
+}
+
+fn run(sched: &mut Scheduler, n: usize, pause: Duration) -> (Vec<FrameRecord>, Summary) {
+    let f = fixture();
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut rec = sched.record();
+    let mut sum = Summary::new(&sched.g);
+    let mut out = Vec::new();
+    for fr in frames(n, n) {
+        sched.step(&mut exec, &fr, &mut rec);
+        sum.add(&rec, None);
+        out.push(rec.clone());
+        std::thread::sleep(pause);
+    }
+    (out, sum)
+}
+
+#[test]
+fn a_fixed_charge_adds_exactly_its_ms_per_decision_and_the_fps_calculator_sees_it() {
+    let f = fixture();
+    let fixed = |charge| Scheduler::new(f.graph.clone(), settings(&f, charge), Box::new(AllOn));
+    let (mut free, mut charged) = (fixed(PolicyCharge::Fixed(0.0)), fixed(PolicyCharge::Fixed(40.0)));
+    let (a, sa) = run(&mut free, 40, Duration::ZERO);
+    let (b, sb) = run(&mut charged, 40, Duration::ZERO);
+    assert!(sb.policy_calls >= 10, "the policy was asked {} times", sb.policy_calls);
+    assert_eq!(sb.policy_ms, 40.0 * sb.policy_calls as f64);
+    assert_eq!(sa.policy_ms, 0.0);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.outcome, y.outcome, "the same plan runs the same tools");
+        assert_eq!(y.policy_ms, 40.0 * y.policy_calls as f64, "frame {}", y.frame_id);
+        assert!((y.theoretical_ms - x.theoretical_ms - y.policy_ms).abs() < 1e-9, "frame {}", y.frame_id);
+    }
+    let total = |s: &Summary| s.frame_ms.iter().sum::<f64>();
+    assert!((total(&sb) - total(&sa) - sb.policy_ms).abs() < 1e-6);
+    assert!(sb.avg_fps() < sa.avg_fps());
+    // The calculator's achieved rate includes the decisions of its window (asked after the
+    // feedback of their frame, so seen from the next frame on).
+    let (last_a, last_b) = (a.last().unwrap(), b.last().unwrap());
+    assert!(last_b.window_fps < last_a.window_fps, "{} vs {}", last_b.window_fps, last_a.window_fps);
+    assert_eq!(last_b.predicted_fps, last_a.predicted_fps, "the prediction is the tools' alone");
+}
+
+#[test]
+fn a_measured_charge_is_the_decisions_wall_time() {
+    let f = fixture();
+    let slow = Slow { think: Duration::from_millis(3) };
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f, PolicyCharge::Measured), Box::new(slow));
+    let (recs, sum) = run(&mut s, 12, Duration::ZERO);
+    assert!(sum.policy_calls >= 3);
+    for r in recs.iter().filter(|r| r.policy_called) {
+        assert!(r.policy_ms >= 3.0, "frame {}: charged {} ms for a 3 ms decision", r.frame_id, r.policy_ms);
+        assert!((r.policy_wall_us / 1e3 - r.policy_ms).abs() < 1e-9, "measured: charge = wall time");
+        assert!(r.measured_ms >= r.policy_ms, "the wall time is in the measured compute too");
+    }
+    assert!(recs.iter().filter(|r| !r.policy_called).all(|r| r.policy_ms == 0.0));
+    assert!(sum.policy_ms_per_call() >= 3.0);
+}
+
+#[test]
+fn an_asynchronous_policy_is_charged_its_round_trip_when_the_answer_arrives() {
+    let f = fixture();
+    let remote = Remote { asked: None, delay: Duration::from_millis(15) };
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f, PolicyCharge::Measured), Box::new(remote));
+    let (recs, sum) = run(&mut s, 30, Duration::from_millis(2));
+    let answered: Vec<&FrameRecord> = recs.iter().filter(|r| r.policy_ms > 0.0).collect();
+    assert!(answered.len() >= 2, "{} answers", answered.len());
+    for r in &answered {
+        assert!(r.policy_ms >= 15.0, "frame {}: a 15 ms round trip charged {} ms", r.frame_id, r.policy_ms);
+        // Charged where the answer came, not where it was asked (frames apart here).
+        assert!(!r.policy_called, "frame {}: a request's frame was charged", r.frame_id);
+    }
+    assert!((answered.iter().map(|r| r.policy_ms).sum::<f64>() - sum.policy_ms).abs() < 1e-9);
+    // A fixed charge replaces the round trip.
+    let remote = Remote { asked: None, delay: Duration::from_millis(15) };
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f, PolicyCharge::Fixed(651.45)), Box::new(remote));
+    let (recs, _) = run(&mut s, 30, Duration::from_millis(2));
+    let charged: Vec<f64> = recs.iter().map(|r| r.policy_ms).filter(|&ms| ms > 0.0).collect();
+    assert!(!charged.is_empty() && charged.iter().all(|&ms| ms == 651.45), "{charged:?}");
+}
