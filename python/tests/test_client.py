@@ -31,6 +31,7 @@ assert "site-packages" in drivingagent.__file__, drivingagent.__file__
 
 TMP = Path(tempfile.mkdtemp(prefix="da-pyclient-"))
 LOOPS = 9  # 9 x the 120-frame stream = 1080 frames per run
+POLICY_CHARGE = ["--policy-latency-ms", "0.01"]  # a fixed charge per plan-policy decision
 
 
 def sh(*args, **kw):
@@ -52,8 +53,10 @@ def setUpModule():
     STREAM = TMP / "stream"
     sh("export-stream", STACK, "--source", "world:val:0..3", "--out", STREAM)
     # The same frames run in-process from the world source: what every replay must reproduce.
+    # Each plan-policy decision is charged a fixed cost in both, so that the logs compare
+    # byte for byte (by default the charge is the decision's measured wall time).
     WORLD_RUN = TMP / "world-run"
-    sh("run", STACK, "--source", "world:val:0..3", "--policy", "zero-shot", "--out", WORLD_RUN)
+    sh("run", STACK, "--source", "world:val:0..3", "--policy", "zero-shot", *POLICY_CHARGE, "--out", WORLD_RUN)
 
 
 def load_stream(contract):
@@ -71,7 +74,7 @@ class Runtime:
 
     def __init__(self, *extra, out=None, stack=None, idle_s=60):
         self.out = out
-        args = [EXE, "run", str(stack or STACK), "--source", "iceoryx", "--idle-s", str(idle_s), "--policy", "zero-shot", *extra]
+        args = [EXE, "run", str(stack or STACK), "--source", "iceoryx", "--idle-s", str(idle_s), "--policy", "zero-shot", *POLICY_CHARGE, *extra]
         if out is not None:
             args += ["--out", str(out)]
         self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
