@@ -157,6 +157,11 @@ pub struct LongTerm {
     pub plans_made: u64,
     pub plans_rejected: u64,
     pub last_rejection: Option<PlanError>,
+    /// What the plan policy's decisions were charged so far, per frame on average (ms of
+    /// theoretical compute; see [`crate::sched::PolicyCharge`]): the share of every frame's
+    /// budget the policy itself takes, which the FPS calculator's prediction and the zero-shot
+    /// policy's budget count.
+    pub policy_ms_per_frame: f64,
 }
 
 impl LongTerm {
@@ -277,6 +282,7 @@ impl MemoryBank {
                 pending: None,
                 plans_made: 0,
                 plans_rejected: 0,
+                policy_ms_per_frame: 0.0,
                 last_rejection: None,
             },
             short: ShortTerm::default(),

@@ -30,9 +30,11 @@ pub fn predicted_fps(g: &Graph, plan: &ResolvedPlan) -> f64 {
     1000.0 / predicted_frame_ms(g, &plan.actions)
 }
 
-/// As [`predicted_fps`], with the memory bank's evidence of how often gated tools actually run.
+/// As [`predicted_fps`], with the memory bank's evidence: how often gated tools actually run,
+/// and what the plan policy's own decisions cost per frame so far
+/// ([`LongTerm::policy_ms_per_frame`]).
 pub fn predicted_fps_with_evidence(g: &Graph, plan: &ResolvedPlan, long: &LongTerm) -> f64 {
-    1000.0 / predicted_frame_ms_with_evidence(g, &plan.actions, Some(long))
+    1000.0 / (predicted_frame_ms_with_evidence(g, &plan.actions, Some(long)) + long.policy_ms_per_frame)
 }
 
 /// Expected compute (ms) per frame of a set of actions.

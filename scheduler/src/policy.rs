@@ -251,7 +251,9 @@ impl ZeroShot {
     pub fn actions(cx: &PolicyContext) -> Vec<Action> {
         let g = cx.g;
         let s = cx.short;
-        let budget = 1000.0 / cx.fps_requirement / s.cost_ratio.clamp(0.5, 2.0);
+        // A frame's budget for tools: the requirement's, less what this policy's own decisions
+        // cost per frame so far (the paper's latency table charges its scheduler LLM too).
+        let budget = 1000.0 / cx.fps_requirement / s.cost_ratio.clamp(0.5, 2.0) - cx.long.policy_ms_per_frame;
         let family = choose_family(g, budget);
         let essential = g.essential(g.control[family]);
         let mut optional: Vec<usize> = g.families[family].iter().copied().filter(|t| !essential.contains(t)).collect();

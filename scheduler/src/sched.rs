@@ -283,6 +283,8 @@ pub struct State {
     landed: Vec<Landed>,
     /// This frame is in the FPS calculator's window already (scratch).
     fps_pushed: bool,
+    /// What the plan policy's decisions were charged so far (ms).
+    policy_ms_total: f64,
     pub policy_calls: u64,
 }
 
@@ -312,6 +314,7 @@ impl Scheduler {
             dispatch: Vec::with_capacity(g.tools.len()),
             landed: Vec::with_capacity(g.tools.len()),
             fps_pushed: false,
+            policy_ms_total: 0.0,
             policy_calls: 0,
         };
         Scheduler { g, settings, state, policy }
@@ -733,6 +736,7 @@ impl Scheduler {
         let bank = &mut self.state.bank;
         let window = self.state.fps.push(rec.theoretical_ms, rec.measured_ms);
         self.state.fps_pushed = true;
+        bank.long.policy_ms_per_frame = self.state.policy_ms_total / (self.state.frames + 1) as f64;
         let predicted = fps::predicted_fps_with_evidence(g, &bank.long.active, &bank.long);
         let s = &mut bank.short;
         s.predicted_fps = predicted;
@@ -848,6 +852,7 @@ impl Scheduler {
     fn charge_policy(&mut self, wall: std::time::Duration, rec: &mut FrameRecord) {
         let ms = self.settings.policy_charge.ms(wall);
         let wall_ms = wall.as_secs_f64() * 1e3;
+        self.state.policy_ms_total += ms;
         rec.policy_ms += ms;
         rec.policy_wall_us += wall_ms * 1e3;
         rec.theoretical_ms += ms;

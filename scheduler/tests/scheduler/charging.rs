@@ -1,13 +1,15 @@
 //! Every plan-policy decision is charged in the frame's theoretical compute latency (the
 //! paper's latency table has a row for its scheduler LLM): a fixed charge exactly, a measured
 //! one at the decision's wall time, an asynchronous policy at its round trip, on the frame its
-//! answer arrives; and the FPS calculator's window sees it.
+//! answer arrives; the FPS calculator's window and prediction see it, and the zero-shot policy
+//! budgets for it.
 
 use std::time::{Duration, Instant};
 
 use crate::common::{fixture, frames};
+use drivingagent_scheduler::fps::predicted_frame_ms;
 use drivingagent_scheduler::log::Summary;
-use drivingagent_scheduler::policy::{AllOn, PlanPolicy, PolicyContext, PolicyStats, Reply};
+use drivingagent_scheduler::policy::{AllOn, PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
 use drivingagent_scheduler::{FrameRecord, InProcess, PolicyCharge, Scheduler, Settings};
 use drivingagent_schemas::SchedulePlan;
 
@@ -116,7 +118,37 @@ fn a_fixed_charge_adds_exactly_its_ms_per_decision_and_the_fps_calculator_sees_i
     // feedback of their frame, so seen from the next frame on).
     let (last_a, last_b) = (a.last().unwrap(), b.last().unwrap());
     assert!(last_b.window_fps < last_a.window_fps, "{} vs {}", last_b.window_fps, last_a.window_fps);
-    assert_eq!(last_b.predicted_fps, last_a.predicted_fps, "the prediction is the tools' alone");
+    // The prediction counts the decisions' cost per frame so far beside the plan's tools.
+    let per_frame = charged.state.bank.long.policy_ms_per_frame;
+    assert!(per_frame > 0.0 && free.state.bank.long.policy_ms_per_frame == 0.0);
+    let tools_ms = 1000.0 / last_a.predicted_fps;
+    assert!((last_b.predicted_fps - 1000.0 / (tools_ms + per_frame)).abs() < 1e-9);
+}
+
+#[test]
+fn zero_shot_leaves_its_own_cost_out_of_the_tools_budget() {
+    let f = fixture();
+    let zero_shot = |charge| {
+        let mut st = Settings::from_stack(&f.stack.stack.value.scheduler);
+        st.policy_charge = charge;
+        st.fps_requirement = 4.0; // 250 ms a frame
+        Scheduler::new(f.graph.clone(), st, Box::new(ZeroShot::default()))
+    };
+    let (mut free, mut charged) = (zero_shot(PolicyCharge::Fixed(0.0)), zero_shot(PolicyCharge::Fixed(300.0)));
+    let (_, sa) = run(&mut free, 60, Duration::ZERO);
+    let (_, sb) = run(&mut charged, 60, Duration::ZERO);
+    assert!(sb.policy_calls >= 2);
+    let tools_ms = |s: &Scheduler| predicted_frame_ms(&s.g, &s.state.bank.long.active.actions);
+    let per_frame = charged.state.bank.long.policy_ms_per_frame;
+    assert!(per_frame > 10.0, "{per_frame}");
+    assert!(
+        tools_ms(&charged) < tools_ms(&free),
+        "a plan with {:.1} ms of tools a frame when its decisions take {per_frame:.1} ms a frame (free: {:.1})",
+        tools_ms(&charged),
+        tools_ms(&free)
+    );
+    // Closer to the requirement than the same plans would be with the decisions on top.
+    assert!(sb.avg_fps() > 1000.0 / (1000.0 / sa.avg_fps() + per_frame), "{} vs {}", sb.avg_fps(), sa.avg_fps());
 }
 
 #[test]
