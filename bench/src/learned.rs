@@ -245,31 +245,61 @@ pub fn section(
         "Settings of D (RON, `drivingagent train-policy --settings`):\n\n```ron\n{}\n```\n\n",
         ron::ser::to_string_pretty(&variants[2].2, Default::default()).map_err(|e| anyhow!("{e}"))?
     );
-    md += &paper_charge(stack, data, scenes, require)?;
+    md += &paper_charge(stack, data, scenes, require, &train_scenes, &variants[2].2)?;
     let d = runs.into_iter().filter(|x| x.0 == "D").map(|x| ("learned D".to_string(), x.1, x.2)).collect();
     Ok((md, d))
 }
 
 /// A and D again with each decision charged the paper's scheduler LLM latency
 /// (`--policy-latency-ms 651.45`): what a policy as slow as the paper's costs in theoretical
-/// FPS, and whether D's FPS-calculator feedback makes up for it.
-fn paper_charge(stack: &Path, data: &Path, scenes: std::ops::Range<usize>, require: &[f64]) -> Result<String> {
+/// FPS, whether zero-shot's budget and D's FPS-calculator feedback make up for it, and D
+/// trained under that charge (`D'`).
+fn paper_charge(
+    stack: &Path,
+    data: &Path,
+    scenes: std::ops::Range<usize>,
+    require: &[f64],
+    train_scenes: &std::ops::Range<usize>,
+    d_settings: &GrpoSettings,
+) -> Result<String> {
     let model = data.join("policy").join("D").join("policy.onnx");
+    if !model.is_file() {
+        return Err(anyhow!("no trained D at `{}`", model.display()));
+    }
+    let charged = GrpoSettings { policy_latency_ms: PAPER_POLICY_MS, ..d_settings.clone() };
+    let dir = data.join("policy").join("D-charged");
+    let _ = std::fs::remove_dir_all(&dir);
+    eprintln!("scheduler: training learned policy D' (decisions charged {PAPER_POLICY_MS} ms)");
+    let t0 = Instant::now();
+    let latency = stack.with_file_name("latency_a100.ron");
+    let trained = drivingagent_runner::train::train_policy(
+        stack,
+        Some(&latency).filter(|p| p.is_file()).map(|p| p.as_path()),
+        train_scenes.clone(),
+        &charged,
+        &dir,
+        false,
+    )
+    .map_err(|e| anyhow!("training D': {e}"))?;
     let mut md = format!(
-        "#### Charged as the paper's scheduler LLM\n\nA and D again, each plan-policy decision charged {PAPER_POLICY_MS} ms (`--policy-latency-ms {PAPER_POLICY_MS}`) instead of its measured wall time; same scenes, same latency table. The paper's appendix table shows this cost: its zero-shot scheduler at require 2 FPS reaches 0.502 FPS.\n\n| variant | require FPS | decisions | avg FPS | FPS error | σ/μ per 16-frame window | L2 avg | Col avg (%) |\n|---|---|---|---|---|---|---|---|\n"
+        "#### Charged as the paper's scheduler LLM\n\nA and D again, each plan-policy decision charged {PAPER_POLICY_MS} ms (`--policy-latency-ms {PAPER_POLICY_MS}`) instead of its measured wall time; same scenes, same latency table. The FPS calculator counts what the decisions cost per frame so far (in its prediction and in the achieved rate) and zero-shot takes it off each frame's tools budget; D sees it only through the calculator's figures in its context, having been trained with decisions charged 0 ms. **D'** is D's settings trained with every decision of its rollouts charged {PAPER_POLICY_MS} ms (`policy_latency_ms: {PAPER_POLICY_MS}`; {} groups in {:.0} s, mean group reward per epoch {}). The paper's appendix table shows this cost: its zero-shot scheduler at require 2 / 5 / 8 FPS reaches 0.502 / 3.217 / 5.718 FPS, its GRPO policy 1.747 / 5.162 / 7.497.\n\n| variant | require FPS | decisions | avg FPS | FPS error | σ/μ per 16-frame window | L2 avg | Col avg (%) |\n|---|---|---|---|---|---|---|---|\n",
+        trained.groups,
+        t0.elapsed().as_secs_f64(),
+        trained.epoch_reward.iter().map(|v| format!("{v:+.4}")).collect::<Vec<_>>().join(", ")
     );
     let mut csv = String::from("variant,require_fps,decisions,avg_fps,fps_error,cv_window,l2_avg,col_avg\n");
-    for (id, kind) in [("A", PolicyKind::ZeroShot), ("D", PolicyKind::Learned)] {
-        if kind == PolicyKind::Learned && !model.is_file() {
-            return Err(anyhow!("no trained D at `{}`", model.display()));
-        }
+    for (id, kind, model) in [
+        ("A", PolicyKind::ZeroShot, None),
+        ("D", PolicyKind::Learned, Some(model)),
+        ("D'", PolicyKind::Learned, Some(trained.model.clone())),
+    ] {
         for &f in require {
             let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });
             o.policy = Some(kind);
-            o.policy_model = (kind == PolicyKind::Learned).then(|| model.clone());
+            o.policy_model = model.clone();
             o.fps = Some(f);
             o.policy_latency_ms = Some(PAPER_POLICY_MS);
-            o.out = Some(data.join("scheduler").join(format!("paper-charge-{id}-{f}")));
+            o.out = Some(data.join("scheduler").join(format!("paper-charge-{}-{f}", id.replace('\'', "-charged"))));
             eprintln!("scheduler: {id} at {f} FPS, decisions charged {PAPER_POLICY_MS} ms");
             let r = run(&o).map_err(|e| anyhow!("{id} at {f} FPS charged {PAPER_POLICY_MS} ms: {e}"))?;
             let s = &r.summary;
@@ -293,6 +323,6 @@ fn paper_charge(stack: &Path, data: &Path, scenes: std::ops::Range<usize>, requi
         }
     }
     std::fs::write(data.join("scheduler_paper_charge.csv"), csv)?;
-    md += "\nD was trained with decisions charged 0 ms in its rollouts (`policy_latency_ms` of its settings), so this is its response to a cost it never saw in training: through the FPS calculator's measured rate in its context only.\n\n";
+    md += "\n";
     Ok(md)
 }

@@ -694,7 +694,9 @@ fn reward(
     let Some(mut f) = drv.fork() else { return f64::NEG_INFINITY };
     oracle::install(&mut f, actions, stream.frames[start].event_time_ns);
     let mut rec = f.record();
-    let (mut ms, mut q, mut n) = (0.0, 0.0, 0usize);
+    // The decision that made this plan is charged like every later one of the rollout (those
+    // are in `theoretical_ms`, at the same fixed charge).
+    let (mut ms, mut q, mut n) = (set.policy_latency_ms, 0.0, 0usize);
     for (k, frame) in stream.frames[start..start + set.horizon].iter().enumerate() {
         f.step(exec, frame, &mut rec);
         ms += rec.theoretical_ms;
