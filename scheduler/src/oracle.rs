@@ -48,7 +48,8 @@ pub fn cost(m: &FrameMetric) -> f64 {
     m.l2.iter().sum::<f64>() / 3.0 + 5.0 * m.collision.iter().sum::<f64>() / 3.0
 }
 
-/// Install a plan at once (the oracle only: it takes effect on the current frame).
+/// Install a plan at once (it takes effect on the current frame), counted as the decision made
+/// now (see [`Scheduler::decided_at`]).
 pub fn install(sched: &mut Scheduler, actions: &[Action], now_ns: u64) {
     let mut plan = ResolvedPlan::defaults(&sched.g);
     plan.actions = actions.to_vec();
@@ -58,6 +59,7 @@ pub fn install(sched: &mut Scheduler, actions: &[Action], now_ns: u64) {
     sched.set_policy(Box::new(Fixed { actions: actions.to_vec(), label: "oracle" }));
     sched.state.bank.long.active = plan;
     sched.state.bank.long.pending = None;
+    sched.decided_at(now_ns);
 }
 
 /// Choose the best candidate for `window` from the scheduler's current state. `score(i, control)`

@@ -365,6 +365,17 @@ impl Scheduler {
         self.state.last_policy_ns = None;
     }
 
+    /// Count a plan installed from outside the policy (the oracle's, a GRPO rollout's) as a
+    /// decision made at `now_ns`: the call budget and the staleness rules run from it, as they
+    /// do after a policy's answer (else the policy would be asked again at once, and a rollout
+    /// charged a second decision on its first frame).
+    pub fn decided_at(&mut self, now_ns: u64) {
+        self.state.last_policy_ns = Some(now_ns);
+        self.state.plan_speed = self.state.bank.short.ego_speed;
+        self.state.plan_cost_ratio = self.state.bank.short.cost_ratio;
+        self.state.bank.short.plan_age_frames = 0;
+    }
+
     /// Run one frame; fills `rec` (made by [`Scheduler::record`]). The phases, in the paper's
     /// words (§3.2.1), each its own method below.
     pub fn step(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, rec: &mut FrameRecord) {

@@ -188,3 +188,23 @@ fn an_asynchronous_policy_is_charged_its_round_trip_when_the_answer_arrives() {
     let charged: Vec<f64> = recs.iter().map(|r| r.policy_ms).filter(|&ms| ms > 0.0).collect();
     assert!(!charged.is_empty() && charged.iter().all(|&ms| ms == 651.45), "{charged:?}");
 }
+
+#[test]
+fn an_installed_plan_is_the_decision_the_policy_is_not_asked_again_at_once() {
+    let f = fixture();
+    let mut st = Settings::from_stack(&f.stack.stack.value.scheduler);
+    st.policy_charge = PolicyCharge::Fixed(651.45);
+    st.min_plan_interval_ns = 10_000_000_000; // 10 s of event time
+    let mut s = Scheduler::new(f.graph.clone(), st, Box::new(AllOn));
+    let stream = frames(6, 6);
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut rec = s.record();
+    s.step(&mut exec, &stream[0], &mut rec);
+    let actions = s.state.bank.long.active.actions.clone();
+    drivingagent_scheduler::oracle::install(&mut s, &actions, stream[1].event_time_ns);
+    for fr in &stream[1..] {
+        s.step(&mut exec, fr, &mut rec);
+        assert_eq!(rec.policy_calls, 0, "frame {}: asked again right after an install", fr.frame_id);
+        assert_eq!(rec.policy_ms, 0.0);
+    }
+}
