@@ -177,31 +177,21 @@ pub fn bench(opts: &Opts) -> Result<()> {
     }
     md += "\n|---|---|";
     md += &"---|".repeat(reports.len());
-    md += "\n| plan policy: decisions | |";
-    for (_, _, r) in &reports {
-        md += &format!(" {} |", r.summary.policy_calls);
-    }
-    md += "\n| plan policy: ms per decision | |";
-    for (_, _, r) in &reports {
-        md += &format!(" {:.4} |", r.summary.policy_ms_per_call());
-    }
     md += "\n";
+    // One row: its label, its latency column, one cell per run.
+    let row = |label: &str, latency: &str, cell: &dyn Fn(&RunReport) -> String| {
+        let cells: String = reports.iter().map(|(_, _, r)| format!(" {} |", cell(r))).collect();
+        let latency = if latency.is_empty() { " ".to_string() } else { format!(" {latency} ") };
+        format!("| {label} |{latency}|{cells}\n")
+    };
+    md += &row("plan policy: decisions", "", &|r| r.summary.policy_calls.to_string());
+    md += &row("plan policy: ms per decision", "", &|r| format!("{:.4}", r.summary.policy_ms_per_call()));
     for (t, tool) in g.tools.iter().enumerate() {
-        md += &format!("| {} | {:.2} |", tool.name, tool.latency_ms);
-        for (_, _, r) in &reports {
-            md += &format!(" {} |", r.summary.invocations[t]);
-        }
-        md += "\n";
+        md += &row(&tool.name, &format!("{:.2}", tool.latency_ms), &|r| r.summary.invocations[t].to_string());
     }
-    md += "| total frames | |";
-    for (_, _, r) in &reports {
-        md += &format!(" {} |", r.summary.frames);
-    }
-    md += "\n| avg FPS | |";
-    for (_, _, r) in &reports {
-        md += &format!(" {:.3} |", r.summary.avg_fps());
-    }
-    md += "\n\n";
+    md += &row("total frames", "", &|r| r.summary.frames.to_string());
+    md += &row("avg FPS", "", &|r| format!("{:.3}", r.summary.avg_fps()));
+    md += "\n";
 
     // Scheduler overhead (routing, memory bank, FPS calculator; tool calls and the plan
     // policy's decisions excluded, as `FrameRecord::overhead_ns` counts it).

@@ -130,7 +130,7 @@ impl FrameLog {
         put(w, b, format_args!("{:.3}", r.theoretical_ms))?;
         put(w, b, format_args!("{:.4}", r.predicted_fps))?;
         put(w, b, format_args!("{:.4}", r.window_fps))?;
-        put(w, b, format_args!("{}", r.policy_called as u8))?;
+        put(w, b, format_args!("{}", r.policy_called() as u8))?;
         put(w, b, format_args!("{:.3}", r.policy_ms))?;
         put(w, b, format_args!("{}", r.plan_activated as u8))?;
         put(w, b, format_args!("{}", r.landed))?;

@@ -156,7 +156,6 @@ pub struct FrameRecord {
     /// Windowed FPS over the last frames: theoretical and measured.
     pub window_fps: f64,
     pub measured_window_fps: f64,
-    pub policy_called: bool,
     /// Plan-policy calls made this frame (the first frame can have two: the initial plan and a
     /// renewal).
     pub policy_calls: u32,
@@ -295,6 +294,13 @@ pub struct Scheduler {
     pub policy: Box<dyn PlanPolicy>,
 }
 
+impl FrameRecord {
+    /// Whether the plan policy was asked this frame.
+    pub fn policy_called(&self) -> bool {
+        self.policy_calls > 0
+    }
+}
+
 impl Scheduler {
     pub fn new(g: Arc<Graph>, settings: Settings, policy: Box<dyn PlanPolicy>) -> Scheduler {
         let mut bank = MemoryBank::new(&g, ResolvedPlan::defaults(&g));
@@ -412,7 +418,6 @@ impl Scheduler {
         rec.event_time_ns = frame.event_time_ns;
         rec.theoretical_ms = 0.0;
         rec.measured_ms = 0.0;
-        rec.policy_called = false;
         rec.policy_calls = 0;
         rec.policy_ms = 0.0;
         rec.policy_wall_us = 0.0;
@@ -830,7 +835,6 @@ impl Scheduler {
     fn call_policy(&mut self, now_ns: u64, frame: u64, rec: &mut FrameRecord) {
         self.state.policy_calls += 1;
         self.state.last_policy_ns = Some(now_ns);
-        rec.policy_called = true;
         rec.policy_calls += 1;
         let reply = {
             let cx = PolicyContext {

@@ -121,7 +121,7 @@ fn a_frame_allocates_nothing_after_warm_up() {
         s.step(&mut exec, fr, &mut rec);
         let n = ALLOCS.load(Ordering::Relaxed) - before;
         // A plan-policy call (occasional, not per frame) builds a plan; a scene start is warm-up.
-        if rec.policy_called || rec.plan_activated || fr.first_of_scene {
+        if rec.policy_called() || rec.plan_activated || fr.first_of_scene {
             continue;
         }
         assert_eq!(n, 0, "frame {} allocated {n} times (outcomes {:?})", fr.frame_id, rec.outcome);
@@ -160,7 +160,7 @@ fn a_frame_through_onnx_runtime_in_process_allocates_nothing_after_warm_up() {
         s.step(&mut exec, fr, &mut rec);
         TRACE.store(false, Ordering::Relaxed);
         let n = ALLOCS.load(Ordering::Relaxed) - before;
-        if rec.policy_called || rec.plan_activated || fr.first_of_scene {
+        if rec.policy_called() || rec.plan_activated || fr.first_of_scene {
             continue;
         }
         assert!(rec.outcome.iter().any(|o| o.0 == Some(drivingagent_scheduler::Outcome::Ran)), "tools ran");

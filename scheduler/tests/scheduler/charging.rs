@@ -158,12 +158,12 @@ fn a_measured_charge_is_the_decisions_wall_time() {
     let mut s = Scheduler::new(f.graph.clone(), settings(&f, PolicyCharge::Measured), Box::new(slow));
     let (recs, sum) = run(&mut s, 12, Duration::ZERO);
     assert!(sum.policy_calls >= 3);
-    for r in recs.iter().filter(|r| r.policy_called) {
+    for r in recs.iter().filter(|r| r.policy_called()) {
         assert!(r.policy_ms >= 3.0, "frame {}: charged {} ms for a 3 ms decision", r.frame_id, r.policy_ms);
         assert!((r.policy_wall_us / 1e3 - r.policy_ms).abs() < 1e-9, "measured: charge = wall time");
         assert!(r.measured_ms >= r.policy_ms, "the wall time is in the measured compute too");
     }
-    assert!(recs.iter().filter(|r| !r.policy_called).all(|r| r.policy_ms == 0.0));
+    assert!(recs.iter().filter(|r| !r.policy_called()).all(|r| r.policy_ms == 0.0));
     assert!(sum.policy_ms_per_call() >= 3.0);
 }
 
@@ -178,7 +178,7 @@ fn an_asynchronous_policy_is_charged_its_round_trip_when_the_answer_arrives() {
     for r in &answered {
         assert!(r.policy_ms >= 15.0, "frame {}: a 15 ms round trip charged {} ms", r.frame_id, r.policy_ms);
         // Charged where the answer came, not where it was asked (frames apart here).
-        assert!(!r.policy_called, "frame {}: a request's frame was charged", r.frame_id);
+        assert!(!r.policy_called(), "frame {}: a request's frame was charged", r.frame_id);
     }
     assert!((answered.iter().map(|r| r.policy_ms).sum::<f64>() - sum.policy_ms).abs() < 1e-9);
     // A fixed charge replaces the round trip.

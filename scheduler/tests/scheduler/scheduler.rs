@@ -62,7 +62,7 @@ fn every_frame_gets_a_control_output_and_a_plan_never_changes_the_frame_it_was_a
             assert!(active.effective_from_ns > active.made_at_ns);
             assert!(active.made_at_ns < fr.event_time_ns, "a plan took effect on the frame it was asked on");
         }
-        if rec.policy_called {
+        if rec.policy_called() {
             asked_at = Some(fr.event_time_ns);
         }
     }
