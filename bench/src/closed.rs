@@ -110,7 +110,7 @@ pub fn section(
         .map(|(fi, &c)| {
             let mut actions = vec![Action::Skip; g.tools.len()];
             for &t in &g.families[fi] {
-                actions[t] = Action::Refresh { period_frames: 1 };
+                actions[t] = Action::refresh(1);
             }
             (format!("{} alone", g.fields[c].name), actions)
         })

@@ -186,6 +186,8 @@ pub fn section(
         d_cv.iter().map(|(f, c)| format!("{f} FPS: {c:.3}")).collect::<Vec<_>>().join(", ")
     );
 
+    md += &phases(stack, data, scenes.clone(), require, reports, &runs)?;
+
     // Decision latency of the served policy (one ONNX Runtime call + decoding).
     if let Some((_, _, _, dir)) = runs.iter().find(|x| x.0 == "D") {
         let model = dir.parent().and_then(|p| p.parent()).map(|d| d.join("policy").join("D").join("policy.onnx"));
@@ -324,5 +326,49 @@ fn paper_charge(
     }
     std::fs::write(data.join("scheduler_paper_charge.csv"), csv)?;
     md += "\n";
+    Ok(md)
+}
+
+/// A and D again with the scheduler's phases (`--stagger`, `fps::stagger`) beside the runs
+/// above (without: a periodic refresh is due `period_frames` after its last run): what the
+/// phases do to σ/μ of FPS per frame.
+fn phases(
+    stack: &Path,
+    data: &Path,
+    scenes: std::ops::Range<usize>,
+    require: &[f64],
+    reports: &[Run],
+    learned: &[(String, f64, RunReport, std::path::PathBuf)],
+) -> Result<String> {
+    let mut md = String::from(
+        "\n#### Phases\n\nIn every run above a periodic refresh is due `period_frames` after its last run, so when a plan's periodic tools refresh is set by when each last ran. A and D again with `--stagger`: the scheduler gives each periodic refresh a phase (`fps::stagger`), the assignment that makes the latency table's theoretical FPS per frame most even over one cycle (every assignment tried up to 4096, else greedy then one tool at a time); same scenes, same models (D trained without). *without → with*:\n\n| variant | require FPS | avg FPS | σ/μ per frame | σ/μ per 16-frame window | L2 avg |\n|---|---|---|---|---|---|\n",
+    );
+    for &f in require {
+        let a = reports.iter().find(|(p, r, _)| p == "zero-shot" && *r == f).map(|x| ("A", &x.2, None));
+        let d_model = data.join("policy").join("D").join("policy.onnx");
+        let d = learned.iter().find(|x| x.0 == "D" && x.1 == f).map(|x| ("D", &x.2, Some(d_model.clone())));
+        for (id, without, model) in a.into_iter().chain(d) {
+            let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });
+            o.policy = Some(if id == "A" { PolicyKind::ZeroShot } else { PolicyKind::Learned });
+            o.policy_model = model;
+            o.fps = Some(f);
+            o.stagger_phases = true;
+            o.out = Some(data.join("scheduler").join(format!("stagger-{id}-{f}")));
+            let phased = run(&o).map_err(|e| anyhow!("{id} with phases at {f} FPS: {e}"))?;
+            let (a, b) = (&without.summary, &phased.summary);
+            let l2 = |s: &drivingagent_scheduler::log::Summary| s.open_loop().0.iter().sum::<f64>() / 3.0;
+            md += &format!(
+                "| {id} | {f} | {:.3} → {:.3} | {:.3} → {:.3} | {:.3} → {:.3} | {:.3} → {:.3} |\n",
+                a.avg_fps(),
+                b.avg_fps(),
+                a.cv_per_frame(),
+                b.cv_per_frame(),
+                a.cv_windowed(),
+                b.cv_windowed(),
+                l2(a),
+                l2(b)
+            );
+        }
+    }
     Ok(md)
 }

@@ -146,9 +146,8 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
     let mut inproc = InProcess::new(&stack, &g).map_err(|e| anyhow!("{e}"))?;
     drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
     let family = g.families[0].clone();
-    let actions: Vec<Action> = (0..g.tools.len())
-        .map(|t| if family.contains(&t) { Action::Refresh { period_frames: 1 } } else { Action::Skip })
-        .collect();
+    let actions: Vec<Action> =
+        (0..g.tools.len()).map(|t| if family.contains(&t) { Action::refresh(1) } else { Action::Skip }).collect();
     let settings = Settings::from_stack(&stack.stack.value.scheduler);
     let mut sk = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "a" }));
     let mut si = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "a" }));

@@ -251,7 +251,7 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         (0..g.tools.len())
             .map(|t| {
                 if family.contains(&t) || (with_bg && proposer.contains(&t)) {
-                    Action::Refresh { period_frames: 1 }
+                    Action::refresh(1)
                 } else {
                     Action::Skip
                 }

@@ -50,7 +50,7 @@ pub fn predicted_frame_ms_with_evidence(g: &Graph, actions: &[Action], evidence:
         .zip(actions)
         .enumerate()
         .map(|(i, (t, a))| match a {
-            Action::Refresh { period_frames } => {
+            Action::Refresh { period_frames, .. } => {
                 t.latency_ms / (*period_frames).max(1) as f64 * evidence.map_or(1.0, |l| open_rate(g, l, i))
             }
             _ => 0.0,
@@ -146,4 +146,193 @@ impl FpsWindows {
         self.theoretical.add_to_last(theoretical_ms);
         self.measured.add_to_last(measured_ms);
     }
+}
+
+/// The longest cycle [`stagger`] lays refreshes out on (the least common multiple of the
+/// periods, or this if that is longer: the phases are then chosen on this many frames).
+pub const MAX_STAGGER_CYCLE: u64 = 1024;
+
+/// Phase assignments tried one by one at most (the product of the periods to choose); beyond
+/// it [`stagger`] places the tools greedily.
+pub const MAX_STAGGER_SEARCH: u64 = 4096;
+
+/// Beyond [`MAX_STAGGER_SEARCH`]: after the greedy placement, passes over the tools that each
+/// re-choose one tool's phase with the others held (stopping early when none moves).
+pub const STAGGER_PASSES: usize = 4;
+
+/// Give every periodic refresh without a phase one, choosing the phases that make σ/μ of the
+/// theoretical FPS per frame (the latency table's charge of each frame of one cycle, every-frame
+/// refreshes included, each gated tool's scaled by its [`open_rate`] so far, as in the
+/// prediction) lowest: slow refreshes of different tools are kept off the same frame
+/// where that evens the frames' rates, and kept together where spreading them would only add
+/// slow frames (FPS is 1000 / ms: one very slow frame among fast ones varies less than several
+/// medium ones). Every assignment is tried when there are at most [`MAX_STAGGER_SEARCH`];
+/// otherwise the tools are placed greedily, most expensive first, then improved one tool at a
+/// time ([`STAGGER_PASSES`]). Among equally even assignments the lowest phases win. The
+/// phases depend on the plan and the gate evidence only, not on when the plan came: a plan
+/// renewed unchanged keeps its phases, and a scene plays the same whichever plan came before
+/// it. Refreshes that already have a phase are kept. Deterministic; changes no period, so the
+/// predicted FPS is unchanged.
+pub fn stagger(g: &Graph, actions: &mut [Action], long: &LongTerm) {
+    let cost = |t: usize| g.tools[t].latency_ms * open_rate(g, long, t);
+    let periodic = |a: &Action| a.period().is_some_and(|p| p > 1);
+    let cycle = actions.iter().filter(|a| periodic(a)).filter_map(Action::period).fold(1u64, |l, p| {
+        let p = u64::from(p);
+        (l / gcd(l, p)).saturating_mul(p).min(MAX_STAGGER_CYCLE)
+    });
+    let mut open: Vec<usize> = (0..actions.len())
+        .filter(|&t| periodic(&actions[t]) && matches!(actions[t], Action::Refresh { phase_frames: None, .. }))
+        .collect();
+    if open.is_empty() {
+        return;
+    }
+    open.sort_by(|&a, &b| cost(b).total_cmp(&cost(a)).then(a.cmp(&b)));
+    // Every frame's charge from what is not chosen here.
+    let mut fixed = vec![0.0f64; cycle as usize];
+    for (t, a) in actions.iter().enumerate() {
+        match a {
+            Action::Refresh { period_frames, phase_frames: Some(phase) } if *period_frames > 1 => {
+                add(&mut fixed, u64::from(*period_frames), u64::from(*phase), cost(t))
+            }
+            Action::Refresh { period_frames: 0 | 1, .. } => fixed.iter_mut().for_each(|f| *f += cost(t)),
+            _ => {}
+        }
+    }
+    let period = |t: usize| u64::from(actions[t].period().unwrap_or(1));
+    let combos = open.iter().try_fold(1u64, |n, &t| n.checked_mul(period(t)).filter(|&n| n <= MAX_STAGGER_SEARCH));
+    let mut load = fixed.clone();
+    let chosen: Vec<u64> = if combos.is_some() {
+        // Every assignment, in lexicographic order of the phases; the first best is kept.
+        let mut phases = vec![0u64; open.len()];
+        let mut best: Option<(f64, Vec<u64>)> = None;
+        loop {
+            load.copy_from_slice(&fixed);
+            for (k, &t) in open.iter().enumerate() {
+                add(&mut load, period(t), phases[k], cost(t));
+            }
+            let score = fps_cv(&load);
+            if best.as_ref().is_none_or(|b| better(score, b.0)) {
+                best = Some((score, phases.clone()));
+            }
+            // Next assignment (the last tool's phase counts fastest).
+            let mut k = open.len();
+            loop {
+                if k == 0 {
+                    return finish(actions, &open, &best.expect("one assignment at least").1);
+                }
+                k -= 1;
+                phases[k] += 1;
+                if phases[k] < period(open[k]) {
+                    break;
+                }
+                phases[k] = 0;
+            }
+        }
+    } else {
+        let mut phases = Vec::with_capacity(open.len());
+        for &t in &open {
+            let p = period(t);
+            let mut best: Option<(f64, u64)> = None;
+            for phase in 0..p.min(cycle) {
+                let mut trial = load.clone();
+                add(&mut trial, p, phase, cost(t));
+                let score = fps_cv(&trial);
+                if best.as_ref().is_none_or(|b| better(score, b.0)) {
+                    best = Some((score, phase));
+                }
+            }
+            let phase = best.map_or(0, |b| b.1);
+            add(&mut load, p, phase, cost(t));
+            phases.push(phase);
+        }
+        // Then each tool again, the others held, while that evens the frames further.
+        for _ in 0..STAGGER_PASSES {
+            let mut improved = false;
+            for (k, &t) in open.iter().enumerate() {
+                let p = period(t);
+                add(&mut load, p, phases[k], -cost(t));
+                let at = |phase: u64, load: &[f64]| {
+                    let mut trial = load.to_vec();
+                    add(&mut trial, p, phase, cost(t));
+                    fps_cv(&trial)
+                };
+                let mut best = (at(phases[k], &load), phases[k]);
+                for phase in 0..p.min(cycle) {
+                    let score = at(phase, &load);
+                    if better(score, best.0) {
+                        best = (score, phase);
+                    }
+                }
+                improved |= best.1 != phases[k];
+                phases[k] = best.1;
+                add(&mut load, p, phases[k], cost(t));
+            }
+            if !improved {
+                break;
+            }
+        }
+        phases
+    };
+    finish(actions, &open, &chosen);
+}
+
+fn add(load: &mut [f64], period: u64, phase: u64, ms: f64) {
+    for f in (phase % period..load.len() as u64).step_by(period as usize) {
+        load[f as usize] += ms;
+    }
+}
+
+/// σ/μ of 1000 / ms over the frames that cost anything (more than rounding left of a cost
+/// taken off again).
+fn fps_cv(frame_ms: &[f64]) -> f64 {
+    let (mut n, mut sum, mut sq) = (0.0, 0.0, 0.0);
+    for &ms in frame_ms.iter().filter(|&&ms| ms > 1e-9) {
+        let fps = 1000.0 / ms;
+        n += 1.0;
+        sum += fps;
+        sq += fps * fps;
+    }
+    if n == 0.0 {
+        return 0.0;
+    }
+    let mean = sum / n;
+    (sq / n - mean * mean).max(0.0).sqrt() / mean
+}
+
+/// Lower σ/μ, beyond rounding.
+fn better(a: f64, b: f64) -> bool {
+    a < b - 1e-9 * b.abs().max(1e-9)
+}
+
+fn finish(actions: &mut [Action], open: &[usize], phases: &[u64]) {
+    for (&t, &phase) in open.iter().zip(phases) {
+        if let Action::Refresh { phase_frames, .. } = &mut actions[t] {
+            *phase_frames = Some(phase as u32);
+        }
+    }
+}
+
+/// The latency table's charge on each frame of one cycle of a phased plan (periodic refreshes
+/// without a phase are left out, every-frame refreshes counted on every frame), ungated.
+pub fn phased_frame_ms(g: &Graph, actions: &[Action], cycle: usize) -> Vec<f64> {
+    (0..cycle as u64)
+        .map(|f| {
+            actions
+                .iter()
+                .zip(&g.tools)
+                .filter(|(a, _)| match a {
+                    Action::Refresh { period_frames, phase_frames } => match phase_frames {
+                        Some(phase) => f % u64::from((*period_frames).max(1)) == u64::from(*phase),
+                        None => *period_frames <= 1,
+                    },
+                    _ => false,
+                })
+                .map(|(_, t)| t.latency_ms)
+                .sum()
+        })
+        .collect()
+}
+
+fn gcd(a: u64, b: u64) -> u64 {
+    if b == 0 { a } else { gcd(b, a % b) }
 }

@@ -22,13 +22,8 @@ use crate::graph::Graph;
 use crate::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply};
 
 /// The actions a tool can take in a learned plan.
-pub const CHOICES: [Action; 5] = [
-    Action::Skip,
-    Action::Refresh { period_frames: 1 },
-    Action::Refresh { period_frames: 2 },
-    Action::Refresh { period_frames: 4 },
-    Action::Refresh { period_frames: 8 },
-];
+pub const CHOICES: [Action; 5] =
+    [Action::Skip, Action::refresh(1), Action::refresh(2), Action::refresh(4), Action::refresh(8)];
 pub const K: usize = CHOICES.len();
 /// Length of the context vector ([`features`]).
 pub const FEATURES: usize = 12;
@@ -164,7 +159,7 @@ impl PolicySpace {
         let choice_of = |a: &Action| match a {
             Action::Skip => 0,
             Action::Reuse => K - 1,
-            Action::Refresh { period_frames } => {
+            Action::Refresh { period_frames, .. } => {
                 let p = *period_frames as f64;
                 (1..K)
                     .min_by(|&x, &y| {

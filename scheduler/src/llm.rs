@@ -214,7 +214,19 @@ pub fn parse_answer(content: &str, tools: &[String], now_ns: u64, fps: f64) -> R
                 if p == 0 {
                     repaired = true;
                 }
-                Action::Refresh { period_frames: p.clamp(1, u32::MAX as u64) as u32 }
+                let period = p.clamp(1, u32::MAX as u64) as u32;
+                // A phase is optional (not in the answer schema): kept when it fits the period.
+                let phase = item.get("phase_frames").and_then(Value::as_u64);
+                match phase {
+                    Some(ph) if ph < u64::from(period) => {
+                        Action::Refresh { period_frames: period, phase_frames: Some(ph as u32) }
+                    }
+                    Some(_) => {
+                        repaired = true;
+                        Action::refresh(period)
+                    }
+                    None => Action::refresh(period),
+                }
             }
             Some("reuse") => Action::Reuse,
             Some("skip") => Action::Skip,

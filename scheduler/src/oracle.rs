@@ -29,12 +29,11 @@ pub fn candidates(sched: &Scheduler) -> Vec<Vec<Action>> {
         for k in 0..combos {
             let mut actions = vec![Action::Skip; g.tools.len()];
             for &t in &essential {
-                actions[t] = Action::Refresh { period_frames: 1 };
+                actions[t] = Action::refresh(1);
             }
             let mut code = k;
             for &t in &optional {
-                actions[t] =
-                    PERIODS[code % PERIODS.len()].map_or(Action::Skip, |p| Action::Refresh { period_frames: p });
+                actions[t] = PERIODS[code % PERIODS.len()].map_or(Action::Skip, Action::refresh);
                 code /= PERIODS.len();
             }
             out.push(actions);
@@ -53,6 +52,9 @@ pub fn cost(m: &FrameMetric) -> f64 {
 pub fn install(sched: &mut Scheduler, actions: &[Action], now_ns: u64) {
     let mut plan = ResolvedPlan::defaults(&sched.g);
     plan.actions = actions.to_vec();
+    if sched.settings.stagger_phases {
+        crate::fps::stagger(&sched.g, &mut plan.actions, &sched.state.bank.long);
+    }
     plan.made_at_ns = now_ns;
     plan.effective_from_ns = now_ns;
     plan.source = "oracle";

@@ -144,9 +144,8 @@ impl PlanPolicy for AllOn {
         let g = cx.g;
         let keep: Vec<usize> =
             g.families.first().cloned().unwrap_or_default().into_iter().chain(g.externals()).collect();
-        let actions: Vec<Action> = (0..g.tools.len())
-            .map(|t| if keep.contains(&t) { Action::Refresh { period_frames: 1 } } else { Action::Skip })
-            .collect();
+        let actions: Vec<Action> =
+            (0..g.tools.len()).map(|t| if keep.contains(&t) { Action::refresh(1) } else { Action::Skip }).collect();
         Reply::Plan(plan_of(g, cx, &actions, "every tool of the preferred planner, every frame".into()))
     }
     fn stats(&self) -> PolicyStats {
@@ -174,7 +173,7 @@ pub fn fixed_rate_actions(g: &Graph, family: usize, budget_ms: f64, max_period: 
     let share = if slow.is_empty() { 0.0 } else { left / slow.len() as f64 };
     let mut actions = vec![Action::Skip; g.tools.len()];
     for &t in &essential {
-        actions[t] = Action::Refresh { period_frames: 1 };
+        actions[t] = Action::refresh(1);
     }
     for &t in &g.order {
         if !slow.contains(&t) || share <= 0.0 {
@@ -187,7 +186,7 @@ pub fn fixed_rate_actions(g: &Graph, family: usize, budget_ms: f64, max_period: 
             .all(|i| g.fields[i.field].producer.is_none_or(|p| actions[p] != Action::Skip));
         let p = (g.tools[t].latency_ms / share).ceil().max(1.0) as u32;
         if fed && p <= max_period {
-            actions[t] = Action::Refresh { period_frames: p };
+            actions[t] = Action::refresh(p);
         }
     }
     actions
@@ -263,7 +262,7 @@ impl ZeroShot {
         let busy = s.ego_speed > 12.0 || s.scene_novelty > 0.15;
         let mut actions: Vec<Action> = vec![Action::Skip; g.tools.len()];
         for &t in &essential {
-            actions[t] = Action::Refresh { period_frames: 1 };
+            actions[t] = Action::refresh(1);
         }
         while !optional.is_empty() && left > 0.0 {
             let c = cost(g, &optional);
@@ -277,7 +276,7 @@ impl ZeroShot {
             let p = p.min(window);
             if c / p as f64 <= left * 1.001 {
                 for &t in &optional {
-                    actions[t] = Action::Refresh { period_frames: p };
+                    actions[t] = Action::refresh(p);
                 }
                 break;
             }
@@ -305,7 +304,7 @@ impl ZeroShot {
                 // A gated tool costs only when its signal lets it through.
                 let cost = g.tools[t].latency_ms * crate::fps::open_rate(g, cx.long, t);
                 let p = (cost / spare).ceil().max(1.0) as u32;
-                actions[t] = Action::Refresh { period_frames: p };
+                actions[t] = Action::refresh(p);
             }
         }
         actions

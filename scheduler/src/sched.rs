@@ -212,6 +212,11 @@ pub struct Settings {
     /// What a plan-policy decision costs in theoretical compute latency (the paper's latency
     /// table has a row for its scheduler LLM). Default [`PolicyCharge::Measured`].
     pub policy_charge: PolicyCharge,
+    /// Give each periodic refresh a plan leaves without a phase one ([`crate::fps::stagger`]),
+    /// chosen to make theoretical FPS per frame most even. Default false: such refreshes are
+    /// due `period_frames` after their last run (a plan's periodic tools refresh on frames set
+    /// by when each last ran).
+    pub stagger_phases: bool,
 }
 
 /// What each plan-policy decision is charged in a frame's theoretical compute latency (and so
@@ -252,6 +257,7 @@ impl Settings {
             cost_ratio_gain: 0.1,
             recent_window_frames: 8,
             policy_charge: PolicyCharge::Measured,
+            stagger_phases: false,
         }
     }
 }
@@ -572,8 +578,8 @@ impl Scheduler {
                 return 0;
             }
             Action::Reuse => false,
-            Action::Refresh { period_frames } => {
-                long.tools[t].last_refresh_frame.is_none_or(|l| now.frame.saturating_sub(l) >= *period_frames as u64)
+            Action::Refresh { period_frames, phase_frames } => {
+                crate::plan::refresh_due(*period_frames, *phase_frames, long.tools[t].last_refresh_frame, now.frame)
             }
         };
         // The profile's activation policy: refresh only while the signal says so.
@@ -887,7 +893,10 @@ impl Scheduler {
             ResolvedPlan::resolve(&self.g, &p, self.policy.name())
         });
         match resolved {
-            Ok(p) => {
+            Ok(mut p) => {
+                if self.settings.stagger_phases {
+                    crate::fps::stagger(&self.g, &mut p.actions, &bank.long);
+                }
                 bank.long.plans_made += 1;
                 bank.long.pending = Some(p);
                 self.state.plan_speed = bank.short.ego_speed;

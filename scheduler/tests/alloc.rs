@@ -101,9 +101,9 @@ fn a_frame_allocates_nothing_after_warm_up() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let f = fixture();
     let g = f.graph.clone();
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
-    actions[g.tool("det").unwrap()] = Action::Refresh { period_frames: 2 };
-    actions[g.tool("slow").unwrap()] = Action::Refresh { period_frames: 3 };
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
+    actions[g.tool("det").unwrap()] = Action::refresh(2);
+    actions[g.tool("slow").unwrap()] = Action::refresh(3);
     let mut s = Scheduler::new(
         g.clone(),
         Settings::from_stack(&f.stack.stack.value.scheduler),
@@ -138,8 +138,8 @@ fn a_frame_through_onnx_runtime_in_process_allocates_nothing_after_warm_up() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let f = fixture();
     let g = f.graph.clone();
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
-    actions[g.tool("slow").unwrap()] = Action::Refresh { period_frames: 3 };
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
+    actions[g.tool("slow").unwrap()] = Action::refresh(3);
     let mut s = Scheduler::new(
         g.clone(),
         Settings::from_stack(&f.stack.stack.value.scheduler),

@@ -22,11 +22,31 @@ pub enum Action {
     /// Recompute every `period_frames` frames (1 = every frame), reusing in between.
     Refresh {
         period_frames: u32,
+        /// Which frames of the period: with a phase φ the tool is due on the frames whose index
+        /// is φ modulo `period_frames` (and on the next frames until it has run, if it could
+        /// not run then), so the slow refreshes of different tools can be kept off the same
+        /// frame. Without one (the default) it is due `period_frames` frames after its last
+        /// refresh, and the scheduler may give it a phase (`Settings::stagger_phases`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        phase_frames: Option<u32>,
     },
     Skip,
 }
 
 impl Action {
+    /// A refresh every `period_frames` frames, with no phase of its own.
+    pub const fn refresh(period_frames: u32) -> Action {
+        Action::Refresh { period_frames, phase_frames: None }
+    }
+
+    /// The refresh period, if this is a refresh.
+    pub fn period(&self) -> Option<u32> {
+        match self {
+            Action::Refresh { period_frames, .. } => Some(*period_frames),
+            _ => None,
+        }
+    }
+
     pub fn mode(&self) -> ToolMode {
         match self {
             Action::Reuse => ToolMode::Reuse,
@@ -81,11 +101,16 @@ impl SchedulePlan {
         }
         cx.no_duplicates("tools", "tool", self.tools.iter().map(|t| t.tool.as_str()));
         for (i, t) in self.tools.iter().enumerate() {
-            if let Action::Refresh { period_frames: 0 } = t.action {
-                cx.error(
+            match t.action {
+                Action::Refresh { period_frames: 0, .. } => cx.error(
                     format!("tools[{i}].action.period_frames"),
                     format!("tool `{}`: period_frames must be ≥ 1", t.tool),
-                );
+                ),
+                Action::Refresh { period_frames, phase_frames: Some(phase) } if phase >= period_frames => cx.error(
+                    format!("tools[{i}].action.phase_frames"),
+                    format!("tool `{}`: phase_frames {phase} must be < period_frames {period_frames}", t.tool),
+                ),
+                _ => {}
             }
         }
     }

@@ -65,9 +65,9 @@ fn a_frame_through_the_workers_allocates_nothing_after_warm_up() {
     let up = up_stack(&path);
     let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(100)).unwrap();
     exec.client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
     actions[g.tool("lite").unwrap()] = Action::Skip;
-    actions[g.tool("det").unwrap()] = Action::Refresh { period_frames: 2 };
+    actions[g.tool("det").unwrap()] = Action::refresh(2);
     let mut st = Settings::from_stack(&stack.stack.value.scheduler);
     st.min_plan_interval_ns = u64::MAX / 4; // one plan, asked before the first frame
     let mut s = Scheduler::new(g.clone(), st, Box::new(Fixed { actions, label: "fixed" }));

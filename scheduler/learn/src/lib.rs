@@ -639,7 +639,7 @@ fn answer_tool(tool: &str, a: &Action) -> serde_json::Value {
     let (action, period) = match a {
         Action::Skip => ("skip", 1),
         Action::Reuse => ("reuse", 1),
-        Action::Refresh { period_frames } => ("refresh", *period_frames),
+        Action::Refresh { period_frames, .. } => ("refresh", *period_frames),
     };
     serde_json::json!({"tool": tool, "action": action, "period_frames": period})
 }

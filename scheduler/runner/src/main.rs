@@ -80,6 +80,10 @@ enum Command {
         /// round trip for llm). A fixed charge makes theoretical mode byte-identical.
         #[arg(long, value_name = "MS")]
         policy_latency_ms: Option<f64>,
+        /// Give each periodic refresh the plan leaves without a phase one, chosen to make
+        /// theoretical FPS per frame most even (default: due `period_frames` after its last run).
+        #[arg(long)]
+        stagger: bool,
         /// Run through the stack's workers (started here) instead of in-process theoretical mode.
         #[arg(long)]
         kernel: bool,
@@ -318,6 +322,7 @@ fn main() -> ExitCode {
             policy_model,
             fps,
             policy_latency_ms,
+            stagger,
             kernel,
             latency,
             out,
@@ -350,6 +355,7 @@ fn main() -> ExitCode {
             opts.policy_model = policy_model;
             opts.fps = fps;
             opts.policy_latency_ms = policy_latency_ms;
+            opts.stagger_phases = stagger;
             opts.mode = if kernel { Mode::Kernel } else { Mode::Theoretical };
             opts.latency = latency;
             opts.out = out;

@@ -87,6 +87,8 @@ pub struct RunOpts {
     /// Charge each plan-policy decision this many ms of theoretical compute (default: its
     /// measured wall time; see [`PolicyCharge`]).
     pub policy_latency_ms: Option<f64>,
+    /// Give periodic refreshes without a phase one ([`Settings::stagger_phases`]; default false).
+    pub stagger_phases: bool,
     pub mode: Mode,
     /// Charge this latency table instead of the stack's own.
     pub latency: Option<PathBuf>,
@@ -127,6 +129,7 @@ impl RunOpts {
             policy: None,
             fps: None,
             policy_latency_ms: None,
+            stagger_phases: false,
             mode: Mode::Theoretical,
             latency: None,
             out: None,
@@ -323,6 +326,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         }
         settings.policy_charge = PolicyCharge::Fixed(ms);
     }
+    settings.stagger_phases = opts.stagger_phases;
     if let Some(hz) = opts.rate_hz
         && !(hz.is_finite() && hz > 0.0)
     {

@@ -41,7 +41,7 @@ fn the_llm_policy_uses_repairs_or_ignores_each_answer_and_keeps_the_last_valid_p
         }
         std::thread::sleep(Duration::from_millis(5)); // let the endpoint answer
     }
-    assert_eq!(plans, [Action::Refresh { period_frames: 3 }, Action::Refresh { period_frames: 1 }]);
+    assert_eq!(plans, [Action::refresh(3), Action::refresh(1)]);
     let stats = s.policy.stats();
     assert_eq!(stats.repaired, 1, "{stats:?}");
     assert_eq!(stats.kept_last, 2, "{stats:?} (one not JSON, one late)");
@@ -63,6 +63,25 @@ fn answers_are_parsed_strictly_and_repairs_are_named() {
     assert!(!repaired);
     assert_eq!((p.made_at_ns, p.effective_from_ns, p.fps_requirement), (7, 8, Some(5.0)));
     assert_eq!(p.tools[0].action, Action::Reuse);
+    // A phase is optional; one that does not fit its period is dropped, as a repair.
+    let (p, repaired) = parse_answer(
+        r#"{"tools":[{"tool":"a","action":"refresh","period_frames":4,"phase_frames":1},{"tool":"b","action":"skip"}]}"#,
+        &tools,
+        7,
+        5.0,
+    )
+    .unwrap();
+    assert!(!repaired);
+    assert_eq!(p.tools[0].action, Action::Refresh { period_frames: 4, phase_frames: Some(1) });
+    let (p, repaired) = parse_answer(
+        r#"{"tools":[{"tool":"a","action":"refresh","period_frames":4,"phase_frames":4}]}"#,
+        &tools,
+        7,
+        5.0,
+    )
+    .unwrap();
+    assert!(repaired);
+    assert_eq!(p.tools[0].action, Action::refresh(4));
     let e = parse_answer(r#"{"plan": []}"#, &tools, 0, 5.0).unwrap_err();
     assert!(e.contains("no `tools` array"), "{e}");
     let e = parse_answer(r#"{"tools":[{"tool":"zzz","action":"skip"}]}"#, &tools, 0, 5.0).unwrap_err();

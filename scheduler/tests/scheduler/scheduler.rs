@@ -105,7 +105,7 @@ fn a_fork_continues_exactly_like_the_original() {
     // A fork rolled out with another plan diverges from the same state.
     let mut c = a.fork().unwrap();
     let mut lite = vec![Action::Skip; f.graph.tools.len()];
-    lite[idx(&f, "lite")] = Action::Refresh { period_frames: 1 };
+    lite[idx(&f, "lite")] = Action::refresh(1);
     drivingagent_scheduler::oracle::install(&mut c, &lite, 0);
     let mut rc = c.record();
     c.step(&mut exec, &frames(1, 1)[0], &mut rc);
@@ -124,7 +124,7 @@ impl PlanPolicy for BadSecond {
     fn request(&mut self, cx: &PolicyContext) -> Reply {
         self.n += 1;
         let tools = if self.n == 1 {
-            vec![ToolPlan { tool: "det".into(), action: Action::Refresh { period_frames: 2 } }]
+            vec![ToolPlan { tool: "det".into(), action: Action::refresh(2) }]
         } else {
             vec![
                 ToolPlan { tool: "enc".into(), action: Action::Skip },
@@ -172,7 +172,7 @@ fn an_invalid_plan_is_rejected_with_its_reasons_and_the_last_valid_plan_stays() 
     );
     assert!(why.contains("no frame would get a control output"), "{why}");
     let active = &s.state.bank.long.active;
-    assert_eq!(active.actions[idx(&f, "det")], Action::Refresh { period_frames: 2 });
+    assert_eq!(active.actions[idx(&f, "det")], Action::refresh(2));
     assert_eq!(active.source, "bad-second");
     assert!(s.state.bank.long.plans_rejected >= 1);
 }
@@ -188,7 +188,7 @@ fn reuse_only_while_valid_then_the_tool_degrades_to_skip_and_its_consumer_reads_
     // Frame 0 under defaults refreshes everything; then det is only reused.
     s.step(&mut exec, &stream[0], &mut rec);
     assert_eq!(rec.outcome[det].0, Some(Outcome::Ran));
-    let mut only_reuse = vec![Action::Refresh { period_frames: 1 }; f.graph.tools.len()];
+    let mut only_reuse = vec![Action::refresh(1); f.graph.tools.len()];
     only_reuse[det] = Action::Reuse;
     drivingagent_scheduler::oracle::install(&mut s, &only_reuse, stream[1].event_time_ns);
     let mut seen = Vec::new();
@@ -213,7 +213,7 @@ fn a_background_refresh_lands_by_event_time_and_is_not_dispatched_twice() {
     let mut s = Scheduler::new(
         g.clone(),
         settings(&f),
-        Box::new(Fixed { actions: vec![Action::Refresh { period_frames: 1 }; g.tools.len()], label: "every-frame" }),
+        Box::new(Fixed { actions: vec![Action::refresh(1); g.tools.len()], label: "every-frame" }),
     );
     let slow = g.tool("slow").unwrap();
     let mut rec = s.record();
@@ -240,9 +240,9 @@ fn the_fps_calculator_predicts_from_the_latency_table_and_the_modes() {
         .tools
         .iter()
         .map(|t| match t.name.as_str() {
-            "enc" | "plan" => Action::Refresh { period_frames: 1 },
-            "det" => Action::Refresh { period_frames: 2 },
-            "slow" => Action::Refresh { period_frames: 4 },
+            "enc" | "plan" => Action::refresh(1),
+            "det" => Action::refresh(2),
+            "slow" => Action::refresh(4),
             _ => Action::Skip,
         })
         .collect();
@@ -307,7 +307,7 @@ fn an_output_valid_until_its_inputs_change_is_reused_until_they_do() {
         }
     }
     s.step(&mut exec, &stream[0], &mut rec); // everything refreshed, slow dispatched
-    let mut reuse = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut reuse = vec![Action::refresh(1); g.tools.len()];
     reuse[slow] = Action::Reuse;
     drivingagent_scheduler::oracle::install(&mut s, &reuse, stream[1].event_time_ns);
     let mut seen = Vec::new();
@@ -334,7 +334,7 @@ fn a_tool_is_refreshed_only_while_its_activation_signal_reaches_the_threshold() 
     let det = g.tool("det").unwrap();
     assert_eq!(g.tools[det].gate, Some((g.field("speed").unwrap(), 5.0)));
     let mut exec = InProcess::new(&stack, &g).unwrap();
-    let all = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let all = vec![Action::refresh(1); g.tools.len()];
     let mut s = Scheduler::new(g.clone(), settings(&f), Box::new(Fixed { actions: all, label: "every-frame" }));
     let mut rec = s.record();
     for fr in frames(20, 20) {
@@ -405,4 +405,114 @@ fn a_stream_field_of_the_wrong_length_is_named() {
     let mut rec = s.record();
     let bad = drivingagent_scheduler::StreamFrame::new(0, 0, true, vec![vec![0.0; 5], vec![5.0]]);
     s.step(&mut exec, &bad, &mut rec);
+}
+
+/// Per frame, which tools refreshed (ran inline or were dispatched) and the frame's charge.
+fn refreshes(f: &crate::common::Fixture, st: Settings, actions: Vec<Action>, n: usize) -> Vec<(Vec<usize>, f64)> {
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let mut s = Scheduler::new(f.graph.clone(), st, Box::new(Fixed { actions, label: "fixed" }));
+    let mut rec = s.record();
+    frames(n, n)
+        .iter()
+        .map(|fr| {
+            s.step(&mut exec, fr, &mut rec);
+            let ran = (0..f.graph.tools.len())
+                .filter(|&t| matches!(rec.outcome[t].0, Some(Outcome::Ran | Outcome::Dispatched)))
+                .collect();
+            (ran, rec.theoretical_ms - rec.policy_ms)
+        })
+        .collect()
+}
+
+/// Every tool of the fixture: enc and plan every frame, the given periods for the others.
+fn periods(f: &crate::common::Fixture, det: Option<u32>, lite: Option<u32>, slow: Option<u32>) -> Vec<Action> {
+    let of = |p: Option<u32>| p.map_or(Action::Skip, Action::refresh);
+    f.graph
+        .tools
+        .iter()
+        .map(|t| match t.name.as_str() {
+            "det" => of(det),
+            "lite" => of(lite),
+            "slow" => of(slow),
+            _ => Action::refresh(1),
+        })
+        .collect()
+}
+
+#[test]
+fn a_plan_s_periodic_refreshes_get_the_phases_that_make_fps_per_frame_most_even() {
+    let f = fixture();
+    let (det, lite, slow) = (idx(&f, "det"), idx(&f, "lite"), idx(&f, "slow"));
+    // The memory bank of a scheduler that has run nothing yet (no tool refreshed, no gate).
+    let never = Scheduler::new(f.graph.clone(), settings(&f), Box::new(ZeroShot::default())).state.bank.long;
+    let phase = |a: &Action| match a {
+        Action::Refresh { phase_frames, .. } => *phase_frames,
+        _ => None,
+    };
+    // det (40 ms) and lite (15 ms) every other frame, on top of 20 ms every frame: apart the
+    // frames cost 60 and 35 ms, together 75 and 20 — apart is more even.
+    let mut a = periods(&f, Some(2), Some(2), None);
+    drivingagent_scheduler::fps::stagger(&f.graph, &mut a, &never);
+    assert_eq!((phase(&a[det]), phase(&a[lite])), (Some(0), Some(1)));
+    assert_eq!(drivingagent_scheduler::fps::phased_frame_ms(&f.graph, &a, 2), [60.0, 35.0]);
+    // slow (300 ms) every fourth frame and det every other: kept together (360, 20, 60, 20 ms
+    // varies less in FPS than 320, 60, 20, 60: one slow frame rather than three medium ones).
+    let mut b = periods(&f, Some(2), None, Some(4));
+    drivingagent_scheduler::fps::stagger(&f.graph, &mut b, &never);
+    assert_eq!((phase(&b[det]), phase(&b[slow])), (Some(0), Some(0)));
+    // The phases depend on the plan, not on when it came: the same after tools have run.
+    let mut last = never.clone();
+    last.tools[slow].last_refresh_frame = Some(6);
+    last.tools[det].last_refresh_frame = Some(3);
+    let mut c = periods(&f, Some(2), None, Some(4));
+    drivingagent_scheduler::fps::stagger(&f.graph, &mut c, &last);
+    assert_eq!(c, b);
+    // A run: with the phases det and lite never refresh on the same frame once det reached its
+    // phase; without them (the default) they always do. Same work on average, FPS per frame
+    // more even.
+    let st = Settings { policy_charge: PolicyCharge::Fixed(0.0), ..settings(&f) };
+    assert!(!st.stagger_phases);
+    let on = refreshes(&f, Settings { stagger_phases: true, ..st.clone() }, periods(&f, Some(2), Some(2), None), 44);
+    let off = refreshes(&f, st, periods(&f, Some(2), Some(2), None), 44);
+    let steady = |log: &[(Vec<usize>, f64)]| log[4..44].to_vec();
+    let together =
+        |log: &[(Vec<usize>, f64)]| steady(log).iter().filter(|(r, _)| r.contains(&det) && r.contains(&lite)).count();
+    assert_eq!((together(&on), together(&off)), (0, 20), "{on:?}\n{off:?}");
+    let cv = |log: &[(Vec<usize>, f64)]| {
+        let mut sum = Summary::new(&f.graph);
+        sum.frame_ms = steady(log).iter().map(|(_, ms)| *ms).collect();
+        sum.frames = sum.frame_ms.len() as u64;
+        (sum.avg_fps(), sum.cv_per_frame())
+    };
+    let ((fps_on, cv_on), (fps_off, cv_off)) = (cv(&on), cv(&off));
+    assert!((fps_on - fps_off).abs() < 1e-9, "{fps_on} {fps_off}");
+    assert!(cv_on < 0.5 * cv_off, "σ/μ per frame with phases {cv_on:.3}, without {cv_off:.3}");
+}
+
+#[test]
+fn a_phase_the_plan_gives_is_kept_and_a_refresh_missed_on_its_frame_runs_on_the_next() {
+    use drivingagent_scheduler::plan::refresh_due;
+    // Period 4, phase 1, last run on frame 1 (on the phase): due on 5, and still on 6 and 7 if
+    // it could not run on 5.
+    assert!(!refresh_due(4, Some(1), Some(1), 4));
+    assert!(refresh_due(4, Some(1), Some(1), 5) && refresh_due(4, Some(1), Some(1), 7));
+    // Moved to a new phase: the first frame of it more than half a period after the last run.
+    let first_due = |phase| (1..20).find(|&fr| refresh_due(4, Some(phase), Some(0), fr)).unwrap();
+    assert_eq!([0, 1, 2, 3].map(first_due), [4, 5, 6, 3]);
+    // Never run: due at once; without a phase: period frames after the last run.
+    assert!(refresh_due(4, Some(1), None, 0));
+    assert!(!refresh_due(4, None, Some(3), 6) && refresh_due(4, None, Some(3), 7));
+    // A plan's own phase is not replaced by the scheduler's.
+    let f = fixture();
+    let det = idx(&f, "det");
+    let mut actions: Vec<Action> = f
+        .graph
+        .tools
+        .iter()
+        .map(|t| if t.name == "slow" || t.name == "lite" { Action::Skip } else { Action::refresh(1) })
+        .collect();
+    actions[det] = Action::Refresh { period_frames: 3, phase_frames: Some(2) };
+    let log = refreshes(&f, settings(&f), actions, 12);
+    let det_frames: Vec<usize> = (0..12).filter(|&i| log[i].0.contains(&det)).collect();
+    assert_eq!(det_frames, [0, 2, 5, 8, 11]);
 }

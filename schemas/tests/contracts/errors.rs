@@ -222,12 +222,14 @@ fn a_stack_tool_without_a_model() {
 
 #[test]
 fn a_plan_that_would_change_the_frame_it_was_asked_on() {
-    let text = "SchedulePlan(made_at_ns: 5, effective_from_ns: 5, tools: [(tool: \"a\", action: Refresh(period_frames: 0)), (tool: \"a\", action: Skip)])";
+    let text = "SchedulePlan(made_at_ns: 5, effective_from_ns: 5, tools: [(tool: \"a\", action: Refresh(period_frames: 0)), (tool: \"a\", action: Skip), (tool: \"b\", action: Refresh(period_frames: 4, phase_frames: Some(4)))])";
     let loaded = parse_str::<SchedulePlan>(Path::new("p.ron"), text).unwrap();
     let mut found = Diagnostics::default();
     loaded.value.check(&mut loaded.checker(&mut found));
     find(&found, "effective_from_ns 5 must be > made_at_ns 5");
     find(&found, "tool `a`: period_frames must be ≥ 1");
+    let d = find(&found, "tool `b`: phase_frames 4 must be < period_frames 4");
+    assert_eq!(d.field, "tools[2].action.phase_frames");
     let d = find(&found, "duplicate tool `a`");
     assert_eq!(d.field, "tools[1]");
 }

@@ -231,7 +231,8 @@ fn latency() -> impl Strategy<Value = LatencyTable> {
 fn plan() -> impl Strategy<Value = SchedulePlan> {
     let action = prop_oneof![
         Just(Action::Reuse),
-        any::<u32>().prop_map(|p| Action::Refresh { period_frames: p }),
+        (any::<u32>(), option::of(any::<u32>()))
+            .prop_map(|(period_frames, phase_frames)| Action::Refresh { period_frames, phase_frames }),
         Just(Action::Skip)
     ];
     let tools = vec((ident(), action).prop_map(|(tool, action)| ToolPlan { tool, action }), 0..5);

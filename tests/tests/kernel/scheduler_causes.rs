@@ -33,7 +33,7 @@ fn start(tag: &str) -> Running {
 }
 
 fn scheduler(g: &Arc<Graph>, stack: &LoadedStack) -> Scheduler {
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
     actions[g.tool("lite").unwrap()] = Action::Skip;
     Scheduler::new(
         g.clone(),

@@ -20,7 +20,7 @@ fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
     let g = Arc::new(Graph::new(&stack, None).unwrap());
     let up = up_stack(&path);
     let mut exec = connect(&stack, &g, &up);
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
     actions[g.tool("lite").unwrap()] = Action::Skip;
     let mut s = Scheduler::new(
         g.clone(),
@@ -80,7 +80,7 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
     let mut exec = connect(&stack, &g, &up);
     let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
     // enc and lite (inline) both read the stream field `x`; slow (async) reads it too.
-    let mut actions = vec![Action::Refresh { period_frames: 1 }; g.tools.len()];
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
     actions[g.tool("slow").unwrap()] = Action::Skip;
     let settings = Settings::from_stack(&stack.stack.value.scheduler);
     let mut k = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
