@@ -1,7 +1,7 @@
 //! `run --repeat` replays a world source again from its start each time it ends (a soak run),
 //! until `--max-frames`; `--rate HZ` paces frames at a sensor's rate of wall time;
-//! `--policy-latency-ms MS` charges each plan-policy decision a fixed cost; bad values are
-//! refused by name.
+//! `--policy-latency-ms MS` charges each plan-policy decision a fixed cost; `--stagger` gives
+//! periodic refreshes phases; bad values are refused by name.
 
 mod common;
 
@@ -114,4 +114,40 @@ fn policy_latency_ms_charges_each_decision_that_fixed_cost_and_the_summary_says_
     assert!(summary.contains("| plan policy `zero-shot` | 651.450 |"), "{summary}");
     let summary = std::fs::read_to_string(measured.path().join("summary.md")).unwrap();
     assert!(summary.contains("charged its measured wall time (mean"), "{summary}");
+}
+
+#[test]
+fn stagger_gives_each_periodic_refresh_a_phase_within_its_period() {
+    let (on, off) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let args = ["--source", "world:val:0..2", "--policy", "zero-shot", "--fps", "5", "--policy-latency-ms", "0"];
+    let o = run(&[&args[..], &["--stagger"]].concat(), on.path());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&args, off.path());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The plan column: `R{period}` without a phase, `R{period}@{phase}` with one.
+    let refreshes = |dir: &Path| -> Vec<(u64, Option<u64>)> {
+        let mut rd = csv::Reader::from_path(dir.join("frames.csv")).unwrap();
+        let col = rd.headers().unwrap().iter().position(|x| x == "plan").unwrap();
+        rd.records()
+            .flat_map(|r| {
+                let plan = r.unwrap()[col].to_string();
+                plan.split(' ')
+                    .filter_map(|a| a.strip_prefix('R'))
+                    .map(|a| match a.split_once('@') {
+                        Some((p, ph)) => (p.parse().unwrap(), Some(ph.parse().unwrap())),
+                        None => (a.parse().unwrap(), None),
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    let (with, without) = (refreshes(on.path()), refreshes(off.path()));
+    assert!(with.iter().any(|&(p, _)| p > 1), "zero-shot at 5 FPS refreshes some tool periodically");
+    for &(p, ph) in &with {
+        match ph {
+            Some(ph) => assert!(p > 1 && ph < p, "R{p}@{ph}"),
+            None => assert_eq!(p, 1, "a periodic refresh without a phase under --stagger"),
+        }
+    }
+    assert!(without.iter().all(|&(_, ph)| ph.is_none()), "a phase without --stagger");
 }
