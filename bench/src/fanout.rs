@@ -20,6 +20,9 @@ use crate::stats::{Recorder, Summary, human_bytes, us};
 pub const READERS: [usize; 3] = [1, 2, 4];
 const SIZES: [usize; 4] = [8, 256 << 10, 4 << 20, 16 << 20];
 const T: Duration = Duration::from_secs(10);
+/// The warm-up calls' deadline: the first call at a new frame size grows every reader's shared
+/// memory, which took 8 s of a 16 MiB row here on a cold machine and once more than `T`.
+const WARM_T: Duration = Duration::from_secs(60);
 
 pub struct FanoutRow {
     pub readers: usize,
@@ -93,6 +96,7 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
                 let (mut wall, mut over) = (Recorder::default(), Recorder::default());
                 let written_before = client.stats.tensors_written;
                 for i in 0..iters + warm {
+                    let deadline = if i < warm { WARM_T } else { T };
                     let t0 = Instant::now();
                     let mut tickets = [None; 4];
                     if by_reference {
@@ -102,12 +106,12 @@ pub fn measure(dir: &Path, quick: bool, log: &mut String) -> Result<Vec<FanoutRo
                         })?;
                         for (r, t) in tickets.iter_mut().enumerate().take(readers) {
                             let input = [Input::Frame { sequence: seq, tensor: 0 }];
-                            *t = Some(client.submit(r, i as u64, i as u64, &input, T)?);
+                            *t = Some(client.submit(r, i as u64, i as u64, &input, deadline)?);
                         }
                     } else {
                         for (r, t) in tickets.iter_mut().enumerate().take(readers) {
                             let input = [Input::f32(&dims, &data)];
-                            *t = Some(client.submit(r, i as u64, i as u64, &input, T)?);
+                            *t = Some(client.submit(r, i as u64, i as u64, &input, deadline)?);
                         }
                     }
                     let mut compute = 0;
