@@ -100,6 +100,10 @@ fn a_call_through_a_worker_allocates_nothing_in_the_worker_after_warm_up() {
     for i in 200..200 + calls {
         call(i);
     }
+    // The worker thread's last count can land after the client has its reply (one CI run read
+    // 499 loans in 500 calls; where in iceoryx2's send the box is made was not traced): let
+    // the worker settle before reading, well within a heartbeat period.
+    std::thread::sleep(Duration::from_millis(50));
     let allocated = ALLOCATIONS.load(Ordering::Relaxed) - before;
     let iceoryx = ICEORYX.load(Ordering::Relaxed) - iceoryx_before;
     STOP.store(true, Ordering::Relaxed);
