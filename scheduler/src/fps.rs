@@ -169,9 +169,9 @@ pub const STAGGER_PASSES: usize = 4;
 /// medium ones). Every assignment is tried when there are at most [`MAX_STAGGER_SEARCH`];
 /// otherwise the tools are placed greedily, most expensive first, then improved one tool at a
 /// time ([`STAGGER_PASSES`]). Among equally even assignments the lowest phases win. The
-/// phases depend on the plan and the gate evidence only, not on when the plan came: a plan
-/// renewed unchanged keeps its phases, and a scene plays the same whichever plan came before
-/// it. Refreshes that already have a phase are kept. Deterministic; changes no period, so the
+/// phases depend on the plan and the gate evidence only, not on when the plan came or where
+/// the tools last ran: a plan renewed unchanged (and the evidence unchanged) keeps its phases.
+/// Refreshes that already have a phase are kept. Deterministic; changes no period, so the
 /// predicted FPS is unchanged.
 pub fn stagger(g: &Graph, actions: &mut [Action], long: &LongTerm) {
     let cost = |t: usize| g.tools[t].latency_ms * open_rate(g, long, t);
@@ -231,41 +231,19 @@ pub fn stagger(g: &Graph, actions: &mut [Action], long: &LongTerm) {
     } else {
         let mut phases = Vec::with_capacity(open.len());
         for &t in &open {
-            let p = period(t);
-            let mut best: Option<(f64, u64)> = None;
-            for phase in 0..p.min(cycle) {
-                let mut trial = load.clone();
-                add(&mut trial, p, phase, cost(t));
-                let score = fps_cv(&trial);
-                if best.as_ref().is_none_or(|b| better(score, b.0)) {
-                    best = Some((score, phase));
-                }
-            }
-            let phase = best.map_or(0, |b| b.1);
-            add(&mut load, p, phase, cost(t));
+            let phase = best_phase(&load, period(t), cost(t), None);
+            add(&mut load, period(t), phase, cost(t));
             phases.push(phase);
         }
         // Then each tool again, the others held, while that evens the frames further.
         for _ in 0..STAGGER_PASSES {
             let mut improved = false;
             for (k, &t) in open.iter().enumerate() {
-                let p = period(t);
-                add(&mut load, p, phases[k], -cost(t));
-                let at = |phase: u64, load: &[f64]| {
-                    let mut trial = load.to_vec();
-                    add(&mut trial, p, phase, cost(t));
-                    fps_cv(&trial)
-                };
-                let mut best = (at(phases[k], &load), phases[k]);
-                for phase in 0..p.min(cycle) {
-                    let score = at(phase, &load);
-                    if better(score, best.0) {
-                        best = (score, phase);
-                    }
-                }
-                improved |= best.1 != phases[k];
-                phases[k] = best.1;
-                add(&mut load, p, phases[k], cost(t));
+                add(&mut load, period(t), phases[k], -cost(t));
+                let phase = best_phase(&load, period(t), cost(t), Some(phases[k]));
+                improved |= phase != phases[k];
+                phases[k] = phase;
+                add(&mut load, period(t), phase, cost(t));
             }
             if !improved {
                 break;
@@ -274,6 +252,25 @@ pub fn stagger(g: &Graph, actions: &mut [Action], long: &LongTerm) {
         phases
     };
     finish(actions, &open, &chosen);
+}
+
+/// The phase for a tool of `period` and cost `ms` on top of `load` that makes FPS per frame most
+/// even: `keep` unless another is better beyond rounding, else the lowest of the best.
+fn best_phase(load: &[f64], period: u64, ms: f64, keep: Option<u64>) -> u64 {
+    let mut trial = load.to_vec();
+    let mut score = |phase: u64| {
+        trial.copy_from_slice(load);
+        add(&mut trial, period, phase, ms);
+        fps_cv(&trial)
+    };
+    let mut best = keep.map(|k| (score(k), k));
+    for phase in 0..period.min(load.len() as u64) {
+        let s = score(phase);
+        if best.is_none_or(|b| better(s, b.0)) {
+            best = Some((s, phase));
+        }
+    }
+    best.map_or(0, |b| b.1)
 }
 
 fn add(load: &mut [f64], period: u64, phase: u64, ms: f64) {
