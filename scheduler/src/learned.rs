@@ -21,10 +21,23 @@ use drivingagent_schemas::{Action, SchedulePlan};
 use crate::graph::Graph;
 use crate::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply};
 
-/// The actions a tool can take in a learned plan.
-pub const CHOICES: [Action; 5] =
-    [Action::Skip, Action::refresh(1), Action::refresh(2), Action::refresh(4), Action::refresh(8)];
-pub const K: usize = CHOICES.len();
+/// The refresh periods a tool can take in a learned plan, about √2 apart. The step bounds
+/// how closely a plan can meet an FPS requirement: with periods 1, 2, 4, 8 only, the reference
+/// stack's plans near 8 FPS were 7.0 or 9.2 FPS, and the learned policy missed 8 by −24 %
+/// (zero-shot, with any period, reached −5 %).
+pub const PERIODS: [u32; 10] = [1, 2, 3, 4, 6, 8, 12, 16, 24, 32];
+pub const K: usize = PERIODS.len() + 1;
+/// The actions a tool can take in a learned plan: Skip, then a refresh at each of [`PERIODS`].
+pub const CHOICES: [Action; K] = {
+    const SKIP: Action = Action::Skip;
+    let mut c = [SKIP; K];
+    let mut i = 0;
+    while i < PERIODS.len() {
+        c[i + 1] = Action::refresh(PERIODS[i]);
+        i += 1;
+    }
+    c
+};
 /// Length of the context vector ([`features`]).
 pub const FEATURES: usize = 12;
 /// The model's input and output tensor names.
@@ -154,7 +167,8 @@ impl PolicySpace {
 
     /// The decisions closest to a given plan (for supervised π_ref): the first family whose
     /// essential tools all run, each tool's action mapped to the nearest choice (a period to
-    /// the nearest of 1, 2, 4, 8; Reuse to the longest period), made valid by the masks.
+    /// the nearest of [`PERIODS`] in log scale; Reuse to the longest period), made valid by the
+    /// masks.
     pub fn nearest(&self, actions: &[Action]) -> Decoded {
         let choice_of = |a: &Action| match a {
             Action::Skip => 0,
@@ -163,8 +177,8 @@ impl PolicySpace {
                 let p = *period_frames as f64;
                 (1..K)
                     .min_by(|&x, &y| {
-                        let px = (1u32 << (x - 1)) as f64;
-                        let py = (1u32 << (y - 1)) as f64;
+                        let px = PERIODS[x - 1] as f64;
+                        let py = PERIODS[y - 1] as f64;
                         (px.ln() - p.ln()).abs().total_cmp(&(py.ln() - p.ln()).abs())
                     })
                     .unwrap_or(1)

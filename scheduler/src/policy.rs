@@ -107,7 +107,7 @@ impl std::fmt::Display for PolicyKind {
 }
 
 /// A plan for every tool of the graph, made now and effective from the next instant.
-pub(crate) fn plan_of(g: &Graph, cx: &PolicyContext, actions: &[Action], rationale: String) -> SchedulePlan {
+pub fn plan_of(g: &Graph, cx: &PolicyContext, actions: &[Action], rationale: String) -> SchedulePlan {
     SchedulePlan {
         made_at_ns: cx.now_ns,
         effective_from_ns: cx.now_ns + 1,

@@ -5,8 +5,9 @@
 //! logits — trained with candle and exported as ONNX for the scheduler to serve.
 //!
 //! **GRPO, as the paper defines it.** The trainer drives a scheduler over the training stream
-//! with the zero-shot policy (so the branch points do not depend on the weights being trained,
-//! and a resumed run reproduces an uninterrupted one); every `horizon` frames it branches: from the
+//! with the policy being trained, decoded greedily as it is served (`on_policy`; zero-shot
+//! drives when it is off), so the contexts it learns from — the FPS calculator's figures above
+//! all — are those its own plans lead to. Every `stride` frames of a scene it branches: from the
 //! scheduler's state it samples `group` schema-valid plans from π_old, rolls each out for
 //! `horizon` frames on a fork (`Scheduler::fork`, theoretical mode, the fixed latency table),
 //! and scores it:
@@ -22,9 +23,10 @@
 //!   `requirement_weight` = 0 gives the paper's reward exactly.
 //!
 //! Advantages are normalised within the group; the same advantage weighs every decision of a
-//! plan; the loss is the clipped surrogate plus a KL penalty to π_ref (the k3 estimator).
-//! Training is deterministic given the seed, shows progress, checkpoints every
-//! `checkpoint_every` groups and resumes from the last checkpoint.
+//! plan; the loss is the clipped surrogate plus a KL penalty to π_ref (the k3 estimator per
+//! decision, summed over the plan). Training is deterministic given the seed, shows progress,
+//! checkpoints every `checkpoint_every` groups (with the on-policy driver's decisions so far)
+//! and resumes from the last checkpoint exactly: the driver replays its logged decisions.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -49,6 +51,8 @@ pub struct GrpoSettings {
     pub group: usize,
     /// H: frames each plan is rolled out for.
     pub horizon: usize,
+    /// Frames between two branch points of a scene (each with a whole horizon left in it).
+    pub stride: usize,
     /// α: weight of the dense reward.
     pub alpha: f64,
     /// β: weight of the value model in the dense reward (0: none).
@@ -75,6 +79,12 @@ pub struct GrpoSettings {
     pub calibration: Vec<f64>,
     /// The FPS calculator's feedback in the context (the paper's variant D).
     pub feedback: bool,
+    /// Who drives the scheduler between branch points (so whose states the contexts come
+    /// from): the policy being trained, greedy as it is served (true, the default), or the
+    /// zero-shot policy (false). With zero-shot driving, the contexts — the FPS calculator's
+    /// predicted and measured FPS above all — are those of zero-shot's plans, not the ones the
+    /// learned policy meets when it runs.
+    pub on_policy: bool,
     /// What each plan-policy decision of a rollout and of a calibration run is charged (ms of
     /// theoretical compute). Fixed so that training is deterministic; 0 (the default) scores a
     /// plan by its tools' compute alone, the paper's ℓ_comp from the fixed latency table.
@@ -88,7 +98,8 @@ impl Default for GrpoSettings {
     fn default() -> Self {
         GrpoSettings {
             group: 8,
-            horizon: 8,
+            horizon: 16,
+            stride: 8,
             alpha: 0.5,
             beta: 0.0,
             eps_fps: 0.5,
@@ -96,12 +107,13 @@ impl Default for GrpoSettings {
             kl: 0.1,
             lr: 0.003,
             inner_steps: 2,
-            epochs: 2,
+            epochs: 6,
             sft_epochs: 60,
             requirement_weight: 1.0,
             requirements: vec![2.0, 5.0, 8.0],
             calibration: vec![1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0],
             feedback: true,
+            on_policy: true,
             policy_latency_ms: 0.0,
             hidden: 64,
             seed: 11,
@@ -236,16 +248,31 @@ fn log_probs(
     masks: &Tensor,
     onehot: &Tensor,
 ) -> Result<Tensor, LearnError> {
+    decision_log_probs(model, space, x, masks, onehot)?.sum(1).map_err(ce)
+}
+
+/// Per plan, the log-probability of each decision: [n, 1 + tools] (the family, then each
+/// tool's choice; 0 for a decision with one allowed choice). Their sum is the plan's.
+fn decision_log_probs(
+    model: &Trainable,
+    space: &PolicySpace,
+    x: &Tensor,
+    masks: &Tensor,
+    onehot: &Tensor,
+) -> Result<Tensor, LearnError> {
     let logits = model.forward(std::slice::from_ref(x)).map_err(|e| LearnError::Candle(e.to_string()))?.remove(0);
     let n = logits.dim(0).map_err(ce)?;
     let z = (logits + masks).map_err(ce)?;
     let fam = z.narrow(1, 0, space.families).map_err(ce)?;
     let tools = z.narrow(1, space.families, space.tools * K).map_err(ce)?.reshape((n, space.tools, K)).map_err(ce)?;
     let lf = candle_nn::ops::log_softmax(&fam, 1).map_err(ce)?;
-    let lt = candle_nn::ops::log_softmax(&tools, 2).map_err(ce)?.reshape((n, space.tools * K)).map_err(ce)?;
-    let all = Tensor::cat(&[lf, lt], 1).map_err(ce)?;
+    let lt = candle_nn::ops::log_softmax(&tools, 2).map_err(ce)?;
     // Masked entries are −1e9 − lse; the one-hot never selects them.
-    (all * onehot).map_err(ce)?.sum(1).map_err(ce)
+    let of = onehot.narrow(1, 0, space.families).map_err(ce)?;
+    let ot = onehot.narrow(1, space.families, space.tools * K).map_err(ce)?.reshape((n, space.tools, K)).map_err(ce)?;
+    let df = (lf * of).map_err(ce)?.sum_keepdim(1).map_err(ce)?;
+    let dt = (lt * ot).map_err(ce)?.sum(2).map_err(ce)?;
+    Tensor::cat(&[df, dt], 1).map_err(ce)
 }
 
 /// The log-probability of one decoded plan through the training path (candle), for checking
@@ -312,6 +339,64 @@ impl PlanPolicy for Recording {
     }
 }
 
+/// The on-policy driver's plan policy: the model being trained (its variables are shared with
+/// the optimiser), decoded greedily as `--policy learned` serves it. Every decision is logged;
+/// a resumed run replays the logged ones first, so the driver passes through the same states
+/// as in one run through.
+#[derive(Clone)]
+struct OnPolicy {
+    model: Arc<Trainable>,
+    space: PolicySpace,
+    feedback: bool,
+    log: Arc<parking_lot::Mutex<DriverLog>>,
+}
+
+#[derive(Default)]
+struct DriverLog {
+    decisions: Vec<(usize, Vec<usize>)>,
+    replayed: usize,
+    failed: Option<String>,
+}
+
+impl PlanPolicy for OnPolicy {
+    fn name(&self) -> &'static str {
+        "learned"
+    }
+    fn request(&mut self, cx: &PolicyContext) -> Reply {
+        let mut log = self.log.lock();
+        let (family, choices) = if log.replayed < log.decisions.len() {
+            log.replayed += 1;
+            log.decisions[log.replayed - 1].clone()
+        } else {
+            match logits_of(&self.model, &features(cx, self.feedback)) {
+                Ok(logits) => {
+                    let d = self.space.decode(&logits, &mut |p| drivingagent_scheduler::learned::argmax(p));
+                    log.decisions.push((d.family, d.choices.clone()));
+                    log.replayed = log.decisions.len();
+                    (d.family, d.choices)
+                }
+                Err(e) => {
+                    log.failed = Some(e.to_string());
+                    return Reply::Pending;
+                }
+            }
+        };
+        let d = Decoded { family, choices, logp: 0.0 };
+        Reply::Plan(drivingagent_scheduler::policy::plan_of(
+            cx.g,
+            cx,
+            &self.space.actions(&d),
+            "on-policy driver".into(),
+        ))
+    }
+    fn stats(&self) -> PolicyStats {
+        PolicyStats::default()
+    }
+    fn fork(&self) -> Option<Box<dyn PlanPolicy>> {
+        Some(Box::new(self.clone()))
+    }
+}
+
 /// A seeded generator (SplitMix64).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Rng(pub u64);
@@ -353,6 +438,9 @@ struct Checkpoint {
     reference: Vec<(String, Vec<f32>)>,
     groups_done: usize,
     rng: Rng,
+    /// The on-policy driver's decisions so far (family, choice per tool), replayed on resume.
+    #[serde(default)]
+    driver: Vec<(usize, Vec<usize>)>,
 }
 
 /// What a training run produced.
@@ -423,10 +511,10 @@ pub fn train(
         move |e: std::io::Error| LearnError::Io { path: path.clone(), reason: e.to_string() }
     };
     std::fs::create_dir_all(out).map_err(io(out))?;
-    if set.group < 2 || set.horizon == 0 {
+    if set.group < 2 || set.horizon == 0 || set.stride == 0 {
         return Err(LearnError::Setup(format!(
-            "group must be ≥ 2 and horizon ≥ 1 (got {} and {})",
-            set.group, set.horizon
+            "group must be ≥ 2, horizon and stride ≥ 1 (got {}, {} and {})",
+            set.group, set.horizon, set.stride
         )));
     }
     if !(set.policy_latency_ms.is_finite() && set.policy_latency_ms >= 0.0) {
@@ -469,6 +557,10 @@ pub fn train(
     } else {
         None
     };
+    let driver_log = Arc::new(parking_lot::Mutex::new(DriverLog {
+        decisions: resumed.as_ref().map(|c| c.driver.clone()).unwrap_or_default(),
+        ..DriverLog::default()
+    }));
     let (points, anchors, mut weights, reference, mut groups_done, mut rng, sft_samples) = match resumed {
         Some(c) => (c.points, c.anchors, weights_map(&c.weights), weights_map(&c.reference), c.groups_done, c.rng, 0),
         None => {
@@ -485,19 +577,20 @@ pub fn train(
     };
     let resumed_at = (groups_done > 0).then_some(groups_done);
 
-    let model = Trainable::new(def.clone(), &weights).map_err(|e| LearnError::Candle(e.to_string()))?;
+    let model = Arc::new(Trainable::new(def.clone(), &weights).map_err(|e| LearnError::Candle(e.to_string()))?);
     let refm = Trainable::new(def.clone(), &reference).map_err(|e| LearnError::Candle(e.to_string()))?;
     // Plain SGD: stateless, so a checkpoint (weights, position, generator) resumes exactly.
     let mut opt = candle_nn::SGD::new(model.vars(), set.lr).map_err(ce)?;
 
-    // Branch points: every `horizon` frames of every scene (a frame's position in its scene
-    // counted in one pass), each with a whole horizon left in the scene; once per epoch.
+    // Branch points: every `stride` frames of every scene (a frame's position in its scene
+    // counted in one pass), each with a whole horizon left in the scene; once per epoch. The
+    // driver goes from one to the next.
     let mut starts = Vec::new();
     let mut pos = 0usize;
     for i in 0..stream.frames.len() {
         pos = if i > 0 && stream.scene[i] == stream.scene[i - 1] { pos + 1 } else { 0 };
         let whole = i + set.horizon <= stream.frames.len() && stream.scene[i + set.horizon - 1] == stream.scene[i];
-        if pos.is_multiple_of(set.horizon) && whole {
+        if pos.is_multiple_of(set.stride) && whole {
             starts.push(i);
         }
     }
@@ -528,12 +621,22 @@ pub fn train(
             if new_scene || driver.is_none() {
                 let mut settings = base.clone();
                 settings.fps_requirement = req;
-                driver = Some(Scheduler::new(g.clone(), settings, Box::new(ZeroShot::default())));
+                let policy: Box<dyn PlanPolicy> = if set.on_policy {
+                    Box::new(OnPolicy {
+                        model: model.clone(),
+                        space: space.clone(),
+                        feedback: set.feedback,
+                        log: driver_log.clone(),
+                    })
+                } else {
+                    Box::new(ZeroShot::default())
+                };
+                driver = Some(Scheduler::new(g.clone(), settings, policy));
             }
             let drv = driver.as_mut().expect("set");
             if group_index < groups_done {
                 // Resumed: replay the driver without training.
-                advance(drv, exec, stream, start, set.horizon);
+                advance(drv, exec, stream, start, set.stride.min(stream.frames.len() - start));
                 group_index += 1;
                 continue;
             }
@@ -582,21 +685,33 @@ pub fn train(
                 let old: Vec<f32> = plans.iter().map(|d| d.logp as f32).collect();
                 let old = Tensor::from_slice(&old, n, &Device::Cpu).map_err(ce)?;
                 let adv = Tensor::from_slice(&adv, n, &Device::Cpu).map_err(ce)?;
-                let lref = log_probs(&refm, &space, &xs, &masks, &oh)?.detach();
+                let lref = decision_log_probs(&refm, &space, &xs, &masks, &oh)?.detach();
                 for _ in 0..set.inner_steps {
-                    let lp = log_probs(&model, &space, &xs, &masks, &oh)?;
+                    let ld = decision_log_probs(&model, &space, &xs, &masks, &oh)?;
+                    let lp = ld.sum(1).map_err(ce)?;
                     let ratio = (&lp - &old).map_err(ce)?.exp().map_err(ce)?;
                     let s1 = (&ratio * &adv).map_err(ce)?;
                     let s2 = (ratio.clamp(1.0 - set.clip, 1.0 + set.clip).map_err(ce)? * &adv).map_err(ce)?;
                     let surrogate = s1.minimum(&s2).map_err(ce)?.mean_all().map_err(ce)?;
-                    let dr = (&lref - &lp).map_err(ce)?;
-                    let kl = ((dr.exp().map_err(ce)? - &dr).map_err(ce)? - 1.0).map_err(ce)?.mean_all().map_err(ce)?;
+                    // k3 per decision (as TRL does per token), summed over a plan's decisions
+                    // and averaged over the group: on the whole plan's log-ratio, exp() grew
+                    // without bound once the policy moved from π_ref, and training collapsed.
+                    let dr = (&lref - &ld).map_err(ce)?;
+                    let kl = ((dr.exp().map_err(ce)? - &dr).map_err(ce)? - 1.0)
+                        .map_err(ce)?
+                        .sum(1)
+                        .map_err(ce)?
+                        .mean_all()
+                        .map_err(ce)?;
                     let loss = ((kl * set.kl).map_err(ce)? - surrogate).map_err(ce)?;
                     opt.backward_step(&loss).map_err(ce)?;
                 }
             }
-            // The driver goes on with its own (zero-shot) plans.
-            advance(drv, exec, stream, start, set.horizon);
+            // The driver goes on with its own plans (the policy's, greedy, or zero-shot's).
+            advance(drv, exec, stream, start, set.stride.min(stream.frames.len() - start));
+            if let Some(e) = driver_log.lock().failed.take() {
+                return Err(LearnError::Candle(e));
+            }
             group_index += 1;
             groups_done = group_index;
             if let Some(b) = &bar {
@@ -605,7 +720,17 @@ pub fn train(
             }
             if groups_done % set.checkpoint_every.max(1) == 0 || stop_after == Some(groups_done) {
                 weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
-                save_checkpoint(&ckpt_path, set, &anchors, &points, &weights, &reference, groups_done, &rng)?;
+                save_checkpoint(
+                    &ckpt_path,
+                    set,
+                    &anchors,
+                    &points,
+                    &weights,
+                    &reference,
+                    groups_done,
+                    &rng,
+                    &driver_log.lock().decisions,
+                )?;
             }
             if stop_after == Some(groups_done) {
                 return Err(LearnError::Stopped { groups: groups_done, checkpoint: ckpt_path.clone() });
@@ -616,7 +741,17 @@ pub fn train(
         b.finish();
     }
     weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
-    save_checkpoint(&ckpt_path, set, &anchors, &points, &weights, &reference, groups_done, &rng)?;
+    save_checkpoint(
+        &ckpt_path,
+        set,
+        &anchors,
+        &points,
+        &weights,
+        &reference,
+        groups_done,
+        &rng,
+        &driver_log.lock().decisions,
+    )?;
     let model_path = out.join("policy.onnx");
     def.write_onnx(&weights, &model_path)
         .map_err(|e| LearnError::Io { path: model_path.clone(), reason: e.to_string() })?;
@@ -654,6 +789,7 @@ fn save_checkpoint(
     reference: &Weights,
     groups_done: usize,
     rng: &Rng,
+    driver: &[(usize, Vec<usize>)],
 ) -> Result<(), LearnError> {
     let c = Checkpoint {
         settings: set.clone(),
@@ -663,6 +799,7 @@ fn save_checkpoint(
         reference: weights_vec(reference),
         groups_done,
         rng: rng.clone(),
+        driver: driver.to_vec(),
     };
     let tmp = path.with_extension("json.tmp");
     let text = serde_json::to_string(&c).map_err(|e| LearnError::Setup(e.to_string()))?;

@@ -13,7 +13,7 @@ use drivingagent_scheduler::learned::{FEATURES, Learned, PolicySpace, argmax};
 use drivingagent_scheduler::log::FrameMetric;
 use drivingagent_scheduler::policy::PlanPolicy;
 use drivingagent_scheduler::{Graph, InProcess, ResolvedPlan, Scheduler, Settings, StreamFrame};
-use drivingagent_schemas::{LoadedStack, SchedulePlan, ToolPlan, load_stack};
+use drivingagent_schemas::{Action, LoadedStack, SchedulePlan, ToolPlan, load_stack};
 
 fn fixture() -> (tempfile::TempDir, LoadedStack, Arc<Graph>) {
     let dir = tempfile::tempdir().unwrap();
@@ -51,6 +51,7 @@ fn small() -> GrpoSettings {
     GrpoSettings {
         group: 4,
         horizon: 4,
+        stride: 4,
         epochs: 1,
         sft_epochs: 10,
         calibration: vec![5.0, 20.0, 40.0, 80.0],
@@ -90,6 +91,25 @@ fn every_decoded_plan_is_valid_and_its_log_probability_is_exact() {
     let d = space.decode(&logits, &mut |p| argmax(p));
     let again = space.decode(&logits, &mut |p| argmax(p));
     assert_eq!(d, again);
+}
+
+#[test]
+fn a_zero_shot_plan_maps_to_the_nearest_period_in_log_scale() {
+    let (_d, _stack, g) = fixture();
+    let space = PolicySpace::of(&g);
+    // Every tool refreshed every frame but tool `t` at period `p`: what π_ref's target gives `t`.
+    let period_of = |t: usize, p: u32| {
+        let mut actions = vec![Action::refresh(1); g.tools.len()];
+        actions[t] = Action::refresh(p);
+        space.actions(&space.nearest(&actions))[t].period()
+    };
+    // A tool the masks leave free (not an essential tool of the chosen family, held at 1).
+    let t = (0..g.tools.len()).find(|&t| period_of(t, 3) == Some(3)).expect("a tool free to take period 3");
+    // 3 and 12 are choices; in log scale 5 is nearer 6 than 4, 14 nearer 16 than 12; 154 is
+    // past the longest.
+    for (p, want) in [(1, 1), (2, 2), (5, 6), (12, 12), (14, 16), (40, 32), (154, 32)] {
+        assert_eq!(period_of(t, p), Some(want), "period {p}");
+    }
 }
 
 #[test]
@@ -160,6 +180,15 @@ fn training_is_deterministic_resumes_exactly_and_the_policy_runs() {
     assert_eq!(rb.resumed_at, Some(4));
     let bytes = |d: &tempfile::TempDir| std::fs::read(d.path().join("policy.onnx")).unwrap();
     assert_eq!(bytes(&a), bytes(&b), "an interrupted and resumed run gives the same model");
+    // The policy drove the scheduler between branch points (on_policy, the default), and the
+    // resumed run replayed its logged decisions instead of deciding them again.
+    let driver = |d: &tempfile::TempDir| {
+        let c: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.path().join("checkpoint.json")).unwrap()).unwrap();
+        c["driver"].as_array().unwrap().clone()
+    };
+    assert!(!driver(&a).is_empty(), "the on-policy driver made no decision");
+    assert_eq!(driver(&a), driver(&b), "the resumed run's driver decided differently");
     // The rollouts are JSON Lines in TRL's conversational format.
     let rows = std::fs::read_to_string(a.path().join("rollouts.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(rows.lines().next().unwrap()).unwrap();
