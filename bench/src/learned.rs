@@ -18,6 +18,25 @@ use drivingagent_world::scene::Split;
 use crate::stats::{Diff, scene_bootstrap};
 use crate::svg::{Series, linear};
 
+/// Theoretical compute FPS of a run without each scene's first frame (frame index 0), from its
+/// frames.csv: a scene starts with nothing computed, so its first frame refreshes every tool
+/// the plan runs at once, whatever the plan's periods.
+fn fps_after_scene_starts(dir: &Path) -> Result<f64> {
+    let mut rd = csv::Reader::from_path(dir.join("frames.csv"))?;
+    let h = rd.headers()?.clone();
+    let col = |n: &str| h.iter().position(|x| x == n).ok_or_else(|| anyhow!("frames.csv has no column `{n}`"));
+    let (fr, ms) = (col("frame")?, col("theoretical_ms")?);
+    let (mut n, mut total) = (0usize, 0.0f64);
+    for r in rd.records() {
+        let r = r?;
+        if r.get(fr) != Some("0") {
+            n += 1;
+            total += r.get(ms).and_then(|s| s.parse::<f64>().ok()).ok_or_else(|| anyhow!("bad theoretical_ms"))?;
+        }
+    }
+    Ok(if total > 0.0 { n as f64 * 1000.0 / total } else { f64::NAN })
+}
+
 /// Per-frame (scene, L2 avg, collision avg) from a run's frames.csv (frames with a metric).
 fn per_frame(dir: &Path) -> Result<Vec<(usize, f64, f64)>> {
     let mut rd = csv::Reader::from_path(dir.join("frames.csv"))?;
@@ -71,7 +90,7 @@ pub fn section(
     require: &[f64],
 ) -> Result<(String, Vec<Run>)> {
     let train_scenes = if quick { 0..4 } else { 0..60 };
-    let base = GrpoSettings { epochs: if quick { 1 } else { 2 }, ..GrpoSettings::default() };
+    let base = GrpoSettings { epochs: if quick { 1 } else { 6 }, ..GrpoSettings::default() };
     let variants: [(&str, &str, GrpoSettings); 3] = [
         ("B", "+ GRPO, R_epi", GrpoSettings { alpha: 0.0, feedback: false, ..base.clone() }),
         ("C", "+ R_dense", GrpoSettings { feedback: false, ..base.clone() }),
@@ -79,8 +98,14 @@ pub fn section(
     ];
     let latency = stack.with_file_name("latency_a100.ron");
     let mut md = format!(
-        "### The learned policy (the paper's ablation, Figure 4 and Table 3)\n\n**A** is the zero-shot policy; **B**–**D** are the learned policy (`--policy learned`), trained by `drivingagent train-policy --scenes {}..{}` (train split, {} epoch(s), G = {}, H = {}, the settings below) and served through ONNX Runtime. The reward is the paper's (episodic against the zero-shot calibration line, dense = mean frame quality with β = 0) **plus an FPS-instruction term** λ·|F − F_req| / F_req (λ = {}) that the paper does not define (without it nothing in the reward ties a plan to the requirement); it is the same for B, C and D. ΔL2 / ΔCol: per-frame paired differences against A at the same requirement, 95 % bootstrap over scenes.\n\n",
-        train_scenes.start, train_scenes.end, base.epochs, base.group, base.horizon, base.requirement_weight
+        "### The learned policy (the paper's ablation, Figure 4 and Table 3)\n\n**A** is the zero-shot policy; **B**–**D** are the learned policy (`--policy learned`), trained by `drivingagent train-policy --scenes {}..{}` (train split, {} epoch(s), G = {}, H = {}, a branch point every {} frames, the settings below) and served through ONNX Runtime. The reward is the paper's (episodic against the zero-shot calibration line, dense = mean frame quality with β = 0) **plus an FPS-instruction term** λ·|F − F_req| / F_req (λ = {}) that the paper does not define (without it nothing in the reward ties a plan to the requirement); it is the same for B, C and D. ΔL2 / ΔCol: per-frame paired differences against A at the same requirement, 95 % bootstrap over scenes.\n\n",
+        train_scenes.start,
+        train_scenes.end,
+        base.epochs,
+        base.group,
+        base.horizon,
+        base.stride,
+        base.requirement_weight
     );
     let mut runs: Vec<(String, f64, RunReport, std::path::PathBuf)> = Vec::new();
     for (id, what, set) in &variants {
@@ -119,13 +144,14 @@ pub fn section(
             runs.push((id.to_string(), f, rep, odir));
         }
     }
-    md += "\n| variant | require FPS | avg FPS | FPS error | σ/μ per frame | σ/μ per 16-frame window | L2 avg | ΔL2 vs A [95 %] | Col avg (%) | ΔCol vs A (pp) [95 %] |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "\n| variant | require FPS | avg FPS | FPS error | FPS without scene starts | σ/μ per frame | σ/μ per 16-frame window | L2 avg | ΔL2 vs A [95 %] | Col avg (%) | ΔCol vs A (pp) [95 %] |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
     let mut csv = String::from(
-        "variant,require_fps,avg_fps,fps_error,cv_frame,cv_window,l2_avg,dl2,dl2_lo,dl2_hi,col_avg,dcol,dcol_lo,dcol_hi\n",
+        "variant,require_fps,avg_fps,fps_error,fps_after_scene_starts,cv_frame,cv_window,l2_avg,dl2,dl2_lo,dl2_hi,col_avg,dcol,dcol_lo,dcol_hi\n",
     );
     let a_dir = |f: f64| data.join("scheduler").join(format!("zero-shot-{f}"));
     let mut d_errors = Vec::new();
     let mut d_cv = Vec::new();
+    let mut d_steady = Vec::new();
     for &f in require {
         let a = reports.iter().find(|(p, r, _)| p == "zero-shot" && *r == f).map(|x| &x.2);
         let a_frames = per_frame(&a_dir(f)).ok();
@@ -139,9 +165,12 @@ pub fn section(
             let (l2, col) = s.open_loop();
             let (l2a, cola) = (l2.iter().sum::<f64>() / 3.0, col.iter().sum::<f64>() / 3.0);
             let err = s.avg_fps() / f - 1.0;
+            let run_dir = dir.clone().unwrap_or_else(|| a_dir(f));
+            let steady = fps_after_scene_starts(&run_dir).map_err(|e| anyhow!("{}: {e}", run_dir.display()))?;
             if id == "D" {
                 d_errors.push((f, err));
                 d_cv.push((f, s.cv_windowed()));
+                d_steady.push((f, steady));
             }
             let diffs = match (&dir, &a_frames) {
                 (Some(d), Some(af)) => per_frame(d).ok().filter(|b| b.len() == af.len()).map(|b| paired(&b, af)),
@@ -155,7 +184,7 @@ pub fn section(
                 None => (None, None),
             };
             md += &format!(
-                "| {id} | {f} | {:.3} | {:+.1} % | {:.3} | {:.3} | {l2a:.3} | {} | {cola:.3} | {} |\n",
+                "| {id} | {f} | {:.3} | {:+.1} % | {steady:.3} | {:.3} | {:.3} | {l2a:.3} | {} | {cola:.3} | {} |\n",
                 s.avg_fps(),
                 err * 100.0,
                 s.cv_per_frame(),
@@ -165,7 +194,7 @@ pub fn section(
             );
             let g = |d: &Option<Diff>| d.map_or(",,".to_string(), |d| format!("{:.5},{:.5},{:.5}", d.mean, d.lo, d.hi));
             csv += &format!(
-                "{id},{f},{:.4},{:.4},{:.4},{:.4},{l2a:.4},{},{cola:.4},{}\n",
+                "{id},{f},{:.4},{:.4},{steady:.4},{:.4},{:.4},{l2a:.4},{},{cola:.4},{}\n",
                 s.avg_fps(),
                 err,
                 s.cv_per_frame(),
@@ -184,6 +213,16 @@ pub fn section(
         d_errors.iter().map(|(f, e)| format!("{f} FPS: {:+.1} %", e * 100.0)).collect::<Vec<_>>().join(", "),
         if stable { "met" } else { "not met" },
         d_cv.iter().map(|(f, c)| format!("{f} FPS: {c:.3}")).collect::<Vec<_>>().join(", ")
+    );
+    md += &format!(
+        "\n*FPS without scene starts*: the same run without each scene's first frame. A scene starts with nothing computed, so that frame refreshes every tool the plan runs, whatever its periods; on this world ({} val scenes) it is one frame in {:.0}. D without those frames: {}.\n",
+        scenes.len(),
+        runs.first().map_or(f64::NAN, |r| r.2.summary.frames as f64 / scenes.len().max(1) as f64),
+        d_steady
+            .iter()
+            .map(|(f, v)| format!("{f} FPS: {v:.3} ({:+.1} %)", (v / f - 1.0) * 100.0))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
 
     md += &phases(stack, data, scenes.clone(), require, reports, &runs)?;
