@@ -73,6 +73,12 @@ pub struct GrpoSettings {
     pub sft_epochs: usize,
     /// λ: weight of the FPS-instruction term (0: the paper's reward exactly).
     pub requirement_weight: f64,
+    /// The FPS the instruction term scores: the rollout's (false, the default), or the whole
+    /// scene's as if its rest ran at the rollout's rate, with the frames the driver ran before
+    /// (true: the requirement is met over a scene, whose first frame refreshes every tool at
+    /// once). On the reference stack, D at require 2 / 5 / 8: −1.3 / +3.0 / −10.8 % with false,
+    /// +1.2 / +5.2 / −6.2 % (seed 11) and +1.2 / +6.2 / −3.0 % (seed 12) with true.
+    pub requirement_over_scene: bool,
     /// The FPS requirements the trainer cycles through (per scene).
     pub requirements: Vec<f64>,
     /// The zero-shot requirements the calibration points come from.
@@ -110,6 +116,7 @@ impl Default for GrpoSettings {
             epochs: 6,
             sft_epochs: 60,
             requirement_weight: 1.0,
+            requirement_over_scene: false,
             requirements: vec![2.0, 5.0, 8.0],
             calibration: vec![1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0],
             feedback: true,
@@ -614,11 +621,14 @@ pub fn train(
     let mut group_index = 0usize;
     for epoch in 0..set.epochs {
         let mut driver: Option<Scheduler> = None;
+        // Frames the driver has run in this scene, and their theoretical ms.
+        let mut scene_so_far = (0usize, 0.0f64);
         for &start in &starts {
             let scene = stream.scene[start];
             let req = set.requirements[scene % set.requirements.len().max(1)];
             let new_scene = start == 0 || stream.scene[start - 1] != scene;
             if new_scene || driver.is_none() {
+                scene_so_far = (0, 0.0);
                 let mut settings = base.clone();
                 settings.fps_requirement = req;
                 let policy: Box<dyn PlanPolicy> = if set.on_policy {
@@ -636,7 +646,8 @@ pub fn train(
             let drv = driver.as_mut().expect("set");
             if group_index < groups_done {
                 // Resumed: replay the driver without training.
-                advance(drv, exec, stream, start, set.stride.min(stream.frames.len() - start));
+                let k = set.stride.min(stream.frames.len() - start);
+                scene_so_far = (scene_so_far.0 + k, scene_so_far.1 + advance(drv, exec, stream, start, k));
                 group_index += 1;
                 continue;
             }
@@ -647,7 +658,7 @@ pub fn train(
             let mut rewards = Vec::with_capacity(set.group);
             for _ in 0..set.group {
                 let d = space.decode(&logits, &mut |p| rng.pick(p));
-                let r = reward(drv, exec, stream, start, set, &anchors, req, &space.actions(&d));
+                let r = reward(drv, exec, stream, start, set, &anchors, req, scene_so_far, &space.actions(&d));
                 plans.push(d);
                 rewards.push(r);
             }
@@ -708,7 +719,8 @@ pub fn train(
                 }
             }
             // The driver goes on with its own plans (the policy's, greedy, or zero-shot's).
-            advance(drv, exec, stream, start, set.stride.min(stream.frames.len() - start));
+            let k = set.stride.min(stream.frames.len() - start);
+            scene_so_far = (scene_so_far.0 + k, scene_so_far.1 + advance(drv, exec, stream, start, k));
             if let Some(e) = driver_log.lock().failed.take() {
                 return Err(LearnError::Candle(e));
             }
@@ -808,12 +820,15 @@ fn save_checkpoint(
         .map_err(|e| LearnError::Io { path: path.to_path_buf(), reason: e.to_string() })
 }
 
-/// Run the driver `horizon` frames from `start`.
-fn advance(drv: &mut Scheduler, exec: &mut dyn Executor, stream: &Stream, start: usize, horizon: usize) {
+/// Run the driver `horizon` frames from `start`; the theoretical ms they cost.
+fn advance(drv: &mut Scheduler, exec: &mut dyn Executor, stream: &Stream, start: usize, horizon: usize) -> f64 {
     let mut rec = drv.record();
+    let mut ms = 0.0;
     for f in &stream.frames[start..start + horizon] {
         drv.step(exec, f, &mut rec);
+        ms += rec.theoretical_ms;
     }
+    ms
 }
 
 /// The reward of one plan rolled out on a fork of the driver (module docs).
@@ -826,6 +841,7 @@ fn reward(
     set: &GrpoSettings,
     anchors: &Anchors,
     req: f64,
+    scene_so_far: (usize, f64),
     actions: &[Action],
 ) -> f64 {
     let Some(mut f) = drv.fork() else { return f64::NEG_INFINITY };
@@ -846,7 +862,17 @@ fn reward(
     let fps = set.horizon as f64 * 1000.0 / ms.max(1e-9);
     let r_epi = m_star - anchors.line(anchors.clip(fps));
     let r_dense = m_star; // mean of M_t + β V_ψ(t), no value model (β = 0)
-    r_epi + set.alpha * r_dense - set.requirement_weight * (fps - req).abs() / req
+    let fps_req = if set.requirement_over_scene {
+        // The scene's FPS if the rest of it ran at the rollout's rate.
+        let end = start + set.horizon;
+        let rest =
+            stream.scene[end.min(stream.scene.len())..].iter().take_while(|&&sc| sc == stream.scene[start]).count();
+        let frames = scene_so_far.0 + set.horizon + rest;
+        frames as f64 * 1000.0 / (scene_so_far.1 + ms * (set.horizon + rest) as f64 / set.horizon as f64).max(1e-9)
+    } else {
+        fps
+    };
+    r_epi + set.alpha * r_dense - set.requirement_weight * (fps_req - req).abs() / req
 }
 
 /// π_ref: maximise the log-probability of the zero-shot policy's plans (mapped to the nearest

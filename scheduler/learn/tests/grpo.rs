@@ -167,6 +167,25 @@ fn run_training(
 }
 
 #[test]
+fn the_instruction_term_can_score_the_scene_instead_of_the_rollout() {
+    let (_d, stack, g) = fixture();
+    let (f, scene) = frames();
+    let stream = Stream { frames: &f, scene: &scene, score: &score };
+    let base = Settings::from_stack(&stack.stack.value.scheduler);
+    let mut rewards = Vec::new();
+    for over_scene in [false, true] {
+        let out = tempfile::tempdir().unwrap();
+        let mut exec = InProcess::new(&stack, &g).unwrap();
+        let set = GrpoSettings { requirement_over_scene: over_scene, ..small() };
+        let r = train(&g, &base, &mut exec, &stream, &set, out.path(), false, None).unwrap();
+        rewards.push(r.epoch_reward);
+    }
+    // Same branch points and samples up to the first update; the scene's FPS is not the
+    // rollout's (its earlier frames and its rest count), so the rewards differ.
+    assert_ne!(rewards[0], rewards[1]);
+}
+
+#[test]
 fn training_is_deterministic_resumes_exactly_and_the_policy_runs() {
     let (_d, stack, g) = fixture();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
