@@ -129,9 +129,12 @@ fn a_killed_worker_is_restarted_and_in_flight_calls_fail_with_a_typed_error() {
     client.call(0, 0, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
     let old_pid = client.health(0).unwrap().pid;
 
-    // Calls in flight when the worker dies.
+    // Calls in flight when the worker dies: two, what a tool's input service buffers per
+    // subscriber (`worker::stack_sizing`). A third published before the worker drains would overwrite
+    // the oldest undelivered input, which is answered with a typed `InputMissing` ("sample 2 is
+    // not held"), not the outcome under test; one clean-clone CI run with 4 here got it.
     let tickets: Vec<_> =
-        (0..4).map(|i| client.submit(0, i, i, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap()).collect();
+        (0..2).map(|i| client.submit(0, i, i, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap()).collect();
     // SAFETY: killing the worker process under test.
     unsafe { libc::kill(old_pid as i32, libc::SIGKILL) };
     let t0 = Instant::now();
