@@ -45,6 +45,10 @@ pub enum CallError {
     UnknownTool(String),
     #[error("too many calls in flight for tool `{0}`")]
     Busy(String),
+    #[error(
+        "max_in_flight {asked} is not what a tool's input service carries (1 to {carried} undelivered samples): a further call published before the worker drains its inputs would overwrite the oldest one"
+    )]
+    InFlightLimit { asked: usize, carried: usize },
     #[error("transport: {0}")]
     Transport(#[from] ipc::TransportError),
     #[error(
@@ -172,7 +176,10 @@ pub struct CallOutput {
 pub struct ClientSettings {
     /// Spin this long waiting before blocking.
     pub spin: Duration,
-    /// Most calls in flight per tool.
+    /// Most calls in flight per tool: 1 up to what a tool's input service buffers per subscriber
+    /// ([`stack_sizing`]'s `buffer`, 2); [`Client::connect`] refuses more. A further call
+    /// published before the worker drains its inputs would overwrite the oldest undelivered
+    /// input, and that call would be answered [`CallError::InputMissing`].
     pub max_in_flight: usize,
     /// Block only until shortly before the reply is expected (from the tool's last service
     /// times), then spin for it (see [`Client::wait`]); off: spin `spin`, then block.
@@ -181,7 +188,7 @@ pub struct ClientSettings {
 
 impl Default for ClientSettings {
     fn default() -> Self {
-        ClientSettings { spin: Duration::from_micros(50), max_in_flight: 8, wake_before_reply: true }
+        ClientSettings { spin: Duration::from_micros(50), max_in_flight: 2, wake_before_reply: true }
     }
 }
 
@@ -251,10 +258,14 @@ pub struct Client {
 impl Client {
     pub fn connect(stack: &LoadedStack, settings: ClientSettings) -> Result<Client, CallError> {
         let terr = CallError::Transport;
+        let sizing = stack_sizing(stack);
+        let carried = input_sizing(sizing).buffer;
+        if settings.max_in_flight == 0 || settings.max_in_flight > carried {
+            return Err(CallError::InFlightLimit { asked: settings.max_in_flight, carried });
+        }
         let lock = StackLock::acquire(&stack.stack.value.name)?;
         let names = Names::new(&stack.stack.value.name);
         let node = ipc::node(&format!("da-{}-client-{}", stack.stack.value.name, std::process::id())).map_err(terr)?;
-        let sizing = stack_sizing(stack);
         let mut tools = Vec::new();
         for (p, tool) in stack.profiles.iter().zip(&stack.stack.value.tools) {
             let prof = &p.value;

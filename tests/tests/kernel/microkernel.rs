@@ -130,9 +130,9 @@ fn a_killed_worker_is_restarted_and_in_flight_calls_fail_with_a_typed_error() {
     let old_pid = client.health(0).unwrap().pid;
 
     // Calls in flight when the worker dies: two, what a tool's input service buffers per
-    // subscriber (`worker::stack_sizing`). A third published before the worker drains would overwrite
-    // the oldest undelivered input, which is answered with a typed `InputMissing` ("sample 2 is
-    // not held"), not the outcome under test; one clean-clone CI run with 4 here got it.
+    // subscriber (`worker::stack_sizing`) and the client's `max_in_flight` allows. With four
+    // (before the client refused it), one clean-clone CI run got a typed `InputMissing` ("sample
+    // 2 is not held"): the busy worker's oldest undelivered inputs had been overwritten.
     let tickets: Vec<_> =
         (0..2).map(|i| client.submit(0, i, i, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap()).collect();
     // SAFETY: killing the worker process under test.
@@ -245,6 +245,29 @@ fn a_profile_that_does_not_match_the_model_stops_the_worker_naming_both_sides() 
     let e = sup.start(Duration::from_secs(30)).unwrap_err();
     assert!(e.contains("output `feat`: profile says shape (B, 32) but the model says (B, 16)"), "{e}");
     sup.shutdown();
+}
+
+/// A client may not promise more calls in flight per tool than a tool's input service carries
+/// undelivered (a further one would overwrite the oldest input): refused at connect, by name.
+#[test]
+fn a_client_asking_more_calls_in_flight_than_the_input_service_carries_is_refused() {
+    let stack = TestStack::new("in-flight");
+    let loaded = stack.load();
+    for asked in [0, 3, 8] {
+        match Client::connect(&loaded, ClientSettings { max_in_flight: asked, ..ClientSettings::default() }) {
+            Err(e @ CallError::InFlightLimit { .. }) => {
+                assert_eq!(e, CallError::InFlightLimit { asked, carried: 2 });
+                assert!(e.to_string().contains(&format!("max_in_flight {asked}")), "{e}");
+            }
+            Err(e) => panic!("wrong error for {asked}: {e}"),
+            Ok(_) => panic!("max_in_flight {asked} was accepted"),
+        }
+    }
+    // The default is within it, and so is every value up to it.
+    for asked in [1, 2] {
+        drop(Client::connect(&loaded, ClientSettings { max_in_flight: asked, ..ClientSettings::default() }).unwrap());
+    }
+    drop(Client::connect(&loaded, ClientSettings::default()).unwrap());
 }
 
 /// One scheduler per stack: request ids are per client, so a second client of the same stack
