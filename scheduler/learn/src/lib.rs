@@ -618,6 +618,11 @@ pub fn train(
     let mut epoch_n = vec![0usize; set.epochs];
     let tools: Vec<String> = g.tools.iter().map(|t| t.name.clone()).collect();
 
+    let save = |weights: &Weights, groups_done: usize, rng: &Rng| {
+        let driver = driver_log.lock();
+        save_checkpoint(&ckpt_path, set, &anchors, &points, weights, &reference, groups_done, rng, &driver.decisions)
+    };
+
     let mut group_index = 0usize;
     for epoch in 0..set.epochs {
         let mut driver: Option<Scheduler> = None;
@@ -646,8 +651,7 @@ pub fn train(
             let drv = driver.as_mut().expect("set");
             if group_index < groups_done {
                 // Resumed: replay the driver without training.
-                let k = set.stride.min(stream.frames.len() - start);
-                scene_so_far = (scene_so_far.0 + k, scene_so_far.1 + advance(drv, exec, stream, start, k));
+                advance(drv, exec, stream, start, set.stride, &mut scene_so_far);
                 group_index += 1;
                 continue;
             }
@@ -719,8 +723,7 @@ pub fn train(
                 }
             }
             // The driver goes on with its own plans (the policy's, greedy, or zero-shot's).
-            let k = set.stride.min(stream.frames.len() - start);
-            scene_so_far = (scene_so_far.0 + k, scene_so_far.1 + advance(drv, exec, stream, start, k));
+            advance(drv, exec, stream, start, set.stride, &mut scene_so_far);
             if let Some(e) = driver_log.lock().failed.take() {
                 return Err(LearnError::Candle(e));
             }
@@ -732,17 +735,7 @@ pub fn train(
             }
             if groups_done % set.checkpoint_every.max(1) == 0 || stop_after == Some(groups_done) {
                 weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
-                save_checkpoint(
-                    &ckpt_path,
-                    set,
-                    &anchors,
-                    &points,
-                    &weights,
-                    &reference,
-                    groups_done,
-                    &rng,
-                    &driver_log.lock().decisions,
-                )?;
+                save(&weights, groups_done, &rng)?;
             }
             if stop_after == Some(groups_done) {
                 return Err(LearnError::Stopped { groups: groups_done, checkpoint: ckpt_path.clone() });
@@ -753,17 +746,7 @@ pub fn train(
         b.finish();
     }
     weights = model.weights().map_err(|e| LearnError::Candle(e.to_string()))?;
-    save_checkpoint(
-        &ckpt_path,
-        set,
-        &anchors,
-        &points,
-        &weights,
-        &reference,
-        groups_done,
-        &rng,
-        &driver_log.lock().decisions,
-    )?;
+    save(&weights, groups_done, &rng)?;
     let model_path = out.join("policy.onnx");
     def.write_onnx(&weights, &model_path)
         .map_err(|e| LearnError::Io { path: model_path.clone(), reason: e.to_string() })?;
@@ -820,15 +803,23 @@ fn save_checkpoint(
         .map_err(|e| LearnError::Io { path: path.to_path_buf(), reason: e.to_string() })
 }
 
-/// Run the driver `horizon` frames from `start`; the theoretical ms they cost.
-fn advance(drv: &mut Scheduler, exec: &mut dyn Executor, stream: &Stream, start: usize, horizon: usize) -> f64 {
+/// Run the driver `stride` frames from `start` (fewer at the stream's end), adding them and
+/// their theoretical ms to `scene_so_far`.
+fn advance(
+    drv: &mut Scheduler,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    start: usize,
+    stride: usize,
+    scene_so_far: &mut (usize, f64),
+) {
     let mut rec = drv.record();
-    let mut ms = 0.0;
-    for f in &stream.frames[start..start + horizon] {
+    let end = (start + stride).min(stream.frames.len());
+    for f in &stream.frames[start..end] {
         drv.step(exec, f, &mut rec);
-        ms += rec.theoretical_ms;
+        scene_so_far.1 += rec.theoretical_ms;
     }
-    ms
+    scene_so_far.0 += end - start;
 }
 
 /// The reward of one plan rolled out on a fork of the driver (module docs).
