@@ -72,6 +72,12 @@ trap 'rm -f "$block"' EXIT
     echo
     line_starting "$report/transport.md" "Target: 0 copies"
     echo
+    if grep -q -F "#### Against Zenoh: targets (this run)" "$report/transport.md"; then
+      echo "**Against Zenoh 1.10** (per-call overhead p50; the report's *Zenoh as a peer* has every size and variant):"
+      echo
+      table_after "$report/transport.md" "#### Against Zenoh: targets (this run)"
+      echo
+    fi
   fi
   if [[ -f "$report/idle.md" ]]; then
     line_starting "$report/idle.md" "Target: < 1 %"

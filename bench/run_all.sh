@@ -17,7 +17,7 @@ cd "$root"
 # name|what it measures|expected seconds quick|expected seconds full
 BENCHES=(
   "contracts|validate every shipped contract file|5|5"
-  "transport|call round trip through an ORT worker vs bare iceoryx2 and a Unix socket (spin, blocking, adaptive)|45|120"
+  "transport|call round trip through an ORT worker vs bare iceoryx2, a Unix socket and Zenoh 1.10 (spin, blocking, adaptive)|95|180"
   "idle|CPU of a supervisor and 4 idle workers|8|15"
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies (full: ~10 min of training, cached after)|90|660"

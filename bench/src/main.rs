@@ -17,6 +17,7 @@ mod svg;
 mod timeline;
 mod transport;
 mod world;
+mod zenoh;
 
 use std::path::PathBuf;
 

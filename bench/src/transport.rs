@@ -495,15 +495,74 @@ pub fn run(opts: &Opts) -> Result<()> {
     eprintln!("transport: one frame, N readers");
     let fanout = crate::fanout::measure(&tmp.path().join("fanout"), opts.quick, &mut log)?;
     laps.lap("the fan-out");
+    let zenoh = measure_zenoh(tmp.path(), opts.quick, &rows)?;
+    laps.lap("the Zenoh peer");
     write_report(opts, &rows, &walk, &chain)?;
     let (md, csv) = crate::fanout::report(&fanout);
     std::fs::write(opts.data.join("transport_fanout.csv"), csv)?;
+    let ours: Vec<crate::zenoh::Ours> = rows
+        .iter()
+        .map(|r| crate::zenoh::Ours {
+            mode: r.mode.name(),
+            kind: r.kind,
+            bytes: r.bytes,
+            per_call: r.per_call_overhead,
+        })
+        .collect();
+    let (zmd, zcsv) = crate::zenoh::report(&ours, &zenoh);
+    std::fs::write(opts.data.join("transport_zenoh.csv"), zcsv)?;
     let report = opts.out.join("transport.md");
     let mut text = std::fs::read_to_string(&report)?;
     text += &md;
+    text += &zmd;
     std::fs::write(report, text)?;
     std::fs::write(opts.data.join("transport-supervisor.log"), log)?;
     Ok(())
+}
+
+/// Zenoh's ping-pong (`crate::zenoh`) on the models our rows ran, at the same sizes and
+/// iterations: every variant, the ping spinning and blocking (our adaptive rows are set beside
+/// the blocking ones, as with the socket). Each run alone, after ours.
+fn measure_zenoh(tmp: &Path, quick: bool, rows: &[Row]) -> Result<Vec<crate::zenoh::ZRow>> {
+    let (client, worker) = cores();
+    let iters: Vec<usize> = SIZES.iter().map(|&b| iterations(b, quick)).collect();
+    let warm: Vec<usize> = iters.iter().map(|&n| warmup(n)).collect();
+    let mut out = Vec::new();
+    for kind in [Kind::ReduceSum, Kind::Relu] {
+        // The model file our spin-mode worker of this kind loaded.
+        let model = tmp.join(format!("{}-{}/models/{}.onnx", Mode::Spin.name(), kind.name(), kind.name()));
+        if !model.is_file() {
+            return Err(anyhow!("zenoh peer: model {} not found", model.display()));
+        }
+        for (variant, _) in crate::zenoh::VARIANTS {
+            for spin in [true, false] {
+                eprintln!("transport: zenoh {variant} {} {}", if spin { "spin" } else { "blocking" }, kind.name());
+                let r = crate::zenoh::measure(
+                    &model,
+                    kind,
+                    variant,
+                    spin,
+                    &SIZES,
+                    &iters,
+                    &warm,
+                    (client.first().copied(), worker.first().copied()),
+                )?;
+                for z in &r {
+                    let ours = rows.iter().find(|o| {
+                        o.kind == kind && o.bytes == z.bytes && o.mode == if spin { Mode::Spin } else { Mode::Block }
+                    });
+                    eprintln!(
+                        "  {:>8}: zenoh per-call overhead {} us, ours {} us",
+                        human_bytes(z.bytes),
+                        us(z.per_call.p50),
+                        ours.map_or("–".into(), |o| us(o.call_overhead()))
+                    );
+                }
+                out.extend(r);
+            }
+        }
+    }
+    Ok(out)
 }
 
 fn write_report(opts: &Opts, rows: &[Row], walk: &[Row], chain: &[ChainRow]) -> Result<()> {
