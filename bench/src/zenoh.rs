@@ -50,7 +50,7 @@ fn exe() -> Result<PathBuf> {
         Ok(exe)
     } else {
         Err(anyhow!(
-            "`{}` not found: build it with `cargo build --release -p drivingagent-zenoh-peer` (bench/run_all.sh builds every workspace binary)",
+            "`{}` not found: build it with `cargo build --release -p drivingagent-zenoh` (bench/run_all.sh builds every workspace binary)",
             exe.display()
         ))
     }
