@@ -116,21 +116,26 @@ fn cores() -> (Vec<usize>, Vec<usize>) {
     if n >= 2 { (vec![0], vec![1]) } else { (vec![], vec![]) }
 }
 
+/// Pin the child `cmd` will start to `core` (before it execs).
+pub(crate) fn pin_child(cmd: &mut Command, core: usize) {
+    // SAFETY: sched_setaffinity in the child before exec only touches the child.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(move || {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(core, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            Ok(())
+        });
+    }
+}
+
 fn spawn_peer(args: &[&str], pin: &[usize]) -> Result<Child> {
     let exe = std::env::current_exe()?;
     let mut cmd = Command::new(exe);
     cmd.args(args);
     if let Some(&core) = pin.first() {
-        // SAFETY: sched_setaffinity in the child before exec only touches the child.
-        unsafe {
-            use std::os::unix::process::CommandExt;
-            cmd.pre_exec(move || {
-                let mut set: libc::cpu_set_t = std::mem::zeroed();
-                libc::CPU_SET(core, &mut set);
-                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
-                Ok(())
-            });
-        }
+        pin_child(&mut cmd, core);
     }
     Ok(cmd.spawn()?)
 }

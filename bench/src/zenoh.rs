@@ -60,16 +60,7 @@ fn spawn(args: &[String], core: Option<usize>, stdout: Stdio) -> Result<Child> {
     let mut cmd = Command::new(exe()?);
     cmd.args(args).stdout(stdout);
     if let Some(core) = core {
-        // SAFETY: sched_setaffinity in the child before exec only touches the child.
-        unsafe {
-            use std::os::unix::process::CommandExt;
-            cmd.pre_exec(move || {
-                let mut set: libc::cpu_set_t = std::mem::zeroed();
-                libc::CPU_SET(core, &mut set);
-                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
-                Ok(())
-            });
-        }
+        crate::transport::pin_child(&mut cmd, core);
     }
     cmd.spawn().context("spawn drivingagent-zenoh-peer")
 }
