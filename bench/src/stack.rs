@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use anyhow::{Result, anyhow};
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
+use drivingagent_stack::recovery::{Recovery, Round};
 use drivingagent_stack::reference::Size;
 use drivingagent_stack::{StackDef, stack_a, stack_b, stream_field_vec};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
@@ -33,23 +34,36 @@ struct Trained {
     report: String,
 }
 
-fn build(def: &StackDef, frames: &[Frame], opts: &Opts) -> Result<Trained> {
-    let data = drivingagent_stack::dataset(def, frames);
+fn build(def: &StackDef, frames: &[Frame], scenes: usize, opts: &Opts) -> Result<Trained> {
     let (_, cfg) = size(opts).training();
+    let rounds = size(opts).dagger_rounds();
     let t0 = std::time::Instant::now();
-    let (weights, report, path) = def.train_cached(&data, &cfg, &opts.cache)?;
-    let report = match report {
-        Some(r) => format!(
-            "trained {} steps in {:.0} s on {} samples: held-out loss {:.3} → {:.3} (cached at `{}`)",
-            r.steps,
-            t0.elapsed().as_secs_f64(),
-            data.len(),
-            r.initial_held_out_loss,
-            r.held_out_loss,
-            path.display()
-        ),
-        None => format!("loaded from the training cache `{}`", path.display()),
+    let (weights, log) = def.train_dagger(frames, scenes, &cfg, rounds, &Recovery::default(), &opts.cache)?;
+    let round = |(k, r): (usize, &Round)| {
+        let what = if k == 0 {
+            "on the expert's frames".to_string()
+        } else {
+            match r.added_frames {
+                Some(n) => format!("DAgger round {k}: + {n} frames its planner reached in closed loop"),
+                None => format!("DAgger round {k}"),
+            }
+        };
+        match &r.report {
+            Some(t) => format!(
+                "{what}, trained {} steps: held-out loss {:.3} → {:.3} (cached at `{}`)",
+                t.steps,
+                t.initial_held_out_loss,
+                t.held_out_loss,
+                r.cache_file.display()
+            ),
+            None => format!("{what}, loaded from the training cache `{}`", r.cache_file.display()),
+        }
     };
+    let report = format!(
+        "{} ({:.0} s)",
+        log.iter().enumerate().map(round).collect::<Vec<_>>().join("; "),
+        t0.elapsed().as_secs_f64()
+    );
     let dir = opts.cache.join(def.name);
     let mut tools = Vec::new();
     for part in &def.parts {
@@ -91,9 +105,9 @@ pub fn bench(opts: &Opts) -> Result<()> {
     let train: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
     let (a_def, b_def) = (stack_a(), stack_b());
     eprintln!("stack: training stack A");
-    let mut a = build(&a_def, &train, opts)?;
+    let mut a = build(&a_def, &train, n_train, opts)?;
     eprintln!("stack: training stack B");
-    let mut b = build(&b_def, &train, opts)?;
+    let mut b = build(&b_def, &train, n_train, opts)?;
     drop(train);
 
     const KS: [usize; 3] = [1, 2, 4];

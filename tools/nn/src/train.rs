@@ -4,6 +4,7 @@
 //! CPU only, deterministic in the seed: batches are drawn by a seeded generator and candle's CPU
 //! kernels are deterministic for a fixed thread count.
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -476,9 +477,47 @@ pub fn train_cached_frozen(
     h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out, "warm-up + cosine")));
     let key = format!("{:x}", h.finalize());
     let path = cache_dir.join(format!("{}-{}.safetensors", def.name, &key[..16]));
+    load_or_train(def, init, &mut || Ok(Cow::Borrowed(data)), cfg, &path, frozen)
+}
+
+/// Train once and cache, for data that is costly to build: the cache key is `key` (which must
+/// name everything the data is built from) with the definition, the initial weights and the
+/// configuration, and `data` is called only when the weights are not in the cache. The file is
+/// `<cache_dir>/<model>-<tag>-<key>.safetensors`.
+pub fn train_cached_keyed(
+    def: &ModelDef,
+    init: &Weights,
+    tag: &str,
+    key: &str,
+    data: &mut dyn FnMut() -> Result<Dataset, NnError>,
+    cfg: &TrainConfig,
+    cache_dir: &Path,
+) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
+    let mut h = Sha256::new();
+    h.update(format!("{def:?}"));
+    for (k, v) in init {
+        h.update(k);
+        h.update(bytemuck_f32(v));
+    }
+    h.update(format!("keyed data {key}"));
+    h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out, "warm-up + cosine")));
+    let key = format!("{:x}", h.finalize());
+    let path = cache_dir.join(format!("{}-{tag}-{}.safetensors", def.name, &key[..16]));
+    load_or_train(def, init, &mut || data().map(Cow::Owned), cfg, &path, &[])
+}
+
+/// The cached weights at `path`, or train them (and store them there).
+fn load_or_train<'d>(
+    def: &ModelDef,
+    init: &Weights,
+    data: &mut dyn FnMut() -> Result<Cow<'d, Dataset>, NnError>,
+    cfg: &TrainConfig,
+    path: &Path,
+    frozen: &[String],
+) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
     let e = cerr(&def.name);
     if path.is_file() {
-        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(&e)?;
+        let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(&e)?;
         let weights: Weights = tensors
             .into_iter()
             .map(|(k, t)| {
@@ -491,18 +530,20 @@ pub fn train_cached_frozen(
                 ))
             })
             .collect::<Result<_, NnError>>()?;
-        return Ok((weights, None, path));
+        return Ok((weights, None, path.to_path_buf()));
     }
+    let data = data()?;
     let mut model = Trainable::new(def.clone(), init)?;
     for p in frozen {
         model.freeze(p);
     }
-    let report = train(&mut model, data, cfg)?;
+    let report = train(&mut model, &data, cfg)?;
+    let cache_dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(cache_dir)
         .map_err(|source| NnError::Write { path: cache_dir.display().to_string(), source })?;
     let tensors: HashMap<String, Tensor> = model.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
     let tmp = path.with_extension("safetensors.tmp");
     candle_core::safetensors::save(&tensors, &tmp).map_err(&e)?;
-    std::fs::rename(&tmp, &path).map_err(|source| NnError::Write { path: path.display().to_string(), source })?;
-    Ok((model.weights()?, Some(report), path))
+    std::fs::rename(&tmp, path).map_err(|source| NnError::Write { path: path.display().to_string(), source })?;
+    Ok((model.weights()?, Some(report), path.to_path_buf()))
 }

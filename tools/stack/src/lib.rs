@@ -10,6 +10,7 @@
 //! Training data comes from the world's `train` split; evaluation from `val`.
 
 pub mod externals;
+pub mod recovery;
 pub mod reference;
 
 use drivingagent_nn::train::{Dataset, Loss, Target};
@@ -410,6 +411,11 @@ impl StackDef {
         drivingagent_nn::train::train_cached_from(&self.graph, &self.init_weights(cfg.seed), data, cfg, cache)
     }
 
+    /// A planner stack: its graph's trajectory is supervised by the expert's.
+    pub fn is_planner(&self) -> bool {
+        self.targets.iter().any(|t| t.1 == TargetKind::Plan)
+    }
+
     /// The model of one tool: its part of the graph, with the graph's weights.
     pub fn tool_model(&self, part: &ToolPart, weights: &Weights) -> (ModelDef, Weights) {
         let def = ModelDef {
@@ -536,8 +542,13 @@ pub fn clearance_for(f: &Frame, keep: impl Fn(Class) -> bool) -> Vec<f32> {
 
 /// A stack's training set from frames with 6 future steps.
 pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
+    dataset_from(stack, frames)
+}
+
+/// [`dataset`] from frames held anywhere (the expert's frames and DAgger's rollouts).
+pub fn dataset_from<'f>(stack: &StackDef, frames: impl IntoIterator<Item = &'f Frame>) -> Dataset {
     let usable: Vec<&Frame> = frames
-        .iter()
+        .into_iter()
         .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
         .collect();
     let (mut bev, mut open, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());

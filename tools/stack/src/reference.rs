@@ -22,6 +22,7 @@ use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::{Frame, scene_frames};
 
 use crate::externals::{RULES, instruction_encoder, retrieval, segmenter};
+use crate::recovery::Recovery;
 use crate::{StackDef, ToolPart, longtail, stack_a, stack_b};
 
 /// Fields the sensor stream provides each frame.
@@ -49,6 +50,17 @@ impl Size {
             Size::Full => (600, 3000),
         };
         (scenes, TrainConfig { steps, batch: 32, lr: 3e-3, seed: 7, held_out: 0.1, progress: self != Size::Smoke })
+    }
+
+    /// DAgger rounds after the planners' first training on the expert's frames (see
+    /// [`crate::recovery`]). Trials with `examples/closed_loop.rs`, closed-loop driving score /
+    /// vehicle collisions. Stack A, 150 train scenes, 1000 steps, 60 val routes: the expert's
+    /// frames alone 49.8 / 50; DART noise 55.8 / 28 (σ 0.15: 54.3 / 28); one DAgger round
+    /// 63.0 / 20 (the planner driving every frame: 56.6 / 30), two rounds 54.1 / 37. Full size
+    /// (600 scenes, 3000 steps, 150 val routes), one round: A 51.8 / 118 → 63.6 / 32, B
+    /// 47.4 / 134 → 60.8 / 36. The privileged expert through the same controller: 77.3 / 15.
+    pub fn dagger_rounds(self) -> usize {
+        1
     }
 }
 
@@ -81,13 +93,20 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
     let frames: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
     let mut out = Vec::new();
     for def in [stack_a(), stack_b(), longtail(), segmenter()] {
-        let data = crate::dataset(&def, &frames);
         // Every model gets the same steps; the planners' sizes match the quality benchmark's.
         // (The proposer used to get a third: over the BEV it was the widest layer, and after a
         // third it still barely told hazard frames from the others in the open-set view.)
-        let cfg = cfg.clone();
-        let (weights, report, cache_file) =
-            def.train_cached(&data, &cfg, cache).map_err(|e| format!("training {}: {e}", def.name))?;
+        let failed = |e: drivingagent_nn::NnError| format!("training {}: {e}", def.name);
+        let (weights, report, cache_file) = if def.is_planner() {
+            // The planners are also trained on the states they reach in closed loop (DAgger).
+            let (weights, mut rounds) = def
+                .train_dagger(&frames, n_train, &cfg, size.dagger_rounds(), &Recovery::default(), cache)
+                .map_err(failed)?;
+            let last = rounds.pop().expect("round 0 is in");
+            (weights, last.report, last.cache_file)
+        } else {
+            def.train_cached(&crate::dataset(&def, &frames), &cfg, cache).map_err(failed)?
+        };
         out.push(TrainedStack { def, weights, report, cache_file });
     }
     // The analytic components: hand-set weights, nothing to train.

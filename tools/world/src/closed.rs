@@ -3,7 +3,7 @@
 
 use std::collections::HashSet;
 
-use crate::frame::{Frame, event_time_ns, ground_truth, render_bev, tokenize};
+use crate::frame::{FUTURE_STEPS, Frame, event_time_ns, ground_truth, render_bev, tokenize};
 use crate::metrics::{Infractions, RouteResult};
 use crate::rng::Rng;
 use crate::scene::*;
@@ -141,6 +141,24 @@ impl<'a> ClosedLoop<'a> {
             command: self.spec.command,
             gt,
         }
+    }
+
+    /// The frame the planner sees now ([`Self::frame`]), labelled with what the privileged
+    /// expert would drive from this state: its own 6 future steps and every object's, as an
+    /// open-loop frame has them. The expert drives a fork; the run is untouched. The training
+    /// sample of DAgger and DART (frames off the expert's own path).
+    pub fn labelled_frame(&self) -> Frame {
+        let mut f = self.frame();
+        let mut w = self.world.clone();
+        w.expert_takes_over();
+        let mut snaps = Vec::with_capacity(FUTURE_STEPS + 1);
+        snaps.push(self.history[self.frame].clone());
+        for _ in 0..FUTURE_STEPS {
+            w.step_expert();
+            snaps.push(w.snapshot());
+        }
+        f.gt = ground_truth(&snaps, 0);
+        f
     }
 
     /// Follow `plan` (6 waypoints in the current ego frame, 0.5 s apart; empty: brake) for

@@ -274,6 +274,12 @@ impl<'a> World<'a> {
         self.ego_pose = Pose::new(p.x, p.y, p.yaw + heading);
     }
 
+    /// Hand the ego to the expert wherever it is (a closed-loop state): the expert keeps the
+    /// lane the ego is nearest to and drives on from the ego's route position and speed.
+    pub fn expert_takes_over(&mut self) {
+        self.target_lane = if self.ego_d > LEFT_LANE / 2.0 { LEFT_LANE } else { 0.0 };
+    }
+
     /// Advance one keyframe with the expert driving.
     pub fn step_expert(&mut self) {
         let dt = KEYFRAME_DT / SUBSTEPS as f64;

@@ -2,5 +2,6 @@
 
 mod clearance;
 mod externals;
+mod recovery;
 mod reference;
 mod split;

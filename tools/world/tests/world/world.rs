@@ -164,3 +164,33 @@ fn the_long_tail_slice_puts_a_sudden_hazard_within_reach_and_changes_nothing_els
     // The hazard matters: ignoring it hits it on a share of the frames the expert avoids it on.
     assert!(straight_hits * 20 > frames, "a plan ignoring the hazard hits it on {straight_hits} of {frames} frames");
 }
+
+#[test]
+fn a_labelled_closed_loop_frame_is_the_experts_label_from_the_state_reached() {
+    use drivingagent_world::closed::ClosedLoop;
+    let spec = (0..VAL_SCENES).map(|i| scene(Split::Val, i)).find(|s| s.kind == ScenarioKind::Queue).unwrap();
+    let open = scene_frames(&spec);
+    let mut cl = ClosedLoop::new(&spec);
+    // At the start the closed-loop state is the expert's: the label is the open-loop one.
+    let first = cl.labelled_frame();
+    assert_eq!(first.gt.ego_future, open[0].gt.ego_future);
+    assert_eq!(first.gt.objects_future, open[0].gt.objects_future);
+    assert_eq!(first.bev, open[0].bev);
+    // Labelling forks the world: the run goes on as if it had not been asked.
+    let mut twin = ClosedLoop::new(&spec);
+    let fast: Vec<(f64, f64)> = (1..=6).map(|t| (8.0 * t as f64, 0.0)).collect();
+    for _ in 0..6 {
+        let _ = cl.labelled_frame();
+        cl.step(&fast);
+        twin.step(&fast);
+    }
+    assert_eq!(cl.frame().bev, twin.frame().bev);
+    assert_eq!(cl.ego_pose(), twin.ego_pose());
+    // Off the expert's path (driven at 16 m/s into a queue), the label is the expert's answer
+    // from there: six steps, starting where the ego is, not where the expert would be.
+    let here = cl.labelled_frame();
+    assert_eq!(here.gt.ego_future.len(), 6);
+    assert_eq!(here.gt.objects_future.len(), 6);
+    assert_ne!(here.gt.ego_future, open[6].gt.ego_future);
+    assert_eq!(here.gt.snapshot.ego, cl.ego_pose());
+}

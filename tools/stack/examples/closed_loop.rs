@@ -1,0 +1,127 @@
+//! Experiment harness for closed-loop training data (not part of the product): train stack A
+//! and/or B on the expert's frames alone or with frames off the expert's path, then drive the
+//! val routes closed-loop with the planner in candle and print the Bench2Drive summary.
+//! MODE=expert|dart|dagger TRAIN=600 VAL=150 STEPS=3000 STACKS=ab \
+//!   cargo run --release -p drivingagent-stack --example closed_loop
+use candle_core::{Device, Tensor};
+use drivingagent_nn::train::{TrainConfig, Trainable, train};
+use drivingagent_stack::recovery::{Recovery, dagger_frames, dart_frames};
+use drivingagent_stack::{StackDef, dataset, stack_a, stack_b, stream_field_vec};
+use drivingagent_world::closed::run_closed_loop;
+use drivingagent_world::metrics::{RouteResult, closed_loop_summary};
+use drivingagent_world::scene::{Split, scene};
+use drivingagent_world::{Frame, scene_frames};
+
+fn env(k: &str, d: f64) -> f64 {
+    std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d)
+}
+
+fn plan(def: &StackDef, m: &Trainable, f: &Frame) -> Vec<(f64, f64)> {
+    let inputs: Vec<Tensor> = def
+        .graph
+        .inputs
+        .iter()
+        .map(|(name, _, _)| {
+            let v = stream_field_vec(name, f).unwrap();
+            let dims: Vec<usize> = match name.as_str() {
+                "bev" => vec![1, 8, 64, 64],
+                _ => vec![1, v.len()],
+            };
+            Tensor::from_slice(&v, dims, &Device::Cpu).unwrap()
+        })
+        .collect();
+    let out = m.forward(&inputs).unwrap();
+    let p: Vec<f32> = out[0].flatten_all().unwrap().to_vec1().unwrap();
+    p.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect()
+}
+
+fn summary(name: &str, routes: &[RouteResult]) {
+    let (ds, sr) = closed_loop_summary(routes);
+    let s = |f: &dyn Fn(&drivingagent_world::metrics::Infractions) -> u32| {
+        routes.iter().map(|r| f(&r.infractions)).sum::<u32>()
+    };
+    let rc = routes.iter().map(|r| r.completion).sum::<f64>() / routes.len() as f64;
+    println!(
+        "{name}: DS {ds:.2} SR {sr:.1} RC {rc:.1} | ped {} veh {} static {} | red {} yield {} timeout {}",
+        s(&|i| i.pedestrian),
+        s(&|i| i.vehicle),
+        s(&|i| i.layout),
+        s(&|i| i.red_light),
+        s(&|i| i.yield_),
+        s(&|i| i.timeout)
+    );
+}
+
+fn main() {
+    let n_train = env("TRAIN", 600.0) as usize;
+    let n_val = env("VAL", 150.0) as usize;
+    let mode = std::env::var("MODE").unwrap_or("dart".into());
+    let cfg = TrainConfig {
+        steps: env("STEPS", 3000.0) as usize,
+        batch: 32,
+        lr: 3e-3,
+        seed: 7,
+        held_out: 0.1,
+        progress: false,
+    };
+    let d = Recovery::default();
+    let rec = Recovery {
+        speed_sigma: env("SPEED_SIGMA", d.speed_sigma),
+        lateral_sigma: env("LAT_SIGMA", d.lateral_sigma),
+        span: env("SPAN", d.span as f64) as usize,
+        expert_share: env("EXPERT_SHARE", d.expert_share),
+    };
+    let t0 = std::time::Instant::now();
+    let mut frames: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
+    if mode == "dart" {
+        frames.extend((0..n_train).flat_map(|i| dart_frames(&scene(Split::Train, i), &rec)));
+    }
+    eprintln!("{} frames rendered in {:.1} s", frames.len(), t0.elapsed().as_secs_f64());
+    if mode == "privileged" {
+        // The expert's own plan from each closed-loop state: what a perfect planner scores
+        // through this controller.
+        let routes: Vec<RouteResult> = (0..n_val)
+            .map(|i| {
+                let spec = scene(Split::Val, i);
+                let mut cl = drivingagent_world::closed::ClosedLoop::new(&spec);
+                while !cl.done() {
+                    let p = cl.labelled_frame().gt.ego_future;
+                    cl.step(&p);
+                }
+                cl.result()
+            })
+            .collect();
+        summary("privileged expert", &routes);
+        return;
+    }
+    let which = std::env::var("STACKS").unwrap_or("ab".into());
+    for (tag, def) in [("A", stack_a()), ("B", stack_b())] {
+        if !which.contains(&tag.to_lowercase()) {
+            continue;
+        }
+        let t = std::time::Instant::now();
+        let mut m = Trainable::new(def.graph.clone(), &def.init_weights(cfg.seed)).unwrap();
+        let rep = train(&mut m, &dataset(&def, &frames), &cfg).unwrap();
+        eprintln!("{tag} trained in {:.1} s: held-out {:.3}", t.elapsed().as_secs_f64(), rep.held_out_loss);
+        if mode == "dagger" {
+            let eval = |m: &Trainable| {
+                (0..n_val)
+                    .map(|i| run_closed_loop(&scene(Split::Val, i), &mut |f| plan(&def, m, f)))
+                    .collect::<Vec<_>>()
+            };
+            let mut more = frames.clone();
+            for round in 0..env("ROUNDS", 1.0) as usize {
+                summary(&format!("{tag} {mode} round {round}"), &eval(&m));
+                for i in 0..n_train {
+                    more.extend(dagger_frames(&scene(Split::Train, i), &rec, &mut |f| plan(&def, &m, f)));
+                }
+                let mut m2 = Trainable::new(def.graph.clone(), &def.init_weights(cfg.seed)).unwrap();
+                train(&mut m2, &dataset(&def, &more), &cfg).unwrap();
+                m = m2;
+            }
+        }
+        let routes: Vec<RouteResult> =
+            (0..n_val).map(|i| run_closed_loop(&scene(Split::Val, i), &mut |f| plan(&def, &m, f))).collect();
+        summary(&format!("{tag} {mode}"), &routes);
+    }
+}
