@@ -179,11 +179,7 @@ pub fn section(
     }
     md += &format!(
         "\n{separated} of the {compared} scheduled configurations other than all-on have a driving score whose interval against all-on excludes zero{}.\n",
-        if separated == 0 {
-            ": on these routes the closed-loop score does **not** separate the policies. Reuse and skip decisions cost little here because the planners' own errors (collisions and red lights even with every tool fresh) dominate the score; routes with more cut-ins at close range and hazards that appear late, where a stale occupancy forecast turns into a collision, are what would separate them (not built yet)"
-        } else {
-            ""
-        }
+        if separated == 0 { ": on these routes the closed-loop score does **not** separate the policies" } else { "" }
     );
     std::fs::write(data.join("scheduler_closed_loop.csv"), csv)?;
     let series: Vec<Series> = policies
