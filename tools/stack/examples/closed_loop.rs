@@ -116,12 +116,31 @@ fn main() {
                     more.extend(dagger_frames(&scene(Split::Train, i), &rec, &mut |f| plan(&def, &m, f)));
                 }
                 let mut m2 = Trainable::new(def.graph.clone(), &def.init_weights(cfg.seed)).unwrap();
-                train(&mut m2, &dataset(&def, &more), &cfg).unwrap();
+                let mut data = dataset(&def, &more);
+                // WEIGHT: the rollout frames' sample weight beside the expert's (1).
+                let w = env("WEIGHT", 1.0) as f32;
+                if w != 1.0 {
+                    let usable = |f: &Frame| f.gt.ego_future.len() == 6 && f.gt.objects_future.len() == 6;
+                    let expert = frames.iter().filter(|f| usable(f)).count();
+                    data.weights = (0..data.len()).map(|i| if i < expert { 1.0 } else { w }).collect();
+                }
+                train(&mut m2, &data, &cfg).unwrap();
                 m = m2;
             }
         }
         let routes: Vec<RouteResult> =
             (0..n_val).map(|i| run_closed_loop(&scene(Split::Val, i), &mut |f| plan(&def, &m, f))).collect();
         summary(&format!("{tag} {mode}"), &routes);
+        let mut acc = drivingagent_world::OpenLoopAccumulator::default();
+        for i in 0..n_val {
+            for f in scene_frames(&scene(Split::Val, i)) {
+                let p = plan(&def, &m, &f);
+                if let Some(s) = drivingagent_world::score_frame(&p, &f.gt.ego_future, &f.gt.objects_future) {
+                    acc.add(s);
+                }
+            }
+        }
+        let r = acc.result(drivingagent_world::Protocol::Vad);
+        println!("{tag} {mode} open loop: L2 avg {:.3}, Col avg {:.3} %", r.l2_avg(), r.collision_avg() * 100.0);
     }
 }
