@@ -464,20 +464,37 @@ pub fn train_cached_frozen(
     cache_dir: &Path,
     frozen: &[String],
 ) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
+    let extra = (!frozen.is_empty()).then(|| format!("frozen {frozen:?}"));
+    let path = cache_path(cache_dir, def, None, extra, init, &data.fingerprint(), cfg);
+    load_or_train(def, init, &mut || Ok(Cow::Borrowed(data)), cfg, &path, frozen)
+}
+
+/// The cache file of `def` trained from `init` with `cfg` on the data `data_key` names:
+/// `<cache_dir>/<model>[-<tag>]-<key>.safetensors`, the key a hash of the definition, `extra`
+/// (if any), the initial weights, `data_key` and the configuration, in that order.
+fn cache_path(
+    cache_dir: &Path,
+    def: &ModelDef,
+    tag: Option<&str>,
+    extra: Option<String>,
+    init: &Weights,
+    data_key: &str,
+    cfg: &TrainConfig,
+) -> PathBuf {
     let mut h = Sha256::new();
     h.update(format!("{def:?}"));
-    if !frozen.is_empty() {
-        h.update(format!("frozen {frozen:?}"));
+    if let Some(extra) = extra {
+        h.update(extra);
     }
     for (k, v) in init {
         h.update(k);
         h.update(bytemuck_f32(v));
     }
-    h.update(data.fingerprint());
+    h.update(data_key);
     h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out, "warm-up + cosine")));
     let key = format!("{:x}", h.finalize());
-    let path = cache_dir.join(format!("{}-{}.safetensors", def.name, &key[..16]));
-    load_or_train(def, init, &mut || Ok(Cow::Borrowed(data)), cfg, &path, frozen)
+    let tag = tag.map(|t| format!("-{t}")).unwrap_or_default();
+    cache_dir.join(format!("{}{tag}-{}.safetensors", def.name, &key[..16]))
 }
 
 /// Train once and cache, for data that is costly to build: the cache key is `key` (which must
@@ -493,16 +510,7 @@ pub fn train_cached_keyed(
     cfg: &TrainConfig,
     cache_dir: &Path,
 ) -> Result<(Weights, Option<TrainReport>, PathBuf), NnError> {
-    let mut h = Sha256::new();
-    h.update(format!("{def:?}"));
-    for (k, v) in init {
-        h.update(k);
-        h.update(bytemuck_f32(v));
-    }
-    h.update(format!("keyed data {key}"));
-    h.update(format!("{:?}", (cfg.steps, cfg.batch, cfg.lr, cfg.seed, cfg.held_out, "warm-up + cosine")));
-    let key = format!("{:x}", h.finalize());
-    let path = cache_dir.join(format!("{}-{tag}-{}.safetensors", def.name, &key[..16]));
+    let path = cache_path(cache_dir, def, Some(tag), None, init, &format!("keyed data {key}"), cfg);
     load_or_train(def, init, &mut || data().map(Cow::Owned), cfg, &path, &[])
 }
 
