@@ -46,17 +46,10 @@ fn counts(r: &Row) -> String {
             )
         }
         None => {
-            let s = |f: &dyn Fn(&drivingagent_world::metrics::Infractions) -> u32| {
-                r.routes.iter().map(|x| f(&x.infractions)).sum::<u32>()
-            };
+            let s = drivingagent_world::metrics::Infractions::summed(r.routes.iter().map(|x| &x.infractions));
             format!(
                 "{} / {} / {} | {} | {} | {} | –",
-                s(&|i| i.pedestrian),
-                s(&|i| i.vehicle),
-                s(&|i| i.layout),
-                s(&|i| i.red_light),
-                s(&|i| i.yield_),
-                s(&|i| i.timeout)
+                s.pedestrian, s.vehicle, s.layout, s.red_light, s.yield_, s.timeout
             )
         }
     }

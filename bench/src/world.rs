@@ -106,18 +106,16 @@ pub fn run(opts: &Opts) -> Result<()> {
     md += "\n### Closed loop (Bench2Drive driving score)\n\nThe expert's own rollout defines each route (90 % of its distance), so the expert scores 100 by construction and is not listed.\n\n| planner | routes | driving score | success rate % | collisions (ped / veh / static) | red lights | yields | timeouts |\n|---|---|---|---|---|---|---|---|\n";
     for (label, routes) in &closed {
         let (ds, sr) = closed_loop_summary(routes);
-        let sum = |f: &dyn Fn(&drivingagent_world::metrics::Infractions) -> u32| {
-            routes.iter().map(|r| f(&r.infractions)).sum::<u32>()
-        };
+        let s = drivingagent_world::metrics::Infractions::summed(routes.iter().map(|r| &r.infractions));
         md += &format!(
             "| {label} | {} | {ds:.1} | {sr:.1} | {} / {} / {} | {} | {} | {} |\n",
             routes.len(),
-            sum(&|i| i.pedestrian),
-            sum(&|i| i.vehicle),
-            sum(&|i| i.layout),
-            sum(&|i| i.red_light),
-            sum(&|i| i.yield_),
-            sum(&|i| i.timeout)
+            s.pedestrian,
+            s.vehicle,
+            s.layout,
+            s.red_light,
+            s.yield_,
+            s.timeout
         );
     }
     std::fs::write(opts.data.join("world.csv"), csv)?;

@@ -282,6 +282,21 @@ pub struct Infractions {
 }
 
 impl Infractions {
+    /// The counts of every kind summed over `all` (routes of a run); `off_route_pct` is left 0,
+    /// a share that does not sum.
+    pub fn summed<'a>(all: impl IntoIterator<Item = &'a Infractions>) -> Infractions {
+        all.into_iter().fold(Infractions::default(), |t, i| Infractions {
+            pedestrian: t.pedestrian + i.pedestrian,
+            vehicle: t.vehicle + i.vehicle,
+            layout: t.layout + i.layout,
+            red_light: t.red_light + i.red_light,
+            stop_sign: t.stop_sign + i.stop_sign,
+            timeout: t.timeout + i.timeout,
+            yield_: t.yield_ + i.yield_,
+            off_route_pct: 0.0,
+        })
+    }
+
     pub fn any(&self) -> bool {
         self.pedestrian + self.vehicle + self.layout + self.red_light + self.stop_sign + self.timeout + self.yield_ > 0
             || self.off_route_pct > 0.0
