@@ -3,12 +3,11 @@
 //! val routes closed-loop with the planner in candle and print the Bench2Drive summary.
 //! MODE=expert|dart|dagger TRAIN=600 VAL=150 STEPS=3000 STACKS=ab \
 //!   cargo run --release -p drivingagent-stack --example closed_loop
-use candle_core::{Device, Tensor};
 use drivingagent_nn::train::{TrainConfig, Trainable, train};
-use drivingagent_stack::recovery::{Recovery, dagger_frames, dart_frames};
-use drivingagent_stack::{StackDef, dataset, stack_a, stack_b, stream_field_vec};
+use drivingagent_stack::recovery::{Recovery, dagger_frames, dart_frames, plan_with};
+use drivingagent_stack::{StackDef, dataset, has_future, stack_a, stack_b};
 use drivingagent_world::closed::run_closed_loop;
-use drivingagent_world::metrics::{RouteResult, closed_loop_summary};
+use drivingagent_world::metrics::{Infractions, RouteResult, closed_loop_summary};
 use drivingagent_world::scene::{Split, scene};
 use drivingagent_world::{Frame, scene_frames};
 
@@ -17,38 +16,16 @@ fn env(k: &str, d: f64) -> f64 {
 }
 
 fn plan(def: &StackDef, m: &Trainable, f: &Frame) -> Vec<(f64, f64)> {
-    let inputs: Vec<Tensor> = def
-        .graph
-        .inputs
-        .iter()
-        .map(|(name, _, _)| {
-            let v = stream_field_vec(name, f).unwrap();
-            let dims: Vec<usize> = match name.as_str() {
-                "bev" => vec![1, 8, 64, 64],
-                _ => vec![1, v.len()],
-            };
-            Tensor::from_slice(&v, dims, &Device::Cpu).unwrap()
-        })
-        .collect();
-    let out = m.forward(&inputs).unwrap();
-    let p: Vec<f32> = out[0].flatten_all().unwrap().to_vec1().unwrap();
-    p.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect()
+    plan_with(def, m, f).unwrap()
 }
 
 fn summary(name: &str, routes: &[RouteResult]) {
     let (ds, sr) = closed_loop_summary(routes);
-    let s = |f: &dyn Fn(&drivingagent_world::metrics::Infractions) -> u32| {
-        routes.iter().map(|r| f(&r.infractions)).sum::<u32>()
-    };
+    let s = Infractions::summed(routes.iter().map(|r| &r.infractions));
     let rc = routes.iter().map(|r| r.completion).sum::<f64>() / routes.len() as f64;
     println!(
         "{name}: DS {ds:.2} SR {sr:.1} RC {rc:.1} | ped {} veh {} static {} | red {} yield {} timeout {}",
-        s(&|i| i.pedestrian),
-        s(&|i| i.vehicle),
-        s(&|i| i.layout),
-        s(&|i| i.red_light),
-        s(&|i| i.yield_),
-        s(&|i| i.timeout)
+        s.pedestrian, s.vehicle, s.layout, s.red_light, s.yield_, s.timeout
     );
 }
 
@@ -120,8 +97,7 @@ fn main() {
                 // WEIGHT: the rollout frames' sample weight beside the expert's (1).
                 let w = env("WEIGHT", 1.0) as f32;
                 if w != 1.0 {
-                    let usable = |f: &Frame| f.gt.ego_future.len() == 6 && f.gt.objects_future.len() == 6;
-                    let expert = frames.iter().filter(|f| usable(f)).count();
+                    let expert = frames.iter().filter(|f| has_future(f)).count();
                     data.weights = (0..data.len()).map(|i| if i < expert { 1.0 } else { w }).collect();
                 }
                 train(&mut m2, &data, &cfg).unwrap();

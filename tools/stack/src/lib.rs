@@ -540,6 +540,11 @@ pub fn clearance_for(f: &Frame, keep: impl Fn(Class) -> bool) -> Vec<f32> {
     out
 }
 
+/// A frame has the 6 future steps a training sample needs (the last frames of a scene do not).
+pub fn has_future(f: &Frame) -> bool {
+    f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS
+}
+
 /// A stack's training set from frames with 6 future steps.
 pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
     dataset_from(stack, frames)
@@ -547,10 +552,7 @@ pub fn dataset(stack: &StackDef, frames: &[Frame]) -> Dataset {
 
 /// [`dataset`] from frames held anywhere (the expert's frames and DAgger's rollouts).
 pub fn dataset_from<'f>(stack: &StackDef, frames: impl IntoIterator<Item = &'f Frame>) -> Dataset {
-    let usable: Vec<&Frame> = frames
-        .into_iter()
-        .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
-        .collect();
+    let usable: Vec<&Frame> = frames.into_iter().filter(|f| has_future(f)).collect();
     let (mut bev, mut open, mut cmd, mut speed) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut plan, mut det, mut occ, mut prop, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut clear = Vec::new();
