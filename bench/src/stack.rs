@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use anyhow::{Result, anyhow};
 use drivingagent_runtime::OrtModel;
 use drivingagent_schemas::DType;
-use drivingagent_stack::recovery::{Recovery, Round};
-use drivingagent_stack::reference::Size;
+use drivingagent_stack::recovery::Round;
+use drivingagent_stack::reference::{Size, train_planner};
 use drivingagent_stack::{StackDef, stack_a, stack_b, stream_field_vec};
 use drivingagent_world::metrics::{OpenLoopAccumulator, Protocol, score_frame};
 use drivingagent_world::scene::{Split, VAL_SCENES, scene};
@@ -34,11 +34,9 @@ struct Trained {
     report: String,
 }
 
-fn build(def: &StackDef, frames: &[Frame], scenes: usize, opts: &Opts) -> Result<Trained> {
-    let (_, cfg) = size(opts).training();
-    let rounds = size(opts).dagger_rounds();
+fn build(def: &StackDef, frames: &[Frame], opts: &Opts) -> Result<Trained> {
     let t0 = std::time::Instant::now();
-    let (weights, log) = def.train_dagger(frames, scenes, &cfg, rounds, &Recovery::default(), &opts.cache)?;
+    let (weights, log) = train_planner(def, frames, size(opts), &opts.cache)?;
     let round = |(k, r): (usize, &Round)| {
         let what = if k == 0 {
             "on the expert's frames".to_string()
@@ -105,9 +103,9 @@ pub fn bench(opts: &Opts) -> Result<()> {
     let train: Vec<Frame> = (0..n_train).flat_map(|i| scene_frames(&scene(Split::Train, i))).collect();
     let (a_def, b_def) = (stack_a(), stack_b());
     eprintln!("stack: training stack A");
-    let mut a = build(&a_def, &train, n_train, opts)?;
+    let mut a = build(&a_def, &train, opts)?;
     eprintln!("stack: training stack B");
-    let mut b = build(&b_def, &train, n_train, opts)?;
+    let mut b = build(&b_def, &train, opts)?;
     drop(train);
 
     const KS: [usize; 3] = [1, 2, 4];

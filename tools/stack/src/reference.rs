@@ -86,6 +86,19 @@ pub struct TrainedStack {
     pub cache_file: PathBuf,
 }
 
+/// Train (or load from the cache) a planner stack as the reference does at `size`: on `frames`
+/// (the first `size.training().0` train scenes), then its DAgger rounds with the default
+/// [`Recovery`]. The stack benchmark calls it too, so both share the training cache.
+pub fn train_planner(
+    def: &StackDef,
+    frames: &[Frame],
+    size: Size,
+    cache: &Path,
+) -> Result<(drivingagent_nn::Weights, Vec<crate::recovery::Round>), drivingagent_nn::NnError> {
+    let (scenes, cfg) = size.training();
+    def.train_dagger(frames, scenes, &cfg, size.dagger_rounds(), &Recovery::default(), cache)
+}
+
 /// Train (or load from the cache) stacks A and B and the long-tail proposer on the world's
 /// train split.
 pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, String> {
@@ -99,9 +112,7 @@ pub fn train_stacks(size: Size, cache: &Path) -> Result<Vec<TrainedStack>, Strin
         let failed = |e: drivingagent_nn::NnError| format!("training {}: {e}", def.name);
         let (weights, report, cache_file) = if def.is_planner() {
             // The planners are also trained on the states they reach in closed loop (DAgger).
-            let (weights, mut rounds) = def
-                .train_dagger(&frames, n_train, &cfg, size.dagger_rounds(), &Recovery::default(), cache)
-                .map_err(failed)?;
+            let (weights, mut rounds) = train_planner(&def, &frames, size, cache).map_err(failed)?;
             let last = rounds.pop().expect("round 0 is in");
             (weights, last.report, last.cache_file)
         } else {
