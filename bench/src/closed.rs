@@ -3,7 +3,8 @@
 //! theoretical mode, the A100 latency table) → theoretical compute FPS, Bench2Drive driving
 //! score, success rate and infractions per kind, with per-route paired differences against
 //! all-on (95 % bootstrap over routes), the base planners alone for reference, and the plot of
-//! driving score vs FPS.
+//! driving score vs FPS. The learned policy (variant D of the ablation, trained before this
+//! section runs) drives the same routes at the same requirements.
 
 use std::path::Path;
 
@@ -55,6 +56,13 @@ fn counts(r: &Row) -> String {
     }
 }
 
+/// A trained learned policy to drive the routes beside the built-in policies: its label in
+/// the table and plot, and its ONNX model (`drivingagent run --policy learned --policy-model`).
+pub struct LearnedModel {
+    pub label: String,
+    pub model: std::path::PathBuf,
+}
+
 /// The closed-loop section of the scheduler report (Markdown), writing its CSV and plot.
 pub fn section(
     stack: &Path,
@@ -62,6 +70,7 @@ pub fn section(
     data: &Path,
     scenes: std::ops::Range<usize>,
     policies: &[&str],
+    learned: &[LearnedModel],
     require: &[f64],
 ) -> Result<String> {
     let loaded = drivingagent_schemas::load_stack(stack, None).map_err(|d| anyhow!("{d}"))?;
@@ -70,7 +79,8 @@ pub fn section(
     let mut go = |label: String,
                   require: Option<f64>,
                   policy: PolicyKind,
-                  fixed: Option<(&'static str, Vec<Action>)>|
+                  fixed: Option<(&'static str, Vec<Action>)>,
+                  model: Option<std::path::PathBuf>|
      -> Result<()> {
         eprintln!("scheduler, closed loop: {label}");
         let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });
@@ -78,6 +88,7 @@ pub fn section(
         o.fps = require;
         o.closed_loop = true;
         o.fixed_plan = fixed;
+        o.policy_model = model;
         o.out = Some(data.join("scheduler-closed").join(label.replace([' ', '/'], "-")));
         let r: RunReport = run(&o).map_err(|e| anyhow!("closed loop, {label}: {e}"))?;
         let c = r.closed.clone().ok_or_else(|| anyhow!("closed loop, {label}: no routes"))?;
@@ -92,7 +103,15 @@ pub fn section(
     };
     for &p in policies {
         for &f in require {
-            go(p.to_string(), Some(f), PolicyKind::from_name(p).map_err(|e| anyhow!(e))?, None)?;
+            go(p.to_string(), Some(f), PolicyKind::from_name(p).map_err(|e| anyhow!(e))?, None, None)?;
+        }
+    }
+    for l in learned {
+        if !l.model.is_file() {
+            return Err(anyhow!("closed loop, {}: no trained model at `{}`", l.label, l.model.display()));
+        }
+        for &f in require {
+            go(l.label.clone(), Some(f), PolicyKind::Learned, None, Some(l.model.clone()))?;
         }
     }
     // The base planners alone: one family's tools every frame, everything else skipped.
@@ -110,7 +129,7 @@ pub fn section(
         .collect();
     for (label, actions) in families {
         let name: &'static str = if label.starts_with("henet") { "stack A alone" } else { "stack B alone" };
-        go(format!("{name} ({label})"), None, PolicyKind::AllOn, Some((name, actions)))?;
+        go(format!("{name} ({label})"), None, PolicyKind::AllOn, Some((name, actions)), None)?;
     }
     let cv: Vec<RouteResult> =
         scenes.clone().map(|i| run_closed_loop(&scene(Split::Val, i), &mut crate::world::constant_velocity)).collect();
@@ -119,7 +138,7 @@ pub fn section(
     // Per-route paired differences against all-on.
     let all_on = rows.iter().find(|r| r.label == "all-on").map(|r| r.routes.clone());
     let mut md = format!(
-        "### Closed loop (the paper's Figure 3(b))\n\nEach configuration drives the world's val routes {}..{} (`drivingagent run … --closed-loop`, theoretical mode, the A100 latency table): the ego follows the scheduler's control output with pure pursuit, one keyframe per frame, and the world reacts; a frame without a fresh output drives on the held trajectory (counted). Driving score (DS) and success rate (SR) as Bench2Drive defines them; ΔDS is the mean per-route difference to all-on (same route), with a 95 % bootstrap interval over routes; *shown* = the interval excludes zero.\n\n| configuration | require FPS | theoretical FPS | DS | ΔDS vs all-on | 95 % interval | shown | route completion % | SR % | collisions ped / veh / static | red lights | failures to yield | timeouts | held frames |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "### Closed loop (the paper's Figure 3(b))\n\nEach configuration drives the world's val routes {}..{} (`drivingagent run … --closed-loop`, theoretical mode, the A100 latency table): the ego follows the scheduler's control output with pure pursuit, one keyframe per frame, and the world reacts; a frame without a fresh output drives on the held trajectory (counted). Driving score (DS) and success rate (SR) as Bench2Drive defines them; ΔDS is the mean per-route difference to all-on (same route), with a 95 % bootstrap interval over routes; *shown* = the interval excludes zero. *learned D*: the learned policy, variant D of the ablation above, trained on the train split with its open-loop reward (L2 and collision of the planner's output against the logged future), never on the driving score.\n\n| configuration | require FPS | theoretical FPS | DS | ΔDS vs all-on | 95 % interval | shown | route completion % | SR % | collisions ped / veh / static | red lights | failures to yield | timeouts | held frames |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         scenes.start, scenes.end
     );
     let mut csv =
@@ -177,13 +196,15 @@ pub fn section(
     std::fs::write(data.join("scheduler_closed_loop.csv"), csv)?;
     let series: Vec<Series> = policies
         .iter()
+        .map(|p| p.to_string())
+        .chain(learned.iter().map(|l| l.label.clone()))
         .map(|p| Series {
-            name: p.to_string(),
             points: rows
                 .iter()
-                .filter(|r| r.label == *p)
+                .filter(|r| r.label == p)
                 .filter_map(|r| r.fps.map(|f| (f, closed_loop_summary(&r.routes).0)))
                 .collect(),
+            name: p,
         })
         .collect();
     std::fs::write(

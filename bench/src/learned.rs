@@ -75,6 +75,17 @@ fn paired(a: &[(usize, f64, f64)], b: &[(usize, f64, f64)]) -> (Diff, Diff) {
 /// One run of the scheduler benchmark: policy (or variant) name, FPS requirement, its report.
 pub type Run = (String, f64, RunReport);
 
+/// Where the ablation writes variant `id`'s trained policy (`D`: the variant the appendix
+/// table and the closed loop run).
+pub fn model_path(data: &Path, id: &str) -> std::path::PathBuf {
+    policy_dir(data, id).join("policy.onnx")
+}
+
+/// Where `drivingagent train-policy` writes variant `id` (its model, checkpoint and log).
+fn policy_dir(data: &Path, id: &str) -> std::path::PathBuf {
+    data.join("policy").join(id)
+}
+
 /// The paper's per-decision latency of its scheduler LLM (appendix table, ms).
 pub const PAPER_POLICY_MS: f64 = 651.45;
 
@@ -109,7 +120,7 @@ pub fn section(
     );
     let mut runs: Vec<(String, f64, RunReport, std::path::PathBuf)> = Vec::new();
     for (id, what, set) in &variants {
-        let dir = data.join("policy").join(id);
+        let dir = policy_dir(data, id);
         let _ = std::fs::remove_dir_all(&dir);
         eprintln!("scheduler: training learned policy {id} ({what})");
         let t0 = Instant::now();
@@ -228,9 +239,9 @@ pub fn section(
     md += &phases(stack, data, scenes.clone(), require, reports, &runs)?;
 
     // Decision latency of the served policy (one ONNX Runtime call + decoding).
-    if let Some((_, _, _, dir)) = runs.iter().find(|x| x.0 == "D") {
-        let model = dir.parent().and_then(|p| p.parent()).map(|d| d.join("policy").join("D").join("policy.onnx"));
-        if let Some(model) = model.filter(|m| m.is_file()) {
+    if runs.iter().any(|x| x.0 == "D") {
+        let model = model_path(data, "D");
+        if model.is_file() {
             let loaded = drivingagent_schemas::load_stack(stack, None).map_err(|d| anyhow!("{d}"))?;
             let g = std::sync::Arc::new(drivingagent_scheduler::Graph::new(&loaded, None).map_err(|e| anyhow!("{e}"))?);
             let mut p = drivingagent_scheduler::learned::Learned::load(&model, &g, true).map_err(|e| anyhow!(e))?;
@@ -303,12 +314,12 @@ fn paper_charge(
     train_scenes: &std::ops::Range<usize>,
     d_settings: &GrpoSettings,
 ) -> Result<String> {
-    let model = data.join("policy").join("D").join("policy.onnx");
+    let model = model_path(data, "D");
     if !model.is_file() {
         return Err(anyhow!("no trained D at `{}`", model.display()));
     }
     let charged = GrpoSettings { policy_latency_ms: PAPER_POLICY_MS, ..d_settings.clone() };
-    let dir = data.join("policy").join("D-charged");
+    let dir = policy_dir(data, "D-charged");
     let _ = std::fs::remove_dir_all(&dir);
     eprintln!("scheduler: training learned policy D' (decisions charged {PAPER_POLICY_MS} ms)");
     let t0 = Instant::now();
@@ -384,7 +395,7 @@ fn phases(
     );
     for &f in require {
         let a = reports.iter().find(|(p, r, _)| p == "zero-shot" && *r == f).map(|x| ("A", &x.2, None));
-        let d_model = data.join("policy").join("D").join("policy.onnx");
+        let d_model = model_path(data, "D");
         let d = learned.iter().find(|x| x.0 == "D" && x.1 == f).map(|x| ("D", &x.2, Some(d_model.clone())));
         for (id, without, model) in a.into_iter().chain(d) {
             let mut o = RunOpts::new(stack.to_path_buf(), Source::World { split: Split::Val, scenes: scenes.clone() });

@@ -157,15 +157,18 @@ pub fn bench(opts: &Opts) -> Result<()> {
     )?;
     md += "\nEach point is one policy at one requirement (2, 5, 8 FPS from left to right for the adaptive policies):\n\n![FPS vs collision](scheduler-fps-collision.svg)\n![FPS vs L2](scheduler-fps-l2.svg)\n\n";
     laps.lap("the open-loop runs");
-    // Quick: half the scenes in closed loop (its 14 runs were the quick suite's longest part);
-    // the run still covers every policy, requirement and stack-alone row.
-    let closed_scenes = if opts.quick { 0..3 } else { scenes.clone() };
-    md += &crate::closed::section(&opts.stack, &opts.out, &opts.data, closed_scenes, &POLICIES, &REQUIRE)?;
-    laps.lap("the closed loop");
     let (learned_md, learned_d) =
         crate::learned::section(&opts.stack, &opts.out, &opts.data, opts.quick, scenes.clone(), &reports, &REQUIRE)?;
     md += &learned_md;
     laps.lap("the learned policy's ablation");
+    // Quick: half the scenes in closed loop (its runs were the quick suite's longest part);
+    // the run still covers every policy, requirement and stack-alone row. After the ablation:
+    // its variant D drives the routes too.
+    let closed_scenes = if opts.quick { 0..3 } else { scenes.clone() };
+    let d =
+        crate::closed::LearnedModel { label: "learned D".into(), model: crate::learned::model_path(&opts.data, "D") };
+    md += &crate::closed::section(&opts.stack, &opts.out, &opts.data, closed_scenes, &POLICIES, &[d], &REQUIRE)?;
+    laps.lap("the closed loop");
 
     // The appendix table: invocations per tool, per policy and requirement, the learned D
     // beside them, and the plan policy's own row first (as the paper's).
