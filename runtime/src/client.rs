@@ -718,6 +718,9 @@ fn failure(tool: &str, done: &Completion) -> CallError {
         Status::InputMissing => CallError::InputMissing { tool, message },
         Status::ModelError => CallError::ModelError { tool, message },
         Status::OutputExhausted => CallError::OutputExhausted { tool, message },
+        // A bridge's answer for a remote tool that did not answer in time: what the client's
+        // own deadline would have found, found sooner.
+        Status::Timeout => CallError::Timeout { tool, after: Duration::from_nanos(done.service_ns) },
         Status::Ok | Status::BadCommand => CallError::BadCommand { tool, message },
     }
 }

@@ -19,4 +19,4 @@ pub mod worker;
 pub use client::{CallError, CallOutput, Client, ClientSettings, Input, Ticket};
 pub use onnx::{OrtError, OrtInspector, OrtModel, environment, find_library, keep_telemetry_off};
 pub use supervisor::Supervisor;
-pub use worker::{WorkerSpec, serve};
+pub use worker::{Engine, Failure, OrtEngine, OutTensor, Publish, WorkerSpec, fail, serve, serve_with};

@@ -75,6 +75,9 @@ pub enum Status {
     OutputExhausted = 4,
     /// The command itself is malformed.
     BadCommand = 5,
+    /// The tool runs on another host and its answer did not come back in time
+    /// (`worker.remote.timeout_ms`); the bridge answers for it.
+    Timeout = 6,
 }
 
 impl Status {
@@ -85,6 +88,7 @@ impl Status {
             2 => Status::InputMissing,
             3 => Status::ModelError,
             4 => Status::OutputExhausted,
+            6 => Status::Timeout,
             _ => Status::BadCommand,
         }
     }

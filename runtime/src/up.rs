@@ -2,6 +2,7 @@
 //! `up` (the supervisor of a stack, until SIGINT/SIGTERM) and `worker` (one tool's process,
 //! spawned by `up`). They print what a user at the console needs and return the exit code.
 
+use std::ffi::OsStr;
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -64,7 +65,40 @@ pub fn up(stack_path: &Path, ready_timeout: u64, inspector: &dyn ModelInspector)
     if started.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
 }
 
-/// Serve one tool of a stack until SIGTERM or a Stop command (exit code 2 on a bad stack).
+/// The bridge binary (crate `drivingagent-bridge`), next to the running `drivingagent`.
+pub fn bridge_exe() -> Result<std::path::PathBuf, String> {
+    let exe = std::env::current_exe()
+        .map_err(|e| format!("cannot find the drivingagent executable: {e}"))?
+        .with_file_name("drivingagent-bridge");
+    if exe.is_file() {
+        Ok(exe)
+    } else {
+        Err(format!(
+            "`{}` not found: a remote tool needs the bridge (`cargo build --release -p drivingagent-bridge`, or `cargo build --release --workspace --bins`)",
+            exe.display()
+        ))
+    }
+}
+
+/// Replace this process with the bridge binary run with `args` (it keeps the pid, so a
+/// supervisor watching it watches the bridge). Returns only on failure, with the exit code.
+pub fn exec_bridge(args: &[&std::ffi::OsStr], what: &str) -> ExitCode {
+    use std::os::unix::process::CommandExt;
+    let exe = match bridge_exe() {
+        Ok(e) => e,
+        Err(e) => {
+            eprintln!("{what}: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let e = std::process::Command::new(&exe).args(args).exec();
+    eprintln!("{what}: cannot run `{}`: {e}", exe.display());
+    ExitCode::from(2)
+}
+
+/// Serve one tool of a stack until SIGTERM or a Stop command (exit code 2 on a bad stack). A
+/// remote tool (`worker.remote`) is served by its bridge: this process becomes
+/// `drivingagent-bridge local` for it.
 pub fn worker(stack_path: &Path, tool: &str) -> ExitCode {
     supervisor::install_stop_handler();
     let stack = match load_stack(stack_path, None) {
@@ -81,6 +115,16 @@ pub fn worker(stack_path: &Path, tool: &str) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if spec.settings.remote.is_some() {
+        let args = [
+            OsStr::new("local"),
+            OsStr::new("--stack"),
+            stack_path.as_os_str(),
+            OsStr::new("--tool"),
+            OsStr::new(tool),
+        ];
+        return exec_bridge(&args, &format!("worker {tool}"));
+    }
     match serve(&spec, supervisor::stop_flag()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -32,6 +32,10 @@ pub enum WorkerError {
     Start { tool: String, message: String },
     #[error(transparent)]
     Transport(#[from] ipc::TransportError),
+    /// What computed the tool's outputs is gone (a bridge's remote worker); the process ends
+    /// and its supervisor restarts it.
+    #[error("tool `{tool}`: {message}")]
+    EngineGone { tool: String, message: String },
 }
 
 /// Everything a worker needs, resolved from the stack.
@@ -188,23 +192,104 @@ fn describe(dtype: DType, dims: &[u64]) -> String {
     format!("{dtype} {}", drivingagent_schemas::Shape::fixed(dims))
 }
 
-/// A worker's serving state, after start-up succeeded.
-struct Serving<'s> {
-    spec: &'s WorkerSpec,
+/// One output tensor as an [`Engine`] hands it over: dtype, dims (the first `rank` of them),
+/// rank, bytes.
+pub type OutTensor<'o> = (DType, [u64; MAX_RANK], usize, &'o [u8]);
+
+/// Called by an [`Engine`] with a call's outputs (the profile's order): checks them against
+/// the profile, pads, publishes the output sample; returns its sequence.
+pub type Publish<'p> = dyn FnMut(&[OutTensor<'_>]) -> Result<u64, Failure> + 'p;
+
+/// What computes a tool's outputs from its inputs: ONNX Runtime in the worker's own process
+/// ([`OrtEngine`]), or the tool on another host behind a bridge (crate `drivingagent-bridge`).
+/// The worker around it is the same either way: the services, the input checks against the
+/// profile, the output checks, padding, health and heartbeats.
+pub trait Engine {
+    /// One call: `inputs` in the profile's order, already checked against it (dtype, shape,
+    /// symbols); hand the outputs, in the profile's order, to `publish` and return what it
+    /// returns. Must not allocate on a local engine's path (`tests/worker_alloc.rs`).
+    fn run(&mut self, inputs: &[DirectInput<'_>], publish: &mut Publish<'_>) -> Result<u64, Failure>;
+    /// Between calls, at each heartbeat: `Err` when the engine can no longer serve (the
+    /// worker then ends with [`WorkerError::EngineGone`] and its supervisor restarts it).
+    fn check(&mut self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// The local engine: the tool's ONNX model in ONNX Runtime, its inputs read in place.
+pub struct OrtEngine {
     model: OrtModel,
-    out: TensorPublisher,
-    subs: Vec<(u32, TensorSubscriber)>,
-    /// Symbol bindings of the current call (capacity reserved: no allocation per call).
-    bindings: Vec<(&'s str, u64)>,
     /// For the model's k-th input (ONNX Runtime's order), the index of the command's input
     /// (the profile's order).
     model_order: Vec<usize>,
     /// For the profile's k-th output, its index among the model's outputs.
     output_order: Vec<usize>,
+    output_names: Vec<String>,
+}
+
+impl OrtEngine {
+    /// Load the spec's model and check its real inputs and outputs against the profile; the
+    /// error says what disagrees. Returns the engine and its load time (ms).
+    pub fn start(spec: &WorkerSpec) -> Result<(OrtEngine, f64), String> {
+        let t0 = Instant::now();
+        let model =
+            OrtModel::load(&spec.model_path, spec.settings.intra_threads as usize).map_err(|e| e.to_string())?;
+        let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let sig = model.signature();
+        let mut problems = compare_signature("input", &spec.inputs, &sig.inputs);
+        problems.extend(compare_signature("output", &spec.outputs, &sig.outputs));
+        if !problems.is_empty() {
+            return Err(format!("the profile does not match `{}`: {}", spec.model_path.display(), problems.join("; ")));
+        }
+        // ONNX Runtime takes inputs in the model's order; commands give them in the profile's.
+        let model_order: Vec<usize> = model
+            .session
+            .inputs()
+            .iter()
+            .map(|m| spec.inputs.iter().position(|s| s.name == m.name()).expect("checked against the profile above"))
+            .collect();
+        let output_order: Vec<usize> = spec
+            .outputs
+            .iter()
+            .map(|o| model.output_names().iter().position(|m| *m == o.name).expect("checked against the profile above"))
+            .collect();
+        let output_names = spec.outputs.iter().map(|o| o.name.clone()).collect();
+        Ok((OrtEngine { model, model_order, output_order, output_names }, load_ms))
+    }
+}
+
+impl Engine for OrtEngine {
+    fn run(&mut self, inputs: &[DirectInput<'_>], publish: &mut Publish<'_>) -> Result<u64, Failure> {
+        let empty: DirectInput<'_> = (DType::F32, &[], &[]);
+        let mut ordered = [empty; MAX_INPUTS];
+        for (k, &i) in self.model_order.iter().enumerate() {
+            ordered[k] = inputs[i];
+        }
+        let outputs = self
+            .model
+            .run_direct(&ordered[..self.model_order.len()])
+            .map_err(|e| fail(Status::ModelError, e.to_string()))?;
+        let mut results: Outputs<'_> = SmallVec::new();
+        for (name, &k) in self.output_names.iter().zip(&self.output_order) {
+            let t = outputs.tensor(k).map_err(|e| fail(Status::ModelError, format!("output `{name}`: {e}")))?;
+            results.push(t);
+        }
+        publish(&results)
+    }
+}
+
+/// A worker's serving state, after start-up succeeded.
+struct Serving<'s, E> {
+    spec: &'s WorkerSpec,
+    engine: E,
+    out: TensorPublisher,
+    subs: Vec<(u32, TensorSubscriber)>,
+    /// Symbol bindings of the current call (capacity reserved: no allocation per call).
+    bindings: Vec<(&'s str, u64)>,
 }
 
 /// (dtype, dims, rank, bytes) of each output, on the stack.
-type Outputs<'o> = SmallVec<[(DType, [u64; MAX_RANK], usize, &'o [u8]); MAX_TENSORS]>;
+type Outputs<'o> = SmallVec<[OutTensor<'o>; MAX_TENSORS]>;
 
 /// How long a worker waits for a named input sample that is newer than any it holds (still
 /// being delivered) before answering `InputMissing`: it spins for `DELIVERY_SPIN`, then
@@ -216,16 +301,23 @@ const DELIVERY_SPIN: Duration = Duration::from_micros(100);
 /// How far past the newest held sample a named sequence may still be in delivery.
 const MAX_AHEAD: u64 = 16;
 
-struct Failure {
-    status: Status,
-    message: String,
+/// Why a call failed: the status and message the worker answers it with (a [`Completion`]).
+#[derive(Debug)]
+pub struct Failure {
+    pub status: Status,
+    pub message: String,
+    /// The engine is gone (a bridge's remote vanished mid-call): the worker does not answer
+    /// the call but ends ([`WorkerError::EngineGone`]), so its client hears from the
+    /// supervisor that the process ended (`CallError::WorkerGone`), as for a crashed worker.
+    pub fatal: bool,
 }
 
-fn fail(status: Status, message: String) -> Failure {
-    Failure { status, message }
+/// A [`Failure`] that answers the call.
+pub fn fail(status: Status, message: String) -> Failure {
+    Failure { status, message, fatal: false }
 }
 
-impl Serving<'_> {
+impl<E: Engine> Serving<'_, E> {
     /// Run one command and publish its outputs. `pad_to`: hold the outputs back until this
     /// long after `started` (latency padding). Returns the output sample's sequence.
     fn run(&mut self, cmd: &Command, started: Instant, pad_to: Option<Duration>) -> Result<u64, Failure> {
@@ -318,71 +410,68 @@ impl Serving<'_> {
             }
             given[i] = (view.dtype, view.dims, bytes);
         }
-        let mut ordered = [empty; MAX_INPUTS];
-        for (k, &i) in self.model_order.iter().enumerate() {
-            ordered[k] = given[i];
-        }
-        let outputs = self
-            .model
-            .run_direct(&ordered[..self.model_order.len()])
-            .map_err(|e| fail(Status::ModelError, e.to_string()))?;
-
-        let mut results: Outputs<'_> = SmallVec::new();
-        for (spec, &k) in self.spec.outputs.iter().zip(&self.output_order) {
-            let (dtype, dims, rank, bytes) =
-                outputs.tensor(k).map_err(|e| fail(Status::ModelError, format!("output `{}`: {e}", spec.name)))?;
-            if dtype != spec.dtype {
+        let (spec, out) = (self.spec, &mut self.out);
+        let mut publish = |results: &[OutTensor<'_>]| -> Result<u64, Failure> {
+            if results.len() != spec.outputs.len() {
                 return Err(fail(
                     Status::ModelError,
-                    format!("output `{}` is {dtype} but the profile says {}", spec.name, spec.dtype),
+                    format!("{} output(s) came back, the profile declares {}", results.len(), spec.outputs.len()),
                 ));
             }
-            if let Err(why) = spec.shape.accepts(&dims[..rank]) {
-                return Err(fail(
-                    Status::ModelError,
-                    format!(
-                        "output `{}` is {} but the profile says {} {}: {why}",
-                        spec.name,
-                        describe(spec.dtype, &dims[..rank]),
-                        spec.dtype,
-                        spec.shape
-                    ),
-                ));
+            for (spec, &(dtype, dims, rank, _)) in spec.outputs.iter().zip(results) {
+                if dtype != spec.dtype {
+                    return Err(fail(
+                        Status::ModelError,
+                        format!("output `{}` is {dtype} but the profile says {}", spec.name, spec.dtype),
+                    ));
+                }
+                if let Err(why) = spec.shape.accepts(&dims[..rank]) {
+                    return Err(fail(
+                        Status::ModelError,
+                        format!(
+                            "output `{}` is {} but the profile says {} {}: {why}",
+                            spec.name,
+                            describe(spec.dtype, &dims[..rank]),
+                            spec.dtype,
+                            spec.shape
+                        ),
+                    ));
+                }
             }
-            results.push((spec.dtype, dims, rank, bytes));
-        }
-        let compute_ns = t0.elapsed().as_nanos() as u64;
-        let mut flags = 0;
-        if let Some(target) = pad_to {
-            if let Some(rest) = target.checked_sub(started.elapsed()) {
-                std::thread::sleep(rest);
+            let compute_ns = t0.elapsed().as_nanos() as u64;
+            let mut flags = 0;
+            if let Some(target) = pad_to {
+                if let Some(rest) = target.checked_sub(started.elapsed()) {
+                    std::thread::sleep(rest);
+                }
+                flags |= FLAG_PADDED;
             }
-            flags |= FLAG_PADDED;
-        }
-        let mut shapes: [(DType, &[u64]); MAX_TENSORS] = [(DType::F32, &[]); MAX_TENSORS];
-        for (s, (d, dims, rank, _)) in shapes.iter_mut().zip(&results) {
-            *s = (*d, &dims[..*rank]);
-        }
-        let shapes = &shapes[..results.len()];
-        let meta = SampleMeta {
-            kind: WireKind::Response,
-            request_id: cmd.request_id,
-            frame_id: cmd.frame_id,
-            event_time_ns: cmd.event_time_ns,
-            compute_ns,
-            started: Some(started),
-            flags,
+            let mut shapes: [(DType, &[u64]); MAX_TENSORS] = [(DType::F32, &[]); MAX_TENSORS];
+            for (s, (d, dims, rank, _)) in shapes.iter_mut().zip(results) {
+                *s = (*d, &dims[..*rank]);
+            }
+            let shapes = &shapes[..results.len()];
+            let meta = SampleMeta {
+                kind: WireKind::Response,
+                request_id: cmd.request_id,
+                frame_id: cmd.frame_id,
+                event_time_ns: cmd.event_time_ns,
+                compute_ns,
+                started: Some(started),
+                flags,
+            };
+            // The output-side copy (see the module doc): the engine's buffer -> the loaned
+            // sample. The sample's header is the completion: request id, status 0, timings.
+            out.publish(meta, shapes, |i, dst| dst.copy_from_slice(results[i].3))
+                .map_err(|e| fail(Status::OutputExhausted, e.to_string()))
         };
-        // The output-side copy (see the module doc): ORT's buffer -> the loaned sample. The
-        // sample's header is the completion: request id, status 0, timings.
-        self.out
-            .publish(meta, shapes, |i, dst| dst.copy_from_slice(results[i].3))
-            .map_err(|e| fail(Status::OutputExhausted, e.to_string()))
+        self.engine.run(&given[..n], &mut publish)
     }
 }
 
-/// Check dims against a shape, binding symbols consistently across all inputs of one call.
-fn accepts_with<'s>(shape: &'s [Dim], dims: &[u64], bound: &mut Vec<(&'s str, u64)>) -> Result<(), String> {
+/// Check dims against a shape, binding symbols consistently across all inputs of one call
+/// (`bound`: the symbols bound so far by the call's earlier inputs).
+pub fn accepts_with<'s>(shape: &'s [Dim], dims: &[u64], bound: &mut Vec<(&'s str, u64)>) -> Result<(), String> {
     if shape.len() != dims.len() {
         return Err(format!("rank {} given, rank {} expected", dims.len(), shape.len()));
     }
@@ -405,6 +494,18 @@ fn accepts_with<'s>(shape: &'s [Dim], dims: &[u64], bound: &mut Vec<(&'s str, u6
 /// Serve until `stop` is set or a Stop command arrives. Publishes its health (Starting, Ready
 /// with the measured model load time, or Failed with the reason) on the tool's health service.
 pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
+    serve_with(spec, stop, |spec, _| OrtEngine::start(spec))
+}
+
+/// [`serve`] with the engine `start` brings up (after the process is pinned, before any tensor
+/// service is opened): it returns the engine and how long it took to be ready (ms, reported
+/// as the health's load time), or the message of a failed start. It may wait (a bridge waits
+/// for its remote) and should give up once `stop` is set.
+pub fn serve_with<E: Engine>(
+    spec: &WorkerSpec,
+    stop: &AtomicBool,
+    start: impl FnOnce(&WorkerSpec, &AtomicBool) -> Result<(E, f64), String>,
+) -> Result<(), WorkerError> {
     let names = Names::new(&spec.stack);
     let node = ipc::node(&format!("da-{}-{}", spec.stack, spec.tool))?;
     let health_pub = MsgPublisher::<Health>::open(&node, &names.health(&spec.tool), 4, 1)?;
@@ -432,21 +533,10 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     if let Err(e) = pin_to_cores(&spec.settings.cpu_pin) {
         return Err(start_failed(&mut health, e));
     }
-    let t0 = Instant::now();
-    let model = match OrtModel::load(&spec.model_path, spec.settings.intra_threads as usize) {
-        Ok(m) => m,
-        Err(e) => return Err(start_failed(&mut health, e.to_string())),
+    let (engine, load_ms) = match start(spec, stop) {
+        Ok(e) => e,
+        Err(message) => return Err(start_failed(&mut health, message)),
     };
-    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let sig = model.signature();
-    let mut problems = compare_signature("input", &spec.inputs, &sig.inputs);
-    problems.extend(compare_signature("output", &spec.outputs, &sig.outputs));
-    if !problems.is_empty() {
-        return Err(start_failed(
-            &mut health,
-            format!("the profile does not match `{}`: {}", spec.model_path.display(), problems.join("; ")),
-        ));
-    }
 
     let initial: usize = spec.outputs.iter().map(|o| o.shape.elements_with(1) as usize * o.dtype.size()).sum();
     let out = TensorPublisher::open(&node, &names.output(&spec.tool), spec.sizing, initial + 4096)?
@@ -465,21 +555,8 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
     let wake = ipc::listener(&node, &names.worker_wake(&spec.tool))?;
     let client_wake = ipc::notifier(&node, &names.client_wake())?;
 
-    // ONNX Runtime takes inputs in the model's order; commands give them in the profile's.
-    let model_order: Vec<usize> = model
-        .session
-        .inputs()
-        .iter()
-        .map(|m| spec.inputs.iter().position(|s| s.name == m.name()).expect("checked against the profile above"))
-        .collect();
     let symbols = spec.inputs.iter().flat_map(|s| &s.shape.0).filter(|d| matches!(d, Dim::Symbol(_))).count();
-    let output_order: Vec<usize> = spec
-        .outputs
-        .iter()
-        .map(|o| model.output_names().iter().position(|m| *m == o.name).expect("checked against the profile above"))
-        .collect();
-    let mut serving =
-        Serving { spec, model, out, subs, bindings: Vec::with_capacity(symbols), model_order, output_order };
+    let mut serving = Serving { spec, engine, out, subs, bindings: Vec::with_capacity(symbols) };
     // Every segment mapped so far, committed (see `ipc::ShmCommit`); connections made later
     // are committed at the next heartbeat.
     if let Err(e) = ipc::commit_shared_memory() {
@@ -507,6 +584,12 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
             if let Err(e) = ipc::commit_shared_memory_if_mapped() {
                 tracing::warn!(tool = %spec.tool, "worker: {e}");
                 health.set_message(&e.to_string());
+            }
+            if let Err(message) = serving.engine.check() {
+                health.set_message(&message);
+                health.stamp();
+                let _ = health_pub.send(&health);
+                return Err(WorkerError::EngineGone { tool: spec.tool.clone(), message });
             }
             health.beats += 1;
             health.stamp();
@@ -547,6 +630,10 @@ pub fn serve(spec: &WorkerSpec, stop: &AtomicBool) -> Result<(), WorkerError> {
             health.calls += 1;
             // Success is announced by the output sample itself; only failures need a message.
             if let Err(f) = serving.run(&cmd, started, pad_to) {
+                if f.fatal {
+                    health.set_message(&f.message);
+                    return Err(WorkerError::EngineGone { tool: spec.tool.clone(), message: f.message });
+                }
                 let mut done = Completion::zeroed();
                 done.request_id = cmd.request_id;
                 done.status = f.status as u32;

@@ -332,11 +332,17 @@ pub const MIN_DEADLINE: Duration = Duration::from_millis(20);
 /// The deadline of one call of tool `i`: the stack file's `worker.deadline_ms` if set, else
 /// [`DEADLINE_FACTOR`] × the expected latency (the profile's measured
 /// `model_profile.latency_ms`, else the latency table's value; the table's when the worker pads
-/// to it), at least [`MIN_DEADLINE`].
+/// to it), at least [`MIN_DEADLINE`]. A remote tool (`worker.remote`) without `deadline_ms`:
+/// its bridge's `timeout_ms` plus [`MIN_DEADLINE`] — the link's round trip is not in the
+/// latency table, and the bridge answers a call the remote left unanswered itself, with the
+/// timeout, before the client's deadline would.
 pub fn call_deadline(stack: &LoadedStack, g: &Graph, i: usize) -> Duration {
     let worker = &stack.stack.value.tools[i].worker;
     if let Some(ms) = worker.deadline_ms {
         return Duration::from_secs_f64(ms / 1e3);
+    }
+    if let Some(r) = &worker.remote {
+        return Duration::from_millis(r.timeout_ms as u64) + MIN_DEADLINE;
     }
     let table = g.tools[i].latency_ms;
     let expected = match stack.profiles[i].value.model_profile.latency_ms {

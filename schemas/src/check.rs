@@ -86,7 +86,9 @@ pub fn check_profile_model(
 }
 
 /// Load a stack file and everything it names, checking each file and the stack as a whole.
-/// With an inspector, every profile is also checked against its ONNX model.
+/// With an inspector, every profile is also checked against its ONNX model, except a remote
+/// tool's (`worker.remote`): its model lives on the other host, where `drivingagent worker
+/// --remote` checks it, and the bridge compares what the remote serves with this profile.
 pub fn load_stack(path: &Path, inspector: Option<&dyn ModelInspector>) -> Result<LoadedStack, Diagnostics> {
     let (stack, mut found) = load_lenient::<Stack>(path);
     let Some(stack) = stack else { return Err(found) };
@@ -110,8 +112,10 @@ pub fn load_stack(path: &Path, inspector: Option<&dyn ModelInspector>) -> Result
     let loaded = LoadedStack { stack, blueprint, latency, profiles };
     cross_check(&loaded, &mut found);
     if let Some(inspector) = inspector {
-        for p in &loaded.profiles {
-            check_profile_model(p, inspector, &mut found);
+        for (p, t) in loaded.profiles.iter().zip(&loaded.stack.value.tools) {
+            if t.worker.remote.is_none() {
+                check_profile_model(p, inspector, &mut found);
+            }
         }
     }
     found.into_result(loaded)

@@ -33,5 +33,5 @@ pub use profile::{
     ActivationPolicy, AgentToolProfile, ExecutionClass, ModelBinding, ModelProfile, OutputValidity, ProfileInputs,
     ProfileKind, ProfileOutputs, ProfileStatus, RuntimeContract, Validity,
 };
-pub use stack::{SAMPLE_GROWTH, SchedulerSettings, Stack, StackTool, WorkerSettings};
+pub use stack::{RemoteWorker, SAMPLE_GROWTH, SchedulerSettings, Stack, StackTool, WorkerSettings};
 pub use tensor::{DType, Dim, ModelTensor, Shape, TensorSpec};

@@ -55,6 +55,55 @@ pub struct WorkerSettings {
     /// symbol dimension 1 (plus the header).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_sample_mib: Option<f64>,
+    /// The tool runs on another host: a bridge process on this host serves the tool's
+    /// services and forwards each call over Zenoh to `drivingagent worker --remote` there.
+    /// Unset: the tool runs here, in its own ONNX Runtime worker.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteWorker>,
+}
+
+/// Where a tool's remote worker listens and how long a call to it may take
+/// (`worker.remote` in the stack file).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteWorker {
+    /// The Zenoh endpoint the remote worker listens on, `tcp/<host>:<port>` (e.g.
+    /// `tcp/10.0.0.2:7447`); the bridge connects to it.
+    pub endpoint: String,
+    /// How long the bridge waits for the remote's answer to one call before it answers the
+    /// call with a timeout (ms). At most 3 heartbeats (`heartbeat_ms`): the bridge reports its
+    /// health between calls, and a silent bridge counts as hung.
+    #[serde(default = "RemoteWorker::default_timeout_ms")]
+    pub timeout_ms: u32,
+    /// How long the link may stay silent before either side counts the other as gone (ms;
+    /// Zenoh's link lease): a remote that vanished without closing its connection (a cut
+    /// cable, a powered-off host) is noticed this late.
+    #[serde(default = "RemoteWorker::default_lease_ms")]
+    pub lease_ms: u32,
+}
+
+impl RemoteWorker {
+    fn default_timeout_ms() -> u32 {
+        500
+    }
+    fn default_lease_ms() -> u32 {
+        1000
+    }
+
+    /// `(host, port)` of a `tcp/<host>:<port>` endpoint, or why it is not one.
+    pub fn tcp_host_port(&self) -> Result<(&str, u16), String> {
+        let Some(rest) = self.endpoint.strip_prefix("tcp/") else {
+            return Err(format!("endpoint `{}` is not `tcp/<host>:<port>`", self.endpoint));
+        };
+        let Some((host, port)) = rest.rsplit_once(':') else {
+            return Err(format!("endpoint `{}` has no `:<port>`", self.endpoint));
+        };
+        let port: u16 = port.parse().map_err(|_| format!("endpoint `{}`: `{port}` is not a port", self.endpoint))?;
+        if host.is_empty() || port == 0 {
+            return Err(format!("endpoint `{}` needs a host and a port ≥ 1", self.endpoint));
+        }
+        Ok((host, port))
+    }
 }
 
 /// How far a tensor service may grow beyond its tensors at batch 1 when the stack file sets no
@@ -81,6 +130,7 @@ impl Default for WorkerSettings {
             heartbeat_ms: 200,
             deadline_ms: None,
             max_sample_mib: None,
+            remote: None,
         }
     }
 }
@@ -150,6 +200,25 @@ impl Stack {
                     format!("tools[{i}].worker.max_sample_mib"),
                     format!("max_sample_mib must be a number in (0, 1048576], got {m}"),
                 );
+            }
+            if let Some(r) = &t.worker.remote {
+                let field = |f: &str| format!("tools[{i}].worker.remote.{f}");
+                if let Err(why) = r.tcp_host_port() {
+                    cx.error(field("endpoint"), why);
+                }
+                let most = 3 * t.worker.heartbeat_ms.max(1);
+                if r.timeout_ms == 0 || r.timeout_ms > most {
+                    cx.error(
+                        field("timeout_ms"),
+                        format!(
+                            "timeout_ms must be in 1..={most} (3 heartbeats of {} ms: a bridge waiting longer counts as hung), got {}",
+                            t.worker.heartbeat_ms, r.timeout_ms
+                        ),
+                    );
+                }
+                if r.lease_ms < 100 {
+                    cx.error(field("lease_ms"), format!("lease_ms must be ≥ 100, got {}", r.lease_ms));
+                }
             }
         }
         let s = &self.scheduler;

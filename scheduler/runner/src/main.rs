@@ -29,11 +29,20 @@ enum Command {
         ready_timeout: u64,
     },
     /// Serve one tool of a stack (spawned by `up`; runs until SIGTERM or a Stop command).
+    /// With `--remote`: serve a remote tool (`worker.remote` in the stack file) on this host,
+    /// to the bridge on the stack's host, over Zenoh (runs `drivingagent-bridge remote`).
     Worker {
         #[arg(long)]
         stack: PathBuf,
         #[arg(long)]
         tool: String,
+        /// This is the other host: serve the tool to the stack's bridge over Zenoh.
+        #[arg(long)]
+        remote: bool,
+        /// With `--remote`: the Zenoh endpoint to listen on (default: the stack file's
+        /// `worker.remote.endpoint`), e.g. `tcp/0.0.0.0:7447`.
+        #[arg(long, requires = "remote")]
+        listen: Option<String>,
     },
     /// Measure the fixed latency table of a stack on this machine (one forward call per tool,
     /// 1 intra-op thread, median after warm-up) and write it as RON.
@@ -281,7 +290,16 @@ fn main() -> ExitCode {
         Command::Up { stack, ready_timeout } => {
             drivingagent_runtime::up::up(&stack, ready_timeout, &drivingagent_nn::OnnxInspector)
         }
-        Command::Worker { stack, tool } => drivingagent_runtime::up::worker(&stack, &tool),
+        Command::Worker { stack, tool, remote: false, .. } => drivingagent_runtime::up::worker(&stack, &tool),
+        Command::Worker { stack, tool, remote: true, listen } => {
+            let mut args: Vec<std::ffi::OsString> =
+                vec!["remote".into(), "--stack".into(), stack.into_os_string(), "--tool".into(), tool.clone().into()];
+            if let Some(l) = listen {
+                args.extend(["--listen".into(), l.into()]);
+            }
+            let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+            drivingagent_runtime::up::exec_bridge(&args, &format!("worker --remote {tool}"))
+        }
         Command::Profile { stack, runs, warmup, out } => {
             match drivingagent_runtime::profile::profile(&drivingagent_runtime::profile::Opts {
                 stack,

@@ -339,3 +339,34 @@ fn a_design_spec_is_checked_with_file_line_and_field() {
     std::fs::write(&bad, text.replace("margin: 0.05", "margn: 0.05")).unwrap();
     find(&load::<DesignSpec>(&bad).unwrap_err(), "Unexpected field named `margn`");
 }
+
+#[test]
+fn a_remote_worker_with_a_bad_endpoint_and_a_timeout_past_three_heartbeats() {
+    let demo = Demo::new();
+    demo.edit(
+        "stack.ron",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1))",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1, heartbeat_ms: 100, remote: Some((endpoint: \"udp/10.0.0.2\", timeout_ms: 301))))",
+    );
+    let e = demo.stack_errors();
+    let d = find(&e, "endpoint `udp/10.0.0.2` is not `tcp/<host>:<port>`");
+    assert_eq!(d.field, "tools[1].worker.remote.endpoint");
+    let d = find(&e, "timeout_ms must be in 1..=300 (3 heartbeats of 100 ms");
+    assert_eq!(d.field, "tools[1].worker.remote.timeout_ms");
+    assert!(d.message.contains("got 301"), "{}", d.message);
+    assert_eq!(e.len(), 2, "{e}");
+}
+
+#[test]
+fn a_remote_worker_endpoint_without_a_port() {
+    let demo = Demo::new();
+    demo.edit(
+        "stack.ron",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1))",
+        "(profile: \"profiles/planner.ron\", worker: (intra_threads: 1, remote: Some((endpoint: \"tcp/ecu2:http\"))))",
+    );
+    let e = demo.stack_errors();
+    let d = find(&e, "endpoint `tcp/ecu2:http`: `http` is not a port");
+    assert_eq!(d.field, "tools[1].worker.remote.endpoint");
+    assert_eq!(e.len(), 1, "{e}");
+}

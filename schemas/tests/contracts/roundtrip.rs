@@ -256,9 +256,19 @@ fn stack() -> impl Strategy<Value = Stack> {
         any::<u32>(),
         proptest::option::of(num()),
         proptest::option::of(num()),
+        proptest::option::of((text(), any::<u32>(), any::<u32>())),
     )
         .prop_map(
-            |(intra_threads, cpu_pin, pad_to_latency_table, spin_us, heartbeat_ms, deadline_ms, max_sample_mib)| {
+            |(
+                intra_threads,
+                cpu_pin,
+                pad_to_latency_table,
+                spin_us,
+                heartbeat_ms,
+                deadline_ms,
+                max_sample_mib,
+                remote,
+            )| {
                 WorkerSettings {
                     intra_threads,
                     cpu_pin,
@@ -267,6 +277,11 @@ fn stack() -> impl Strategy<Value = Stack> {
                     heartbeat_ms,
                     deadline_ms,
                     max_sample_mib,
+                    remote: remote.map(|(endpoint, timeout_ms, lease_ms)| RemoteWorker {
+                        endpoint,
+                        timeout_ms,
+                        lease_ms,
+                    }),
                 }
             },
         );
