@@ -32,6 +32,7 @@ const GRAPH: &[(&str, &[&str])] = &[
     ("drivingagent-tests", &["drivingagent-nn", "drivingagent-schemas"]),
     ("drivingagent-fuzz", &["drivingagent-world", "drivingagent-schemas"]),
     ("drivingagent-zenoh", &["drivingagent-runtime", "drivingagent-schemas"]),
+    ("drivingagent-bridge", &["drivingagent-runtime", "drivingagent-schemas"]),
     (
         "drivingagent-bench",
         &[

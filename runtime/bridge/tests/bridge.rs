@@ -1,0 +1,396 @@
+//! A tool on another host, through real processes: `drivingagent up` with one tool remote
+//! (its bridge spawned by the supervisor) and `drivingagent worker --remote` as the other host,
+//! on the loopback link; then the same across two network namespaces joined by a veth pair.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use drivingagent_runtime::{CallError, Client, ClientSettings, Input, OrtModel};
+use drivingagent_tests::{TestStack, drivingagent_bin, up_stack};
+
+const T: Duration = Duration::from_secs(5);
+/// The scorer: `traj [B, 12] -> score [B, 1]` (the test stack's third tool).
+const SCORER: usize = 2;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// The test stack with its scorer on a remote host at `endpoint`.
+fn remote_stack(tag: &str, endpoint: &str, timeout_ms: u32) -> TestStack {
+    let s = TestStack::new(tag);
+    s.edit(
+        "stack.ron",
+        "(profile: \"profiles/scorer.ron\", worker: (heartbeat_ms: 100)),",
+        &format!(
+            "(profile: \"profiles/scorer.ron\", worker: (heartbeat_ms: 100, remote: Some((endpoint: \"{endpoint}\", timeout_ms: {timeout_ms}, lease_ms: 500)))),"
+        ),
+    );
+    s
+}
+
+/// `drivingagent worker --remote` (optionally inside a network namespace), once it serves.
+struct Remote {
+    child: Child,
+    out: std::sync::mpsc::Receiver<String>,
+}
+
+impl Remote {
+    fn start(stack: &Path, listen: &str, netns: Option<&str>, delay_ms: u64) -> Remote {
+        let mut cmd = match netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(drivingagent_bin());
+                c
+            }
+            None => Command::new(drivingagent_bin()),
+        };
+        cmd.args(["worker", "--remote", "--tool", "scorer", "--stack"]).arg(stack).args(["--listen", listen]);
+        if delay_ms > 0 {
+            // `drivingagent worker --remote` runs the bridge binary's `remote`; the test's slow
+            // link is its --delay-ms, given through the environment it inherits.
+            cmd.env("DRIVINGAGENT_REMOTE_DELAY_MS", delay_ms.to_string());
+        }
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let (tx, out) = std::sync::mpsc::channel();
+        for pipe in [
+            Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
+            Box::new(child.stderr.take().unwrap()),
+        ] {
+            let tx = tx.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                    let _ = tx.send(line);
+                }
+            });
+        }
+        let r = Remote { child, out };
+        r.wait_for("serving on", Duration::from_secs(30));
+        r
+    }
+
+    fn wait_for(&self, needle: &str, timeout: Duration) {
+        let t0 = Instant::now();
+        let mut seen = Vec::new();
+        while t0.elapsed() < timeout {
+            if let Ok(line) = self.out.recv_timeout(Duration::from_millis(50)) {
+                if line.contains(needle) {
+                    return;
+                }
+                seen.push(line);
+            }
+        }
+        panic!("the remote worker printed no {needle:?} within {timeout:?}:\n{}", seen.join("\n"));
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Remote {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn traj(i: u64) -> Vec<f32> {
+    (0..12).map(|k| ((k as u64 * 5 + i * 3) % 11) as f32 / 11.0 - 0.5).collect()
+}
+
+/// Calls through the bridge give what the scorer gives in this process, bit for bit.
+fn calls_match(client: &mut Client, scorer: &mut OrtModel, n: u64) {
+    for i in 0..n {
+        let x = traj(i);
+        let r = client.call(SCORER, i, i * 1000, &[Input::f32(&[1, 12], &x)], T).unwrap();
+        let want = scorer.run_f32(&[("traj", &[1, 12], &x)]).unwrap().remove(0).2;
+        let got = client.output(SCORER, r.out_sequence).unwrap();
+        assert_eq!(got.f32s(0).unwrap(), &want[..], "call {i}");
+        assert_eq!(got.header.frame_id, i);
+    }
+}
+
+fn connect(stack: &TestStack, up: &drivingagent_tests::Up) -> Client {
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(60)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    client
+}
+
+#[test]
+fn a_remote_tool_answers_through_its_bridge_like_a_local_worker_and_comes_back_after_its_host_does() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let stack = remote_stack("bridge", &endpoint, 250);
+    let mut remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    let up = up_stack(&stack.path("stack.ron"));
+    let mut client = connect(&stack, &up);
+    let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
+    calls_match(&mut client, &mut scorer, 200);
+    // Batch 3 (a symbol the remote binds too) and a rejected shape, checked by the bridge
+    // against this stack's profile before anything crosses the link.
+    let x3: Vec<f32> = (0..3).flat_map(traj).collect();
+    let r = client.call(SCORER, 500, 0, &[Input::f32(&[3, 12], &x3)], T).unwrap();
+    assert_eq!(client.output(SCORER, r.out_sequence).unwrap().f32s(0).unwrap().len(), 3);
+    match client.call(SCORER, 501, 0, &[Input::f32(&[1, 11], &x3[..11])], T) {
+        Err(CallError::ShapeRejected { message, .. }) => assert!(message.contains("dimension 1 is 11"), "{message}"),
+        other => panic!("expected ShapeRejected, got {other:?}"),
+    }
+    // The chain: the local planner's output read in place by the bridge, sent on.
+    let feat = vec![0.25f32; 16];
+    let p = client.call(1, 600, 0, &[Input::f32(&[1, 16], &feat), Input::f32(&[1, 3], &[1.0, 0.0, 0.0])], T);
+    let p = p.unwrap_or_else(|e| panic!("{e}"));
+    let s = client.call(SCORER, 600, 0, &[Input::Output { tool: 1, sequence: p.out_sequence, tensor: 0 }], T).unwrap();
+    let planned = client.output(1, p.out_sequence).unwrap().f32s(0).unwrap().to_vec();
+    let want = scorer.run_f32(&[("traj", &[1, 12], &planned)]).unwrap().remove(0).2;
+    assert_eq!(client.output(SCORER, s.out_sequence).unwrap().f32s(0).unwrap(), &want[..]);
+    let bridge_pid = client.health(SCORER).unwrap().pid;
+
+    // The other host goes away: the next call is a WorkerGone (the bridge ended), the tool is
+    // not ready while the remote is down, and nothing hangs.
+    remote.kill();
+    let t0 = Instant::now();
+    let mut gone = false;
+    while t0.elapsed() < Duration::from_secs(10) && !gone {
+        match client.call(SCORER, 700, 0, &[Input::f32(&[1, 12], &traj(0))], T) {
+            Ok(_) => std::thread::sleep(Duration::from_millis(20)),
+            Err(CallError::WorkerGone { pid, .. }) => {
+                assert_eq!(pid, bridge_pid);
+                eprintln!("the call after the remote's end: WorkerGone");
+                gone = true;
+            }
+            // The bridge had already ended and its successor is waiting for the remote.
+            Err(CallError::NotReady { state, .. }) => {
+                eprintln!("the call after the remote's end: NotReady ({state})");
+                gone = true;
+            }
+            Err(e) => panic!("the remote gone must read as the worker gone, got: {e}\n{}", up.log()),
+        }
+    }
+    assert!(gone, "no WorkerGone within 10 s of the remote's end:\n{}", up.log());
+    up.wait_for_log("restarting scorer", Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!client.is_ready(SCORER), "the tool must not be offered while its remote is down");
+    assert!(client.is_ready(0) && client.is_ready(1), "the local tools are untouched");
+
+    // The other host comes back: the restarted bridge finds it, the tool is ready again.
+    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    assert_ne!(client.health(SCORER).unwrap().pid, bridge_pid, "a new bridge");
+    calls_match(&mut client, &mut scorer, 20);
+}
+
+#[test]
+fn a_slow_link_times_the_call_out_and_its_late_answer_is_dropped() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let stack = remote_stack("slow", &endpoint, 100);
+    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 250);
+    let up = up_stack(&stack.path("stack.ron"));
+    let mut client = connect(&stack, &up);
+    let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
+    for i in 0..2 {
+        let t0 = Instant::now();
+        match client.call(SCORER, i, 0, &[Input::f32(&[1, 12], &traj(i))], T) {
+            Err(CallError::Timeout { after, .. }) => {
+                assert!(after >= Duration::from_millis(100), "{after:?}");
+                assert!(t0.elapsed() < Duration::from_secs(2), "answered by the bridge, not the client's deadline");
+            }
+            other => panic!("expected a timeout over a 250 ms link with a 100 ms limit, got {other:?}"),
+        }
+    }
+    // Still the same bridge, still ready: a slow link is not a dead one.
+    assert!(client.is_ready(SCORER), "{}", up.log());
+    drop(_remote);
+    // A fast remote again (a new one on the same endpoint): the bridge ends with the slow one
+    // and its successor serves the fast one.
+    up.wait_for_log("restarting scorer", Duration::from_secs(10));
+    let _fast = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    calls_match(&mut client, &mut scorer, 10);
+}
+
+#[test]
+fn a_remote_serving_another_profile_fails_the_bridge_start_naming_both_sides() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let stack = remote_stack("mismatch", &endpoint, 250);
+    // The other host's copy of the stack: a scorer with two outputs per row.
+    let other = tempfile::tempdir().unwrap();
+    copy_dir(stack.dir.path(), other.path());
+    let wide = drivingagent_nn::ModelDef {
+        outputs: vec![(
+            "score".into(),
+            drivingagent_schemas::DType::F32,
+            drivingagent_schemas::Shape(vec![
+                drivingagent_schemas::Dim::Symbol("B".into()),
+                drivingagent_schemas::Dim::Fixed(2),
+            ]),
+        )],
+        nodes: vec![drivingagent_nn::NodeDef {
+            name: "fc".into(),
+            op: drivingagent_nn::Op::Linear { in_features: 12, out_features: 2 },
+            inputs: vec!["traj".into()],
+            output: "score".into(),
+        }],
+        ..drivingagent_tests::scorer()
+    };
+    wide.write_onnx(&wide.init_weights(5), &other.path().join("models/scorer.onnx")).unwrap();
+    edit(&other.path().join("profiles/scorer.ron"), "shape: [\"B\", 1]", "shape: [\"B\", 2]");
+    edit(
+        &other.path().join("blueprint.ron"),
+        "(name: \"score\", dtype: f32, shape: [\"B\", 1])",
+        "(name: \"score\", dtype: f32, shape: [\"B\", 2])",
+    );
+    let _remote = Remote::start(&other.path().join("stack.ron"), &endpoint, None, 0);
+    let up = up_stack(&stack.path("stack.ron"));
+    up.wait_for_log("failed to start", Duration::from_secs(30));
+    let log = up.log();
+    assert!(
+        log.contains("does not serve what this stack's profile declares")
+            && log.contains("score f32 (B, 2)")
+            && log.contains("score f32 (B, 1)")
+            && log.contains(&endpoint),
+        "{log}"
+    );
+}
+
+fn edit(path: &Path, from: &str, to: &str) {
+    let s = std::fs::read_to_string(path).unwrap();
+    assert!(s.contains(from), "{} has no {from:?}", path.display());
+    std::fs::write(path, s.replace(from, to)).unwrap();
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            std::fs::create_dir_all(&dst).unwrap();
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+/// Two network namespaces joined by one veth pair, removed on drop.
+struct Netns {
+    names: [String; 2],
+}
+
+impl Netns {
+    /// `ns0` (10.77.N.1) and `ns1` (10.77.N.2), or why they cannot be made here.
+    fn create(tag: &str) -> Result<Netns, String> {
+        let n = std::process::id() % 200 + 20;
+        let names = [format!("da{tag}{n}a"), format!("da{tag}{n}b")];
+        let ip = |args: &[&str]| -> Result<(), String> {
+            let out = Command::new("ip").args(args).output().map_err(|e| format!("ip: {e}"))?;
+            if out.status.success() {
+                Ok(())
+            } else {
+                Err(format!("`ip {}`: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
+            }
+        };
+        let ns = Netns { names: names.clone() };
+        for name in &names {
+            ip(&["netns", "add", name])?;
+        }
+        let (va, vb) = (format!("vda{n}a"), format!("vda{n}b"));
+        ip(&["link", "add", &va, "netns", &names[0], "type", "veth", "peer", "name", &vb, "netns", &names[1]])?;
+        for (i, (name, v)) in [(&names[0], &va), (&names[1], &vb)].into_iter().enumerate() {
+            let addr = format!("10.77.{n}.{}/24", i + 1);
+            ip(&["-n", name, "addr", "add", &addr, "dev", v])?;
+            ip(&["-n", name, "link", "set", v, "up"])?;
+            ip(&["-n", name, "link", "set", "lo", "up"])?;
+        }
+        Ok(ns)
+    }
+
+    fn addr(&self, i: usize) -> String {
+        format!("10.77.{}.{}", std::process::id() % 200 + 20, i + 1)
+    }
+
+    fn veth(&self, i: usize) -> String {
+        format!("vda{}{}", std::process::id() % 200 + 20, ["a", "b"][i])
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        for name in &self.names {
+            let _ = Command::new("ip").args(["netns", "del", name]).status();
+        }
+    }
+}
+
+/// `drivingagent up` inside a namespace.
+fn up_in(ns: &str, stack: &Path) -> drivingagent_tests::Up {
+    let log = stack.with_file_name("up.log");
+    let out = std::fs::File::create(&log).unwrap();
+    let child = Command::new("ip")
+        .args(["netns", "exec", ns])
+        .arg(drivingagent_bin())
+        .arg("up")
+        .arg(stack)
+        .stdout(Stdio::from(out.try_clone().unwrap()))
+        .stderr(Stdio::from(out))
+        .spawn()
+        .unwrap();
+    drivingagent_tests::Up { child: Some(child), log }
+}
+
+#[test]
+fn across_two_network_namespaces_over_a_veth_pair() {
+    let ns = match Netns::create("br") {
+        Ok(ns) => ns,
+        Err(why) => {
+            eprintln!("SKIPPED: cannot create network namespaces here ({why}); the loopback tests cover the bridge");
+            return;
+        }
+    };
+    let port = 7447 + (std::process::id() % 1000) as u16;
+    let endpoint = format!("tcp/{}:{port}", ns.addr(1));
+    let stack = remote_stack("netns", &endpoint, 250);
+    // The other host: namespace 1, listening on its veth address only.
+    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, Some(&ns.names[1]), 0);
+    // This host: the supervisor, the workers and the bridge in namespace 0, which reaches
+    // namespace 1 only over the veth pair; the client here shares their shared memory.
+    let up = up_in(&ns.names[0], &stack.path("stack.ron"));
+    let mut client = connect(&stack, &up);
+    let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
+    calls_match(&mut client, &mut scorer, 100);
+
+    // The link slows (netem on namespace 1's end): calls time out, the bridge stays.
+    let tc = |args: &[&str]| {
+        Command::new("ip").args(["netns", "exec", &ns.names[1], "tc"]).args(args).status().is_ok_and(|s| s.success())
+    };
+    let veth = ns.veth(1);
+    if tc(&["qdisc", "add", "dev", &veth, "root", "netem", "delay", "400ms"]) {
+        match client.call(SCORER, 900, 0, &[Input::f32(&[1, 12], &traj(0))], T) {
+            Err(CallError::Timeout { .. }) => {}
+            other => panic!("expected a timeout over a 400 ms link, got {other:?}\n{}", up.log()),
+        }
+        assert!(tc(&["qdisc", "del", "dev", &veth, "root"]));
+        // The late answer arrives and is dropped; calls match again.
+        std::thread::sleep(Duration::from_millis(900));
+        calls_match(&mut client, &mut scorer, 10);
+    } else {
+        eprintln!("tc netem is not available: the slow-link step is covered on the loopback link");
+    }
+
+    // The link goes down without a goodbye: within a lease (500 ms) and a heartbeat the
+    // bridge ends and the tool is not ready.
+    let down = Command::new("ip").args(["-n", &ns.names[1], "link", "set", &veth, "down"]).status().unwrap();
+    assert!(down.success());
+    let t0 = Instant::now();
+    while client.is_ready(SCORER) {
+        assert!(t0.elapsed() < Duration::from_secs(10), "still ready 10 s after the link went down:\n{}", up.log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    up.wait_for_log("restarting scorer", Duration::from_secs(10));
+    // Up again: the bridge reconnects.
+    let up_again = Command::new("ip").args(["-n", &ns.names[1], "link", "set", &veth, "up"]).status().unwrap();
+    assert!(up_again.success());
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    calls_match(&mut client, &mut scorer, 10);
+}
