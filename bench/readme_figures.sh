@@ -60,6 +60,14 @@ trap 'rm -f "$block"' EXIT
     echo
     table_after "$report/scheduler.md" "### Control-path latency"
     echo
+    if grep -q -F "### A remote background tool over the bridge" "$report/scheduler.md"; then
+      echo "**A tool on another host** (the long-tail proposer refreshed in the background over the bridge, loopback link, beside it local; then called directly):"
+      echo
+      table_after "$report/scheduler.md" "### A remote background tool over the bridge"
+      echo
+      table_after "$report/scheduler.md" "The proposer called directly"
+      echo
+    fi
     table_after "$report/scheduler.md" "### The runtime's cost over a monolith"
     echo
     line_starting "$report/scheduler.md" "Target (default waiting)"

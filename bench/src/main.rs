@@ -129,6 +129,17 @@ enum Cmd {
         #[arg(long)]
         quick: bool,
     },
+    /// The control path with the long-tail proposer on another host over the bridge, beside it
+    /// local (a part of `scheduler`, alone): the markdown on stdout, its CSV in the data dir.
+    RemoteTool {
+        #[command(flatten)]
+        dirs: Dirs,
+        #[command(flatten)]
+        on: OnStack,
+        /// 400 frames instead of 3000.
+        #[arg(long)]
+        quick: bool,
+    },
     /// The runtime's cost over a monolith alone (a part of `scheduler`): stack A's inline chain
     /// through the workers vs the same models chained in one process, every waiting mode; the
     /// markdown table on stdout.
@@ -195,6 +206,11 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Timeline { dirs: Dirs { out, data }, on: OnStack { stack }, quick } => {
             timeline::bench(&timeline::Opts { out, data, stack, quick })
+        }
+        Cmd::RemoteTool { dirs: Dirs { out, data }, on: OnStack { stack }, quick } => {
+            std::fs::create_dir_all(&data)?;
+            print!("{}", sched::remote_control_path(&sched::Opts { out, data, stack, quick })?);
+            Ok(())
         }
         Cmd::Monolith { on: OnStack { stack }, quick } => {
             print!("{}", monolith::section(&stack, quick)?);

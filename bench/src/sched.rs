@@ -2,7 +2,8 @@
 //! (theoretical mode, the paper's A100 latency table; the paper's Figure 3), σ/μ of FPS and the
 //! FPS-instruction error (Table 3), the invocation-count table (the appendix table), the
 //! scheduler's own overhead per frame, and the control-path latency through the microkernel
-//! with and without a slow tool refreshing in the background on another core.
+//! with and without a slow tool refreshing in the background on another core — on this host,
+//! and on "another host" over the Zenoh bridge (`drivingagent-bridge`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -18,7 +19,7 @@ use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
 use drivingagent_world::scene::Split;
 use drivingagent_world::stream::{FrameSource, WorldSource};
 
-use crate::stats::{Laps, Recorder};
+use crate::stats::{Laps, Recorder, Summary};
 use crate::svg::{Series, linear};
 
 pub struct Opts {
@@ -213,19 +214,26 @@ pub fn bench(opts: &Opts) -> Result<()> {
 
     md += &control_path(opts)?;
     laps.lap("the control path with a background refresh");
+    md += &remote_control_path(opts)?;
+    laps.lap("the control path with a remote background tool");
     md += &crate::monolith::section(&opts.stack, opts.quick)?;
     laps.lap("the monolith comparison");
     std::fs::write(opts.out.join("scheduler.md"), md)?;
     Ok(())
 }
 
-/// Control-path latency through the workers, with the long-tail proposer refreshing in the
-/// background (pinned to its own core) and without it, in alternating blocks of frames.
-fn control_path(opts: &Opts) -> Result<String> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+/// The reference stack with every background (async) tool's worker pinned to core 1 and the
+/// rest to core 0 (where there are two cores), written beside it as `<name>.ron`; `edit`
+/// changes the stack further (the remote variant). Returns its path (the caller removes it).
+fn pinned_stack(
+    opts: &Opts,
+    name: &str,
+    edit: &dyn Fn(&mut Stack, &drivingagent_schemas::LoadedStack),
+) -> Result<PathBuf> {
+    let cores = machine_cores();
     let base = load::<Stack>(&opts.stack).map_err(|d| anyhow!("{d}"))?;
     let mut stack = base.value.clone();
-    stack.name = format!("bench-pinned-{}", std::process::id());
+    stack.name = format!("{name}-{}", std::process::id());
     let dir = opts.stack.parent().unwrap_or(Path::new("."));
     let loaded = load_stack(&opts.stack, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     for (t, p) in stack.tools.iter_mut().zip(&loaded.profiles) {
@@ -233,14 +241,58 @@ fn control_path(opts: &Opts) -> Result<String> {
         t.worker.cpu_pin = if cores >= 2 && background { vec![1] } else { vec![0] };
         t.worker.spin_us = 20;
     }
+    edit(&mut stack, &loaded);
     let path = dir.join(format!("{}.ron", stack.name));
     std::fs::write(&path, to_ron(&stack)?)?;
-    let result = control_path_run(opts, &path, cores);
-    let _ = std::fs::remove_file(&path);
-    result
+    Ok(path)
 }
 
-fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
+/// The machine's online cores (not this thread's affinity: a measurement pins the
+/// benchmark's thread to core 0, and the stacks written after it still pin apart).
+fn machine_cores() -> usize {
+    // SAFETY: sysconf reads a system value.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if n >= 1 { n as usize } else { 1 }
+}
+
+/// What the pinning was, in words.
+fn pinned_words() -> &'static str {
+    if machine_cores() >= 2 {
+        "the background worker pinned to core 1, the scheduler thread and the inline workers to core 0"
+    } else {
+        "one core only: nothing could be pinned apart"
+    }
+}
+
+/// Control-path latency through the workers, with the external components refreshing in the
+/// background (pinned to their own core) and without them, in alternating blocks of frames.
+fn control_path(opts: &Opts) -> Result<String> {
+    let path = pinned_stack(opts, "bench-pinned", &|_, _| {})?;
+    let result = measure_control_path(opts, &path, &|g: &Graph| g.externals()).map(|m| control_path_md(opts, &m));
+    let _ = std::fs::remove_file(&path);
+    result?
+}
+
+/// One control-path measurement ([`measure_control_path`]).
+struct ControlPath {
+    /// Control path without / with the background refreshes (after each block's first 5 frames).
+    quiet: Summary,
+    busy: Summary,
+    raw_quiet: Vec<u64>,
+    raw_busy: Vec<u64>,
+    landed_bg: u64,
+    /// Frames whose control output was the held fallback (a call failed), with why.
+    fallbacks: Vec<String>,
+    overhead: Vec<u64>,
+    /// Direct calls of each background tool at its real input size, after the frames: name,
+    /// input bytes, output bytes, round trip.
+    calls: Vec<(String, usize, usize, Summary)>,
+}
+
+/// Stack A's tools inline every frame through the workers of the stack at `path`, and in
+/// alternate blocks of 50 frames the `background` tools refreshed in the background every
+/// frame they are not already running; then 300 direct calls of each background tool.
+fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) -> Vec<usize>) -> Result<ControlPath> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
     let g = Arc::new(Graph::new(&stack, None).map_err(|e| anyhow!("{e}"))?);
     let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
@@ -249,7 +301,7 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     exec.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
     drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
     let family: Vec<usize> = g.families[0].clone();
-    let proposer = g.externals();
+    let proposer = background(&g);
     let plan = |with_bg: bool| -> Vec<Action> {
         (0..g.tools.len())
             .map(|t| {
@@ -274,8 +326,6 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
     let (mut raw_a, mut raw_b) = (Vec::new(), Vec::new());
     let mut landed_bg = 0u64;
     let mut over = Vec::new();
-    // Frames whose control output was the held fallback (a call failed): counted and named in
-    // the report, not a reason to stop measuring.
     let mut fallbacks: Vec<String> = Vec::new();
     let mut sf = StreamFrame::default();
     for i in 0..frames_total {
@@ -313,16 +363,63 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         landed_bg += if block % 2 == 1 { rec.landed as u64 } else { 0 };
         over.push(rec.overhead_ns);
     }
-    let (qa, qb) = (a.summary(), b.summary());
-    let pinned = if cores >= 2 {
-        "the proposer's worker pinned to core 1, the scheduler thread and the inline workers to core 0"
-    } else {
-        "one core only: nothing could be pinned apart"
-    };
+    // Let the last background refreshes land before calling those tools directly.
+    std::thread::sleep(Duration::from_millis(500));
+    let mut calls = Vec::new();
+    for &t in &proposer {
+        let prof = &stack.profiles[t].value;
+        let Some(m) = &prof.model else { continue };
+        let data: Vec<Vec<f32>> = m
+            .inputs
+            .iter()
+            .map(|i| (0..i.shape.elements_with(1)).map(|k| ((k % 13) as f32) / 13.0).collect())
+            .collect();
+        let dims: Vec<Vec<u64>> = m
+            .inputs
+            .iter()
+            .map(|i| {
+                i.shape.0.iter().map(|d| if let drivingagent_schemas::Dim::Fixed(n) = d { *n } else { 1 }).collect()
+            })
+            .collect();
+        let inputs: Vec<drivingagent_runtime::Input<'_>> =
+            data.iter().zip(&dims).map(|(d, s)| drivingagent_runtime::Input::f32(s, d)).collect();
+        let bytes_in = data.iter().map(|d| d.len() * 4).sum();
+        let bytes_out = m.outputs.iter().map(|o| o.shape.elements_with(1) as usize * o.dtype.size()).sum();
+        let mut r = Recorder::default();
+        for k in 0..320u64 {
+            let t0 = std::time::Instant::now();
+            exec.client
+                .call(t, 1_000_000 + k, 0, &inputs, Duration::from_secs(5))
+                .map_err(|e| anyhow!("direct call of {}: {e}", prof.name))?;
+            if k >= 20 {
+                r.record_ns(t0.elapsed().as_nanos() as u64);
+            }
+        }
+        calls.push((prof.name.clone(), bytes_in, bytes_out, r.summary()));
+    }
+    Ok(ControlPath {
+        quiet: a.summary(),
+        busy: b.summary(),
+        raw_quiet: raw_a,
+        raw_busy: raw_b,
+        landed_bg,
+        fallbacks,
+        overhead: over,
+        calls,
+    })
+}
+
+/// The report section of the local control-path measurement (with its plot and CSVs).
+fn control_path_md(opts: &Opts, m: &ControlPath) -> Result<String> {
+    let (qa, qb) = (m.quiet, m.busy);
+    let (raw_a, raw_b) = (&m.raw_quiet, &m.raw_busy);
+    let fallbacks = &m.fallbacks;
     let mut md = format!(
-        "### Control-path latency, with and without a background refresh\n\nKernel mode: stack A's four tools as worker processes, called inline every frame; in alternate blocks of 50 frames the long-tail proposer (the slowest tool) is also refreshed in the background every frame it is not already running ({pinned}). Control path = frame arrival → control output published. {} frames without / {} with the background tool; {landed_bg} background refreshes landed; {} frame(s) got the held fallback instead of a fresh control output{}.\n\n| | p50 (µs) | p99 (µs) | p99.9 (µs) | max (µs) |\n|---|---|---|---|---|\n| without background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| with background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio | {:.2} | {:.2} | {:.2} | |\n\n",
+        "### Control-path latency, with and without a background refresh\n\nKernel mode: stack A's four tools as worker processes, called inline every frame; in alternate blocks of 50 frames the external components (the long-tail proposer, the slowest, among them) are also refreshed in the background every frame they are not already running ({}). Control path = frame arrival → control output published. {} frames without / {} with the background tools; {} background refreshes landed; {} frame(s) got the held fallback instead of a fresh control output{}.\n\n| | p50 (µs) | p99 (µs) | p99.9 (µs) | max (µs) |\n|---|---|---|---|---|\n| without background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| with background refresh | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio | {:.2} | {:.2} | {:.2} | |\n\n",
+        pinned_words(),
         qa.n,
         qb.n,
+        m.landed_bg,
         fallbacks.len(),
         if fallbacks.is_empty() { String::new() } else { format!(" ({})", fallbacks.join(" | ")) },
         qa.p50,
@@ -337,6 +434,7 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         qb.p99 / qa.p99,
         qb.p999 / qa.p999,
     );
+    let mut over = m.overhead.clone();
     md += &format!(
         "Target: ratio ≤ 1.2 — {} at p50, {} at p99.\n\nScheduler overhead in kernel mode (tool calls excluded): p50 {:.1} µs, p99 {:.1} µs.\n",
         if qb.p50 / qa.p50 <= 1.2 { "met" } else { "**not met**" },
@@ -351,14 +449,14 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
             "control path (µs)",
             "frames",
             &[
-                histogram("without background refresh", &raw_a, &raw_b, 0),
-                histogram("with background refresh", &raw_a, &raw_b, 1),
+                histogram("without background refresh", raw_a, raw_b, 0),
+                histogram("with background refresh", raw_a, raw_b, 1),
             ],
         ),
     )?;
     md += "![control-path histogram](scheduler-control-path.svg)\n";
     let mut raw = String::from("run,control_path_ns\n");
-    for (n, v) in [("without", &raw_a), ("with", &raw_b)] {
+    for (n, v) in [("without", raw_a), ("with", raw_b)] {
         for x in v.iter() {
             raw += &format!("{n},{x}\n");
         }
@@ -369,6 +467,125 @@ fn control_path_run(opts: &Opts, path: &Path, cores: usize) -> Result<String> {
         csv += &format!("{n},{},{:.2},{:.2},{:.2},{:.2}\n", q.n, q.p50, q.p99, q.p999, q.max);
     }
     std::fs::write(opts.data.join("scheduler_control_path.csv"), csv)?;
+    Ok(md)
+}
+
+/// The same control path with the long-tail proposer on "another host": its remote worker
+/// (`drivingagent worker --remote`) on this machine's loopback link, pinned to core 1, its
+/// bridge serving it to the stack; beside the local run, the proposer alone refreshing in the
+/// background in both, and its round trip called directly, local and remote.
+pub fn remote_control_path(opts: &Opts) -> Result<String> {
+    const TOOL: &str = "longtail-proposer";
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let only_proposer = |g: &Graph| -> Vec<usize> { g.tools.iter().position(|t| t.name == TOOL).into_iter().collect() };
+    let local_path = pinned_stack(opts, "bench-local", &|_, _| {})?;
+    let local = measure_control_path(opts, &local_path, &only_proposer);
+    let _ = std::fs::remove_file(&local_path);
+    let local = local?;
+    let e = endpoint.clone();
+    let remote_path = pinned_stack(opts, "bench-remote", &move |s, loaded| {
+        for (t, p) in s.tools.iter_mut().zip(&loaded.profiles) {
+            if p.value.name == TOOL {
+                t.worker.remote =
+                    Some(drivingagent_schemas::RemoteWorker { endpoint: e.clone(), timeout_ms: 500, lease_ms: 1000 });
+            }
+        }
+    })?;
+    let result = (|| -> Result<(ControlPath, String)> {
+        let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
+        let mut cmd = std::process::Command::new(&exe);
+        cmd.args(["worker", "--remote", "--tool", TOOL, "--stack"]).arg(&remote_path).args(["--listen", &endpoint]);
+        cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+        let cores = machine_cores();
+        // SAFETY: between fork and exec only async-signal-safe calls (sched_setaffinity, prctl).
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(move || {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if cores >= 2 {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    libc::CPU_SET(1, &mut set);
+                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+                }
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().map_err(|e| anyhow!("{}: {e}", exe.display()))?;
+        let out = child.stdout.take().expect("piped");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let t0 = std::time::Instant::now();
+        loop {
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(l) if l.contains("serving on") => break,
+                _ if t0.elapsed() > Duration::from_secs(60) => {
+                    let _ = child.kill();
+                    let mut err = String::new();
+                    use std::io::Read;
+                    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+                    return Err(anyhow!("the remote worker did not serve within 60 s: {err}"));
+                }
+                _ => {}
+            }
+        }
+        let m = measure_control_path(opts, &remote_path, &only_proposer);
+        let _ = child.kill();
+        let _ = child.wait();
+        Ok((m?, endpoint.clone()))
+    })();
+    let _ = std::fs::remove_file(&remote_path);
+    let (remote, endpoint) = result?;
+    let r = |m: &ControlPath| (m.busy.p50 / m.quiet.p50, m.busy.p99 / m.quiet.p99);
+    let (local_r, remote_r) = (r(&local), r(&remote));
+    let mut md = format!(
+        "### A remote background tool over the bridge\n\nThe long-tail proposer on \"another host\": its remote worker (`drivingagent worker --remote`) on this machine's loopback link ({endpoint}, Zenoh 1.10, TCP, no shared memory: the bytes cross the socket as between hosts), pinned to core 1, served to the stack by its bridge (`worker.remote`); the same stack with the proposer local beside it, in the same run ({}). As above, stack A's tools inline every frame and in alternate blocks of 50 frames the proposer alone refreshed in the background. What crosses the link per call: one message each way, the input tensors out and the outputs back, each behind a 32-byte header and a 72-byte descriptor per tensor, 64-byte aligned (the bridge counts the bytes and prints them when it stops). {} / {} background refreshes landed (local / remote); fallbacks {} / {}.\n\n| proposer | control path p50 without / with (µs) | p99 without / with (µs) | ratio p50 | ratio p99 | target p99 ≤ 1.2 |\n|---|---|---|---|---|---|\n",
+        pinned_words(),
+        local.landed_bg,
+        remote.landed_bg,
+        local.fallbacks.len(),
+        remote.fallbacks.len()
+    );
+    for (label, m, (r50, r99)) in [("local worker", &local, local_r), ("remote, over the bridge", &remote, remote_r)] {
+        md += &format!(
+            "| {label} | {:.1} / {:.1} | {:.1} / {:.1} | {r50:.2} | {r99:.2} | {} |\n",
+            m.quiet.p50,
+            m.busy.p50,
+            m.quiet.p99,
+            m.busy.p99,
+            if r99 <= 1.2 { "met" } else { "**not met**" }
+        );
+    }
+    md += "\nThe proposer called directly (300 calls after 20 of warm-up, its real input and output sizes), local worker vs remote over the bridge:\n\n| tool | input | output | local p50 / p99 (µs) | remote p50 / p99 (µs) | remote ÷ local p50 |\n|---|---|---|---|---|---|\n";
+    let mut csv = String::from("run,proposer,n,p50_us,p99_us,p999_us\n");
+    for (label, m) in [("local", &local), ("remote", &remote)] {
+        for (n, q) in [("without", m.quiet), ("with", m.busy)] {
+            csv += &format!("{n},{label},{},{:.2},{:.2},{:.2}\n", q.n, q.p50, q.p99, q.p999);
+        }
+    }
+    for ((name, bin, bout, l), (_, _, _, r)) in local.calls.iter().zip(&remote.calls) {
+        md += &format!(
+            "| {name} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.2} |\n",
+            crate::stats::human_bytes(*bin),
+            crate::stats::human_bytes(*bout),
+            l.p50,
+            l.p99,
+            r.p50,
+            r.p99,
+            r.p50 / l.p50
+        );
+        csv += &format!(
+            "call,local,{},{:.2},{:.2},{:.2}\ncall,remote,{},{:.2},{:.2},{:.2}\n",
+            l.n, l.p50, l.p99, l.p999, r.n, r.p50, r.p99, r.p999
+        );
+    }
+    std::fs::write(opts.data.join("scheduler_remote_control_path.csv"), csv)?;
+    md += "\n";
     Ok(md)
 }
 
