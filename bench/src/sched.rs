@@ -492,7 +492,7 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
             }
         }
     })?;
-    let result = (|| -> Result<(ControlPath, String)> {
+    let result = (|| -> Result<(ControlPath, String, Option<Vec<u64>>)> {
         let exe = Workers::drivingagent_exe().map_err(|e| anyhow!(e))?;
         let mut cmd = std::process::Command::new(&exe);
         cmd.args(["worker", "--remote", "--tool", TOOL, "--stack"]).arg(&remote_path).args(["--listen", &endpoint]);
@@ -535,12 +535,23 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
             }
         }
         let m = measure_control_path(opts, &remote_path, &only_proposer);
-        let _ = child.kill();
+        // SIGTERM: the remote stops and prints its traffic (`drivingagent_bridge::traffic_line`:
+        // calls served, bytes received, bytes sent, inputs realigned).
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        let mut err = String::new();
+        use std::io::Read;
+        let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
         let _ = child.wait();
-        Ok((m?, endpoint.clone()))
+        let traffic = err.lines().rev().find(|l| l.contains("call(s) served")).map(|l| {
+            let n: Vec<u64> =
+                l.split_once(": ").map_or("", |x| x.1).split([' ', ',']).filter_map(|w| w.parse().ok()).collect();
+            n
+        });
+        Ok((m?, endpoint.clone(), traffic.filter(|n| n.len() == 4)))
     })();
     let _ = std::fs::remove_file(&remote_path);
-    let (remote, endpoint) = result?;
+    let (remote, endpoint, traffic) = result?;
     let r = |m: &ControlPath| (m.busy.p50 / m.quiet.p50, m.busy.p99 / m.quiet.p99);
     let (local_r, remote_r) = (r(&local), r(&remote));
     let mut md = format!(
@@ -585,6 +596,16 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
         );
     }
     std::fs::write(opts.data.join("scheduler_remote_control_path.csv"), csv)?;
+    md += &match traffic.as_deref() {
+        Some([calls, received, sent, realigned]) if *calls > 0 => format!(
+            "\nWhat crossed the link, as the remote worker counted it: {calls} calls, {} received ({} B per call: the inputs and their framing, once), {} sent back ({} B per call), {realigned} call(s) whose message had to be realigned before the model read it.\n",
+            crate::stats::human_bytes(*received as usize),
+            received / calls,
+            crate::stats::human_bytes(*sent as usize),
+            sent / calls,
+        ),
+        _ => "\nThe remote worker did not report its traffic (no count in its last lines).\n".to_string(),
+    };
     md += "\n";
     Ok(md)
 }

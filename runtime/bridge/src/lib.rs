@@ -529,6 +529,14 @@ pub type OnReady = Box<dyn FnOnce(&str)>;
 /// One tensor to encode: dtype, dims, bytes.
 pub type TensorBytes<'a> = (DType, &'a [u64], &'a [u8]);
 
+/// The line a remote worker prints on stderr when it stops: its traffic (the transport
+/// benchmark reads the numbers from it, in this order).
+pub fn traffic_line(tool: &str, calls: u64, received: u64, sent: u64, realigned: u64) -> String {
+    format!(
+        "remote worker {tool}: {calls} call(s) served, {received} B received, {sent} B sent, {realigned} realigned before the model read them"
+    )
+}
+
 /// What `drivingagent worker --remote` is given.
 pub struct RemoteOpts {
     pub stack: PathBuf,
@@ -626,13 +634,14 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
     // multiple of 64 bytes from its start) when that start is 8-byte aligned; otherwise from
     // this aligned copy, counted.
     let mut scratch: Vec<u64> = Vec::new();
-    let (mut served, mut copies) = (0u64, 0u64);
+    let (mut served, mut copies, mut received_bytes, mut sent_bytes) = (0u64, 0u64, 0u64, 0u64);
     while !stop.load(Ordering::SeqCst) {
         let Some(sample) = calls.recv_timeout(Duration::from_millis(100)).map_err(|e| anyhow::anyhow!("recv: {e}"))?
         else {
             continue;
         };
         let received = sample.payload().to_bytes();
+        received_bytes += received.len() as u64;
         let bytes: &[u8] = if (received.as_ptr() as usize).is_multiple_of(8) {
             &received
         } else {
@@ -685,12 +694,13 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
             if !o.delay.is_zero() {
                 std::thread::sleep(o.delay);
             }
+            sent_bytes += msg.len() as u64;
             replies.put(msg).wait().map_err(|e| anyhow::anyhow!("reply: {e}"))?;
         }
     }
     drop(token);
     let _ = session.close().wait();
-    eprintln!("remote worker {}: {served} call(s) served, {copies} realigned before the model read them", spec.tool);
+    eprintln!("{}", traffic_line(&spec.tool, served, received_bytes, sent_bytes, copies));
     Ok(())
 }
 
