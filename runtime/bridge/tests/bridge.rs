@@ -394,3 +394,36 @@ fn across_two_network_namespaces_over_a_veth_pair() {
     client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
     calls_match(&mut client, &mut scorer, 10);
 }
+
+/// `drivingagent worker --remote` refuses, naming the problem and the fix, a tool the stack
+/// file does not place on another host, a tool it does not have, and an endpoint Zenoh cannot
+/// listen on; nothing is left running.
+#[test]
+fn a_remote_worker_given_a_wrong_tool_or_endpoint_says_what_is_wrong() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let stack = remote_stack("remote-args", &endpoint, 250);
+    let run = |tool: &str, listen: &str| {
+        let out = Command::new(drivingagent_bin())
+            .args(["worker", "--remote", "--tool", tool, "--stack"])
+            .arg(stack.path("stack.ron"))
+            .args(["--listen", listen])
+            .output()
+            .unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (code, err) = run("demo-planner", &endpoint);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("tool `demo-planner` is not remote") && err.contains("remote: Some((endpoint:"), "{err}");
+    let (code, err) = run("no-such-tool", &endpoint);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("`no-such-tool` is not in the stack"), "{err}");
+    let (code, err) = run("scorer", "nonsense");
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("listen/endpoints") && err.contains("nonsense"), "{err}");
+    // A port another process holds.
+    let held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let busy = format!("tcp/127.0.0.1:{}", held.local_addr().unwrap().port());
+    let (code, err) = run("scorer", &busy);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(&format!("cannot listen on {busy}")), "{err}");
+}
