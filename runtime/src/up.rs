@@ -101,14 +101,7 @@ pub fn exec_bridge(args: &[&std::ffi::OsStr], what: &str) -> ExitCode {
 /// `drivingagent-bridge local` for it.
 pub fn worker(stack_path: &Path, tool: &str) -> ExitCode {
     supervisor::install_stop_handler();
-    let stack = match load_stack(stack_path, None) {
-        Ok(s) => s,
-        Err(d) => {
-            eprintln!("worker {tool}: {d}");
-            return ExitCode::from(2);
-        }
-    };
-    let spec = match WorkerSpec::from_stack(&stack, tool) {
+    let spec = match WorkerSpec::load(stack_path, tool) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("worker {tool}: {e}");

@@ -144,6 +144,14 @@ pub fn input_sources(stack: &LoadedStack, tool_index: usize) -> Vec<(u32, String
 }
 
 impl WorkerSpec {
+    /// Load the stack file (no model inspection: a worker checks its own model when it loads
+    /// it) and resolve `tool`'s spec; the error is the stack's diagnostics or the tool's
+    /// problem, as text.
+    pub fn load(stack_path: &std::path::Path, tool: &str) -> Result<WorkerSpec, String> {
+        let stack = drivingagent_schemas::load_stack(stack_path, None).map_err(|d| d.to_string())?;
+        WorkerSpec::from_stack(&stack, tool).map_err(|e| e.to_string())
+    }
+
     pub fn from_stack(stack: &LoadedStack, tool: &str) -> Result<WorkerSpec, WorkerError> {
         let index = stack
             .profiles

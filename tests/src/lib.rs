@@ -148,9 +148,23 @@ impl TestStack {
 
 /// `drivingagent up <stack>`, output captured to `up.log` beside the stack file.
 pub fn up_stack(stack: &Path) -> Up {
+    up_stack_via(&[], stack)
+}
+
+/// [`up_stack`] run through `wrapper` (e.g. `ip netns exec NS`: the supervisor in a network
+/// namespace); empty: run directly.
+pub fn up_stack_via(wrapper: &[&str], stack: &Path) -> Up {
     let log = stack.with_file_name("up.log");
     let out = std::fs::File::create(&log).unwrap();
-    let child = Command::new(drivingagent_bin())
+    let mut cmd = match wrapper.split_first() {
+        Some((program, args)) => {
+            let mut c = Command::new(program);
+            c.args(args).arg(drivingagent_bin());
+            c
+        }
+        None => Command::new(drivingagent_bin()),
+    };
+    let child = cmd
         .arg("up")
         .arg(stack)
         .stdout(Stdio::from(out.try_clone().unwrap()))

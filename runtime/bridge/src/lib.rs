@@ -551,8 +551,7 @@ pub struct RemoteOpts {
 
 /// The spec of a remote tool from its stack file.
 pub fn remote_spec(stack: &Path, tool: &str) -> anyhow::Result<WorkerSpec> {
-    let loaded = drivingagent_schemas::load_stack(stack, None).map_err(|d| anyhow::anyhow!("{d}"))?;
-    let spec = WorkerSpec::from_stack(&loaded, tool)?;
+    let spec = WorkerSpec::load(stack, tool).map_err(|e| anyhow::anyhow!(e))?;
     if spec.settings.remote.is_none() {
         anyhow::bail!(
             "tool `{tool}` is not remote in `{}`: its worker has no `remote: Some((endpoint: \"tcp/<host>:<port>\"))`",

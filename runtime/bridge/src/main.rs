@@ -95,14 +95,7 @@ fn local(stack_path: &std::path::Path, tool: &str) -> ExitCode {
     // SAFETY: prctl(PR_SET_PDEATHSIG) only sets this process's parent-death signal; `exec` from
     // `drivingagent worker` kept it, this makes sure of it when the bridge is started directly.
     unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) };
-    let stack = match drivingagent_schemas::load_stack(stack_path, None) {
-        Ok(s) => s,
-        Err(d) => {
-            eprintln!("bridge {tool}: {d}");
-            return ExitCode::from(2);
-        }
-    };
-    let spec = match WorkerSpec::from_stack(&stack, tool) {
+    let spec = match WorkerSpec::load(stack_path, tool) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("bridge {tool}: {e}");
@@ -124,11 +117,12 @@ fn local(stack_path: &std::path::Path, tool: &str) -> ExitCode {
     if let Some(t) = traffic.lock().expect("not poisoned").as_ref() {
         use std::sync::atomic::Ordering::Relaxed;
         eprintln!(
-            "bridge {tool}: {} call(s), {} B sent, {} B received, {} late replies dropped",
+            "bridge {tool}: {} call(s), {} B sent, {} B received, {} late replies dropped, {} replies joined from pieces",
             t.calls.load(Relaxed),
             t.sent_bytes.load(Relaxed),
             t.received_bytes.load(Relaxed),
-            t.late_replies.load(Relaxed)
+            t.late_replies.load(Relaxed),
+            t.joined_replies.load(Relaxed)
         );
     }
     match r {

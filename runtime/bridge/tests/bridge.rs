@@ -323,22 +323,6 @@ impl Drop for Netns {
     }
 }
 
-/// `drivingagent up` inside a namespace.
-fn up_in(ns: &str, stack: &Path) -> drivingagent_tests::Up {
-    let log = stack.with_file_name("up.log");
-    let out = std::fs::File::create(&log).unwrap();
-    let child = Command::new("ip")
-        .args(["netns", "exec", ns])
-        .arg(drivingagent_bin())
-        .arg("up")
-        .arg(stack)
-        .stdout(Stdio::from(out.try_clone().unwrap()))
-        .stderr(Stdio::from(out))
-        .spawn()
-        .unwrap();
-    drivingagent_tests::Up { child: Some(child), log }
-}
-
 #[test]
 fn across_two_network_namespaces_over_a_veth_pair() {
     let ns = match Netns::create("br") {
@@ -355,7 +339,7 @@ fn across_two_network_namespaces_over_a_veth_pair() {
     let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, Some(&ns.names[1]), 0);
     // This host: the supervisor, the workers and the bridge in namespace 0, which reaches
     // namespace 1 only over the veth pair; the client here shares their shared memory.
-    let up = up_in(&ns.names[0], &stack.path("stack.ron"));
+    let up = drivingagent_tests::up_stack_via(&["ip", "netns", "exec", &ns.names[0]], &stack.path("stack.ron"));
     let mut client = connect(&stack, &up);
     let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
     calls_match(&mut client, &mut scorer, 100);
