@@ -555,7 +555,7 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
     let r = |m: &ControlPath| (m.busy.p50 / m.quiet.p50, m.busy.p99 / m.quiet.p99);
     let (local_r, remote_r) = (r(&local), r(&remote));
     let mut md = format!(
-        "### A remote background tool over the bridge\n\nThe long-tail proposer on \"another host\": its remote worker (`drivingagent worker --remote`) on this machine's loopback link ({endpoint}, Zenoh 1.10, TCP, no shared memory: the bytes cross the socket as between hosts), pinned to core 1, served to the stack by its bridge (`worker.remote`); the same stack with the proposer local beside it, in the same run ({}). As above, stack A's tools inline every frame and in alternate blocks of 50 frames the proposer alone refreshed in the background. What crosses the link per call: one message each way, the input tensors out and the outputs back, each behind a 32-byte header and a 72-byte descriptor per tensor, 64-byte aligned (the bridge counts the bytes and prints them when it stops). {} / {} background refreshes landed (local / remote); fallbacks {} / {}.\n\n| proposer | control path p50 without / with (µs) | p99 without / with (µs) | ratio p50 | ratio p99 | target p99 ≤ 1.2 |\n|---|---|---|---|---|---|\n",
+        "### A remote background tool over the bridge\n\nThe long-tail proposer on \"another host\": its remote worker (`drivingagent worker --remote`) on this machine's loopback link ({endpoint}, Zenoh 1.10, TCP, no shared memory: the bytes cross the socket as between hosts), pinned to core 1, served to the stack by its bridge (`worker.remote`); the same stack with the proposer local beside it, in the same run ({}). As above, stack A's tools inline every frame and in alternate blocks of 50 frames the proposer alone refreshed in the background. What crosses the link per call: one message each way, the input tensors out and the outputs back, each behind a 32-byte header and a 72-byte descriptor per tensor, laid out to be 64-byte aligned where the remote reads it in place (each reply says where its call landed in the remote's receive buffer; the bridge counts the bytes and prints them when it stops). {} / {} background refreshes landed (local / remote); fallbacks {} / {}.\n\n| proposer | control path p50 without / with (µs) | p99 without / with (µs) | ratio p50 | ratio p99 | target p99 ≤ 1.2 |\n|---|---|---|---|---|---|\n",
         pinned_words(),
         local.landed_bg,
         remote.landed_bg,
@@ -598,7 +598,7 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
     std::fs::write(opts.data.join("scheduler_remote_control_path.csv"), csv)?;
     md += &match traffic.as_deref() {
         Some([calls, received, sent, realigned]) if *calls > 0 => format!(
-            "\nWhat crossed the link, as the remote worker counted it: {calls} calls, {} received ({} B per call: the inputs and their framing, once), {} sent back ({} B per call), {realigned} call(s) whose message had to be realigned before the model read it.\n",
+            "\nWhat crossed the link, as the remote worker counted it: {calls} calls, {} received ({} B per call: the inputs and their framing, once), {} sent back ({} B per call), {realigned} call(s) that landed where their tensors were not aligned, so that the remote copied them before the model read them (a call is laid out for where the one before it landed).\n",
             crate::stats::human_bytes(*received as usize),
             received / calls,
             crate::stats::human_bytes(*sent as usize),

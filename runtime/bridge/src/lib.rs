@@ -11,8 +11,10 @@
 //! into its output sample, as a local worker copies ONNX Runtime's.
 //!
 //! What crosses the network, per call: one message each way, `[header][descriptors][tensors]`
-//! ([`encode`], [`decode`]), the tensors 64-byte aligned within it. That is the copy the
-//! network forces; [`Traffic`] counts the bytes.
+//! ([`encode`], [`decode`]), each tensor placed where the remote will find it 64-byte aligned
+//! (Zenoh hands a message on at an offset within its receive batch; each reply tells the
+//! bridge where the call landed, and the next call is laid out for that), so the remote's
+//! model reads it in place. That is the copy the network forces; [`Traffic`] counts the bytes.
 //!
 //! - **Presence.** The remote declares a Zenoh liveliness token once it serves; the bridge is
 //!   Starting until it sees it, then asks the remote what it serves (its profile's tensors) and
@@ -57,12 +59,14 @@ pub const KIND_REPLY: u32 = 2;
 /// A call failed on the remote: `status` says why, the text follows the header.
 pub const KIND_ERROR: u32 = 3;
 
-/// Header: magic, kind, request id, aux, status, tensor count (or text length).
+/// Header: magic, kind, request id, aux, a word (an error's status, a reply's `lands_at`),
+/// tensor count.
 const HEAD: usize = 32;
 /// Per tensor: dtype code, rank, dims, offset, length.
 const DESC: usize = 8 + 8 * MAX_RANK + 16;
-/// Where tensors start within a message.
-const ALIGN: usize = 64;
+/// Tensors sit at addresses that are multiples of this where the message is read (see
+/// [`encode`]'s `lands_at`).
+pub const ALIGN: usize = 64;
 
 fn align_up(n: usize) -> usize {
     n.div_ceil(ALIGN) * ALIGN
@@ -102,6 +106,9 @@ pub struct Message<'a> {
     pub aux: u64,
     /// An error: the [`Status`] code.
     pub status: u32,
+    /// A reply: where, modulo [`ALIGN`], the call it answers landed in the remote's memory;
+    /// the bridge places the next call's tensors for that ([`encode`]'s `lands_at`).
+    pub lands_at: usize,
     pub tensors: SmallVec<[OutTensor<'a>; MAX_TENSORS]>,
     /// An error: what went wrong, as the remote says it.
     pub text: Cow<'a, str>,
@@ -122,20 +129,36 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
 
 /// A call or reply message carrying `tensors` (dtype, dims, bytes). The one copy of the
 /// tensors a network link forces is this one (into the message).
-pub fn encode(kind: u32, request_id: u64, aux: u64, tensors: &[TensorBytes<'_>]) -> Vec<u8> {
+///
+/// `lands_at` is where, modulo [`ALIGN`], the receiver will find the message's first byte
+/// (Zenoh hands a message on inside its receive batch, after its own framing, so that is
+/// rarely 0): each tensor is placed so that its address there is a multiple of [`ALIGN`], and
+/// the receiver can read it in place. `word` is the header's status word: a reply's
+/// [`Message::lands_at`] (where the call landed), 0 in a call.
+pub fn encode(
+    kind: u32,
+    request_id: u64,
+    aux: u64,
+    word: u32,
+    lands_at: usize,
+    tensors: &[TensorBytes<'_>],
+) -> Vec<u8> {
     assert!(tensors.len() <= MAX_TENSORS, "{} tensors > {MAX_TENSORS}", tensors.len());
-    let mut offset = align_up(HEAD + DESC * tensors.len());
+    let lands_at = lands_at % ALIGN;
+    // The first offset past `end` whose address at the receiver is aligned.
+    let place = |end: usize| align_up(end + lands_at) - lands_at;
+    let mut offset = place(HEAD + DESC * tensors.len());
     let mut offsets = [0usize; MAX_TENSORS];
     for (i, (_, _, bytes)) in tensors.iter().enumerate() {
         offsets[i] = offset;
-        offset = align_up(offset + bytes.len());
+        offset = place(offset + bytes.len());
     }
     let mut b = Vec::with_capacity(offset);
     put_u32(&mut b, MAGIC);
     put_u32(&mut b, kind);
     put_u64(&mut b, request_id);
     put_u64(&mut b, aux);
-    put_u32(&mut b, 0);
+    put_u32(&mut b, word);
     put_u32(&mut b, tensors.len() as u32);
     for (i, (dtype, dims, bytes)) in tensors.iter().enumerate() {
         assert!(dims.len() <= MAX_RANK, "rank {} > {MAX_RANK}", dims.len());
@@ -179,7 +202,8 @@ pub fn decode(b: &[u8]) -> Result<Message<'_>, WireError> {
     }
     let kind = u32_at(b, 4);
     let (request_id, aux, status, count) = (u64_at(b, 8), u64_at(b, 16), u32_at(b, 24), u32_at(b, 28));
-    let mut m = Message { kind, request_id, aux, status, tensors: SmallVec::new(), text: Cow::Borrowed("") };
+    let mut m =
+        Message { kind, request_id, aux, status, lands_at: 0, tensors: SmallVec::new(), text: Cow::Borrowed("") };
     match kind {
         KIND_ERROR => {
             let len = aux;
@@ -189,7 +213,8 @@ pub fn decode(b: &[u8]) -> Result<Message<'_>, WireError> {
             m.text = String::from_utf8_lossy(&b[HEAD..HEAD + len as usize]);
             return Ok(m);
         }
-        KIND_CALL | KIND_REPLY => {}
+        KIND_REPLY => (m.status, m.lands_at) = (0, status as usize % ALIGN),
+        KIND_CALL => m.status = 0,
         k => return Err(WireError::Kind(k)),
     }
     if count as usize > MAX_TENSORS {
@@ -335,6 +360,8 @@ pub struct RemoteEngine {
     endpoint: String,
     timeout: Duration,
     next_id: u64,
+    /// Where the last call landed in the remote's memory, modulo [`ALIGN`] (its reply says).
+    lands_at: usize,
     pub traffic: Arc<Traffic>,
     /// What the remote said it serves.
     pub hello: Hello,
@@ -401,6 +428,7 @@ impl RemoteEngine {
             // restarted never matches a call of its successor.
             next_id: ((std::process::id() as u64) << 32) | 1,
             traffic: Arc::default(),
+            lands_at: 0,
             hello,
         };
         Ok((engine, t0.elapsed().as_secs_f64() * 1e3))
@@ -449,7 +477,7 @@ impl Engine for RemoteEngine {
         }
         let id = self.next_id;
         self.next_id += 1;
-        let msg = encode(KIND_CALL, id, 0, inputs);
+        let msg = encode(KIND_CALL, id, 0, 0, self.lands_at, inputs);
         let t = &self.traffic;
         t.calls.fetch_add(1, Ordering::Relaxed);
         t.sent_bytes.fetch_add(msg.len() as u64, Ordering::Relaxed);
@@ -496,7 +524,10 @@ impl Engine for RemoteEngine {
                 t.joined_replies.fetch_add(1, Ordering::Relaxed);
             }
             return match m.kind {
-                KIND_REPLY => publish(&m.tensors),
+                KIND_REPLY => {
+                    self.lands_at = m.lands_at;
+                    publish(&m.tensors)
+                }
                 KIND_ERROR => {
                     Err(fail(Status::from_code(m.status), format!("on the remote at {}: {}", self.endpoint, m.text)))
                 }
@@ -582,6 +613,17 @@ fn check_inputs(specs: &[TensorSpec], given: &[OutTensor<'_>]) -> Result<(), Str
     Ok(())
 }
 
+/// The offset of the first tensor of a call that does not sit at an 8-byte aligned address
+/// where it was received (ONNX Runtime reads inputs in place), or `None` when all do or the
+/// bytes are not a message (the decoder says why, later).
+fn first_misaligned(b: &[u8]) -> Option<usize> {
+    let m = decode(b).ok()?;
+    m.tensors
+        .iter()
+        .map(|t| t.3.as_ptr() as usize - b.as_ptr() as usize)
+        .find(|&offset| !(b.as_ptr() as usize + offset).is_multiple_of(8))
+}
+
 /// Serve one remote tool until `stop`: load its model (checked against its profile), listen,
 /// declare presence, answer every call.
 pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> {
@@ -629,9 +671,10 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
     if let Some(f) = o.on_ready.take() {
         f(&listen);
     }
-    // Input tensors are read in place from the received message (each tensor sits at a
-    // multiple of 64 bytes from its start) when that start is 8-byte aligned; otherwise from
-    // this aligned copy, counted.
+    // Input tensors are read in place from the received message: the bridge places them
+    // for where its previous call landed here (each reply says where), so only a call that
+    // lands elsewhere (the first; one after Zenoh changed its framing) is copied to an
+    // aligned scratch buffer first, and counted.
     let mut scratch: Vec<u64> = Vec::new();
     let (mut served, mut copies, mut received_bytes, mut sent_bytes) = (0u64, 0u64, 0u64, 0u64);
     while !stop.load(Ordering::SeqCst) {
@@ -641,15 +684,19 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
         };
         let received = sample.payload().to_bytes();
         received_bytes += received.len() as u64;
-        let bytes: &[u8] = if (received.as_ptr() as usize).is_multiple_of(8) {
-            &received
-        } else {
-            copies += 1;
-            scratch.clear();
-            scratch.resize(received.len().div_ceil(8), 0);
-            let aligned = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut scratch)[..received.len()];
-            aligned.copy_from_slice(&received);
-            aligned
+        let lands_at = received.as_ptr() as usize % ALIGN;
+        let bytes: &[u8] = match first_misaligned(&received) {
+            None => &received,
+            Some(offset) => {
+                copies += 1;
+                // A lead that puts the tensor (and every tensor placed like it) on 8 bytes.
+                let lead = (8 - offset % 8) % 8;
+                scratch.clear();
+                scratch.resize((lead + received.len()).div_ceil(8), 0);
+                let aligned = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut scratch)[lead..lead + received.len()];
+                aligned.copy_from_slice(&received);
+                aligned
+            }
         };
         let answer = match decode(bytes) {
             Err(e) => {
@@ -677,7 +724,7 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
                         let compute = t0.elapsed().as_nanos() as u64;
                         let t: SmallVec<[TensorBytes<'_>; MAX_TENSORS]> =
                             outs.iter().map(|(d, dims, rank, b)| (*d, &dims[..*rank], *b)).collect();
-                        out = Some(encode(KIND_REPLY, m.request_id, compute, &t));
+                        out = Some(encode(KIND_REPLY, m.request_id, compute, lands_at as u32, 0, &t));
                         Ok(0)
                     });
                     match (r, out) {
@@ -711,10 +758,54 @@ mod tests {
         v.iter().flat_map(|x| x.to_le_bytes()).collect()
     }
 
-    fn call() -> Vec<u8> {
+    fn call_landing_at(lands_at: usize) -> Vec<u8> {
         let a = f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
         let b = vec![7u8; 3];
-        encode(KIND_CALL, 42, 7, &[(DType::F32, &[2, 3], &a), (DType::U8, &[3], &b)])
+        encode(KIND_CALL, 42, 7, 0, lands_at, &[(DType::F32, &[2, 3], &a), (DType::U8, &[3], &b)])
+    }
+
+    /// `msg` copied to an address that is `at` modulo [`ALIGN`], as Zenoh may hand it on.
+    fn landed(msg: &[u8], at: usize, buf: &mut Vec<u64>) -> std::ops::Range<usize> {
+        buf.clear();
+        buf.resize((2 * ALIGN + msg.len()).div_ceil(8), 0);
+        let base = buf.as_ptr() as usize;
+        let start = (at + ALIGN - base % ALIGN) % ALIGN;
+        bytemuck::cast_slice_mut::<u64, u8>(buf)[start..start + msg.len()].copy_from_slice(msg);
+        start..start + msg.len()
+    }
+
+    /// A call laid out for where the remote said the last one landed is read there in place,
+    /// every tensor on a 64-byte boundary; one that lands elsewhere is found misaligned (the
+    /// remote copies it, counted) at the offset of its first tensor.
+    #[test]
+    fn a_call_laid_out_for_where_it_lands_is_aligned_there() {
+        let (mut buf, mut other) = (Vec::new(), Vec::new());
+        for at in [0, 8, 24, 37, 63] {
+            let msg = call_landing_at(at);
+            let range = landed(&msg, at, &mut buf);
+            let there = &bytemuck::cast_slice::<u64, u8>(&buf)[range];
+            let m = decode(there).unwrap();
+            assert_eq!(m.tensors[0].3, &f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])[..]);
+            for (_, _, _, b) in &m.tensors {
+                assert_eq!(b.as_ptr() as usize % ALIGN, 0, "a call laid out for {at} read at {at}");
+            }
+            assert_eq!(first_misaligned(there), None);
+            let range = landed(&msg, at + 4, &mut other);
+            let elsewhere = &bytemuck::cast_slice::<u64, u8>(&other)[range];
+            let first = decode(elsewhere).unwrap().tensors[0].3.as_ptr() as usize - elsewhere.as_ptr() as usize;
+            assert_eq!(first_misaligned(elsewhere), Some(first), "a call laid out for {at} read at {}", at + 4);
+        }
+        // A reply carries where its call landed; a call carries 0 there.
+        let reply = encode(KIND_REPLY, 1, 0, 37, 0, &[(DType::F32, &[1], &f32_bytes(&[1.0]))]);
+        assert_eq!(decode(&reply).unwrap().lands_at, 37);
+        assert_eq!(
+            (decode(&call_landing_at(37)).unwrap().lands_at, decode(&call_landing_at(37)).unwrap().status),
+            (0, 0)
+        );
+    }
+
+    fn call() -> Vec<u8> {
+        call_landing_at(0)
     }
 
     #[test]
