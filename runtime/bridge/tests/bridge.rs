@@ -335,6 +335,8 @@ fn across_two_network_namespaces_over_a_veth_pair() {
     let port = 7447 + (std::process::id() % 1000) as u16;
     let endpoint = format!("tcp/{}:{port}", ns.addr(1));
     let stack = remote_stack("netns", &endpoint, 250);
+    // Room for the slow-link step's batch of 32768 (1.5 MiB in).
+    stack.edit("stack.ron", "(heartbeat_ms: 100, remote:", "(heartbeat_ms: 100, max_sample_mib: 4, remote:");
     // The other host: namespace 1, listening on its veth address only.
     let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, Some(&ns.names[1]), 0);
     // This host: the supervisor, the workers and the bridge in namespace 0, which reaches
@@ -344,22 +346,35 @@ fn across_two_network_namespaces_over_a_veth_pair() {
     let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
     calls_match(&mut client, &mut scorer, 100);
 
-    // The link slows (netem on namespace 1's end): calls time out, the bridge stays.
+    // The link slows: namespace 1's end sends at 2 Mbit/s (a token bucket, `tc qdisc … tbf`;
+    // this kernel has no netem to add delay, so the slow link is a narrow one). A call whose
+    // answer (128 KiB of scores for a batch of 32768) crossed the link in a few milliseconds
+    // now needs about half a second for it, past `timeout_ms` (250): the call times out, the
+    // bridge stays, the late answer is dropped.
+    let batch = 32768u64;
+    let big: Vec<f32> = (0..batch * 12).map(|k| (k % 23) as f32 / 23.0 - 0.5).collect();
+    let t0 = Instant::now();
+    client.call(SCORER, 899, 0, &[Input::f32(&[batch, 12], &big)], T).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let fast = t0.elapsed();
+    assert!(fast < Duration::from_millis(250), "the big call took {fast:?} on the fast link");
     let tc = |args: &[&str]| {
         Command::new("ip").args(["netns", "exec", &ns.names[1], "tc"]).args(args).status().is_ok_and(|s| s.success())
     };
     let veth = ns.veth(1);
-    if tc(&["qdisc", "add", "dev", &veth, "root", "netem", "delay", "400ms"]) {
-        match client.call(SCORER, 900, 0, &[Input::f32(&[1, 12], &traj(0))], T) {
+    if tc(&["qdisc", "add", "dev", &veth, "root", "tbf", "rate", "2mbit", "burst", "16kb", "latency", "10s"]) {
+        let t0 = Instant::now();
+        match client.call(SCORER, 900, 0, &[Input::f32(&[batch, 12], &big)], T) {
             Err(CallError::Timeout { .. }) => {}
-            other => panic!("expected a timeout over a 400 ms link, got {other:?}\n{}", up.log()),
+            other => panic!("expected a timeout over a 2 Mbit/s link, got {other:?}\n{}", up.log()),
         }
+        assert!(t0.elapsed() < Duration::from_secs(2), "answered by the bridge's timeout, not the client's deadline");
+        assert!(client.is_ready(SCORER), "a slow link is not a dead one:\n{}", up.log());
         assert!(tc(&["qdisc", "del", "dev", &veth, "root"]));
         // The late answer arrives and is dropped; calls match again.
         std::thread::sleep(Duration::from_millis(900));
         calls_match(&mut client, &mut scorer, 10);
     } else {
-        eprintln!("tc netem is not available: the slow-link step is covered on the loopback link");
+        eprintln!("SKIPPED the slow-link step: `tc qdisc add … tbf` failed here; the loopback test covers a slow link");
     }
 
     // The link goes down without a goodbye: within a lease (500 ms) and a heartbeat the
