@@ -119,6 +119,33 @@ impl DirectRun {
         if inputs.len() != self.input_name_ptrs.len() {
             return Err(format!("{} inputs given, the model takes {}", inputs.len(), self.input_name_ptrs.len()));
         }
+        self.bind_inputs(inputs)?;
+        for o in &mut self.outputs {
+            *o = ptr::null_mut();
+        }
+        // SAFETY: names and values are valid for the call (counts match the model's, checked
+        // above and at construction); the session is borrowed mutably, so no other call runs
+        // on it (ONNX Runtime's `Run` is not to be called concurrently on one session); the
+        // output slots are null, so ONNX Runtime allocates each.
+        let r = check(unsafe {
+            (api().Run)(
+                session.ptr().cast_mut(),
+                ptr::null(),
+                self.input_name_ptrs.as_ptr(),
+                self.inputs.as_ptr() as *const *const sys::OrtValue,
+                self.inputs.len(),
+                self.output_name_ptrs.as_ptr(),
+                self.output_name_ptrs.len(),
+                self.outputs.as_mut_ptr(),
+            )
+        });
+        self.release_inputs();
+        r?;
+        Ok(DirectOutputs { values: &mut self.outputs })
+    }
+
+    /// Input values over `inputs`' bytes (read in place), replacing the last call's.
+    fn bind_inputs(&mut self, inputs: &[DirectInput<'_>]) -> Result<(), String> {
         self.release_inputs();
         for (k, &(dtype, dims, bytes)) in inputs.iter().enumerate() {
             if dims.len() > MAX_RANK {
@@ -153,28 +180,92 @@ impl DirectRun {
             }
             self.inputs.push(value);
         }
-        for o in &mut self.outputs {
-            *o = ptr::null_mut();
+        Ok(())
+    }
+
+    /// Run the session on `inputs` with its outputs written by ONNX Runtime straight into
+    /// `outputs` (the model's output order: dtype, dims, bytes — the exact size), e.g. a loaned
+    /// shared-memory sample: no output is allocated or copied. ONNX Runtime refuses (an `Err`
+    /// naming the output) when an output's real shape is not the one given, and then nothing
+    /// in `outputs` is to be trusted.
+    pub fn run_in_place(
+        &mut self,
+        session: &mut Session,
+        inputs: &[DirectInput<'_>],
+        outputs: &mut [(DType, &[u64], &mut [u8])],
+    ) -> Result<(), String> {
+        if inputs.len() != self.input_name_ptrs.len() {
+            return Err(format!("{} inputs given, the model takes {}", inputs.len(), self.input_name_ptrs.len()));
         }
-        // SAFETY: names and values are valid for the call (counts match the model's, checked
-        // above and at construction); the session is borrowed mutably, so no other call runs
-        // on it (ONNX Runtime's `Run` is not to be called concurrently on one session); the
-        // output slots are null, so ONNX Runtime allocates each.
-        let r = check(unsafe {
-            (api().Run)(
-                session.ptr().cast_mut(),
-                ptr::null(),
-                self.input_name_ptrs.as_ptr(),
-                self.inputs.as_ptr() as *const *const sys::OrtValue,
-                self.inputs.len(),
-                self.output_name_ptrs.as_ptr(),
-                self.output_name_ptrs.len(),
-                self.outputs.as_mut_ptr(),
-            )
+        if outputs.len() != self.output_name_ptrs.len() {
+            return Err(format!("{} outputs given, the model has {}", outputs.len(), self.output_name_ptrs.len()));
+        }
+        self.bind_inputs(inputs)?;
+        let r = self.bind_outputs(outputs).and_then(|_| {
+            // SAFETY: as in `run`; every output slot holds a value over a caller's buffer of
+            // the value's exact size, which ONNX Runtime writes and does not replace.
+            check(unsafe {
+                (api().Run)(
+                    session.ptr().cast_mut(),
+                    ptr::null(),
+                    self.input_name_ptrs.as_ptr(),
+                    self.inputs.as_ptr() as *const *const sys::OrtValue,
+                    self.inputs.len(),
+                    self.output_name_ptrs.as_ptr(),
+                    self.output_name_ptrs.len(),
+                    self.outputs.as_mut_ptr(),
+                )
+            })
         });
         self.release_inputs();
-        r?;
-        Ok(DirectOutputs { values: &mut self.outputs })
+        self.release_outputs();
+        r
+    }
+
+    /// Output values over the caller's buffers (sizes checked against the dims).
+    fn bind_outputs(&mut self, outputs: &mut [(DType, &[u64], &mut [u8])]) -> Result<(), String> {
+        for (k, (dtype, dims, bytes)) in outputs.iter_mut().enumerate() {
+            if dims.len() > MAX_RANK {
+                return Err(format!("output {k}: rank {} > {MAX_RANK}", dims.len()));
+            }
+            let want = dims.iter().product::<u64>() as usize * dtype.size();
+            if want != bytes.len() {
+                return Err(format!("output {k}: {} bytes for {dtype} {dims:?} ({want} expected)", bytes.len()));
+            }
+            let mut shape = [0i64; MAX_RANK];
+            for (s, &d) in shape.iter_mut().zip(dims.iter()) {
+                *s = d as i64;
+            }
+            let mut value = ptr::null_mut();
+            // SAFETY: the value views `bytes` (length checked against the shape), borrowed
+            // mutably by the caller for the whole call; it is released before `run_in_place`
+            // returns, and ONNX Runtime writes within it.
+            check(unsafe {
+                (api().CreateTensorWithDataAsOrtValue)(
+                    self.memory,
+                    bytes.as_mut_ptr() as *mut c_void,
+                    bytes.len(),
+                    shape.as_ptr(),
+                    dims.len(),
+                    element_type(*dtype),
+                    &mut value,
+                )
+            })
+            .map_err(|e| format!("output {k}: {e}"))?;
+            self.outputs[k] = value;
+        }
+        Ok(())
+    }
+
+    fn release_outputs(&mut self) {
+        for v in &mut self.outputs {
+            if !v.is_null() {
+                // SAFETY: created by `bind_outputs` (over a caller's buffer, which it does not
+                // own) and released once.
+                unsafe { (api().ReleaseValue)(*v) };
+                *v = ptr::null_mut();
+            }
+        }
     }
 
     fn release_inputs(&mut self) {

@@ -276,6 +276,38 @@ impl TensorPublisher {
         tensors: &[(DType, &[u64])],
         mut fill: impl FnMut(usize, &mut [u8]),
     ) -> Result<u64, TransportError> {
+        let fill_all = |parts: &mut [&mut [u8]]| -> Result<SampleMeta, std::convert::Infallible> {
+            for (i, part) in parts.iter_mut().enumerate() {
+                fill(i, part);
+            }
+            Ok(meta)
+        };
+        // The header's `copy_ns` is the time `fill` took: the callers copy.
+        let sent = self.loan_write_send(tensors, fill_all, true)?;
+        Ok(sent.unwrap_or_else(|never| match never {}))
+    }
+
+    /// Loan one sample sized for `tensors` (dtype, dims) and hand `write` every tensor's bytes
+    /// in it at once, to be written in place (a worker lets ONNX Runtime write its outputs
+    /// there); `write` returns the sample's header fields, known only once the tensors are
+    /// written (the model's time), and the sample is sent. If `write` fails the sample is
+    /// returned to the pool unsent and its error handed back (the inner `Err`); the sequence
+    /// does not advance.
+    /// The header's `copy_ns` is 0: nothing was copied.
+    pub fn publish_in_place<E>(
+        &mut self,
+        tensors: &[(DType, &[u64])],
+        write: impl FnOnce(&mut [&mut [u8]]) -> Result<SampleMeta, E>,
+    ) -> Result<Result<u64, E>, TransportError> {
+        self.loan_write_send(tensors, write, false)
+    }
+
+    fn loan_write_send<E>(
+        &mut self,
+        tensors: &[(DType, &[u64])],
+        write: impl FnOnce(&mut [&mut [u8]]) -> Result<SampleMeta, E>,
+        copies: bool,
+    ) -> Result<Result<u64, E>, TransportError> {
         if tensors.len() > drivingagent_schemas::wire::MAX_TENSORS {
             return Err(TransportError::Exhausted {
                 name: self.name.clone(),
@@ -334,44 +366,65 @@ impl TensorPublisher {
             self.grown_to = words;
         }
         self.last_words = words;
+        let (meta, copy_ns) = {
+            let payload: &mut [MaybeUninit<u64>] = sample.payload_mut();
+            // SAFETY: the payload is `words` u64s of shared memory we hold exclusively until
+            // `send`, 8-byte aligned, so `words * 8` bytes are valid for writes as `u8` (no
+            // alignment or validity invariant). The bytes may be uninitialised: `write` only
+            // writes its tensors' bytes (the callers copy into them or let ONNX Runtime write
+            // them), and every other byte is written below before anything reads the sample.
+            let bytes: &mut [u8] =
+                unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), words * 8) };
+            // The gaps first: the header's room, the alignment gap before each tensor (at most
+            // 63 bytes), the tail.
+            let mut end = HEADER_SIZE;
+            for d in descs {
+                bytes[end..d.byte_offset as usize].fill(0);
+                end = (d.byte_offset + d.byte_len) as usize;
+            }
+            bytes[end..].fill(0);
+            // Then the tensors, handed over as disjoint slices of the payload.
+            let mut parts: smallvec::SmallVec<[&mut [u8]; drivingagent_schemas::wire::MAX_TENSORS]> =
+                smallvec::SmallVec::new();
+            let mut rest = &mut bytes[HEADER_SIZE..];
+            let mut at = HEADER_SIZE;
+            for d in descs {
+                let (_, tail) = rest.split_at_mut(d.byte_offset as usize - at);
+                let (part, tail) = tail.split_at_mut(d.byte_len as usize);
+                parts.push(part);
+                rest = tail;
+                at = (d.byte_offset + d.byte_len) as usize;
+            }
+            let t0 = std::time::Instant::now();
+            let meta = match write(&mut parts) {
+                Ok(meta) => meta,
+                // The sample drops unsent, back to the pool.
+                Err(e) => return Ok(Err(e)),
+            };
+            (meta, t0.elapsed().as_nanos() as u64)
+        };
         self.sequence += 1;
         let mut header = WireHeader::new(meta.kind, meta.request_id, meta.frame_id, meta.event_time_ns);
         header.sequence = self.sequence;
         header.set_tensors(descs);
         header.compute_ns = meta.compute_ns;
         header.flags = meta.flags;
+        header.copy_ns = if copies { copy_ns } else { 0 };
+        header.service_ns = meta.started.map_or(0, |s| s.elapsed().as_nanos() as u64);
+        header.started_ns =
+            meta.started.map_or(0, |s| crate::protocol::monotonic_ns().saturating_sub(s.elapsed().as_nanos() as u64));
         {
             let payload: &mut [MaybeUninit<u64>] = sample.payload_mut();
-            // SAFETY: the payload is `words` u64s of shared memory we hold exclusively until
-            // `send`, 8-byte aligned, so `words * 8` bytes are valid for writes as `u8` (no
-            // alignment or validity invariant). The bytes may be uninitialised: `fill` only
-            // writes its slice (the callers copy into it or let ONNX Runtime write it), and
-            // every other byte is written below before anything reads the sample.
+            // SAFETY: as above; the header's bytes are the first HEADER_SIZE of the payload.
             let bytes: &mut [u8] =
-                unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), words * 8) };
-            // Tensors first, then the header, so the header can carry the time the copy took.
-            let t0 = std::time::Instant::now();
-            let mut end = HEADER_SIZE;
-            for (i, d) in descs.iter().enumerate() {
-                let start = d.byte_offset as usize;
-                // The alignment gap before the tensor (at most 63 bytes).
-                bytes[end..start].fill(0);
-                end = start + d.byte_len as usize;
-                fill(i, &mut bytes[start..end]);
-            }
-            bytes[end..].fill(0);
-            header.copy_ns = t0.elapsed().as_nanos() as u64;
-            header.service_ns = meta.started.map_or(0, |s| s.elapsed().as_nanos() as u64);
-            header.started_ns = meta
-                .started
-                .map_or(0, |s| crate::protocol::monotonic_ns().saturating_sub(s.elapsed().as_nanos() as u64));
-            bytes[..HEADER_SIZE].copy_from_slice(bytemuck::bytes_of(&header));
+                unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), HEADER_SIZE) };
+            bytes.copy_from_slice(bytemuck::bytes_of(&header));
         }
         // SAFETY: every byte of the payload was written above: the header, each tensor (by
-        // `fill`), and the zeroed gaps between and after them.
+        // `write`, which returned Ok), and the zeroed gaps between and after them.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| svc_err("send", &self.name, e))?;
-        Ok(self.sequence)
+        Ok(Ok(self.sequence))
     }
 
     pub fn name(&self) -> &str {

@@ -229,6 +229,19 @@ impl OrtModel {
         direct.run(session, inputs).map_err(|message| OrtError::Run { model: path.display().to_string(), message })
     }
 
+    /// [`DirectRun::run_in_place`]: the outputs written by ONNX Runtime into the caller's
+    /// buffers (the model's output order, exact sizes).
+    pub fn run_in_place(
+        &mut self,
+        inputs: &[DirectInput<'_>],
+        outputs: &mut [(DType, &[u64], &mut [u8])],
+    ) -> Result<(), OrtError> {
+        let OrtModel { path, session, direct } = self;
+        direct
+            .run_in_place(session, inputs, outputs)
+            .map_err(|message| OrtError::Run { model: path.display().to_string(), message })
+    }
+
     /// What the loaded session says the model's inputs and outputs are.
     pub fn signature(&self) -> ModelSignature {
         ModelSignature {

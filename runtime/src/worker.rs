@@ -3,11 +3,16 @@
 //! It loads the model its profile names, refuses to start if the model's real inputs and
 //! outputs disagree with the profile, then serves commands. ONNX Runtime reads each input in
 //! place from the shared-memory sample that holds it (`TensorRef::from_array_view`; no copy).
-//! Outputs are allocated by ONNX Runtime and copied once into the loaned output sample:
-//! ort 2.0.0-rc.15 cannot bind a borrowed output buffer without also binding inputs through
-//! `IoBinding`, and binding a borrowed input deadlocks in rc.15. That copy is timed per call
-//! (the reply's wire header `copy_ns`, read by the client as `CallOutput::copy_ns`) and
-//! reported by the transport benchmark.
+//! Outputs are written by ONNX Runtime straight into the loaned output sample whenever the
+//! profile fixes their shapes given the call's symbols (every output dimension a number or a
+//! symbol an input binds): the worker loans the sample at those shapes and hands its tensor
+//! bytes to `Run` as preallocated output values (through the C API, [`crate::direct`]; ort
+//! rc.15's `IoBinding` deadlocks with a borrowed input). Otherwise (an output dimension only
+//! the model knows, or a model whose outputs are not what the profile says: the call is then
+//! run again this way, so the checks can name what it produced) ONNX Runtime allocates the
+//! outputs and they are copied once into the sample; that copy is timed per call (the reply's
+//! wire header `copy_ns`, 0 when written in place, read by the client as
+//! `CallOutput::copy_ns`) and reported by the transport benchmark.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -204,6 +209,9 @@ fn describe(dtype: DType, dims: &[u64]) -> String {
 /// rank, bytes.
 pub type OutTensor<'o> = (DType, [u64; MAX_RANK], usize, &'o [u8]);
 
+/// One output an engine writes in place: dtype, dims, the bytes in the output sample.
+pub type InPlace<'d, 'b> = (DType, &'d [u64], &'b mut [u8]);
+
 /// Called by an [`Engine`] with a call's outputs (the profile's order): checks them against
 /// the profile, pads, publishes the output sample; returns its sequence.
 pub type Publish<'p> = dyn FnMut(&[OutTensor<'_>]) -> Result<u64, Failure> + 'p;
@@ -217,6 +225,20 @@ pub trait Engine {
     /// symbols); hand the outputs, in the profile's order, to `publish` and return what it
     /// returns. Must not allocate on a local engine's path (`tests/worker_alloc.rs`).
     fn run(&mut self, inputs: &[DirectInput<'_>], publish: &mut Publish<'_>) -> Result<u64, Failure>;
+    /// Whether [`Engine::run_in_place`] can write a call's outputs straight into the output
+    /// sample (ONNX Runtime in this process can; a bridge's outputs arrive over the network).
+    fn in_place(&self) -> bool {
+        false
+    }
+    /// One call whose outputs are written straight into `outputs` (the profile's order, each
+    /// the exact size the profile's shape gives it with this call's symbols bound): no output
+    /// is copied. Called only when [`Engine::in_place`]; on an `Err` that is not fatal the
+    /// worker runs the call again through [`Engine::run`], whose checks name what the model
+    /// really produced.
+    fn run_in_place(&mut self, inputs: &[DirectInput<'_>], outputs: &mut [InPlace<'_, '_>]) -> Result<(), Failure> {
+        let _ = (inputs, outputs);
+        Err(fail(Status::ModelError, "this engine cannot write its outputs in place".into()))
+    }
     /// Between calls, at each heartbeat: `Err` when the engine can no longer serve (the
     /// worker then ends with [`WorkerError::EngineGone`] and its supervisor restarts it).
     fn check(&mut self) -> Result<(), String> {
@@ -232,6 +254,9 @@ pub struct OrtEngine {
     model_order: Vec<usize>,
     /// For the profile's k-th output, its index among the model's outputs.
     output_order: Vec<usize>,
+    /// For the model's k-th output, its index among the profile's (when the profile declares
+    /// every output of the model; otherwise the outputs are not written in place).
+    profile_order: Option<Vec<usize>>,
     output_names: Vec<String>,
 }
 
@@ -262,7 +287,12 @@ impl OrtEngine {
             .map(|o| model.output_names().iter().position(|m| *m == o.name).expect("checked against the profile above"))
             .collect();
         let output_names = spec.outputs.iter().map(|o| o.name.clone()).collect();
-        Ok((OrtEngine { model, model_order, output_order, output_names }, load_ms))
+        let profile_order = (model.output_names().len() == spec.outputs.len()).then(|| {
+            (0..spec.outputs.len())
+                .map(|m| output_order.iter().position(|&k| k == m).expect("a permutation: checked above"))
+                .collect()
+        });
+        Ok((OrtEngine { model, model_order, output_order, profile_order, output_names }, load_ms))
     }
 }
 
@@ -284,6 +314,51 @@ impl Engine for OrtEngine {
         }
         publish(&results)
     }
+
+    fn in_place(&self) -> bool {
+        self.profile_order.is_some()
+    }
+
+    fn run_in_place(&mut self, inputs: &[DirectInput<'_>], outputs: &mut [InPlace<'_, '_>]) -> Result<(), Failure> {
+        let empty: DirectInput<'_> = (DType::F32, &[], &[]);
+        let mut ordered = [empty; MAX_INPUTS];
+        for (k, &i) in self.model_order.iter().enumerate() {
+            ordered[k] = inputs[i];
+        }
+        let order = self.profile_order.as_ref().ok_or_else(|| fail(Status::ModelError, "not in place".into()))?;
+        let mut model_outputs: SmallVec<[InPlace<'_, '_>; MAX_TENSORS]> = SmallVec::new();
+        for &k in order {
+            let (dtype, dims, bytes) = &mut outputs[k];
+            model_outputs.push((*dtype, *dims, std::mem::take(bytes)));
+        }
+        self.model
+            .run_in_place(&ordered[..self.model_order.len()], &mut model_outputs)
+            .map_err(|e| fail(Status::ModelError, e.to_string()))
+    }
+}
+
+/// The dims the profile gives each output once the call's symbols are bound (`bound`), into
+/// `dims`; `false` when a dimension is a symbol no input bound (the model then allocates its
+/// outputs, and they are copied into the sample).
+fn outputs_fixed_by(outputs: &[TensorSpec], bound: &[(&str, u64)], dims: &mut [[u64; MAX_RANK]; MAX_TENSORS]) -> bool {
+    if outputs.len() > MAX_TENSORS {
+        return false;
+    }
+    for (spec, d) in outputs.iter().zip(dims.iter_mut()) {
+        if spec.shape.0.len() > MAX_RANK {
+            return false;
+        }
+        for (dim, out) in spec.shape.0.iter().zip(d.iter_mut()) {
+            *out = match dim {
+                Dim::Fixed(n) => *n,
+                Dim::Symbol(s) => match bound.iter().find(|(name, _)| name == s) {
+                    Some(&(_, n)) => n,
+                    None => return false,
+                },
+            };
+        }
+    }
+    true
 }
 
 /// A worker's serving state, after start-up succeeded.
@@ -418,6 +493,52 @@ impl<E: Engine> Serving<'_, E> {
             }
             given[i] = (view.dtype, view.dims, bytes);
         }
+        // Latency padding: hold the outputs back until `pad_to` after `started`.
+        let pad = || -> u32 {
+            let Some(target) = pad_to else { return 0 };
+            if let Some(rest) = target.checked_sub(started.elapsed()) {
+                std::thread::sleep(rest);
+            }
+            FLAG_PADDED
+        };
+        let meta = |compute_ns: u64, flags: u32| SampleMeta {
+            kind: WireKind::Response,
+            request_id: cmd.request_id,
+            frame_id: cmd.frame_id,
+            event_time_ns: cmd.event_time_ns,
+            compute_ns,
+            started: Some(started),
+            flags,
+        };
+        // When the profile fixes every output's shape given this call's symbols, ONNX Runtime
+        // writes the outputs straight into the loaned output sample: no output copy.
+        let mut dims = [[0u64; MAX_RANK]; MAX_TENSORS];
+        if self.engine.in_place() && outputs_fixed_by(&self.spec.outputs, &self.bindings, &mut dims) {
+            let mut shapes: [(DType, &[u64]); MAX_TENSORS] = [(DType::F32, &[]); MAX_TENSORS];
+            for ((s, o), d) in shapes.iter_mut().zip(&self.spec.outputs).zip(&dims) {
+                *s = (o.dtype, &d[..o.shape.0.len()]);
+            }
+            let shapes = &shapes[..self.spec.outputs.len()];
+            let engine = &mut self.engine;
+            let sent = self.out.publish_in_place(shapes, |parts| -> Result<SampleMeta, Failure> {
+                let mut outputs: SmallVec<[InPlace<'_, '_>; MAX_TENSORS]> = SmallVec::new();
+                for (&(dtype, dims), part) in shapes.iter().zip(parts.iter_mut()) {
+                    outputs.push((dtype, dims, std::mem::take(part)));
+                }
+                engine.run_in_place(&given[..n], &mut outputs)?;
+                let compute_ns = t0.elapsed().as_nanos() as u64;
+                Ok(meta(compute_ns, pad()))
+            });
+            match sent {
+                Err(e) => return Err(fail(Status::OutputExhausted, e.to_string())),
+                Ok(Ok(sequence)) => return Ok(sequence),
+                Ok(Err(f)) if f.fatal => return Err(f),
+                // The model's outputs are not what the profile says, or the model failed: run
+                // the call again with ONNX Runtime allocating the outputs, so the checks below
+                // name what it really produced (an error path; nothing was sent).
+                Ok(Err(_)) => {}
+            }
+        }
         let (spec, out) = (self.spec, &mut self.out);
         let mut publish = |results: &[OutTensor<'_>]| -> Result<u64, Failure> {
             if results.len() != spec.outputs.len() {
@@ -447,30 +568,15 @@ impl<E: Engine> Serving<'_, E> {
                 }
             }
             let compute_ns = t0.elapsed().as_nanos() as u64;
-            let mut flags = 0;
-            if let Some(target) = pad_to {
-                if let Some(rest) = target.checked_sub(started.elapsed()) {
-                    std::thread::sleep(rest);
-                }
-                flags |= FLAG_PADDED;
-            }
+            let flags = pad();
             let mut shapes: [(DType, &[u64]); MAX_TENSORS] = [(DType::F32, &[]); MAX_TENSORS];
             for (s, (d, dims, rank, _)) in shapes.iter_mut().zip(results) {
                 *s = (*d, &dims[..*rank]);
             }
             let shapes = &shapes[..results.len()];
-            let meta = SampleMeta {
-                kind: WireKind::Response,
-                request_id: cmd.request_id,
-                frame_id: cmd.frame_id,
-                event_time_ns: cmd.event_time_ns,
-                compute_ns,
-                started: Some(started),
-                flags,
-            };
             // The output-side copy (see the module doc): the engine's buffer -> the loaned
             // sample. The sample's header is the completion: request id, status 0, timings.
-            out.publish(meta, shapes, |i, dst| dst.copy_from_slice(results[i].3))
+            out.publish(meta(compute_ns, flags), shapes, |i, dst| dst.copy_from_slice(results[i].3))
                 .map_err(|e| fail(Status::OutputExhausted, e.to_string()))
         };
         self.engine.run(&given[..n], &mut publish)

@@ -153,3 +153,55 @@ fn the_wire_header_carries_frame_and_event_time_and_dtype() {
     let (view, _) = s.tensor(0).unwrap();
     assert_eq!((view.dtype, view.dims), (DType::F32, &[1u64, 3][..]));
 }
+
+/// ONNX Runtime writes a tool's outputs straight into its output sample when the profile fixes
+/// their shapes given the call's symbols (`[1, "N"]` with N bound by the input): the reply says
+/// nothing was copied, and the outputs are the model's, at every size. A profile that fixes an
+/// output's shape the model does not produce (here `[1, 4]` for Relu's `[1, N]`) fails that
+/// in-place run; the worker runs the call again the copying way, so its error names the shape
+/// the model really produced, and a call of the shape the profile says still succeeds.
+#[test]
+fn outputs_are_written_in_place_and_a_shape_the_profile_does_not_say_is_named() {
+    let (dir, path) = synthetic("inplace", &[("relu", Kind::Relu)], &StackOpts::default());
+    let stack = load_stack(&path, None).unwrap();
+    let first = up(&path);
+    let mut client = Client::connect(&stack, ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", first.log()));
+    for (i, n) in [1u64, 3, 1000, 1 << 20].into_iter().enumerate() {
+        let x: Vec<f32> = (0..n).map(|k| (k % 7) as f32 - 3.0).collect();
+        let r = client.call(0, i as u64, 0, &[Input::f32(&[1, n], &x)], T).unwrap();
+        assert_eq!(r.copy_ns, 0, "N = {n}: the output was copied");
+        let want: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+        assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap(), &want[..], "N = {n}");
+    }
+    drop(client);
+    drop(first);
+
+    // The same model, its profile now saying the output is [1, 4] whatever N is.
+    let profile = dir.path().join("relu.ron");
+    let text = std::fs::read_to_string(&profile).unwrap();
+    let text = text.replace("output_shape: [1, \"N\"]", "output_shape: [1, 4]").replace(
+        "outputs: [(name: \"y\", field: \"y0\", dtype: f32, shape: [1, \"N\"])]",
+        "outputs: [(name: \"y\", field: \"y0\", dtype: f32, shape: [1, 4])]",
+    );
+    std::fs::write(&profile, text).unwrap();
+    let bp = dir.path().join("blueprint.ron");
+    let text = std::fs::read_to_string(&bp)
+        .unwrap()
+        .replace("(name: \"y0\", dtype: f32, shape: [1, \"N\"])", "(name: \"y0\", dtype: f32, shape: [1, 4])");
+    std::fs::write(&bp, text).unwrap();
+    let stack = load_stack(&path, None).unwrap_or_else(|e| panic!("{e}"));
+    let up2 = up(&path);
+    let mut client = Client::connect(&stack, ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up2.log()));
+    let e = client.call(0, 0, 0, &[Input::f32(&[1, 3], &[1.0, -1.0, 2.0])], T).unwrap_err();
+    match &e {
+        CallError::ModelError { message, .. } => {
+            assert!(message.contains("output `y` is f32 (1, 3) but the profile says f32 (1, 4)"), "{message}")
+        }
+        other => panic!("expected a model error naming the output's shape, got {other:?}"),
+    }
+    let r = client.call(0, 1, 0, &[Input::f32(&[1, 4], &[1.0, -1.0, 2.0, -2.0])], T).unwrap();
+    assert_eq!(r.copy_ns, 0);
+    assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap(), &[1.0, 0.0, 2.0, 0.0][..]);
+}
