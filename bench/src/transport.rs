@@ -618,7 +618,7 @@ fn write_report(opts: &Opts, rows: &[Row], walk: &[Row], chain: &[ChainRow]) -> 
 **bare** = iceoryx2 ping-pong of the same payload in the same mode (payload not rewritten; *written* = rewritten every time), with a 1-word reply (ReduceSum) or a reply as large as the request (Relu); **bare, waiting** = the same ping-pong with the peer busy-waiting the model's in-process time before it answers, minus that time: the bare transport in the same waiting regime as a real call (in blocking mode a longer wait means a deeper sleep and a slower wake-up); **bare, reading** = the same ping-pong with the peer reading the whole ping in place before it answers, minus its reading time: the bare transport after the same walk through the payload as the model's, which evicts the peer's caches the same way. \
 **socket** = the same call over a Unix domain socket, which copies the payload both ways; in spin mode both sides busy-poll a non-blocking socket, in blocking mode both block in the kernel (the adaptive stack is compared with the blocking socket). \
 **Modes**: *spin* = client and worker spin for every message; *blocking* = both block on iceoryx2 events at once (no spinning); *adaptive* = the stack's defaults: the worker spins 50 µs before it blocks, the client blocks until shortly before the reply it expects (from the tool's last service times and the measured lateness of a timed wake-up), then spins 50 µs plus an eighth of the expected time; its bare comparison is the blocking ping-pong. \
-**output copy** = the worker's copy of ORT's outputs into the loaned output sample, the one copy ort 2.0.0-rc.15 forces. All figures are medians (p50) in µs unless marked.\n\n";
+**output copy** = the worker's copy of ORT's outputs into the loaned output sample, made only when the profile does not fix an output's shape (these models' outputs follow from their input's shape, so ONNX Runtime writes them straight into the sample and it is 0 here). All figures are medians (p50) in µs unless marked.\n\n";
     for mode in Mode::ALL {
         md += &format!("### {} mode\n\n", mode.name());
         md += "| model | payload | ours p50 | ours p99 / p99.9 | min–max | in-process | overhead | per-call overhead | worker side | wire | output copy | bare | bare, waiting | bare, reading | bare, written | ours, written | socket | socket overhead |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
@@ -741,14 +741,14 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
         let rs16 = rs.iter().find(|r| r.bytes == 16 << 20);
         if let (Some(relu), Some(rsum)) = (relu16, rs16) {
             md += &format!(
-                "| {} mode: Relu's extra per-call overhead at 16 MiB is the named output copy | extra {} µs, output copy {} µs | {} |\n",
+                "| {} mode: Relu's extra per-call overhead at 16 MiB (its 16 MiB output, written in place by ONNX Runtime) over ReduceSum's is at most its output copy × 1.5 + 10 µs | extra {} µs, output copy {} µs | {} |\n",
                 mode.name(),
                 us(relu.call_overhead() - rsum.call_overhead()),
                 us(relu.copy_us),
-                if (relu.call_overhead() - rsum.call_overhead()) <= relu.copy_us * 1.5 {
-                    "explained"
+                if (relu.call_overhead() - rsum.call_overhead()) <= relu.copy_us * 1.5 + 10.0 {
+                    "met"
                 } else {
-                    "**not explained by the copy alone**"
+                    "**not met**"
                 }
             );
         }
@@ -777,7 +777,7 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
     }
     md += "\n";
     if !chain.is_empty() {
-        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum, blocking mode)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process; **per-call overhead** = chain round trip − the three calls' ORT time in their workers (p50 over chains). The intermediate outputs are copied once each out of ORT (the named output-side copy).\n\n| intermediate | chain p50 | p99 | in-process sum | overhead | per-call overhead | output copies (A+B) |\n|---|---|---|---|---|---|---|\n";
+        md += "### 3-tool chain A → B → C (Relu → Relu → ReduceSum, blocking mode)\n\nB reads A's output sample and C reads B's in place; the client only names them. **overhead** = chain round trip − the three models run in-process; **per-call overhead** = chain round trip − the three calls' ORT time in their workers (p50 over chains). ONNX Runtime writes the intermediate outputs straight into A's and B's output samples (their output copies: 0).\n\n| intermediate | chain p50 | p99 | in-process sum | overhead | per-call overhead | output copies (A+B) |\n|---|---|---|---|---|---|---|\n";
         for c in chain {
             md += &format!(
                 "| {} | {} | {} | {} | {} | {} | {} |\n",
@@ -792,7 +792,7 @@ A transport that copied the payload would add about one *bare, written* (a 16 Mi
         }
         if let [small, big] = chain {
             md += &format!(
-                "\nThe chain's per-call overhead at 4 MiB is {:.2}× that at 8 B; {} µs of the {} µs difference are the two named output copies.\n",
+                "\nThe chain's per-call overhead at 4 MiB is {:.2}× that at 8 B; {} µs of the {} µs difference are the two output copies.\n",
                 big.per_call.p50 / small.per_call.p50,
                 us(big.copy_us - small.copy_us),
                 us(big.per_call.p50 - small.per_call.p50)

@@ -204,41 +204,41 @@ fn pong(o: PongOpts<'_>) -> Result<()> {
         let n = input.len();
         seq += 1;
         let dims = [1u64, n as u64];
-        // The model's time as our worker counts it: the ORT call and reading its output's
-        // type and shape, not the copy of the output into the reply (counted in the overhead).
-        let t0 = Instant::now();
-        let outputs = model.run_direct(&[(DType::F32, &dims, bytemuck::cast_slice(input))])?;
-        let (dtype, _, _, y) = outputs.tensor(0).map_err(|e| anyhow!("output 0: {e}"))?;
-        let compute = t0.elapsed();
-        let expected = if kind == Kind::Relu { 4 * n } else { 4 };
-        if dtype != DType::F32 || y.len() != expected {
-            bail!("the model answered {} bytes of {dtype}, {expected} bytes of f32 expected", y.len());
-        }
+        // ORT writes its output straight into the reply (after its header), as our worker
+        // writes into its output sample: the model's time is that call, as our worker counts it.
+        let out_dims: &[u64] = if kind == Kind::Relu { &dims } else { &[1] };
+        let out_len = if kind == Kind::Relu { 4 * n } else { 4 };
         let mut header = [0u8; HEADER];
-        header[..8].copy_from_slice(&seq.to_le_bytes());
-        header[8..16].copy_from_slice(&(compute.as_nanos() as u64).to_le_bytes());
-        header[16..].copy_from_slice(&copies.to_le_bytes());
+        let mut run = |out: &mut [u8]| -> Result<()> {
+            let t0 = Instant::now();
+            model
+                .run_in_place(&[(DType::F32, &dims, bytemuck::cast_slice(input))], &mut [(DType::F32, out_dims, out)])
+                .map_err(|e| anyhow!("{e}"))?;
+            let compute = t0.elapsed();
+            header[..8].copy_from_slice(&seq.to_le_bytes());
+            header[8..16].copy_from_slice(&(compute.as_nanos() as u64).to_le_bytes());
+            header[16..].copy_from_slice(&copies.to_le_bytes());
+            Ok(())
+        };
         match (&provider, kind) {
             (Some(provider), Kind::Relu) => {
                 // Reuse the last reply buffer once the ping has let go of it.
-                let need = HEADER + y.len();
+                let need = HEADER + out_len;
                 let mut buf = match reply.take().map(ZShmMut::try_from) {
                     Some(Ok(b)) if b.len() == need => b,
                     _ => alloc(provider, need)?,
                 };
+                run(&mut buf[HEADER..])?;
                 buf[..HEADER].copy_from_slice(&header);
-                buf[HEADER..].copy_from_slice(y);
-                drop(outputs);
                 let z: ZShm = buf.into();
                 publisher.put(z.clone()).wait().map_err(|e| anyhow!("put: {e}"))?;
                 reply = Some(z);
             }
             _ => {
                 // A fresh vector each call, moved into the message (Zenoh owns what it sends).
-                let mut msg = Vec::with_capacity(HEADER + y.len());
-                msg.extend_from_slice(&header);
-                msg.extend_from_slice(y);
-                drop(outputs);
+                let mut msg = vec![0u8; HEADER + out_len];
+                run(&mut msg[HEADER..])?;
+                msg[..HEADER].copy_from_slice(&header);
                 publisher.put(msg).wait().map_err(|e| anyhow!("put: {e}"))?;
             }
         }
