@@ -4,8 +4,10 @@
 //! values (an `Arc` per value, an allocator handle per output, their type descriptions): six
 //! heap allocations per call of a two-input model, measured. A worker's call path and the
 //! scheduler's in-process path must not allocate per call, so they call `Run` directly: input
-//! `OrtValue`s are created over the caller's bytes (shared memory, read in place), outputs are
-//! left to ONNX Runtime's allocator and read in place, then released.
+//! `OrtValue`s are created over the caller's bytes (shared memory, read in place); outputs are
+//! either created over the caller's buffers too ([`DirectRun::run_in_place`]: ONNX Runtime
+//! writes them there, e.g. into a loaned output sample) or left to ONNX Runtime's allocator and
+//! read in place ([`DirectRun::run`]), then released.
 //!
 //! What ONNX Runtime allocates inside its C++ code (the `OrtValue` wrappers, its arena) is not
 //! Rust's allocator and is outside the counting tests; its arena reuses its blocks.

@@ -26,7 +26,8 @@
 //!   remote again. The tool is not offered until it is Ready again.
 //! - **A slow link**: no answer within `worker.remote.timeout_ms` → the call is answered with
 //!   `Status::Timeout` (`CallError::Timeout`), which degrades that frame; a late answer is
-//!   recognised by its request id and dropped.
+//!   recognised by its request id and dropped. Until it arrives, further calls are answered
+//!   with a timeout at once, not sent: a slow link costs one `timeout_ms`, not one per call.
 //! - **Hostile bytes** from the network are decoded with every count, rank, dtype, length and
 //!   offset checked ([`WireError`]); the remote checks each call's tensors against its profile
 //!   again before ONNX Runtime sees them.
@@ -348,6 +349,9 @@ pub struct Traffic {
     pub late_replies: AtomicU64,
     /// Replies that arrived in pieces and were joined (one more copy).
     pub joined_replies: AtomicU64,
+    /// Calls answered at once with a timeout, not sent: an earlier call had timed out and the
+    /// remote had not answered it yet (the link is still slow).
+    pub held_back: AtomicU64,
 }
 
 /// The bridge's engine: each call goes to the remote worker and back.
@@ -362,6 +366,10 @@ pub struct RemoteEngine {
     next_id: u64,
     /// Where the last call landed in the remote's memory, modulo [`ALIGN`] (its reply says).
     lands_at: usize,
+    /// A call that timed out and whose answer has not arrived (request id, when it was sent):
+    /// while it is out, calls are answered at once with a timeout instead of each waiting
+    /// `timeout_ms` on a link that has not delivered the last one.
+    unanswered: Option<(u64, Instant)>,
     pub traffic: Arc<Traffic>,
     /// What the remote said it serves.
     pub hello: Hello,
@@ -429,6 +437,7 @@ impl RemoteEngine {
             next_id: ((std::process::id() as u64) << 32) | 1,
             traffic: Arc::default(),
             lands_at: 0,
+            unanswered: None,
             hello,
         };
         Ok((engine, t0.elapsed().as_secs_f64() * 1e3))
@@ -445,6 +454,38 @@ impl RemoteEngine {
             message: format!("the remote worker at {} is gone", self.endpoint),
             fatal: true,
         }
+    }
+
+    /// A timeout to answer at once, without sending, while an earlier call that timed out is
+    /// still unanswered (its late answer, and any older one, is taken off the queue and
+    /// dropped here). After ten `timeout_ms` without it the call is given up on and calls are
+    /// sent again: a remote that lost it (or hangs) then costs `timeout_ms` per call, as a
+    /// slow one did before.
+    fn still_unanswered(&mut self) -> Option<Failure> {
+        let (id, sent) = self.unanswered?;
+        while let Ok(Some(sample)) = self.replies.try_recv() {
+            let bytes = sample.payload().to_bytes();
+            self.traffic.received_bytes.fetch_add(bytes.len() as u64, Ordering::Relaxed);
+            self.traffic.late_replies.fetch_add(1, Ordering::Relaxed);
+            if decode(&bytes).is_ok_and(|m| m.request_id == id) {
+                self.unanswered = None;
+                return None;
+            }
+        }
+        if sent.elapsed() > 10 * self.timeout {
+            self.unanswered = None;
+            return None;
+        }
+        self.traffic.held_back.fetch_add(1, Ordering::Relaxed);
+        Some(fail(
+            Status::Timeout,
+            format!(
+                "the remote worker at {} has not answered call {id:#x} in {} ms (timed out after {} ms): the link is still slow, this call was not sent",
+                self.endpoint,
+                sent.elapsed().as_millis(),
+                self.timeout.as_millis()
+            ),
+        ))
     }
 }
 
@@ -475,6 +516,9 @@ impl Engine for RemoteEngine {
         if !self.alive.load(Ordering::SeqCst) {
             return Err(self.gone());
         }
+        if let Some(failure) = self.still_unanswered() {
+            return Err(failure);
+        }
         let id = self.next_id;
         self.next_id += 1;
         let msg = encode(KIND_CALL, id, 0, 0, self.lands_at, inputs);
@@ -497,6 +541,7 @@ impl Engine for RemoteEngine {
                     return Err(self.gone());
                 }
                 if t0.elapsed() >= self.timeout {
+                    self.unanswered = Some((id, t0));
                     return Err(fail(
                         Status::Timeout,
                         format!(

@@ -117,12 +117,13 @@ fn local(stack_path: &std::path::Path, tool: &str) -> ExitCode {
     if let Some(t) = traffic.lock().expect("not poisoned").as_ref() {
         use std::sync::atomic::Ordering::Relaxed;
         eprintln!(
-            "bridge {tool}: {} call(s), {} B sent, {} B received, {} late replies dropped, {} replies joined from pieces",
+            "bridge {tool}: {} call(s), {} B sent, {} B received, {} late replies dropped, {} replies joined from pieces, {} call(s) held back while the link was slow",
             t.calls.load(Relaxed),
             t.sent_bytes.load(Relaxed),
             t.received_bytes.load(Relaxed),
             t.late_replies.load(Relaxed),
-            t.joined_replies.load(Relaxed)
+            t.joined_replies.load(Relaxed),
+            t.held_back.load(Relaxed)
         );
     }
     match r {

@@ -189,15 +189,25 @@ fn a_slow_link_times_the_call_out_and_its_late_answer_is_dropped() {
     let up = up_stack(&stack.path("stack.ron"));
     let mut client = connect(&stack, &up);
     let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
-    for i in 0..2 {
+    let timed_out = |client: &mut Client, i: u64| -> Duration {
         let t0 = Instant::now();
         match client.call(SCORER, i, 0, &[Input::f32(&[1, 12], &traj(i))], T) {
-            Err(CallError::Timeout { after, .. }) => {
-                assert!(after >= Duration::from_millis(100), "{after:?}");
+            Err(CallError::Timeout { .. }) => {
                 assert!(t0.elapsed() < Duration::from_secs(2), "answered by the bridge, not the client's deadline");
+                t0.elapsed()
             }
             other => panic!("expected a timeout over a 250 ms link with a 100 ms limit, got {other:?}"),
         }
+    };
+    for round in 0..2 {
+        // The bridge waits timeout_ms for the answer, then answers the call with a timeout.
+        let waited = timed_out(&mut client, 10 * round);
+        assert!(waited >= Duration::from_millis(100), "round {round}: {waited:?}");
+        // The remote has not answered yet: the next call is answered at once, not sent.
+        let held = timed_out(&mut client, 10 * round + 1);
+        assert!(held < Duration::from_millis(90), "round {round}: a held-back call took {held:?}");
+        // Its late answer arrives (250 ms after the call) and is dropped; calls go out again.
+        std::thread::sleep(Duration::from_millis(300));
     }
     // Still the same bridge, still ready: a slow link is not a dead one.
     assert!(client.is_ready(SCORER), "{}", up.log());

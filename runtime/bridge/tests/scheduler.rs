@@ -139,6 +139,11 @@ fn the_scheduler_degrades_a_remote_tools_frames_by_cause_and_takes_it_back() {
     }
     assert_eq!(last.0.1, Some(Degradation::TimedOut));
     assert!(last.1 >= 150_000_000, "the frame waited the bridge's timeout ({} ms)", last.1 / 1_000_000);
+    // The next frame, before the late answer (400 ms) is in: the bridge answers det's call at
+    // once without sending it, so the frame degrades without waiting another timeout.
+    let next = step(&mut s, &mut exec);
+    assert_eq!(next.0.1, Some(Degradation::TimedOut));
+    assert!(next.1 < 100_000_000, "a frame behind an unanswered call waited {} ms", next.1 / 1_000_000);
     drop(slow);
 
     // The other host back, fast: det runs again on a new bridge.
