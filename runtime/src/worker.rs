@@ -764,3 +764,27 @@ pub fn serve_with<E: Engine>(
     let _ = announce(&mut health);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(dims: &[&str]) -> TensorSpec {
+        let dim = |d: &&str| d.parse().map_or_else(|_| Dim::Symbol(d.to_string()), Dim::Fixed);
+        let shape = drivingagent_schemas::Shape(dims.iter().map(dim).collect());
+        TensorSpec { name: "y".into(), field: "y".into(), dtype: DType::F32, shape }
+    }
+
+    /// An output's shape is fixed by the call when each dimension is a number or a symbol an
+    /// input bound; one the inputs leave open sends the call the copying way.
+    #[test]
+    fn output_shapes_are_fixed_by_numbers_and_the_symbols_the_inputs_bound() {
+        let mut dims = [[0u64; MAX_RANK]; MAX_TENSORS];
+        let outputs = [spec(&["B", "16"]), spec(&["1", "N", "2"])];
+        assert!(outputs_fixed_by(&outputs, &[("N", 5), ("B", 3)], &mut dims));
+        assert_eq!((&dims[0][..2], &dims[1][..3]), (&[3u64, 16][..], &[1u64, 5, 2][..]));
+        assert!(!outputs_fixed_by(&outputs, &[("B", 3)], &mut dims), "N is bound by no input");
+        assert!(outputs_fixed_by(&[spec(&["1"])], &[], &mut dims));
+        assert_eq!(dims[0][0], 1);
+    }
+}
