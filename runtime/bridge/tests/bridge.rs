@@ -2,11 +2,13 @@
 //! (its bridge spawned by the supervisor) and `drivingagent worker --remote` as the other host,
 //! on the loopback link; then the same across two network namespaces joined by a veth pair.
 
-use std::io::{BufRead, BufReader};
+mod common;
+
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use common::Remote;
 use drivingagent_runtime::{CallError, Client, ClientSettings, Input, OrtModel};
 use drivingagent_tests::{TestStack, drivingagent_bin, up_stack};
 
@@ -29,72 +31,6 @@ fn remote_stack(tag: &str, endpoint: &str, timeout_ms: u32) -> TestStack {
         ),
     );
     s
-}
-
-/// `drivingagent worker --remote` (optionally inside a network namespace), once it serves.
-struct Remote {
-    child: Child,
-    out: std::sync::mpsc::Receiver<String>,
-}
-
-impl Remote {
-    fn start(stack: &Path, listen: &str, netns: Option<&str>, delay_ms: u64) -> Remote {
-        let mut cmd = match netns {
-            Some(ns) => {
-                let mut c = Command::new("ip");
-                c.args(["netns", "exec", ns]).arg(drivingagent_bin());
-                c
-            }
-            None => Command::new(drivingagent_bin()),
-        };
-        cmd.args(["worker", "--remote", "--tool", "scorer", "--stack"]).arg(stack).args(["--listen", listen]);
-        if delay_ms > 0 {
-            // `drivingagent worker --remote` runs the bridge binary's `remote`; the test's slow
-            // link is its --delay-ms, given through the environment it inherits.
-            cmd.env("DRIVINGAGENT_REMOTE_DELAY_MS", delay_ms.to_string());
-        }
-        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-        let (tx, out) = std::sync::mpsc::channel();
-        for pipe in [
-            Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
-            Box::new(child.stderr.take().unwrap()),
-        ] {
-            let tx = tx.clone();
-            std::thread::spawn(move || {
-                for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                    let _ = tx.send(line);
-                }
-            });
-        }
-        let r = Remote { child, out };
-        r.wait_for("serving on", Duration::from_secs(30));
-        r
-    }
-
-    fn wait_for(&self, needle: &str, timeout: Duration) {
-        let t0 = Instant::now();
-        let mut seen = Vec::new();
-        while t0.elapsed() < timeout {
-            if let Ok(line) = self.out.recv_timeout(Duration::from_millis(50)) {
-                if line.contains(needle) {
-                    return;
-                }
-                seen.push(line);
-            }
-        }
-        panic!("the remote worker printed no {needle:?} within {timeout:?}:\n{}", seen.join("\n"));
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Remote {
-    fn drop(&mut self) {
-        self.kill();
-    }
 }
 
 fn traj(i: u64) -> Vec<f32> {
@@ -123,7 +59,7 @@ fn connect(stack: &TestStack, up: &drivingagent_tests::Up) -> Client {
 fn a_remote_tool_answers_through_its_bridge_like_a_local_worker_and_comes_back_after_its_host_does() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let stack = remote_stack("bridge", &endpoint, 250);
-    let mut remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    let mut remote = Remote::start(&stack.path("stack.ron"), "scorer", &endpoint, None, 0);
     let up = up_stack(&stack.path("stack.ron"));
     let mut client = connect(&stack, &up);
     let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
@@ -175,7 +111,7 @@ fn a_remote_tool_answers_through_its_bridge_like_a_local_worker_and_comes_back_a
     assert!(client.is_ready(0) && client.is_ready(1), "the local tools are untouched");
 
     // The other host comes back: the restarted bridge finds it, the tool is ready again.
-    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    let _remote = Remote::start(&stack.path("stack.ron"), "scorer", &endpoint, None, 0);
     client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
     assert_ne!(client.health(SCORER).unwrap().pid, bridge_pid, "a new bridge");
     calls_match(&mut client, &mut scorer, 20);
@@ -185,7 +121,7 @@ fn a_remote_tool_answers_through_its_bridge_like_a_local_worker_and_comes_back_a
 fn a_slow_link_times_the_call_out_and_its_late_answer_is_dropped() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let stack = remote_stack("slow", &endpoint, 100);
-    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, None, 250);
+    let _remote = Remote::start(&stack.path("stack.ron"), "scorer", &endpoint, None, 250);
     let up = up_stack(&stack.path("stack.ron"));
     let mut client = connect(&stack, &up);
     let mut scorer = OrtModel::load(&stack.path("models/scorer.onnx"), 1).unwrap();
@@ -215,7 +151,7 @@ fn a_slow_link_times_the_call_out_and_its_late_answer_is_dropped() {
     // A fast remote again (a new one on the same endpoint): the bridge ends with the slow one
     // and its successor serves the fast one.
     up.wait_for_log("restarting scorer", Duration::from_secs(10));
-    let _fast = Remote::start(&stack.path("stack.ron"), &endpoint, None, 0);
+    let _fast = Remote::start(&stack.path("stack.ron"), "scorer", &endpoint, None, 0);
     client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
     calls_match(&mut client, &mut scorer, 10);
 }
@@ -251,7 +187,7 @@ fn a_remote_serving_another_profile_fails_the_bridge_start_naming_both_sides() {
         "(name: \"score\", dtype: f32, shape: [\"B\", 1])",
         "(name: \"score\", dtype: f32, shape: [\"B\", 2])",
     );
-    let _remote = Remote::start(&other.path().join("stack.ron"), &endpoint, None, 0);
+    let _remote = Remote::start(&other.path().join("stack.ron"), "scorer", &endpoint, None, 0);
     let up = up_stack(&stack.path("stack.ron"));
     up.wait_for_log("failed to start", Duration::from_secs(30));
     let log = up.log();
@@ -348,7 +284,7 @@ fn across_two_network_namespaces_over_a_veth_pair() {
     // Room for the slow-link step's batch of 32768 (1.5 MiB in).
     stack.edit("stack.ron", "(heartbeat_ms: 100, remote:", "(heartbeat_ms: 100, max_sample_mib: 4, remote:");
     // The other host: namespace 1, listening on its veth address only.
-    let _remote = Remote::start(&stack.path("stack.ron"), &endpoint, Some(&ns.names[1]), 0);
+    let _remote = Remote::start(&stack.path("stack.ron"), "scorer", &endpoint, Some(&ns.names[1]), 0);
     // This host: the supervisor, the workers and the bridge in namespace 0, which reaches
     // namespace 1 only over the veth pair; the client here shares their shared memory.
     let up = drivingagent_tests::up_stack_via(&["ip", "netns", "exec", &ns.names[0]], &stack.path("stack.ron"));

@@ -3,18 +3,18 @@
 //! (the tool not offered until its bridge is ready again), a slow link a timeout that degrades
 //! the frame — and the control path keeps driving.
 
-use std::io::{BufRead, BufReader};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+mod common;
+
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::Remote;
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::exec::call_deadline;
 use drivingagent_scheduler::policy::Fixed;
 use drivingagent_scheduler::{Degradation, Graph, Kernel, Outcome, Scheduler, Settings, StreamFrame};
 use drivingagent_schemas::{Action, RemoteWorker, Stack, load, load_stack, to_ron};
-use drivingagent_tests::{drivingagent_bin, unique_name, up_stack};
+use drivingagent_tests::{unique_name, up_stack};
 
 /// Frame `i` of the fixture stack: `x` (8 values) and `speed` 5, 0.5 s apart.
 fn frame(i: usize) -> StreamFrame {
@@ -24,35 +24,6 @@ fn frame(i: usize) -> StreamFrame {
         i == 0,
         vec![(0..8).map(|j| ((i + j) % 5) as f32 * 0.1).collect(), vec![5.0]],
     )
-}
-
-/// `drivingagent worker --remote --tool det`, once it serves (killed on drop; its stdout kept
-/// open, so a later line never meets a closed pipe).
-struct Remote(Child, #[allow(dead_code)] std::io::Lines<BufReader<std::process::ChildStdout>>);
-
-impl Remote {
-    fn start(stack: &Path, endpoint: &str, delay_ms: u64) -> Remote {
-        let mut child = Command::new(drivingagent_bin())
-            .args(["worker", "--remote", "--tool", "det", "--stack"])
-            .arg(stack)
-            .args(["--listen", endpoint])
-            .env("DRIVINGAGENT_REMOTE_DELAY_MS", delay_ms.to_string())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap();
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let served = lines.next().and_then(Result::ok).unwrap_or_default();
-        assert!(served.contains("serving on"), "the remote worker said {served:?}");
-        Remote(child, lines)
-    }
-}
-
-impl Drop for Remote {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn rec_none() -> (Option<Outcome>, Option<Degradation>) {
@@ -74,7 +45,7 @@ fn the_scheduler_degrades_a_remote_tools_frames_by_cause_and_takes_it_back() {
     std::fs::write(&path, to_ron(&stack).unwrap()).unwrap();
     let loaded = load_stack(&path, Some(&OnnxInspector)).unwrap();
 
-    let remote = Remote::start(&path, &endpoint, 0);
+    let remote = Remote::start(&path, "det", &endpoint, None, 0);
     let up = up_stack(&path);
     let g = Arc::new(Graph::new(&loaded, None).unwrap());
     let mut exec = Kernel::connect(&loaded, &g, Duration::from_micros(100)).unwrap();
@@ -121,7 +92,7 @@ fn the_scheduler_degrades_a_remote_tools_frames_by_cause_and_takes_it_back() {
     assert_eq!(s.state.bank.long.tools[det].timeouts, 0, "a gone remote is not a timeout");
 
     // A slow link (answers held 400 ms, the bridge waits 150): timeouts that degrade the frame.
-    let slow = Remote::start(&path, &endpoint, 400);
+    let slow = Remote::start(&path, "det", &endpoint, None, 400);
     let t0 = Instant::now();
     let mut last = (rec_none(), 0);
     while s.state.bank.long.tools[det].timeouts == 0 {
@@ -147,7 +118,7 @@ fn the_scheduler_degrades_a_remote_tools_frames_by_cause_and_takes_it_back() {
     drop(slow);
 
     // The other host back, fast: det runs again on a new bridge.
-    let _fast = Remote::start(&path, &endpoint, 0);
+    let _fast = Remote::start(&path, "det", &endpoint, None, 0);
     let t0 = Instant::now();
     while step(&mut s, &mut exec).0 != (Some(Outcome::Ran), None) {
         assert!(t0.elapsed() < Duration::from_secs(30), "det not used again:\n{}", up.log());
