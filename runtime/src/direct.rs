@@ -56,6 +56,47 @@ fn dtype_of(t: Ty) -> Option<DType> {
     DType::ALL.into_iter().find(|&d| element_type(d) == t)
 }
 
+/// A tensor value of `dtype` and `dims` over the `len` bytes at `data`, after checking the rank
+/// and that `len` is what the dims take.
+///
+/// # Safety
+/// `data` must be valid for `len` bytes (for writes, if ONNX Runtime is to write the value) for
+/// as long as the value lives; the caller releases it.
+unsafe fn tensor_value(
+    memory: *const sys::OrtMemoryInfo,
+    dtype: DType,
+    dims: &[u64],
+    data: *mut c_void,
+    len: usize,
+) -> Result<*mut sys::OrtValue, String> {
+    if dims.len() > MAX_RANK {
+        return Err(format!("rank {} > {MAX_RANK}", dims.len()));
+    }
+    let want = dims.iter().product::<u64>() as usize * dtype.size();
+    if want != len {
+        return Err(format!("{len} bytes for {dtype} {dims:?} ({want} expected)"));
+    }
+    let mut shape = [0i64; MAX_RANK];
+    for (s, &d) in shape.iter_mut().zip(dims) {
+        *s = d as i64;
+    }
+    let mut value = ptr::null_mut();
+    // SAFETY: the caller's contract covers `data`; the shape array outlives the call, which
+    // copies it.
+    check(unsafe {
+        (api().CreateTensorWithDataAsOrtValue)(
+            memory,
+            data,
+            len,
+            shape.as_ptr(),
+            dims.len(),
+            element_type(dtype),
+            &mut value,
+        )
+    })?;
+    Ok(value)
+}
+
 /// What [`DirectRun::run`] is given per input, in the model's input order.
 pub type DirectInput<'a> = (DType, &'a [u64], &'a [u8]);
 
@@ -125,11 +166,21 @@ impl DirectRun {
         for o in &mut self.outputs {
             *o = ptr::null_mut();
         }
+        // The output slots are null, so ONNX Runtime allocates each.
+        let r = self.run_bound(session);
+        self.release_inputs();
+        r?;
+        Ok(DirectOutputs { values: &mut self.outputs })
+    }
+
+    /// `Run` on the bound input values and the output slots as they are (null: ONNX Runtime
+    /// allocates that output; a value: it writes into it).
+    fn run_bound(&mut self, session: &mut Session) -> Result<(), String> {
         // SAFETY: names and values are valid for the call (counts match the model's, checked
-        // above and at construction); the session is borrowed mutably, so no other call runs
-        // on it (ONNX Runtime's `Run` is not to be called concurrently on one session); the
-        // output slots are null, so ONNX Runtime allocates each.
-        let r = check(unsafe {
+        // by the callers and at construction); the session is borrowed mutably, so no other
+        // call runs on it (ONNX Runtime's `Run` is not to be called concurrently on one
+        // session).
+        check(unsafe {
             (api().Run)(
                 session.ptr().cast_mut(),
                 ptr::null(),
@@ -140,46 +191,24 @@ impl DirectRun {
                 self.output_name_ptrs.len(),
                 self.outputs.as_mut_ptr(),
             )
-        });
-        self.release_inputs();
-        r?;
-        Ok(DirectOutputs { values: &mut self.outputs })
+        })
     }
 
     /// Input values over `inputs`' bytes (read in place), replacing the last call's.
     fn bind_inputs(&mut self, inputs: &[DirectInput<'_>]) -> Result<(), String> {
         self.release_inputs();
         for (k, &(dtype, dims, bytes)) in inputs.iter().enumerate() {
-            if dims.len() > MAX_RANK {
-                return Err(format!("input {k}: rank {} > {MAX_RANK}", dims.len()));
-            }
-            let want = dims.iter().product::<u64>() as usize * dtype.size();
-            if want != bytes.len() {
-                return Err(format!("input {k}: {} bytes for {dtype} {dims:?} ({want} expected)", bytes.len()));
-            }
-            let mut shape = [0i64; MAX_RANK];
-            for (s, &d) in shape.iter_mut().zip(dims) {
-                *s = d as i64;
-            }
-            let mut value = ptr::null_mut();
-            // SAFETY: the value views `bytes` (length checked against the shape) and is
-            // released before this call returns or on the next call, while `bytes` is still
-            // borrowed by the caller; ONNX Runtime does not write to inputs.
-            let r = check(unsafe {
-                (api().CreateTensorWithDataAsOrtValue)(
-                    self.memory,
-                    bytes.as_ptr() as *mut c_void,
-                    bytes.len(),
-                    shape.as_ptr(),
-                    dims.len(),
-                    element_type(dtype),
-                    &mut value,
-                )
-            });
-            if let Err(e) = r {
-                self.release_inputs();
-                return Err(format!("input {k}: {e}"));
-            }
+            // SAFETY: the value views `bytes` and is released before this call returns or on
+            // the next call, while `bytes` is still borrowed by the caller; ONNX Runtime does
+            // not write to inputs.
+            let r = unsafe { tensor_value(self.memory, dtype, dims, bytes.as_ptr() as *mut c_void, bytes.len()) };
+            let value = match r {
+                Ok(v) => v,
+                Err(e) => {
+                    self.release_inputs();
+                    return Err(format!("input {k}: {e}"));
+                }
+            };
             self.inputs.push(value);
         }
         Ok(())
@@ -203,22 +232,9 @@ impl DirectRun {
             return Err(format!("{} outputs given, the model has {}", outputs.len(), self.output_name_ptrs.len()));
         }
         self.bind_inputs(inputs)?;
-        let r = self.bind_outputs(outputs).and_then(|_| {
-            // SAFETY: as in `run`; every output slot holds a value over a caller's buffer of
-            // the value's exact size, which ONNX Runtime writes and does not replace.
-            check(unsafe {
-                (api().Run)(
-                    session.ptr().cast_mut(),
-                    ptr::null(),
-                    self.input_name_ptrs.as_ptr(),
-                    self.inputs.as_ptr() as *const *const sys::OrtValue,
-                    self.inputs.len(),
-                    self.output_name_ptrs.as_ptr(),
-                    self.output_name_ptrs.len(),
-                    self.outputs.as_mut_ptr(),
-                )
-            })
-        });
+        // Every output slot holds a value over a caller's buffer of the value's exact size,
+        // which ONNX Runtime writes and does not replace.
+        let r = self.bind_outputs(outputs).and_then(|_| self.run_bound(session));
         self.release_inputs();
         self.release_outputs();
         r
@@ -227,33 +243,12 @@ impl DirectRun {
     /// Output values over the caller's buffers (sizes checked against the dims).
     fn bind_outputs(&mut self, outputs: &mut [(DType, &[u64], &mut [u8])]) -> Result<(), String> {
         for (k, (dtype, dims, bytes)) in outputs.iter_mut().enumerate() {
-            if dims.len() > MAX_RANK {
-                return Err(format!("output {k}: rank {} > {MAX_RANK}", dims.len()));
-            }
-            let want = dims.iter().product::<u64>() as usize * dtype.size();
-            if want != bytes.len() {
-                return Err(format!("output {k}: {} bytes for {dtype} {dims:?} ({want} expected)", bytes.len()));
-            }
-            let mut shape = [0i64; MAX_RANK];
-            for (s, &d) in shape.iter_mut().zip(dims.iter()) {
-                *s = d as i64;
-            }
-            let mut value = ptr::null_mut();
-            // SAFETY: the value views `bytes` (length checked against the shape), borrowed
-            // mutably by the caller for the whole call; it is released before `run_in_place`
-            // returns, and ONNX Runtime writes within it.
-            check(unsafe {
-                (api().CreateTensorWithDataAsOrtValue)(
-                    self.memory,
-                    bytes.as_mut_ptr() as *mut c_void,
-                    bytes.len(),
-                    shape.as_ptr(),
-                    dims.len(),
-                    element_type(*dtype),
-                    &mut value,
-                )
-            })
-            .map_err(|e| format!("output {k}: {e}"))?;
+            // SAFETY: the value views `bytes`, borrowed mutably by the caller for the whole
+            // call; it is released before `run_in_place` returns, and ONNX Runtime writes
+            // within it.
+            let value =
+                unsafe { tensor_value(self.memory, *dtype, dims, bytes.as_mut_ptr() as *mut c_void, bytes.len()) }
+                    .map_err(|e| format!("output {k}: {e}"))?;
             self.outputs[k] = value;
         }
         Ok(())
