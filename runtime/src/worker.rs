@@ -296,13 +296,21 @@ impl OrtEngine {
     }
 }
 
-impl Engine for OrtEngine {
-    fn run(&mut self, inputs: &[DirectInput<'_>], publish: &mut Publish<'_>) -> Result<u64, Failure> {
+impl OrtEngine {
+    /// The call's inputs (the profile's order) in the model's, on the stack.
+    fn in_model_order<'a>(&self, inputs: &[DirectInput<'a>]) -> [DirectInput<'a>; MAX_INPUTS] {
         let empty: DirectInput<'_> = (DType::F32, &[], &[]);
         let mut ordered = [empty; MAX_INPUTS];
         for (k, &i) in self.model_order.iter().enumerate() {
             ordered[k] = inputs[i];
         }
+        ordered
+    }
+}
+
+impl Engine for OrtEngine {
+    fn run(&mut self, inputs: &[DirectInput<'_>], publish: &mut Publish<'_>) -> Result<u64, Failure> {
+        let ordered = self.in_model_order(inputs);
         let outputs = self
             .model
             .run_direct(&ordered[..self.model_order.len()])
@@ -320,11 +328,7 @@ impl Engine for OrtEngine {
     }
 
     fn run_in_place(&mut self, inputs: &[DirectInput<'_>], outputs: &mut [InPlace<'_, '_>]) -> Result<(), Failure> {
-        let empty: DirectInput<'_> = (DType::F32, &[], &[]);
-        let mut ordered = [empty; MAX_INPUTS];
-        for (k, &i) in self.model_order.iter().enumerate() {
-            ordered[k] = inputs[i];
-        }
+        let ordered = self.in_model_order(inputs);
         let order = self.profile_order.as_ref().ok_or_else(|| fail(Status::ModelError, "not in place".into()))?;
         let mut model_outputs: SmallVec<[InPlace<'_, '_>; MAX_TENSORS]> = SmallVec::new();
         for &k in order {
