@@ -658,11 +658,9 @@ fn check_inputs(specs: &[TensorSpec], given: &[OutTensor<'_>]) -> Result<(), Str
     Ok(())
 }
 
-/// The offset of the first tensor of a call that does not sit at an 8-byte aligned address
-/// where it was received (ONNX Runtime reads inputs in place), or `None` when all do or the
-/// bytes are not a message (the decoder says why, later).
-fn first_misaligned(b: &[u8]) -> Option<usize> {
-    let m = decode(b).ok()?;
+/// The offset in `b` of the first tensor of `m` (decoded from `b`) that does not sit at an
+/// 8-byte aligned address there (ONNX Runtime reads inputs in place), or `None` when all do.
+fn first_misaligned(b: &[u8], m: &Message<'_>) -> Option<usize> {
     m.tensors
         .iter()
         .map(|t| t.3.as_ptr() as usize - b.as_ptr() as usize)
@@ -730,25 +728,24 @@ pub fn serve_remote(mut o: RemoteOpts, stop: &AtomicBool) -> anyhow::Result<()> 
         let received = sample.payload().to_bytes();
         received_bytes += received.len() as u64;
         let lands_at = received.as_ptr() as usize % ALIGN;
-        let bytes: &[u8] = match first_misaligned(&received) {
-            None => &received,
-            Some(offset) => {
-                copies += 1;
-                // A lead that puts the tensor (and every tensor placed like it) on 8 bytes.
-                let lead = (8 - offset % 8) % 8;
-                scratch.clear();
-                scratch.resize((lead + received.len()).div_ceil(8), 0);
-                let aligned = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut scratch)[lead..lead + received.len()];
-                aligned.copy_from_slice(&received);
-                aligned
-            }
-        };
-        let answer = match decode(bytes) {
+        // Decoded once where it was received; again only from the aligned copy.
+        let mut decoded = decode(&received);
+        if let Some(offset) = decoded.as_ref().ok().and_then(|m| first_misaligned(&received, m)) {
+            copies += 1;
+            // A lead that puts the tensor (and every tensor placed like it) on 8 bytes.
+            let lead = (8 - offset % 8) % 8;
+            scratch.clear();
+            scratch.resize((lead + received.len()).div_ceil(8), 0);
+            let aligned = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut scratch)[lead..lead + received.len()];
+            aligned.copy_from_slice(&received);
+            decoded = decode(aligned);
+        }
+        let answer = match decoded {
             Err(e) => {
                 tracing::warn!(tool = %spec.tool, "remote worker: a call that is not one: {e}");
                 // No request id to answer to when even the header is bad.
-                if bytes.len() >= HEAD && u32_at(bytes, 0) == MAGIC {
-                    Some(encode_error(u64_at(bytes, 8), Status::BadCommand, &e.to_string()))
+                if received.len() >= HEAD && u32_at(&received, 0) == MAGIC {
+                    Some(encode_error(u64_at(&received, 8), Status::BadCommand, &e.to_string()))
                 } else {
                     None
                 }
@@ -834,11 +831,12 @@ mod tests {
             for (_, _, _, b) in &m.tensors {
                 assert_eq!(b.as_ptr() as usize % ALIGN, 0, "a call laid out for {at} read at {at}");
             }
-            assert_eq!(first_misaligned(there), None);
+            assert_eq!(first_misaligned(there, &m), None);
             let range = landed(&msg, at + 4, &mut other);
             let elsewhere = &bytemuck::cast_slice::<u64, u8>(&other)[range];
-            let first = decode(elsewhere).unwrap().tensors[0].3.as_ptr() as usize - elsewhere.as_ptr() as usize;
-            assert_eq!(first_misaligned(elsewhere), Some(first), "a call laid out for {at} read at {}", at + 4);
+            let m = decode(elsewhere).unwrap();
+            let first = m.tensors[0].3.as_ptr() as usize - elsewhere.as_ptr() as usize;
+            assert_eq!(first_misaligned(elsewhere, &m), Some(first), "a call laid out for {at} read at {}", at + 4);
         }
         // A reply carries where its call landed; a call carries 0 there.
         let reply = encode(KIND_REPLY, 1, 0, 37, 0, &[(DType::F32, &[1], &f32_bytes(&[1.0]))]);
