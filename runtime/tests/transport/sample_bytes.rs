@@ -5,14 +5,20 @@ use drivingagent_runtime::ipc::{self, SampleMeta, Sizing, TensorPublisher, Tenso
 use drivingagent_schemas::DType;
 use drivingagent_schemas::wire::{HEADER_SIZE, WireError};
 
-#[test]
-fn padding_is_zero_and_a_non_f32_tensor_is_not_read_as_f32() {
-    let tag = format!("bytes-{}-{}", std::process::id(), std::time::UNIX_EPOCH.elapsed().unwrap().as_nanos());
+/// A tensor service of its own (4 KiB samples, the newest held) with one subscriber.
+fn service(tag: &str) -> (iceoryx2::node::Node<ipc::Svc>, TensorPublisher, TensorSubscriber) {
+    let tag = format!("{tag}-{}-{}", std::process::id(), std::time::UNIX_EPOCH.elapsed().unwrap().as_nanos());
     let node = ipc::node(&tag).unwrap();
     let sizing = Sizing { max_subscribers: 1, hold: 1, buffer: 8, history: 0 };
     let name = format!("da/{tag}/t");
-    let mut publisher = TensorPublisher::open(&node, &name, sizing, 4096).unwrap();
-    let mut sub = TensorSubscriber::open(&node, &name, sizing).unwrap();
+    let publisher = TensorPublisher::open(&node, &name, sizing, 4096).unwrap();
+    let sub = TensorSubscriber::open(&node, &name, sizing).unwrap();
+    (node, publisher, sub)
+}
+
+#[test]
+fn padding_is_zero_and_a_non_f32_tensor_is_not_read_as_f32() {
+    let (_node, mut publisher, mut sub) = service("bytes");
     // Fill the pool's memory with a pattern first: one large sample of 0xAB everywhere.
     let dims = [1u64, 2048];
     for _ in 0..4 {
@@ -51,12 +57,7 @@ fn padding_is_zero_and_a_non_f32_tensor_is_not_read_as_f32() {
 /// returned, `copy_ns` 0, its tensors as written and its gaps zeroed.
 #[test]
 fn a_failed_in_place_write_sends_nothing_and_a_good_one_is_whole() {
-    let tag = format!("inplace-{}-{}", std::process::id(), std::time::UNIX_EPOCH.elapsed().unwrap().as_nanos());
-    let node = ipc::node(&tag).unwrap();
-    let sizing = Sizing { max_subscribers: 1, hold: 1, buffer: 8, history: 0 };
-    let name = format!("da/{tag}/t");
-    let mut publisher = TensorPublisher::open(&node, &name, sizing, 4096).unwrap();
-    let mut sub = TensorSubscriber::open(&node, &name, sizing).unwrap();
+    let (_node, mut publisher, mut sub) = service("inplace");
     // Old bytes in the pool's memory first.
     let dims = [1u64, 2048];
     let first =
