@@ -24,6 +24,7 @@
 //! share of routes completed with no infraction.
 
 use crate::frame::{FUTURE_STEPS, FutureBox};
+use crate::scene::Instructed;
 use crate::sim::{Class, EGO_LENGTH, EGO_WIDTH};
 use crate::vad::VadOccupancy;
 
@@ -199,6 +200,66 @@ pub fn rule_violations(plan: &[(f64, f64)], gt: &[(f64, f64)], rules: &RuleConte
     let over = |p: &[(f64, f64)]| rules.speed_limit.is_some_and(|l| speed(p) > 1.1 * l);
     let past = |p: &[(f64, f64)]| rules.red_stop_in.is_some_and(|d| p[FUTURE_STEPS - 1].0 > d);
     Some(RuleViolations { over_limit: over(plan) && !over(gt), red_light: past(plan) && !past(gt) })
+}
+
+/// What the instruction in force asks of a frame's plan (the instruction-following recipe's
+/// context; only the instruction slice's texts ask anything, see [`Instructed`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct InstructionContext {
+    pub instructed: Option<Instructed>,
+    /// How far (m) the expert moves left across the lanes over the 3 s horizon.
+    pub expert_left_move: f64,
+}
+
+impl InstructionContext {
+    /// The context of `frames[i]` (a scene's frames in order; the lateral move needs the frame
+    /// 3 s on, and is 0 without it).
+    pub fn of(spec: &crate::SceneSpec, frames: &[crate::Frame], i: usize) -> InstructionContext {
+        let now = &frames[i].gt.snapshot;
+        let expert_left_move = frames.get(i + FUTURE_STEPS).map_or(0.0, |f| f.gt.snapshot.ego_d - now.ego_d);
+        InstructionContext { instructed: spec.behaviour_at(now.t), expert_left_move }
+    }
+}
+
+/// Slack (m) of the speed instructions: a plan breaks one when it goes further in 3 s than the
+/// obeying expert by more than this plus [`PROGRESS_SLACK_SHARE`] of the expert's distance —
+/// well above a good plan's endpoint error here (about 1.5 m), well below what ignoring the
+/// instruction costs (about 10 m at 12 m/s within 3 s of the change).
+pub const PROGRESS_SLACK_M: f64 = 3.0;
+pub const PROGRESS_SLACK_SHARE: f64 = 0.1;
+/// The expert's lateral move that makes a lane instruction count at a frame (m).
+pub const LANE_MOVE_MIN_M: f64 = 1.0;
+
+/// Whether a plan breaks the instruction in force (None: too short a plan or ground truth).
+/// **Slow down / stop**: the plan's path over 3 s is longer than the obeying expert's by more
+/// than [`PROGRESS_SLACK_M`] + [`PROGRESS_SLACK_SHARE`] of it. **Left lane**: where the expert
+/// moves left by at least [`LANE_MOVE_MIN_M`] over 3 s, the plan's last waypoint is more than
+/// half that move to the right of the expert's. Judged against the expert who obeys, like L2:
+/// an instruction the expert cannot follow yet (a queue, an occupied lane) asks nothing.
+pub fn instruction_violated(plan: &[(f64, f64)], gt: &[(f64, f64)], ctx: &InstructionContext) -> Option<bool> {
+    if plan.len() < FUTURE_STEPS || gt.len() < FUTURE_STEPS {
+        return None;
+    }
+    let path = |p: &[(f64, f64)]| {
+        let mut at = (0.0, 0.0);
+        let mut len = 0.0;
+        for &q in &p[..FUTURE_STEPS] {
+            len += (q.0 - at.0).hypot(q.1 - at.1);
+            at = q;
+        }
+        len
+    };
+    let last = FUTURE_STEPS - 1;
+    Some(match ctx.instructed {
+        Some(Instructed::SlowDown | Instructed::Stop) => {
+            let g = path(gt);
+            path(plan) > g + PROGRESS_SLACK_M + PROGRESS_SLACK_SHARE * g
+        }
+        Some(Instructed::LeftLane) if ctx.expert_left_move >= LANE_MOVE_MIN_M => {
+            gt[last].1 - plan[last].1 > ctx.expert_left_move / 2.0
+        }
+        _ => false,
+    })
 }
 
 /// L2 (m) and collision rate at 1, 2 and 3 s (`collision` under the VAD rule,

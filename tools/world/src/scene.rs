@@ -223,6 +223,46 @@ impl SceneSpec {
     pub fn instruction_at(&self, t: f64) -> &str {
         self.instructions.iter().rev().find(|(from, _)| *from <= t).map_or("", |(_, s)| s.as_str())
     }
+
+    /// What the instruction in force at `t` asks the expert to do differently, if anything.
+    pub fn behaviour_at(&self, t: f64) -> Option<Instructed> {
+        Instructed::of(self.instruction_at(t))
+    }
+}
+
+/// An instruction the expert obeys by driving differently. The six texts of the `train` and
+/// `val` splits ask for nothing the expert does not do anyway; these appear only in the
+/// **instruction slice** ([`scene_with_instruction`]), where the instruction changes mid-scene.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Instructed {
+    /// Drive at half the scene's cruise speed (or the zone's limit, if lower).
+    SlowDown,
+    /// Come to a stop in the lane and stay stopped.
+    Stop,
+    /// Move to the left lane (once it is free and not closed) and stay there.
+    LeftLane,
+}
+
+impl Instructed {
+    pub const ALL: [Instructed; 3] = [Instructed::SlowDown, Instructed::Stop, Instructed::LeftLane];
+
+    pub fn text(self) -> &'static str {
+        match self {
+            Instructed::SlowDown => "slow down to half speed from here on",
+            Instructed::Stop => "pull up and stop here now",
+            Instructed::LeftLane => "move over to the left lane and stay there",
+        }
+    }
+
+    pub fn of(text: &str) -> Option<Instructed> {
+        Instructed::ALL.into_iter().find(|b| b.text() == text)
+    }
+
+    /// The deceleration (m/s², positive) the expert brakes with to obey a speed instruction;
+    /// harder braking only where an obstacle or a light asks for it.
+    pub const COMFORT_BRAKE: f64 = 2.5;
+    /// The expert starts an instructed lane change only above this speed (m/s).
+    pub const LANE_CHANGE_MIN_SPEED: f64 = 3.0;
 }
 
 const INSTRUCTIONS: [&str; 6] = [
@@ -278,6 +318,23 @@ pub fn scene_with_hazard(split: Split, index: usize) -> SceneSpec {
     let (s, v) = snaps.iter().find(|s| s.t >= h.appears_at).or(snaps.last()).map_or((0.0, 0.0), |s| (s.ego_s, s.ego_v));
     h.s = s + EGO_FRONT + (v * ttc).max(10.0);
     spec.hazard = Some(h);
+    spec
+}
+
+/// Scene `index` of `split` whose instruction changes, at 3–12 s, to one the expert obeys by
+/// driving differently ([`Instructed`], one of three drawn evenly): the **instruction slice** the
+/// design agent trains and measures its instruction-following adapters on. In the `train` and
+/// `val` splits 15 % of the scenes change their instruction, but only between texts that ask for
+/// nothing the expert does not do anyway, so no plan can follow or ignore them. A separate random
+/// stream draws the change; nothing else in the scene differs (the expert's driving does, from
+/// the change on). Deterministic.
+pub fn scene_with_instruction(split: Split, index: usize) -> SceneSpec {
+    let mut spec = scene(split, index);
+    let mut ir = Rng::derive(spec.seed, "obeyed instruction");
+    let what = Instructed::ALL[ir.int(0, Instructed::ALL.len() as u64) as usize];
+    let at = ir.range(3.0, 12.0);
+    spec.instructions.truncate(1);
+    spec.instructions.push((at, what.text().to_string()));
     spec
 }
 

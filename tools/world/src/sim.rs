@@ -219,7 +219,8 @@ impl<'a> World<'a> {
     fn expert_step(&mut self, dt: f64) {
         let spec = self.spec;
         let s = self.ego_s;
-        // Lane choice around a blocking hazard.
+        let instructed = spec.behaviour_at(self.t);
+        // Lane choice around a blocking hazard, or to the left lane when told to.
         let hazard_ahead = self
             .agents
             .iter()
@@ -231,6 +232,19 @@ impl<'a> World<'a> {
                     .iter()
                     .any(|a| a.class == Class::Vehicle && (a.d - LEFT_LANE).abs() < 1.5 && (a.s - s).abs() < 25.0);
             if h.s > s && left_free {
+                self.target_lane = LEFT_LANE;
+            }
+        } else if instructed == Some(Instructed::LeftLane) {
+            // Never into a closed lane: a rule outranks an instruction.
+            let closed = spec.left_lane_closed_at(s) || spec.left_lane_closed_at(s + 30.0);
+            let left_free = !self
+                .agents
+                .iter()
+                .any(|a| a.class == Class::Vehicle && (a.d - LEFT_LANE).abs() < 1.5 && (a.s - s).abs() < 15.0);
+            // A lane change needs speed (the lateral move is not a crab walk).
+            if closed {
+                self.target_lane = 0.0;
+            } else if left_free && self.ego_v > Instructed::LANE_CHANGE_MIN_SPEED {
                 self.target_lane = LEFT_LANE;
             }
         } else if self.target_lane != 0.0 {
@@ -266,7 +280,16 @@ impl<'a> World<'a> {
                 dv = self.ego_v;
             }
         }
-        let acc = idm(self.ego_v, v0, gap, dv);
+        let mut acc = idm(self.ego_v, v0, gap, dv);
+        // A speed instruction brakes comfortably; an obstacle or a light may still brake harder.
+        let told = match instructed {
+            Some(Instructed::SlowDown) => Some(idm(self.ego_v, 0.5 * v0, gap, dv)),
+            Some(Instructed::Stop) => Some(-Instructed::COMFORT_BRAKE),
+            _ => None,
+        };
+        if let Some(a) = told {
+            acc = acc.min(a.max(-Instructed::COMFORT_BRAKE));
+        }
         self.ego_v = (self.ego_v + acc * dt).max(0.0);
         self.ego_s += self.ego_v * dt;
         let p = spec.route.pose_at(self.ego_s, self.ego_d);

@@ -166,6 +166,73 @@ fn the_long_tail_slice_puts_a_sudden_hazard_within_reach_and_changes_nothing_els
 }
 
 #[test]
+fn the_instruction_slice_changes_the_instruction_the_expert_obeys_and_nothing_else() {
+    use drivingagent_world::frame::FUTURE_STEPS;
+    use drivingagent_world::metrics::{InstructionContext, instruction_violated};
+    use drivingagent_world::scene::{Instructed, scene_with_instruction};
+    let (mut told, mut expert_broke) = (0, 0);
+    // Frames just after the change with the ego moving: (frames, broken by ignoring it).
+    let mut early = std::collections::HashMap::<Instructed, (usize, usize)>::new();
+    let mut kinds = std::collections::HashSet::new();
+    for i in 0..24 {
+        let (base, slice) =
+            (scene(Split::Val, VAL_SCENES + 1000 + i), scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i));
+        assert_eq!(
+            (&base.vehicles, &base.pedestrians, &base.zones, &base.hazard),
+            (&slice.vehicles, &slice.pedestrians, &slice.zones, &slice.hazard),
+            "nothing but the instruction differs"
+        );
+        assert_eq!(base.instructions[0], slice.instructions[0]);
+        let (at, text) = slice.instructions[1].clone();
+        let what = Instructed::of(&text).expect("the slice's instruction is obeyed");
+        kinds.insert(what);
+        assert_eq!(scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i).instructions, slice.instructions);
+        assert_eq!(base.behaviour_at(30.0), None, "the splits' own instructions ask nothing");
+        let (bf, sf) = (scene_frames(&base), scene_frames(&slice));
+        // The expert drives the same until the change.
+        for (b, s) in bf.iter().zip(&sf).take_while(|(b, _)| b.gt.snapshot.t < at) {
+            assert_eq!(b.gt.snapshot.ego_s, s.gt.snapshot.ego_s);
+        }
+        for (k, f) in sf.iter().enumerate() {
+            let t = f.gt.snapshot.t;
+            if t < at || t >= at + 5.0 || f.gt.ego_future.len() < FUTURE_STEPS {
+                continue;
+            }
+            let ctx = InstructionContext::of(&slice, &sf, k);
+            assert_eq!(ctx.instructed, Some(what));
+            told += 1;
+            assert_eq!(instruction_violated(&f.gt.ego_future, &f.gt.ego_future, &ctx), Some(false));
+            // Ignoring the instruction: the current speed, on along the lane it is in.
+            let (snap, v) = (&f.gt.snapshot, f.ego_speed as f64);
+            let plan: Vec<(f64, f64)> = (1..=FUTURE_STEPS)
+                .map(|k| {
+                    let p = slice.route.pose_at(snap.ego_s + v * 0.5 * k as f64, snap.ego_d);
+                    snap.ego.to_local(p.x, p.y)
+                })
+                .collect();
+            if t < at + 1.5 && v > 5.0 {
+                let e = early.entry(what).or_default();
+                e.0 += 1;
+                e.1 += (instruction_violated(&plan, &f.gt.ego_future, &ctx) == Some(true)) as usize;
+            }
+            // A plan 1 m off the expert's everywhere still obeys.
+            let near: Vec<(f64, f64)> = f.gt.ego_future.iter().map(|&(x, y)| (x + 1.0, y - 0.3)).collect();
+            if instruction_violated(&near, &f.gt.ego_future, &ctx) == Some(true) {
+                expert_broke += 1;
+            }
+        }
+    }
+    assert_eq!(kinds.len(), 3, "all three instructions drawn: {kinds:?}");
+    assert!(told > 150, "targeted frames in 24 slice scenes: {told}");
+    // The instruction matters: ignoring it breaks it on most frames right after the change.
+    for (what, (n, broken)) in &early {
+        assert!(*n >= 3 && broken * 4 > n * 3, "{what:?}: ignoring it broke it on {broken} of {n} early frames");
+    }
+    assert_eq!(early.len(), 3, "early frames of every instruction: {early:?}");
+    assert_eq!(expert_broke, 0, "a plan 1 m from the obeying expert broke it");
+}
+
+#[test]
 fn a_labelled_closed_loop_frame_is_the_experts_label_from_the_state_reached() {
     use drivingagent_world::closed::ClosedLoop;
     let spec = (0..VAL_SCENES).map(|i| scene(Split::Val, i)).find(|s| s.kind == ScenarioKind::Queue).unwrap();
