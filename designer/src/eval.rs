@@ -8,7 +8,9 @@ use candle_core::{Device, Tensor};
 use drivingagent_nn::{ModelDef, Weights};
 use drivingagent_stack::{PLAN_LEN, clearance, clearance_for, stream_field};
 use drivingagent_world::frame::{FUTURE_STEPS, FutureBox};
-use drivingagent_world::metrics::{RuleContext, hazard_collisions, rule_violations, score_frame};
+use drivingagent_world::metrics::{
+    InstructionContext, RuleContext, hazard_collisions, instruction_violated, rule_violations, score_frame,
+};
 use drivingagent_world::paired::{frame_vad, vad_avg};
 use drivingagent_world::sim::Class;
 use drivingagent_world::{Frame, SceneSpec, scene_frames};
@@ -69,6 +71,8 @@ pub struct FrameCtx {
     pub hazard_visible: bool,
     pub rules: RuleContext,
     pub instruction_changed: bool,
+    /// What the instruction in force asks of the plan.
+    pub instruction: InstructionContext,
     pub gt: Vec<(f64, f64)>,
     pub objects: Vec<Vec<FutureBox>>,
 }
@@ -183,10 +187,9 @@ pub fn collect(
     let mut d = Data::default();
     for (id, spec) in scenes {
         let frames = scene_frames(spec);
-        let usable: Vec<&Frame> = frames
-            .iter()
-            .filter(|f| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS)
-            .collect();
+        let full = |f: &Frame| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS;
+        let usable: Vec<&Frame> = frames.iter().filter(|f| full(f)).collect();
+        let positions: Vec<usize> = (0..frames.len()).filter(|&k| full(&frames[k])).collect();
         let values = eval.run(space, &usable)?;
         for name in fields {
             let dst = d.fields.entry(name.clone()).or_default();
@@ -200,7 +203,7 @@ pub fn collect(
                 None => return Err(DesignError::Stack(format!("no tool computes `{name}`"))),
             }
         }
-        for f in &usable {
+        for (f, &k) in usable.iter().zip(&positions) {
             let t = f.gt.snapshot.t;
             let changed = spec.instructions.iter().skip(1).any(|(at, _)| t >= *at && t < at + 5.0);
             d.ctx.push(FrameCtx {
@@ -208,6 +211,7 @@ pub fn collect(
                 hazard_visible: f.gt.hazard_visible,
                 rules: RuleContext::of(spec, f),
                 instruction_changed: changed,
+                instruction: InstructionContext::of(spec, &frames, k),
                 gt: f.gt.ego_future.clone(),
                 objects: f.gt.objects_future.clone(),
             });
@@ -227,6 +231,8 @@ pub struct FrameMetrics {
     pub collision: f64,
     pub hazard_collision: f64,
     pub rule_violation: f64,
+    /// 1 where the plan breaks the instruction in force ([`instruction_violated`]).
+    pub instruction_violation: f64,
 }
 
 /// Per frame of `data`, the metrics of `plans` (one plan of [`PLAN_LEN`] values per frame).
@@ -239,5 +245,6 @@ pub fn frame_metrics(plan: &[f32], ctx: &FrameCtx) -> FrameMetrics {
     let (l2, collision) = score_frame(&p, &ctx.gt, &ctx.objects).map(|s| frame_vad(&s)).unwrap_or((0.0, 0.0));
     let hazard_collision = hazard_collisions(&p, &ctx.gt, &ctx.objects).map_or(0.0, |h| vad_avg(|t| h[t] as u8 as f64));
     let rule_violation = rule_violations(&p, &ctx.gt, &ctx.rules).map_or(0.0, |v| v.any() as u8 as f64);
-    FrameMetrics { l2, collision, hazard_collision, rule_violation }
+    let instruction_violation = instruction_violated(&p, &ctx.gt, &ctx.instruction).map_or(0.0, |v| v as u8 as f64);
+    FrameMetrics { l2, collision, hazard_collision, rule_violation, instruction_violation }
 }

@@ -46,7 +46,7 @@ pub fn metric_value(m: Metric, f: &FrameMetrics) -> Option<f64> {
         Metric::VadCollision => Some(f.collision),
         Metric::HazardCollision => Some(f.hazard_collision),
         Metric::RuleViolation => Some(f.rule_violation),
-        Metric::InstructionCompliance => None,
+        Metric::InstructionCompliance => Some(f.instruction_violation),
     }
 }
 
@@ -119,7 +119,7 @@ pub fn rank(gaps: &mut [Gap], val: &Data, base: &[FrameMetrics], rejections: &dy
             None => {
                 g.measurable = false;
                 g.evidence = format!(
-                    "{} targeted frames, but the world cannot measure `{:?}`: its expert does not change behaviour with the instruction, so there is nothing to follow",
+                    "{} targeted frames, but the world cannot measure `{:?}`",
                     idx.len(),
                     r.metric
                 );

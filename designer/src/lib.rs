@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use drivingagent_nn::train::TrainConfig;
-use drivingagent_world::scene::{Split, TRAIN_SCENES, VAL_SCENES, scene, scene_with_hazard};
+use drivingagent_world::scene::{Split, TRAIN_SCENES, VAL_SCENES, scene, scene_with_hazard, scene_with_instruction};
 use serde::Serialize;
 use serde_json::json;
 
@@ -89,6 +89,11 @@ pub struct Budget {
     /// Extra val-split scenes (indices after the 150 of `val`) with a forced hazard: the
     /// long-tail slice, so that hazard frames are not too rare to measure.
     pub val_longtail_scenes: usize,
+    /// Extra scenes of each split whose instruction changes to one the expert obeys (the
+    /// instruction slice, `scene_with_instruction`): in `train` and `val` no instruction asks
+    /// for anything, so there would be nothing to follow.
+    pub train_instruction_scenes: usize,
+    pub val_instruction_scenes: usize,
     pub probe_steps: usize,
     pub full_steps: usize,
 }
@@ -101,6 +106,8 @@ impl DesignSize {
                 train_longtail_scenes: 1,
                 val_scenes: 2,
                 val_longtail_scenes: 2,
+                train_instruction_scenes: 1,
+                val_instruction_scenes: 2,
                 probe_steps: 4,
                 full_steps: 8,
             },
@@ -109,6 +116,8 @@ impl DesignSize {
                 train_longtail_scenes: 10,
                 val_scenes: 30,
                 val_longtail_scenes: 30,
+                train_instruction_scenes: 10,
+                val_instruction_scenes: 30,
                 probe_steps: 40,
                 full_steps: 300,
             },
@@ -117,8 +126,10 @@ impl DesignSize {
                 train_longtail_scenes: 150,
                 val_scenes: VAL_SCENES,
                 val_longtail_scenes: 150,
+                train_instruction_scenes: 150,
+                val_instruction_scenes: 150,
                 probe_steps: 150,
-                full_steps: 1500,
+                full_steps: 4500,
             },
         }
     }
@@ -139,6 +150,10 @@ pub const PROBE_TOLERANCE: f64 = 0.01;
 /// Scene ids of the long-tail slice start here (the bootstrap resamples by scene id, and the
 /// general-split figures leave these scenes out).
 const LONGTAIL_SCENE_ID: usize = 1_000_000;
+/// Scene ids of the instruction slice start here; its scenes are drawn from split indices this
+/// far past the split's own (and the long-tail slice's).
+const INSTRUCTION_SCENE_ID: usize = 2_000_000;
+const INSTRUCTION_INDEX: usize = 1000;
 
 /// Measures a model's latency (the runner passes one over ONNX Runtime; the designer itself
 /// does not run ONNX Runtime).
@@ -262,12 +277,18 @@ pub fn design_with(
             .chain((0..b.train_longtail_scenes).map(|i| {
                 (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Train, b.train_scenes.max(TRAIN_SCENES) + i))
             }))
+            .chain((0..b.train_instruction_scenes).map(|i| {
+                (INSTRUCTION_SCENE_ID + i, scene_with_instruction(Split::Train, TRAIN_SCENES + INSTRUCTION_INDEX + i))
+            }))
             .collect();
     let val_scenes: Vec<_> = (0..b.val_scenes)
         .map(|i| (i, scene(Split::Val, i)))
         .chain(
             (0..b.val_longtail_scenes).map(|i| (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Val, VAL_SCENES + i))),
         )
+        .chain((0..b.val_instruction_scenes).map(|i| {
+            (INSTRUCTION_SCENE_ID + i, scene_with_instruction(Split::Val, VAL_SCENES + INSTRUCTION_INDEX + i))
+        }))
         .collect();
     let bar_r = bar(opts.progress, train_scenes.len() + val_scenes.len(), "rendering and encoding");
     let train = collect(&space, &evaluator, &needed, &train_scenes, &bar_r)?;

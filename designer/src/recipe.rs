@@ -26,8 +26,9 @@ pub enum Metric {
     HazardCollision,
     /// Share of frames with an open-loop rule violation (over the limit, past a red stop line).
     RuleViolation,
-    /// Whether the plan follows the instruction — not measurable in this world (its expert
-    /// ignores instructions), so no gap on it is designed for.
+    /// Share of frames whose plan breaks the instruction in force (slow down, stop, move to the
+    /// left lane: `metrics::instruction_violated`, judged against the expert who obeys it); only
+    /// the instruction slice's texts ask anything.
     InstructionCompliance,
 }
 
@@ -91,7 +92,9 @@ pub fn registry() -> Vec<Recipe> {
             capabilities: &["instruction_embedding"],
             targeted: Targeted::InstructionChange,
             metric: Metric::InstructionCompliance,
-            losses: &[(LossTerm::Imitation, 1.0)],
+            // The host's clearance loss too: without it a longer training moved the general
+            // frames' plans enough to collide more (VAD 0.890 → 1.067 %).
+            losses: &[(LossTerm::Imitation, 1.0), (LossTerm::AgentClearance, 10.0)],
             targeted_weight: 4.0,
             description: "follow the free-text instruction when it changes",
         },

@@ -180,6 +180,7 @@ fn ctx(scene: usize, hazard: bool) -> FrameCtx {
         hazard_visible: hazard,
         rules: Default::default(),
         instruction_changed: false,
+        instruction: Default::default(),
         gt: vec![],
         objects: vec![],
     }
@@ -196,7 +197,7 @@ fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
     }
     let n = val.len();
     let general = vec![true; n];
-    let m = |hz: f64, l2: f64| FrameMetrics { l2, collision: 0.01, hazard_collision: hz, rule_violation: 0.0 };
+    let m = |hz: f64, l2: f64| FrameMetrics { l2, collision: 0.01, hazard_collision: hz, rule_violation: 0.0, instruction_violation: 0.0 };
     let base: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.2 } else { 0.0 }, 0.7)).collect();
     let better: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.1 } else { 0.0 }, 0.71)).collect();
     let judge = |cand: &[FrameMetrics], zeroed: &[FrameMetrics], latency: f64| {
@@ -547,4 +548,38 @@ fn the_llm_generator_takes_modules_the_model_wrote_and_verification_answers_for_
         "{:?}",
         parsed.dropped
     );
+}
+
+#[test]
+fn instruction_following_is_measured_on_the_instruction_slice_against_the_obeying_expert() {
+    use drivingagent_world::metrics::InstructionContext;
+    use drivingagent_world::scene::{Instructed, Split, VAL_SCENES, scene_with_instruction};
+    // A slice scene told to stop: right after the change a plan that keeps going breaks it.
+    let (spec, k) = (0..40)
+        .map(|i| scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i))
+        .find_map(|s| {
+            let (at, text) = s.instructions[1].clone();
+            let frames = drivingagent_world::scene_frames(&s);
+            let k = frames.iter().position(|f| f.gt.snapshot.t >= at && f.ego_speed > 5.0)?;
+            (Instructed::of(&text) == Some(Instructed::Stop) && k + 6 < frames.len()).then_some((s, k))
+        })
+        .expect("a slice scene told to stop while moving");
+    let frames = drivingagent_world::scene_frames(&spec);
+    let f = &frames[k];
+    let c = FrameCtx {
+        instruction: InstructionContext::of(&spec, &frames, k),
+        gt: f.gt.ego_future.clone(),
+        objects: f.gt.objects_future.clone(),
+        ..ctx(0, false)
+    };
+    let flat = |p: &[(f64, f64)]| p.iter().flat_map(|&(x, y)| [x as f32, y as f32]).collect::<Vec<f32>>();
+    let v = f.ego_speed as f64;
+    let keep_going: Vec<(f64, f64)> = (1..=6).map(|t| (v * 0.5 * t as f64, 0.0)).collect();
+    let r = recipe::recipe("instruction_following").unwrap();
+    let value = |plan: &[(f64, f64)]| gap::metric_value(r.metric, &eval::frame_metrics(&flat(plan), &c));
+    assert_eq!(value(&f.gt.ego_future), Some(0.0), "the obeying expert");
+    assert_eq!(value(&keep_going), Some(1.0), "keeping the speed after `stop`");
+    // Outside the slice no instruction asks anything: the same plan breaks nothing.
+    let plain = FrameCtx { instruction: InstructionContext::default(), ..c.clone() };
+    assert_eq!(gap::metric_value(r.metric, &eval::frame_metrics(&flat(&keep_going), &plain)), Some(0.0));
 }
