@@ -171,7 +171,9 @@ impl<'a> ClosedLoop<'a> {
         w.step_closed_loop(plan);
         let step = (w.ego_pose.x - before.0.x).hypot(w.ego_pose.y - before.0.y);
         self.travelled += step;
-        if w.ego_d.abs() > 4.0 {
+        // Off the route's lanes, or in a closed lane (Bench2Drive's "outside route lanes").
+        let in_closed_lane = w.ego_d > crate::scene::LANE_WIDTH / 2.0 && self.spec.left_lane_closed_at(w.ego_s);
+        if w.ego_d.abs() > 4.0 || in_closed_lane {
             self.off_route += step;
         }
         self.best_s = self.best_s.max(w.ego_s);

@@ -24,7 +24,7 @@
 //! share of routes completed with no infraction.
 
 use crate::frame::{FUTURE_STEPS, FutureBox};
-use crate::scene::Instructed;
+use crate::scene::{Instructed, LANE_WIDTH};
 use crate::sim::{Class, EGO_LENGTH, EGO_WIDTH};
 use crate::vad::VadOccupancy;
 
@@ -156,7 +156,16 @@ pub struct RuleContext {
     /// Distance (m, along the route) from the ego's front to a stop line whose light is red
     /// now, if one is ahead.
     pub red_stop_in: Option<f64>,
+    /// A closed left lane within reach: where it starts and ends (m along the route from the
+    /// ego's centre; the start may be behind), if it ends ahead and starts within
+    /// [`CLOSED_LANE_REACH_M`].
+    pub closed_left: Option<(f64, f64)>,
+    /// The ego's lateral offset from its route lane (m, left positive).
+    pub ego_d: f64,
 }
+
+/// How far ahead (m) a closed lane counts as a rule that applies: beyond a 3 s plan at 25 m/s.
+pub const CLOSED_LANE_REACH_M: f64 = 80.0;
 
 impl RuleContext {
     pub fn of(spec: &crate::SceneSpec, f: &crate::Frame) -> RuleContext {
@@ -166,29 +175,37 @@ impl RuleContext {
             (Some(l), Some(crate::scene::LightState::Red)) if l.s_stop > front => Some(l.s_stop - front),
             _ => None,
         };
-        RuleContext { speed_limit: spec.speed_limit_at(snap.ego_s), red_stop_in }
+        let closed_left = spec.zones.iter().find_map(|z| {
+            let (from, to) = (z.s0 - snap.ego_s, z.s1 - snap.ego_s);
+            (z.rule == crate::scene::ZoneRule::NoEntryLeftLane && to > 0.0 && from < CLOSED_LANE_REACH_M)
+                .then_some((from, to))
+        });
+        RuleContext { speed_limit: spec.speed_limit_at(snap.ego_s), red_stop_in, closed_left, ego_d: snap.ego_d }
     }
 
     /// Whether any rule applies at this frame (the rule-compliance recipe's targeted frames).
     pub fn applies(&self) -> bool {
-        self.speed_limit.is_some() || self.red_stop_in.is_some()
+        self.speed_limit.is_some() || self.red_stop_in.is_some() || self.closed_left.is_some()
     }
 }
 
 /// Open-loop rule violations of a plan: **over the limit** — its speed over the first second
 /// (distance to the second waypoint ÷ 1 s) exceeds the zone's limit by more than 10 %; **red
 /// light** — its last waypoint puts the ego's front past a red light's stop line (distance
-/// along x, the route's direction over 3 s). Each is zeroed where the ground truth does the
-/// same, like VAD's collisions.
+/// along x, the route's direction over 3 s); **closed lane** — a waypoint puts the ego's centre
+/// in a closed left lane (more than half a lane left of its route lane, where the closed stretch
+/// is; x read as distance along the route, like the red light). Each is zeroed where the ground
+/// truth does the same, like VAD's collisions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RuleViolations {
     pub over_limit: bool,
     pub red_light: bool,
+    pub closed_lane: bool,
 }
 
 impl RuleViolations {
     pub fn any(&self) -> bool {
-        self.over_limit || self.red_light
+        self.over_limit || self.red_light || self.closed_lane
     }
 }
 
@@ -199,7 +216,16 @@ pub fn rule_violations(plan: &[(f64, f64)], gt: &[(f64, f64)], rules: &RuleConte
     let speed = |p: &[(f64, f64)]| p[1].0.hypot(p[1].1) / 1.0;
     let over = |p: &[(f64, f64)]| rules.speed_limit.is_some_and(|l| speed(p) > 1.1 * l);
     let past = |p: &[(f64, f64)]| rules.red_stop_in.is_some_and(|d| p[FUTURE_STEPS - 1].0 > d);
-    Some(RuleViolations { over_limit: over(plan) && !over(gt), red_light: past(plan) && !past(gt) })
+    let closed = |p: &[(f64, f64)]| {
+        rules.closed_left.is_some_and(|(from, to)| {
+            p[..FUTURE_STEPS].iter().any(|&(x, y)| x >= from && x <= to && rules.ego_d + y > LANE_WIDTH / 2.0)
+        })
+    };
+    Some(RuleViolations {
+        over_limit: over(plan) && !over(gt),
+        red_light: past(plan) && !past(gt),
+        closed_lane: closed(plan) && !closed(gt),
+    })
 }
 
 /// What the instruction in force asks of a frame's plan (the instruction-following recipe's
@@ -437,18 +463,32 @@ mod tests {
     }
 
     #[test]
-    fn rule_violations_are_over_the_limit_or_past_a_red_stop_line_and_not_the_experts() {
+    fn rule_violations_are_over_the_limit_past_a_red_stop_line_or_in_a_closed_lane_and_not_the_experts() {
         let at = |v: f64| -> Vec<(f64, f64)> { (1..=FUTURE_STEPS).map(|t| (v * 0.5 * t as f64, 0.0)).collect() };
-        let zone = RuleContext { speed_limit: Some(10.0), red_stop_in: None };
+        let zone = RuleContext { speed_limit: Some(10.0), ..Default::default() };
         assert!(rule_violations(&at(11.5), &at(9.0), &zone).unwrap().over_limit);
         assert!(!rule_violations(&at(10.5), &at(9.0), &zone).unwrap().over_limit, "within 10 %");
         assert!(!rule_violations(&at(12.0), &at(12.0), &zone).unwrap().any(), "the expert does the same");
-        let red = RuleContext { speed_limit: None, red_stop_in: Some(20.0) };
+        let red = RuleContext { red_stop_in: Some(20.0), ..Default::default() };
         let v = rule_violations(&at(8.0), &at(2.0), &red).unwrap();
         assert!(v.red_light && !v.over_limit);
         assert!(!rule_violations(&at(6.0), &at(2.0), &red).unwrap().red_light, "stops before the line");
         assert!(!RuleContext::default().applies() && zone.applies() && red.applies());
         assert!(rule_violations(&at(8.0)[..2], &at(2.0), &red).is_none());
+        // The left lane is closed from 10 to 40 m ahead: moving over into it there breaks it.
+        let closed = RuleContext { closed_left: Some((10.0, 40.0)), ..Default::default() };
+        let over = |from: f64| -> Vec<(f64, f64)> {
+            (1..=FUTURE_STEPS).map(|t| (5.0 * t as f64, if 5.0 * t as f64 >= from { 3.5 } else { 0.0 })).collect()
+        };
+        assert!(closed.applies());
+        assert!(rule_violations(&over(15.0), &at(10.0), &closed).unwrap().closed_lane);
+        assert!(!rule_violations(&over(45.0), &at(10.0), &closed).unwrap().any(), "moves over past the closed stretch");
+        assert!(!rule_violations(&over(15.0), &over(15.0), &closed).unwrap().any(), "the expert does the same");
+        // Already in the left lane (ego_d 3.5): staying there is in the closed lane.
+        let inside = RuleContext { ego_d: 3.5, ..closed };
+        assert!(rule_violations(&at(10.0), &over(0.0).iter().map(|&(x, _)| (x, -3.5)).collect::<Vec<_>>(), &inside)
+            .unwrap()
+            .closed_lane);
     }
 
     #[test]

@@ -108,3 +108,34 @@ fn a_forked_closed_loop_leaves_the_original_untouched() {
     assert_eq!(a.result(), direct, "forking and driving the fork changed nothing of the original");
     assert!(fork.result().completion < a.result().completion);
 }
+
+#[test]
+fn driving_in_a_closed_lane_counts_as_outside_the_route_lanes() {
+    use drivingagent_world::scene::ZoneRule;
+    let spec = (0..VAL_SCENES_FOR_ZONES)
+        .map(|i| scene(Split::Val, i))
+        .find(|s| {
+            s.command == drivingagent_world::scene::NavCommand::Straight
+                && s.zones.iter().any(|z| z.rule == ZoneRule::NoEntryLeftLane)
+        })
+        .expect("a straight val scene with a closed left lane");
+    let mut open = spec.clone();
+    open.zones.retain(|z| z.rule != ZoneRule::NoEntryLeftLane);
+    // Along the left lane's centre at 8 m/s.
+    let route = spec.route.clone();
+    let left = |f: &Frame| -> Vec<(f64, f64)> {
+        let snap = &f.gt.snapshot;
+        (1..=6)
+            .map(|t| {
+                let p = route.pose_at(snap.ego_s + 4.0 * t as f64, 3.5);
+                snap.ego.to_local(p.x, p.y)
+            })
+            .collect()
+    };
+    let (closed_run, open_run) = (run_closed_loop(&spec, &mut |f| left(f)), run_closed_loop(&open, &mut |f| left(f)));
+    assert_eq!(open_run.infractions.off_route_pct, 0.0, "the open left lane is a route lane");
+    assert!(closed_run.infractions.off_route_pct > 0.0, "{closed_run:?}");
+    assert!(closed_run.driving_score() < open_run.driving_score());
+}
+
+const VAL_SCENES_FOR_ZONES: usize = 150;
