@@ -21,7 +21,7 @@ BENCHES=(
   "idle|CPU of a supervisor and 4 idle workers|8|15"
   "world|the reference world's baselines on the val split (open and closed loop)|15|60"
   "stack|train the reference stacks A and B on the world; their quality gradient and tool latencies (full: ~10 min of training, cached after)|90|660"
-  "design|the design agent on the reference stack: gaps with evidence, candidates, probe, gate, the admitted adapters against stack A (Table 2), the scheduler on each extended stack|60|690"
+  "design|the design agent on the reference stack: gaps with evidence, candidates, probe, gate, the admitted adapters against stack A (Table 2), the scheduler on each extended stack, the base and each extended stack in closed loop (val and long-tail routes)|60|690"
   "timeline|a traced kernel-mode run drawn as a timeline (scheduler phases, inline calls, worker services, a background refresh beside the control path); what the diagnostics service and a reader cost the control path|20|230"
   "reliability|faults during a kernel-mode run (each worker role killed and hung, the supervisor killed: fallbacks, recovery, restart, leaks), a soak (memory, descriptors, threads, /dev/shm per second; 30 s quick, 10 min full) with an access check as another user, and the parsers fuzzed (10^4 quick, 10^6 full executions per target; then coverage-guided in an instrumented build)|300|1370"
   "scheduler|the scheduling agent: speed-accuracy per policy at require 2/5/8 FPS, FPS stability, invocations, the learned policy's ablation A-D, closed loop (Bench2Drive) with the learned D beside the other policies, overhead, control path with a background refresh (local, and remote over the Zenoh bridge)|200|3480"

@@ -3,7 +3,8 @@
 //! latency through ONNX Runtime, parameters, L2, VAD collision and the targeted metric with
 //! paired intervals against the base stack A, and the ablation with the external input zeroed;
 //! the rejected candidates counted by reason; the wall time. Then the scheduling agent on each
-//! extended stack (zero-shot at require 2/5/8 FPS) beside the base stack.
+//! extended stack (zero-shot at require 2/5/8 FPS) beside the base stack, and the base and each
+//! extended stack driving closed loop all-on on the `val` and the long-tail slice's routes.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -244,6 +245,71 @@ pub fn bench(opts: &Opts) -> Result<()> {
             );
         }
     }
+    md += &closed_loop(opts, &stacks)?;
     std::fs::write(opts.out.join("design.md"), md)?;
     Ok(())
+}
+
+/// The base and every extended stack driving closed loop, all-on (every tool every frame), on
+/// the `val` routes and on the long-tail slice's routes: what open loop cannot show — a rule kept
+/// along a route, a hazard avoided by the manoeuvre a plan started. Per-route results go to
+/// `design-closed-loop.csv`.
+fn closed_loop(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Result<String> {
+    use drivingagent_designer::closed::drive;
+    use drivingagent_world::metrics::{Infractions, closed_loop_summary};
+    use drivingagent_world::paired::scene_bootstrap;
+    use drivingagent_world::scene::{VAL_SCENES, scene, scene_with_hazard};
+    let n = if opts.quick { 10 } else { VAL_SCENES };
+    let sets = [
+        ("val", (0..n).map(|i| scene(Split::Val, i)).collect::<Vec<_>>()),
+        ("long-tail slice", (0..n).map(|i| scene_with_hazard(Split::Val, VAL_SCENES + i)).collect()),
+    ];
+    let mut md = format!(
+        "\n### Closed loop: the base stack and each extended stack\n\nAll-on (every tool every frame), each stack's planner driving the world's routes (Bench2Drive's rules, as in the scheduler's closed-loop table; the stacks' ONNX files imported and run with candle at batch 1 — on the same routes this drives as the runner's all-on does, a test checks it): `val` routes 0..{n} and the long-tail slice's {n} routes (a sudden hazard 2–3.5 s ahead; a hit is a static/layout collision). ΔDS: paired per route against A on the same routes, 95 % bootstrap over routes. *outside lanes*: the share of the distance driven off the route's lanes or in a closed lane (Bench2Drive's factor). Per route: `{}`.\n\n| stack | routes | DS | ΔDS vs A [95 %] | SR % | collisions ped / veh / hazard | red lights | outside lanes % |\n|---|---|---|---|---|---|---|---|\n",
+        shown(&opts.data.join("design-closed-loop.csv"))
+    );
+    let mut csv = String::from(
+        "stack,routes,route,driving_score,completion,pedestrian,vehicle,layout,red_light,timeout,yield,off_route_pct\n",
+    );
+    for (set, specs) in &sets {
+        let mut base: Option<Vec<f64>> = None;
+        for (label, stack, _) in stacks {
+            let r = drive(stack, specs).map_err(|e| anyhow!("closed loop of {label} on the {set} routes: {e}"))?;
+            let ds: Vec<f64> = r.iter().map(|x| x.driving_score()).collect();
+            for (k, x) in r.iter().enumerate() {
+                let i = &x.infractions;
+                csv += &format!(
+                    "\"{}\",{set},{k},{:.4},{:.3},{},{},{},{},{},{},{:.3}\n",
+                    label.replace('`', ""),
+                    ds[k],
+                    x.completion,
+                    i.pedestrian,
+                    i.vehicle,
+                    i.layout,
+                    i.red_light,
+                    i.timeout,
+                    i.yield_,
+                    i.off_route_pct
+                );
+            }
+            let (mean, sr) = closed_loop_summary(&r);
+            let delta = match &base {
+                None => "—".to_string(),
+                Some(b) => {
+                    let d: Vec<(usize, f64)> = ds.iter().zip(b).enumerate().map(|(k, (c, b))| (k, c - b)).collect();
+                    let d = scene_bootstrap(&d);
+                    format!("{:+.2} [{:+.2}, {:+.2}]", d.mean, d.lo, d.hi)
+                }
+            };
+            let sum = Infractions::summed(r.iter().map(|x| &x.infractions));
+            let outside = r.iter().map(|x| x.infractions.off_route_pct).sum::<f64>() / r.len().max(1) as f64;
+            md += &format!(
+                "| {label} | {set} | {mean:.2} | {delta} | {sr:.1} | {} / {} / {} | {} | {outside:.2} |\n",
+                sum.pedestrian, sum.vehicle, sum.layout, sum.red_light
+            );
+            base.get_or_insert(ds);
+        }
+    }
+    std::fs::write(opts.data.join("design-closed-loop.csv"), csv)?;
+    Ok(md)
 }

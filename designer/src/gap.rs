@@ -118,11 +118,7 @@ pub fn rank(gaps: &mut [Gap], val: &Data, base: &[FrameMetrics], rejections: &dy
         match values {
             None => {
                 g.measurable = false;
-                g.evidence = format!(
-                    "{} targeted frames, but the world cannot measure `{:?}`",
-                    idx.len(),
-                    r.metric
-                );
+                g.evidence = format!("{} targeted frames, but the world cannot measure `{:?}`", idx.len(), r.metric);
             }
             Some(v) => {
                 g.base_failures = v.iter().sum();

@@ -18,6 +18,7 @@
 //! any stack built with the project's model toolchain. Deterministic given the seed (with the
 //! LLM generator: given the seed and the model's answers, which the log records).
 
+pub mod closed;
 pub mod eval;
 pub mod export;
 pub mod gap;

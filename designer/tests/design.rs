@@ -197,7 +197,13 @@ fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
     }
     let n = val.len();
     let general = vec![true; n];
-    let m = |hz: f64, l2: f64| FrameMetrics { l2, collision: 0.01, hazard_collision: hz, rule_violation: 0.0, instruction_violation: 0.0 };
+    let m = |hz: f64, l2: f64| FrameMetrics {
+        l2,
+        collision: 0.01,
+        hazard_collision: hz,
+        rule_violation: 0.0,
+        instruction_violation: 0.0,
+    };
     let base: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.2 } else { 0.0 }, 0.7)).collect();
     let better: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 5 { 0.1 } else { 0.0 }, 0.71)).collect();
     let judge = |cand: &[FrameMetrics], zeroed: &[FrameMetrics], latency: f64| {

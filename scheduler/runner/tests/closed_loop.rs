@@ -115,3 +115,24 @@ fn kernel_mode_drives_the_world_through_the_workers() {
     assert!(out.contains("kernel mode") && out.contains("Closed loop (Bench2Drive), 1 route(s)"), "{out}");
     assert_eq!(read(dir.path(), "frames.csv").lines().count(), 7);
 }
+
+#[test]
+fn the_design_agents_candle_closed_loop_drives_as_the_runner_all_on() {
+    // The designer scores its extended stacks in closed loop with its own candle import of the
+    // stack's ONNX files; on the same routes all-on through the runner must give the same routes.
+    let out = tempfile::tempdir().unwrap();
+    let runner = run(&opts(PolicyKind::AllOn, 0..3, out.path())).unwrap();
+    let routes: Vec<_> = (0..3).map(|i| drivingagent_world::scene(Split::Val, i)).collect();
+    let designer = drivingagent_designer::closed::drive(&stack(), &routes).unwrap();
+    let runner: Vec<_> = runner.closed.expect("a closed-loop report").routes.iter().map(|r| r.result).collect();
+    assert_eq!(designer.len(), 3);
+    // candle and ONNX Runtime round differently in the last bits: counts equal, distances close.
+    for (d, r) in designer.iter().zip(&runner) {
+        let counts = |i: &drivingagent_world::metrics::Infractions| {
+            [i.pedestrian, i.vehicle, i.layout, i.red_light, i.stop_sign, i.timeout, i.yield_]
+        };
+        assert_eq!(counts(&d.infractions), counts(&r.infractions), "{d:?} vs {r:?}");
+        assert!((d.infractions.off_route_pct - r.infractions.off_route_pct).abs() < 1e-3, "{d:?} vs {r:?}");
+        assert!((d.completion - r.completion).abs() < 1e-3, "{d:?} vs {r:?}");
+    }
+}

@@ -486,9 +486,11 @@ mod tests {
         assert!(!rule_violations(&over(15.0), &over(15.0), &closed).unwrap().any(), "the expert does the same");
         // Already in the left lane (ego_d 3.5): staying there is in the closed lane.
         let inside = RuleContext { ego_d: 3.5, ..closed };
-        assert!(rule_violations(&at(10.0), &over(0.0).iter().map(|&(x, _)| (x, -3.5)).collect::<Vec<_>>(), &inside)
-            .unwrap()
-            .closed_lane);
+        assert!(
+            rule_violations(&at(10.0), &over(0.0).iter().map(|&(x, _)| (x, -3.5)).collect::<Vec<_>>(), &inside)
+                .unwrap()
+                .closed_lane
+        );
     }
 
     #[test]
