@@ -35,7 +35,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use drivingagent_nn::train::TrainConfig;
-use drivingagent_world::scene::{Split, TRAIN_SCENES, VAL_SCENES, scene, scene_with_hazard, scene_with_instruction};
+use drivingagent_world::scene::{Slice, Split, VAL_SCENES, scene};
 use serde::Serialize;
 use serde_json::json;
 
@@ -151,10 +151,8 @@ pub const PROBE_TOLERANCE: f64 = 0.01;
 /// Scene ids of the long-tail slice start here (the bootstrap resamples by scene id, and the
 /// general-split figures leave these scenes out).
 const LONGTAIL_SCENE_ID: usize = 1_000_000;
-/// Scene ids of the instruction slice start here; its scenes are drawn from split indices this
-/// far past the split's own (and the long-tail slice's).
+/// Scene ids of the instruction slice start here.
 const INSTRUCTION_SCENE_ID: usize = 2_000_000;
-const INSTRUCTION_INDEX: usize = 1000;
 
 /// Measures a model's latency (the runner passes one over ONNX Runtime; the designer itself
 /// does not run ONNX Runtime).
@@ -272,24 +270,20 @@ pub fn design_with(
     needed.sort();
     needed.dedup();
     let evaluator = Evaluator::new(&space, &needed)?;
-    let train_scenes: Vec<_> =
-        (0..b.train_scenes)
-            .map(|i| (i, scene(Split::Train, i)))
-            .chain((0..b.train_longtail_scenes).map(|i| {
-                (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Train, b.train_scenes.max(TRAIN_SCENES) + i))
-            }))
-            .chain((0..b.train_instruction_scenes).map(|i| {
-                (INSTRUCTION_SCENE_ID + i, scene_with_instruction(Split::Train, TRAIN_SCENES + INSTRUCTION_INDEX + i))
-            }))
-            .collect();
+    let train_scenes: Vec<_> = (0..b.train_scenes)
+        .map(|i| (i, scene(Split::Train, i)))
+        .chain((0..b.train_longtail_scenes).map(|i| (LONGTAIL_SCENE_ID + i, Slice::LongTail.scene(Split::Train, i))))
+        .chain(
+            (0..b.train_instruction_scenes)
+                .map(|i| (INSTRUCTION_SCENE_ID + i, Slice::Instruction.scene(Split::Train, i))),
+        )
+        .collect();
     let val_scenes: Vec<_> = (0..b.val_scenes)
         .map(|i| (i, scene(Split::Val, i)))
+        .chain((0..b.val_longtail_scenes).map(|i| (LONGTAIL_SCENE_ID + i, Slice::LongTail.scene(Split::Val, i))))
         .chain(
-            (0..b.val_longtail_scenes).map(|i| (LONGTAIL_SCENE_ID + i, scene_with_hazard(Split::Val, VAL_SCENES + i))),
+            (0..b.val_instruction_scenes).map(|i| (INSTRUCTION_SCENE_ID + i, Slice::Instruction.scene(Split::Val, i))),
         )
-        .chain((0..b.val_instruction_scenes).map(|i| {
-            (INSTRUCTION_SCENE_ID + i, scene_with_instruction(Split::Val, VAL_SCENES + INSTRUCTION_INDEX + i))
-        }))
         .collect();
     let bar_r = bar(opts.progress, train_scenes.len() + val_scenes.len(), "rendering and encoding");
     let train = collect(&space, &evaluator, &needed, &train_scenes, &bar_r)?;

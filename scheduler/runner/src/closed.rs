@@ -16,10 +16,10 @@ use std::path::Path;
 
 use drivingagent_scheduler::oracle::{self, Rollout};
 use drivingagent_scheduler::{Executor, FrameRecord, Graph, Scheduler, StreamFrame};
+use drivingagent_world::SceneSpec;
 use drivingagent_world::closed::{ClosedLoop, Infraction, InfractionKind};
 use drivingagent_world::geom::Pose;
 use drivingagent_world::metrics::{RouteResult, closed_loop_summary};
-use drivingagent_world::scene::{Split, scene};
 
 use crate::run::{RunOpts, Sinks, pace_to_event_time, to_stream};
 
@@ -174,7 +174,7 @@ impl ClosedLoopReport {
     }
 }
 
-/// Drive every route of `scenes` of `split` with the scheduler. With `oracle_window` the
+/// Drive every route of `routes` with the scheduler. With `oracle_window` the
 /// oracle chooses a plan every that many frames by rolling the candidates out in closed loop.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn closed_loop(
@@ -182,8 +182,7 @@ pub(crate) fn closed_loop(
     sched: &mut Scheduler,
     exec: &mut dyn Executor,
     sinks: &mut Sinks,
-    split: Split,
-    scenes: std::ops::Range<usize>,
+    routes: &[SceneSpec],
     oracle_window: Option<usize>,
     opts: &RunOpts,
 ) -> Result<ClosedLoopReport, String> {
@@ -193,9 +192,8 @@ pub(crate) fn closed_loop(
     let mut rec = sched.record();
     let mut sf = StreamFrame::default();
     let mut pace: Option<(std::time::Instant, u64)> = None;
-    'routes: for i in scenes {
-        let spec = scene(split, i);
-        let mut cl = ClosedLoop::new(&spec);
+    'routes: for spec in routes {
+        let mut cl = ClosedLoop::new(spec);
         let mut held = HeldControl::default();
         while !cl.done() {
             if opts.max_frames.is_some_and(|m| sinks.frames_done >= m) || crate::run::stop_requested() {

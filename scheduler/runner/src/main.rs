@@ -72,7 +72,8 @@ enum Command {
     /// Run the scheduling agent over a stream and publish one control output per frame.
     Run {
         stack: PathBuf,
-        /// world[:train|val[:A..B]], recording:PATH or nuscenes:DIR.
+        /// world[:train|val[:A..B]], longtail|instruction:train|val:A..B (the world's slices),
+        /// recording:PATH or nuscenes:DIR.
         #[arg(long, default_value = "world:val")]
         source: String,
         /// The plan policy (default: the stack file's).
@@ -125,8 +126,8 @@ enum Command {
         /// Publish each frame's control output on da/<stack>/control (always with --source iceoryx).
         #[arg(long)]
         publish_control: bool,
-        /// Drive the world's ego with the control output (Bench2Drive closed loop; world
-        /// sources only): per route driving score, completion and every infraction.
+        /// Drive the world's ego with the control output (Bench2Drive closed loop; world and
+        /// slice sources only): per route driving score, completion and every infraction.
         #[arg(long)]
         closed_loop: bool,
         /// With --source iceoryx: end after this many seconds without a frame.

@@ -416,22 +416,19 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     let oracle_window =
         (policy_name == PolicyKind::Oracle && opts.fixed_plan.is_none()).then_some(opts.oracle_window.max(1));
     match &opts.source {
-        Source::World { split, scenes } if opts.closed_loop => {
+        source if opts.closed_loop => {
+            let routes = source.routes().ok_or(
+                "--closed-loop drives the world's ego: it needs a world source (world[:train|val[:A..B]], or a slice)",
+            )?;
             closed = Some(crate::closed::closed_loop(
                 &g,
                 &mut sched,
                 exec.as_mut(),
                 &mut sinks,
-                *split,
-                scenes.clone(),
+                &routes,
                 oracle_window,
                 opts,
             )?);
-        }
-        _ if opts.closed_loop => {
-            return Err(
-                "--closed-loop drives the world's ego: it needs a world source (world[:train|val[:A..B]])".into()
-            );
         }
         Source::Iceoryx { idle } => {
             (rejected_frames, nonfinite_frames, dropped_frames) =

@@ -338,6 +338,37 @@ pub fn scene_with_instruction(split: Split, index: usize) -> SceneSpec {
     spec
 }
 
+/// The two documented slices beside the splits, each of scenes drawn from split indices past the
+/// split's own, so they share no scene with it: the long-tail slice ([`scene_with_hazard`],
+/// indices from `split.scenes()`) and the instruction slice ([`scene_with_instruction`], indices
+/// from `split.scenes()` + 1000).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Slice {
+    LongTail,
+    Instruction,
+}
+
+impl Slice {
+    pub fn name(self) -> &'static str {
+        match self {
+            Slice::LongTail => "longtail",
+            Slice::Instruction => "instruction",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Slice> {
+        [Slice::LongTail, Slice::Instruction].into_iter().find(|x| x.name() == s)
+    }
+
+    /// Scene `i` of this slice of `split`.
+    pub fn scene(self, split: Split, i: usize) -> SceneSpec {
+        match self {
+            Slice::LongTail => scene_with_hazard(split, split.scenes() + i),
+            Slice::Instruction => scene_with_instruction(split, split.scenes() + 1000 + i),
+        }
+    }
+}
+
 /// The scene `index` of `split`. Deterministic: the same arguments always give the same scene.
 pub fn scene(split: Split, index: usize) -> SceneSpec {
     let seed = split.seed_base() + index as u64;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::frame::{Frame, FutureBox, GroundTruth, INSTRUCTION_TOKENS, scene_frames};
 use crate::geom::{Box2, Pose};
-use crate::scene::{HazardKind, LightState, NavCommand, Split, scene};
+use crate::scene::{HazardKind, LightState, NavCommand, SceneSpec, Slice, Split, scene};
 use crate::sim::{Class, Object, Snapshot};
 
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +34,7 @@ pub trait FrameSource {
 /// The world's frames, open loop: every frame of scenes `range` of a split, in order.
 pub struct WorldSource {
     split: Split,
+    slice: Option<Slice>,
     next_scene: usize,
     end_scene: usize,
     pending: std::vec::IntoIter<Frame>,
@@ -42,7 +43,25 @@ pub struct WorldSource {
 impl WorldSource {
     pub fn new(split: Split, scenes: std::ops::Range<usize>) -> WorldSource {
         let end = scenes.end.min(split.scenes());
-        WorldSource { split, next_scene: scenes.start, end_scene: end, pending: Vec::new().into_iter() }
+        WorldSource { split, slice: None, next_scene: scenes.start, end_scene: end, pending: Vec::new().into_iter() }
+    }
+
+    /// Scenes `scenes` of a slice of `split` ([`Slice::scene`]).
+    pub fn slice(slice: Slice, split: Split, scenes: std::ops::Range<usize>) -> WorldSource {
+        WorldSource {
+            split,
+            slice: Some(slice),
+            next_scene: scenes.start,
+            end_scene: scenes.end,
+            pending: Vec::new().into_iter(),
+        }
+    }
+
+    fn spec(&self, i: usize) -> SceneSpec {
+        match self.slice {
+            None => scene(self.split, i),
+            Some(s) => s.scene(self.split, i),
+        }
     }
 }
 
@@ -55,7 +74,7 @@ impl FrameSource for WorldSource {
             if self.next_scene >= self.end_scene {
                 return Ok(None);
             }
-            self.pending = scene_frames(&scene(self.split, self.next_scene)).into_iter();
+            self.pending = scene_frames(&self.spec(self.next_scene)).into_iter();
             self.next_scene += 1;
         }
     }
