@@ -245,9 +245,49 @@ pub fn bench(opts: &Opts) -> Result<()> {
             );
         }
     }
+    md += &scheduled_on_the_slice(opts, &stacks)?;
     md += &closed_loop(opts, &stacks)?;
     std::fs::write(opts.out.join("design.md"), md)?;
     Ok(())
+}
+
+/// The zero-shot scheduler driving each stack closed loop on the long-tail slice's routes, where
+/// the long-tail tools have something to find: what scheduling the new tools buys there.
+fn scheduled_on_the_slice(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Result<String> {
+    use drivingagent_world::metrics::Infractions;
+    use drivingagent_world::scene::Slice;
+    let scenes = if opts.quick { 0..10 } else { 0..50 };
+    let mut md = format!(
+        "\nThe same, closed loop on the long-tail slice's routes {}..{} (`--source longtail:val:{}..{} --closed-loop`): the zero-shot plan decides when the long-tail tools run, and a hazard hit is a static/layout collision.\n\n| stack | require FPS | avg FPS | DS | SR % | hazard collisions | collisions ped / veh | invocations of the external tool |\n|---|---|---|---|---|---|---|---|\n",
+        scenes.start, scenes.end, scenes.start, scenes.end
+    );
+    for (label, stack, ext) in stacks {
+        for f in REQUIRE {
+            let mut o = RunOpts::new(
+                stack.clone(),
+                Source::Slice { slice: Slice::LongTail, split: Split::Val, scenes: scenes.clone() },
+            );
+            o.policy = Some(PolicyKind::ZeroShot);
+            o.fps = Some(f);
+            o.closed_loop = true;
+            let rep = run(&o).map_err(|e| anyhow!("{label} at {f} FPS on the long-tail slice: {e}"))?;
+            let c = rep.closed.as_ref().ok_or_else(|| anyhow!("{label} at {f} FPS: no routes"))?;
+            let (ds, sr) = c.summary();
+            let sum = Infractions::summed(c.routes.iter().map(|r| &r.result.infractions));
+            let inv = ext
+                .as_ref()
+                .and_then(|t| rep.graph.tools.iter().position(|x| &x.name == t))
+                .map_or("—".to_string(), |i| rep.summary.invocations[i].to_string());
+            md += &format!(
+                "| {label} | {f} | {:.3} | {ds:.2} | {sr:.1} | {} | {} / {} | {inv} |\n",
+                rep.summary.avg_fps(),
+                sum.layout,
+                sum.pedestrian,
+                sum.vehicle
+            );
+        }
+    }
+    Ok(md)
 }
 
 /// The base and every extended stack driving closed loop, all-on (every tool every frame), on
@@ -258,11 +298,11 @@ fn closed_loop(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Res
     use drivingagent_designer::closed::drive;
     use drivingagent_world::metrics::{Infractions, closed_loop_summary};
     use drivingagent_world::paired::scene_bootstrap;
-    use drivingagent_world::scene::{VAL_SCENES, scene, scene_with_hazard};
+    use drivingagent_world::scene::{Slice, VAL_SCENES, scene};
     let n = if opts.quick { 10 } else { VAL_SCENES };
     let sets = [
         ("val", (0..n).map(|i| scene(Split::Val, i)).collect::<Vec<_>>()),
-        ("long-tail slice", (0..n).map(|i| scene_with_hazard(Split::Val, VAL_SCENES + i)).collect()),
+        ("long-tail slice", (0..n).map(|i| Slice::LongTail.scene(Split::Val, i)).collect()),
     ];
     let mut md = format!(
         "\n### Closed loop: the base stack and each extended stack\n\nAll-on (every tool every frame), each stack's planner driving the world's routes (Bench2Drive's rules, as in the scheduler's closed-loop table; the stacks' ONNX files imported and run with candle at batch 1 — on the same routes this drives as the runner's all-on does, a test checks it): `val` routes 0..{n} and the long-tail slice's {n} routes (a sudden hazard 2–3.5 s ahead; a hit is a static/layout collision). ΔDS: paired per route against A on the same routes, 95 % bootstrap over routes. *outside lanes*: the share of the distance driven off the route's lanes or in a closed lane (Bench2Drive's factor). Per route: `{}`.\n\n| stack | routes | DS | ΔDS vs A [95 %] | SR % | collisions ped / veh / hazard | red lights | outside lanes % |\n|---|---|---|---|---|---|---|---|\n",
