@@ -92,6 +92,22 @@ impl Data {
     pub fn len(&self) -> usize {
         self.ctx.len()
     }
+
+    /// The frames `rows` of this data, in that order.
+    pub fn subset(&self, rows: &[usize]) -> Data {
+        let n = self.len().max(1);
+        let pick = |v: &[f32]| -> Vec<f32> {
+            let per = v.len() / n;
+            rows.iter().flat_map(|&r| v[r * per..(r + 1) * per].iter().copied()).collect()
+        };
+        Data {
+            ctx: rows.iter().map(|&r| self.ctx[r].clone()).collect(),
+            fields: self.fields.iter().map(|(k, v)| (k.clone(), pick(v))).collect(),
+            plan_gt: pick(&self.plan_gt),
+            clear_agents: pick(&self.clear_agents),
+            clear_hazards: pick(&self.clear_hazards),
+        }
+    }
     pub fn is_empty(&self) -> bool {
         self.ctx.is_empty()
     }

@@ -143,3 +143,46 @@ pub fn judge(
         parameters,
     }
 }
+
+/// The probe's quality check: the recipe's metric on the targeted frames of a slice of the
+/// training split the probe did not train on, probe against base, paired, scene bootstrap.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct HeldBack {
+    pub metric: crate::recipe::Metric,
+    pub targeted_frames: usize,
+    pub base: f64,
+    pub probe: f64,
+    pub diff: Interval,
+}
+
+impl HeldBack {
+    /// A probe shown to make the targeted metric worse (the interval above zero) is screened
+    /// out: a repair-signal kind and the reason. A short probe barely moves the metric, so only
+    /// harm that shows already is caught here; the gate judges the gain.
+    pub fn harm(&self) -> Option<(&'static str, String)> {
+        (self.diff.lo > 0.0).then(|| ("regression", format!("the probe made it worse: {self}")))
+    }
+}
+
+impl std::fmt::Display for HeldBack {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{:?} on {} targeted held-back training frames {:.4} → {:.4}, Δ {:+.4} [{:+.4}, {:+.4}]",
+            self.metric, self.targeted_frames, self.base, self.probe, self.diff.mean, self.diff.lo, self.diff.hi
+        )
+    }
+}
+
+pub fn held_back_quality(recipe: &Recipe, data: &Data, base: &[FrameMetrics], probe: &[FrameMetrics]) -> HeldBack {
+    let tgt: Vec<usize> = (0..data.len()).filter(|&i| targeted(recipe.targeted, &data.ctx[i])).collect();
+    let value = |m: &FrameMetrics| metric_value(recipe.metric, m).unwrap_or(0.0);
+    let d: Vec<(usize, f64)> = tgt.iter().map(|&i| (data.ctx[i].scene, value(&probe[i]) - value(&base[i]))).collect();
+    HeldBack {
+        metric: recipe.metric,
+        targeted_frames: tgt.len(),
+        base: mean(tgt.iter().map(|&i| value(&base[i]))),
+        probe: mean(tgt.iter().map(|&i| value(&probe[i]))),
+        diff: scene_bootstrap(&d).into(),
+    }
+}

@@ -304,9 +304,12 @@ pub fn design_with(
     gap::rank(&mut gaps, &val, &base, &|g| log.rejections(g));
     log.record("gaps", json!({ "gaps": gaps }))?;
 
-    // Full training on every training frame; the probe on every fourth.
+    // Full training on every training frame; the probe on every fourth, and its quality
+    // checked on a slice it did not train on (every fourth frame from the third).
     let rows: Vec<usize> = (0..train.len()).collect();
     let probe_rows: Vec<usize> = rows.iter().copied().filter(|r| r % 4 == 0).collect();
+    let held_back = train.subset(&rows.iter().copied().filter(|r| r % 4 == 2).collect::<Vec<_>>());
+    let held_back_base = metrics_of(&train::run_chunks(&host_model, &held_back, &host_fields)?, &held_back);
     let mut records: Vec<CandidateRecord> = Vec::new();
     for g in gaps.iter().filter(|g| g.measurable) {
         let recipe = recipe::recipe(&g.recipe).expect("registered");
@@ -383,9 +386,23 @@ pub fn design_with(
                     progress: opts.progress,
                 };
                 let probe_set = train::dataset(&comp, &train, &recipe, &probe_rows, true);
-                let probe_report =
+                let (probe_weights, probe_report) =
                     train::probe(&comp, &probe_set, &TrainConfig { progress: false, ..cfg(b.probe_steps) })?;
-                let fail = probe_failure(&probe_report);
+                let held = gate::held_back_quality(
+                    &recipe,
+                    &held_back,
+                    &held_back_base,
+                    &metrics_of(&train::plans(&comp, &probe_weights, &held_back)?, &held_back),
+                );
+                log.record(
+                    "probe",
+                    json!({
+                        "candidate": name,
+                        "held_out_loss": [probe_report.initial_held_out_loss, probe_report.held_out_loss],
+                        "held_back": held,
+                    }),
+                )?;
+                let fail = probe_failure(&probe_report).or_else(|| held.harm());
                 if let Some((what, why)) = fail {
                     let s = RepairSignal {
                         candidate: name.clone(),
@@ -443,11 +460,12 @@ pub fn design_with(
                     c.spec.runtime.parameter_budget,
                 );
                 let evidence = format!(
-                    "probe: {} steps on {} frames, held-out loss {:.4} → {:.4}; full: {} steps on {} frames (host `{}` frozen), held-out loss {}; recipe `{}` (losses {:?}, targeted frames ×{})",
+                    "probe: {} steps on {} frames, held-out loss {:.4} → {:.4}, {}; full: {} steps on {} frames (host `{}` frozen), held-out loss {}; recipe `{}` (losses {:?}, targeted frames ×{})",
                     b.probe_steps,
                     probe_rows.len(),
                     probe_report.initial_held_out_loss,
                     probe_report.held_out_loss,
+                    held,
                     b.full_steps,
                     rows.len(),
                     g.host,

@@ -173,14 +173,16 @@ pub fn stage(
 }
 
 /// The probe: a short run, never cached (it is cheap, and its report is what screens the
-/// candidate, so a resumed run must see it again).
-pub fn probe(comp: &Composite, data: &Dataset, cfg: &TrainConfig) -> Result<TrainReport, DesignError> {
-    let mut m = drivingagent_nn::train::Trainable::new(comp.def.clone(), &comp.init)
-        .map_err(|e| DesignError::Model(e.to_string()))?;
+/// candidate, so a resumed run must see it again). Returns the probe's weights too, for its
+/// quality check on a held-back slice.
+pub fn probe(comp: &Composite, data: &Dataset, cfg: &TrainConfig) -> Result<(Weights, TrainReport), DesignError> {
+    let e = |e: drivingagent_nn::NnError| DesignError::Model(e.to_string());
+    let mut m = drivingagent_nn::train::Trainable::new(comp.def.clone(), &comp.init).map_err(e)?;
     for p in &comp.frozen {
         m.freeze(p);
     }
-    drivingagent_nn::train::train(&mut m, data, cfg).map_err(|e| DesignError::Model(e.to_string()))
+    let report = drivingagent_nn::train::train(&mut m, data, cfg).map_err(e)?;
+    Ok((m.weights().map_err(e)?, report))
 }
 
 /// The composite's plans (12 values per frame) on `data`'s frames, the external input as given.

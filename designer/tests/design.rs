@@ -227,6 +227,34 @@ fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
 }
 
 #[test]
+fn the_probe_is_screened_out_where_it_shows_harm_on_the_held_back_slice() {
+    let r = recipe::recipe("long_tail_hazard_avoidance").unwrap();
+    let mut held = Data::default();
+    for s in 0..40 {
+        for k in 0..10 {
+            held.ctx.push(ctx(s, k < 5));
+        }
+    }
+    let n = held.len();
+    let m = |hz: f64| FrameMetrics { hazard_collision: hz, ..Default::default() };
+    let base: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 == 0 { 0.2 } else { 0.0 })).collect();
+    // Unchanged (what a short probe mostly is): passes, and says what it measured.
+    let same = gate::held_back_quality(&r, &held, &base, &base);
+    assert_eq!(same.targeted_frames, 200);
+    assert!(same.harm().is_none());
+    assert!(same.to_string().contains("HazardCollision on 200 targeted held-back training frames"), "{same}");
+    // Harm on every scene's targeted frames: screened out as a regression naming the figures.
+    let worse: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 < 2 { 0.2 } else { 0.0 })).collect();
+    let h = gate::held_back_quality(&r, &held, &base, &worse);
+    let (what, why) = h.harm().expect("harm shown");
+    assert_eq!(what, "regression");
+    assert!(why.contains("0.0400 → 0.0800"), "{why}");
+    // Frames the recipe does not target do not count.
+    let elsewhere: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 == 0 || i % 10 == 7 { 0.2 } else { 0.0 })).collect();
+    assert!(gate::held_back_quality(&r, &held, &base, &elsewhere).harm().is_none());
+}
+
+#[test]
 fn the_log_survives_a_torn_line_and_reads_back_verdicts() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("log.jsonl");
@@ -275,7 +303,7 @@ fn probe_training_freezes_the_host_and_a_diverging_probe_is_a_repair_signal() {
     assert!(w.iter().any(|(k, v)| k.starts_with("adapter.") && v != &comp.init[k]), "the adapter trained");
     // An absurd learning rate blows the loss up: the probe says so instead of crashing (the
     // host's ReLU turns NaN into 0, so here the loss explodes rather than turning NaN).
-    let report = train::probe(&comp, &set, &cfg(1e25)).unwrap();
+    let (_, report) = train::probe(&comp, &set, &cfg(1e25)).unwrap();
     let (what, why) = probe_failure(&report).unwrap_or_else(|| panic!("a diverged probe fails: {report:?}"));
     assert!(what == "diverged" || what == "regression", "{what}: {why}");
     let nan = drivingagent_nn::train::TrainReport {
