@@ -233,27 +233,41 @@ fn a_background_refresh_names_its_frame_and_falls_back_to_a_copy_when_the_frame_
     });
     assert_eq!(exec.client.stats.tensors_written, 0, "a tensor was copied into an input sample");
     assert_eq!(tools(&s).failures, 0);
-    // Stop slow's worker right after a dispatch. Whether or not it took that command up, the
-    // command it has not taken up yet (that one, or the next, dispatched when that one's reply
-    // lands) names a frame that 20 frames later has left the window.
+    // Stop slow's worker right after a dispatch, publish 20 frames, continue it. If it had not
+    // taken the command up yet, the command names a frame that has left the window by then and
+    // fails. If it had (the worker won the race with SIGSTOP; one CI run saw it), the call lands
+    // and the next dispatch names a current frame: try again, a few times.
     let worker = exec.client.tool_index("slow").unwrap();
     let pid = exec.client.health(worker).unwrap().pid;
-    step_until(&mut s, &mut exec, &mut rec, &mut i, soon(), "slow not dispatched again", |_, rec| {
-        rec.outcome[slow].0 == Some(Outcome::Dispatched)
-    });
-    signal(pid, libc::SIGSTOP);
-    let dispatched_at = Instant::now();
-    for _ in 0..20 {
-        s.step(&mut exec, &frame(i), &mut rec);
-        i += 1;
-    }
     let deadline = call_deadline(&r.stack, &g, slow);
-    assert!(dispatched_at.elapsed() < deadline / 2, "too slow to test before the deadline");
-    signal(pid, libc::SIGCONT);
-    let by_deadline = dispatched_at + deadline;
-    step_until(&mut s, &mut exec, &mut rec, &mut i, by_deadline, "the stale refresh's failure did not land", |s, _| {
-        tools(s).failures > 0
-    });
+    for attempt in 1.. {
+        assert!(attempt <= 5, "the stale refresh's failure did not land in 5 tries");
+        let landed = tools(&s).completions;
+        step_until(&mut s, &mut exec, &mut rec, &mut i, soon(), "slow not dispatched again", |_, rec| {
+            rec.outcome[slow].0 == Some(Outcome::Dispatched)
+        });
+        signal(pid, libc::SIGSTOP);
+        let dispatched_at = Instant::now();
+        for _ in 0..20 {
+            s.step(&mut exec, &frame(i), &mut rec);
+            i += 1;
+        }
+        assert!(dispatched_at.elapsed() < deadline / 2, "too slow to test before the deadline");
+        signal(pid, libc::SIGCONT);
+        let by_deadline = dispatched_at + deadline;
+        step_until(
+            &mut s,
+            &mut exec,
+            &mut rec,
+            &mut i,
+            by_deadline,
+            "the stale refresh neither failed nor landed",
+            |s, _| tools(s).failures > 0 || tools(s).completions > landed,
+        );
+        if tools(&s).failures > 0 {
+            break;
+        }
+    }
     let why = tools(&s).last_error.unwrap().to_string();
     assert!(why.contains("not held"), "{why}");
     assert_eq!(exec.frame_copy_fallbacks, 1);
