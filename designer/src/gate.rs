@@ -73,22 +73,15 @@ pub fn judge(
     parameter_budget: u64,
 ) -> Verdict {
     let mut reasons = Vec::new();
-    let tgt: Vec<usize> = (0..val.len()).filter(|&i| targeted(recipe.targeted, &val.ctx[i])).collect();
-    let value = |m: &FrameMetrics| metric_value(recipe.metric, m).unwrap_or(0.0);
-    let d: Vec<(usize, f64)> = tgt.iter().map(|&i| (val.ctx[i].scene, value(&cand[i]) - value(&base[i]))).collect();
-    let targeted_diff: Interval = scene_bootstrap(&d).into();
+    let on_targeted = OnTargeted::of(recipe, val, base, cand);
+    let (tgt, targeted_diff) = (on_targeted.frames, on_targeted.diff);
     if targeted_diff.hi >= 0.0 || targeted_diff.hi.is_nan() {
         reasons.push(format!(
             "no shown improvement of {:?} on {} targeted frames: Δ {:+.4} [{:+.4}, {:+.4}]",
-            recipe.metric,
-            tgt.len(),
-            targeted_diff.mean,
-            targeted_diff.lo,
-            targeted_diff.hi
+            recipe.metric, tgt, targeted_diff.mean, targeted_diff.lo, targeted_diff.hi
         ));
     }
-    let a: Vec<(usize, f64)> = tgt.iter().map(|&i| (val.ctx[i].scene, value(&cand[i]) - value(&zeroed[i]))).collect();
-    let attribution_diff: Interval = scene_bootstrap(&a).into();
+    let attribution_diff = OnTargeted::of(recipe, val, zeroed, cand).diff;
     if attribution_diff.hi >= 0.0 || attribution_diff.hi.is_nan() {
         reasons.push(format!(
             "the gain is not shown to come from the external input: with it vs with it zeroed Δ {:+.4} [{:+.4}, {:+.4}]",
@@ -128,9 +121,9 @@ pub fn judge(
     Verdict {
         admitted: reasons.is_empty(),
         reasons,
-        targeted_frames: tgt.len(),
-        targeted_base: mean(tgt.iter().map(|&i| value(&base[i]))),
-        targeted_candidate: mean(tgt.iter().map(|&i| value(&cand[i]))),
+        targeted_frames: tgt,
+        targeted_base: on_targeted.a,
+        targeted_candidate: on_targeted.b,
         targeted_diff,
         l2_base,
         l2_candidate,
@@ -175,14 +168,30 @@ impl std::fmt::Display for HeldBack {
 }
 
 pub fn held_back_quality(recipe: &Recipe, data: &Data, base: &[FrameMetrics], probe: &[FrameMetrics]) -> HeldBack {
-    let tgt: Vec<usize> = (0..data.len()).filter(|&i| targeted(recipe.targeted, &data.ctx[i])).collect();
-    let value = |m: &FrameMetrics| metric_value(recipe.metric, m).unwrap_or(0.0);
-    let d: Vec<(usize, f64)> = tgt.iter().map(|&i| (data.ctx[i].scene, value(&probe[i]) - value(&base[i]))).collect();
-    HeldBack {
-        metric: recipe.metric,
-        targeted_frames: tgt.len(),
-        base: mean(tgt.iter().map(|&i| value(&base[i]))),
-        probe: mean(tgt.iter().map(|&i| value(&probe[i]))),
-        diff: scene_bootstrap(&d).into(),
+    let t = OnTargeted::of(recipe, data, base, probe);
+    HeldBack { metric: recipe.metric, targeted_frames: t.frames, base: t.a, probe: t.b, diff: t.diff }
+}
+
+/// A recipe's metric on the frames it targets under two sets of per-frame metrics `a` and `b`:
+/// their means and the paired difference b − a, 95 % scene bootstrap. The gate's improvement
+/// and ablation and the probe's held-back check are each one of these.
+struct OnTargeted {
+    frames: usize,
+    a: f64,
+    b: f64,
+    diff: Interval,
+}
+
+impl OnTargeted {
+    fn of(recipe: &Recipe, data: &Data, a: &[FrameMetrics], b: &[FrameMetrics]) -> OnTargeted {
+        let tgt: Vec<usize> = (0..data.len()).filter(|&i| targeted(recipe.targeted, &data.ctx[i])).collect();
+        let value = |m: &FrameMetrics| metric_value(recipe.metric, m).unwrap_or(0.0);
+        let d: Vec<(usize, f64)> = tgt.iter().map(|&i| (data.ctx[i].scene, value(&b[i]) - value(&a[i]))).collect();
+        OnTargeted {
+            frames: tgt.len(),
+            a: mean(tgt.iter().map(|&i| value(&a[i]))),
+            b: mean(tgt.iter().map(|&i| value(&b[i]))),
+            diff: scene_bootstrap(&d).into(),
+        }
     }
 }

@@ -186,15 +186,21 @@ fn ctx(scene: usize, hazard: bool) -> FrameCtx {
     }
 }
 
+/// 40 scenes of 10 frames, the first 5 of each with a hazard in view.
+fn forty_scenes() -> Data {
+    let mut d = Data::default();
+    for s in 0..40 {
+        for k in 0..10 {
+            d.ctx.push(ctx(s, k < 5));
+        }
+    }
+    d
+}
+
 #[test]
 fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
     let r = recipe::recipe("long_tail_hazard_avoidance").unwrap();
-    let mut val = Data::default();
-    for s in 0..40 {
-        for k in 0..10 {
-            val.ctx.push(ctx(s, k < 5));
-        }
-    }
+    let val = forty_scenes();
     let n = val.len();
     let general = vec![true; n];
     let m = |hz: f64, l2: f64| FrameMetrics {
@@ -229,12 +235,7 @@ fn the_gate_admits_only_a_shown_gain_that_comes_from_the_external_input() {
 #[test]
 fn the_probe_is_screened_out_where_it_shows_harm_on_the_held_back_slice() {
     let r = recipe::recipe("long_tail_hazard_avoidance").unwrap();
-    let mut held = Data::default();
-    for s in 0..40 {
-        for k in 0..10 {
-            held.ctx.push(ctx(s, k < 5));
-        }
-    }
+    let held = forty_scenes();
     let n = held.len();
     let m = |hz: f64| FrameMetrics { hazard_collision: hz, ..Default::default() };
     let base: Vec<FrameMetrics> = (0..n).map(|i| m(if i % 10 == 0 { 0.2 } else { 0.0 })).collect();
