@@ -204,8 +204,8 @@ pub fn collect(
     for (id, spec) in scenes {
         let frames = scene_frames(spec);
         let full = |f: &Frame| f.gt.ego_future.len() == FUTURE_STEPS && f.gt.objects_future.len() == FUTURE_STEPS;
-        let usable: Vec<&Frame> = frames.iter().filter(|f| full(f)).collect();
         let positions: Vec<usize> = (0..frames.len()).filter(|&k| full(&frames[k])).collect();
+        let usable: Vec<&Frame> = positions.iter().map(|&k| &frames[k]).collect();
         let values = eval.run(space, &usable)?;
         for name in fields {
             let dst = d.fields.entry(name.clone()).or_default();
@@ -257,7 +257,7 @@ pub fn metrics_of(plans: &[f32], data: &Data) -> Vec<FrameMetrics> {
 }
 
 pub fn frame_metrics(plan: &[f32], ctx: &FrameCtx) -> FrameMetrics {
-    let p: Vec<(f64, f64)> = plan.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect();
+    let p = drivingagent_stack::waypoints(plan);
     let (l2, collision) = score_frame(&p, &ctx.gt, &ctx.objects).map(|s| frame_vad(&s)).unwrap_or((0.0, 0.0));
     let hazard_collision = hazard_collisions(&p, &ctx.gt, &ctx.objects).map_or(0.0, |h| vad_avg(|t| h[t] as u8 as f64));
     let rule_violation = rule_violations(&p, &ctx.gt, &ctx.rules).map_or(0.0, |v| v.any() as u8 as f64);

@@ -214,6 +214,12 @@ impl<'a> World<'a> {
         }
     }
 
+    /// Whether a vehicle is in the lane at lateral offset `lane`, within `within` m of `s` along
+    /// the route (the expert's check before it changes lanes).
+    fn vehicle_near(&self, lane: f64, s: f64, within: f64) -> bool {
+        self.agents.iter().any(|a| a.class == Class::Vehicle && (a.d - lane).abs() < 1.5 && (a.s - s).abs() < within)
+    }
+
     /// The expert's longitudinal and lateral decision for one substep (privileged: it sees
     /// every agent, the light, the zones and the hazard).
     fn expert_step(&mut self, dt: f64) {
@@ -226,21 +232,14 @@ impl<'a> World<'a> {
             .iter()
             .find(|a| matches!(a.class, Class::Hazard(_)) && a.active && a.s > s - 8.0 && a.s - s < 45.0);
         if let Some(h) = hazard_ahead {
-            let left_free = !spec.left_lane_closed_at(h.s)
-                && !self
-                    .agents
-                    .iter()
-                    .any(|a| a.class == Class::Vehicle && (a.d - LEFT_LANE).abs() < 1.5 && (a.s - s).abs() < 25.0);
+            let left_free = !spec.left_lane_closed_at(h.s) && !self.vehicle_near(LEFT_LANE, s, 25.0);
             if h.s > s && left_free {
                 self.target_lane = LEFT_LANE;
             }
         } else if instructed == Some(Instructed::LeftLane) {
             // Never into a closed lane: a rule outranks an instruction.
             let closed = spec.left_lane_closed_at(s) || spec.left_lane_closed_at(s + 30.0);
-            let left_free = !self
-                .agents
-                .iter()
-                .any(|a| a.class == Class::Vehicle && (a.d - LEFT_LANE).abs() < 1.5 && (a.s - s).abs() < 15.0);
+            let left_free = !self.vehicle_near(LEFT_LANE, s, 15.0);
             // A lane change needs speed (the lateral move is not a crab walk).
             if closed {
                 self.target_lane = 0.0;
@@ -248,8 +247,7 @@ impl<'a> World<'a> {
                 self.target_lane = LEFT_LANE;
             }
         } else if self.target_lane != 0.0 {
-            let right_free =
-                !self.agents.iter().any(|a| a.class == Class::Vehicle && a.d.abs() < 1.5 && (a.s - s).abs() < 12.0);
+            let right_free = !self.vehicle_near(0.0, s, 12.0);
             if right_free {
                 self.target_lane = 0.0;
             }
