@@ -77,10 +77,6 @@ fn run(m: &mut OrtModel, inputs: &[(&str, &[u64], &[f32])]) -> Result<Vec<f32>> 
     Ok(m.run_f32(inputs)?.remove(0).2)
 }
 
-fn plan_of(v: &[f32]) -> Vec<(f64, f64)> {
-    v.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect()
-}
-
 fn median_ms(m: &mut OrtModel, inputs: &[(&str, &[u64], &[f32])]) -> Result<f64> {
     let bytes: Vec<(&str, DType, &[u64], &[u8])> =
         inputs.iter().map(|(n, d, v)| (*n, DType::F32, *d, bytemuck::cast_slice::<f32, u8>(v))).collect();
@@ -137,7 +133,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             let (cmd, speed) = (stream_field_vec("command", f)?, stream_field_vec("speed", f)?);
             let gt = &f.gt;
             let mut plan_a = |det: &[f32], occ: &[f32]| -> Result<Vec<(f64, f64)>> {
-                Ok(plan_of(&run(
+                Ok(drivingagent_stack::waypoints(&run(
                     &mut a.tools[3].1,
                     &[
                         ("bev_feat", &[1, 128], &feats[t]),
@@ -156,7 +152,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             }
             let bf = run(&mut b.tools[0].1, &[("bev", &bev_dims, &f.bev)])?;
             let bd = run(&mut b.tools[1].1, &[("bev_feat", &[1, 64], &bf)])?;
-            let plan_b = plan_of(&run(
+            let plan_b = drivingagent_stack::waypoints(&run(
                 &mut b.tools[2].1,
                 &[
                     ("bev_feat", &[1, 64], &bf),

@@ -31,7 +31,7 @@ pub fn drive(stack: &Path, routes: &[SceneSpec]) -> Result<Vec<RouteResult>, Des
             }
             match eval.run(&space, &[f]) {
                 Ok(values) => match values.get(&plan) {
-                    Some(p) => p.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect(),
+                    Some(p) => drivingagent_stack::waypoints(p),
                     None => {
                         failed = Some(DesignError::Stack(format!("no tool computes the control output `{plan}`")));
                         Vec::new()

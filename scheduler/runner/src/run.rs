@@ -51,8 +51,7 @@ pub fn to_stream(g: &Graph, f: &Frame, out: &mut StreamFrame) -> Result<(), Stri
 
 /// The 6 waypoints (x, y) of a control output; `None` when it has fewer values.
 pub fn waypoints(control: &[f32]) -> Option<Vec<(f64, f64)>> {
-    (control.len() >= 2 * FUTURE_STEPS)
-        .then(|| control.chunks(2).take(FUTURE_STEPS).map(|c| (c[0] as f64, c[1] as f64)).collect())
+    (control.len() >= 2 * FUTURE_STEPS).then(|| drivingagent_stack::waypoints(&control[..2 * FUTURE_STEPS]))
 }
 
 /// VAD-protocol L2 and collision at 1/2/3 s of a control output (6 waypoints) on one frame,

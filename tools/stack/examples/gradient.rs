@@ -34,7 +34,7 @@ fn eval(name: &str, def: &StackDef, m: &Trainable, val: &[Frame]) {
         let plans: Vec<Vec<f32>> = out[0].to_vec2().unwrap();
         for (i, p) in plans.iter().enumerate() {
             let f = usable[start + i];
-            let plan: Vec<(f64, f64)> = p.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect();
+            let plan = drivingagent_stack::waypoints(p);
             if let Some(s) = score_frame(&plan, &f.gt.ego_future, &f.gt.objects_future) {
                 acc.add(s);
             }

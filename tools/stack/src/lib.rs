@@ -25,6 +25,11 @@ pub const GRID: usize = 16;
 pub const DET_LEN: usize = 2 * GRID * GRID;
 pub const OCC_LEN: usize = FUTURE_STEPS * GRID * GRID;
 pub const PLAN_LEN: usize = 2 * FUTURE_STEPS;
+
+/// A planner's flat output (x, y, x, y, …) as waypoints.
+pub fn waypoints(plan: &[f32]) -> Vec<(f64, f64)> {
+    plan.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect()
+}
 /// The long-tail proposer's output: [hazard in view, 16 × 16 hazard grid].
 pub const PROPOSAL_LEN: usize = 1 + GRID * GRID;
 

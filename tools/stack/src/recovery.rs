@@ -113,7 +113,7 @@ pub fn plan_with(def: &StackDef, model: &Trainable, f: &Frame) -> Result<Vec<(f6
         .collect::<Result<Vec<_>, _>>()?;
     let out = model.forward(&inputs)?;
     let p: Vec<f32> = out[0].flatten_all().and_then(|t| t.to_vec1()).map_err(e)?;
-    Ok(p.chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect())
+    Ok(crate::waypoints(&p))
 }
 
 /// One training round of a planner stack.
