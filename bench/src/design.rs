@@ -232,10 +232,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
             let rep = run(&o).map_err(|e| anyhow!("{label} at {f} FPS: {e}"))?;
             let s = &rep.summary;
             let (l2, col) = s.open_loop();
-            let inv = ext
-                .as_ref()
-                .and_then(|t| rep.graph.tools.iter().position(|x| &x.name == t))
-                .map_or("—".to_string(), |i| s.invocations[i].to_string());
+            let inv = invocations(&rep, ext);
             md += &format!(
                 "| {label} | {f} | {:.3} | {:.3} | {:.4} | {:.3} | {inv} |\n",
                 s.avg_fps(),
@@ -249,6 +246,13 @@ pub fn bench(opts: &Opts) -> Result<()> {
     md += &closed_loop(opts, &stacks)?;
     std::fs::write(opts.out.join("design.md"), md)?;
     Ok(())
+}
+
+/// How often a run invoked the external tool `ext` reads ("—" for the base stack, which has none).
+fn invocations(rep: &drivingagent_runner::RunReport, ext: &Option<String>) -> String {
+    ext.as_ref()
+        .and_then(|t| rep.graph.tools.iter().position(|x| &x.name == t))
+        .map_or("—".to_string(), |i| rep.summary.invocations[i].to_string())
 }
 
 /// The zero-shot scheduler driving each stack closed loop on the long-tail slice's routes, where
@@ -274,10 +278,7 @@ fn scheduled_on_the_slice(opts: &Opts, stacks: &[(String, PathBuf, Option<String
             let c = rep.closed.as_ref().ok_or_else(|| anyhow!("{label} at {f} FPS: no routes"))?;
             let (ds, sr) = c.summary();
             let sum = Infractions::summed(c.routes.iter().map(|r| &r.result.infractions));
-            let inv = ext
-                .as_ref()
-                .and_then(|t| rep.graph.tools.iter().position(|x| &x.name == t))
-                .map_or("—".to_string(), |i| rep.summary.invocations[i].to_string());
+            let inv = invocations(&rep, ext);
             md += &format!(
                 "| {label} | {f} | {:.3} | {ds:.2} | {sr:.1} | {} | {} / {} | {inv} |\n",
                 rep.summary.avg_fps(),

@@ -588,10 +588,10 @@ fn the_llm_generator_takes_modules_the_model_wrote_and_verification_answers_for_
 #[test]
 fn instruction_following_is_measured_on_the_instruction_slice_against_the_obeying_expert() {
     use drivingagent_world::metrics::InstructionContext;
-    use drivingagent_world::scene::{Instructed, Split, VAL_SCENES, scene_with_instruction};
+    use drivingagent_world::scene::{INSTRUCTION_SLICE_OFFSET, Instructed, Split, VAL_SCENES, scene_with_instruction};
     // A slice scene told to stop: right after the change a plan that keeps going breaks it.
     let (spec, k) = (0..40)
-        .map(|i| scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i))
+        .map(|i| scene_with_instruction(Split::Val, VAL_SCENES + INSTRUCTION_SLICE_OFFSET + i))
         .find_map(|s| {
             let (at, text) = s.instructions[1].clone();
             let frames = drivingagent_world::scene_frames(&s);

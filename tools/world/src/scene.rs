@@ -338,10 +338,13 @@ pub fn scene_with_instruction(split: Split, index: usize) -> SceneSpec {
     spec
 }
 
+/// Where the instruction slice's scenes start, past the split's own (and the long-tail slice's).
+pub const INSTRUCTION_SLICE_OFFSET: usize = 1000;
+
 /// The two documented slices beside the splits, each of scenes drawn from split indices past the
 /// split's own, so they share no scene with it: the long-tail slice ([`scene_with_hazard`],
 /// indices from `split.scenes()`) and the instruction slice ([`scene_with_instruction`], indices
-/// from `split.scenes()` + 1000).
+/// from `split.scenes()` + [`INSTRUCTION_SLICE_OFFSET`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Slice {
     LongTail,
@@ -364,7 +367,7 @@ impl Slice {
     pub fn scene(self, split: Split, i: usize) -> SceneSpec {
         match self {
             Slice::LongTail => scene_with_hazard(split, split.scenes() + i),
-            Slice::Instruction => scene_with_instruction(split, split.scenes() + 1000 + i),
+            Slice::Instruction => scene_with_instruction(split, split.scenes() + INSTRUCTION_SLICE_OFFSET + i),
         }
     }
 }

@@ -169,14 +169,16 @@ fn the_long_tail_slice_puts_a_sudden_hazard_within_reach_and_changes_nothing_els
 fn the_instruction_slice_changes_the_instruction_the_expert_obeys_and_nothing_else() {
     use drivingagent_world::frame::FUTURE_STEPS;
     use drivingagent_world::metrics::{InstructionContext, instruction_violated};
-    use drivingagent_world::scene::{Instructed, scene_with_instruction};
+    use drivingagent_world::scene::{INSTRUCTION_SLICE_OFFSET, Instructed, scene_with_instruction};
     let (mut told, mut expert_broke) = (0, 0);
     // Frames just after the change with the ego moving: (frames, broken by ignoring it).
     let mut early = std::collections::HashMap::<Instructed, (usize, usize)>::new();
     let mut kinds = std::collections::HashSet::new();
     for i in 0..24 {
-        let (base, slice) =
-            (scene(Split::Val, VAL_SCENES + 1000 + i), scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i));
+        let (base, slice) = (
+            scene(Split::Val, VAL_SCENES + INSTRUCTION_SLICE_OFFSET + i),
+            scene_with_instruction(Split::Val, VAL_SCENES + INSTRUCTION_SLICE_OFFSET + i),
+        );
         assert_eq!(
             (&base.vehicles, &base.pedestrians, &base.zones, &base.hazard),
             (&slice.vehicles, &slice.pedestrians, &slice.zones, &slice.hazard),
@@ -186,7 +188,10 @@ fn the_instruction_slice_changes_the_instruction_the_expert_obeys_and_nothing_el
         let (at, text) = slice.instructions[1].clone();
         let what = Instructed::of(&text).expect("the slice's instruction is obeyed");
         kinds.insert(what);
-        assert_eq!(scene_with_instruction(Split::Val, VAL_SCENES + 1000 + i).instructions, slice.instructions);
+        assert_eq!(
+            scene_with_instruction(Split::Val, VAL_SCENES + INSTRUCTION_SLICE_OFFSET + i).instructions,
+            slice.instructions
+        );
         assert_eq!(base.behaviour_at(30.0), None, "the splits' own instructions ask nothing");
         let (bf, sf) = (scene_frames(&base), scene_frames(&slice));
         // The expert drives the same until the change.
