@@ -20,7 +20,8 @@ use crate::svg::{Series, linear};
 
 /// Theoretical compute FPS of a run without each scene's first frame (frame index 0), from its
 /// frames.csv: a scene starts with nothing computed, so its first frame refreshes every tool
-/// the plan runs at once, whatever the plan's periods.
+/// of the control families the plan runs at once, whatever the plan's periods (external tools
+/// keep their cadence).
 fn fps_after_scene_starts(dir: &Path) -> Result<f64> {
     let mut rd = csv::Reader::from_path(dir.join("frames.csv"))?;
     let h = rd.headers()?.clone();
@@ -226,7 +227,7 @@ pub fn section(
         d_cv.iter().map(|(f, c)| format!("{f} FPS: {c:.3}")).collect::<Vec<_>>().join(", ")
     );
     md += &format!(
-        "\n*FPS without scene starts*: the same run without each scene's first frame. A scene starts with nothing computed, so that frame refreshes every tool the plan runs, whatever its periods; on this world ({} val scenes) it is one frame in {:.0}. D without those frames: {}.\n",
+        "\n*FPS without scene starts*: the same run without each scene's first frame. A scene starts with nothing computed, so that frame refreshes every tool of the control families the plan runs, whatever its periods (external tools, which feed no planner, keep their cadence over a scene start); on this world ({} val scenes) it is one frame in {:.0}. D without those frames: {}.\n",
         scenes.len(),
         runs.first().map_or(f64::NAN, |r| r.2.summary.frames as f64 / scenes.len().max(1) as f64),
         d_steady

@@ -87,7 +87,8 @@ pub struct InFlight {
 /// What the bank remembers of each tool.
 #[derive(Clone, Debug, Default)]
 pub struct ToolRecord {
-    pub last_refresh_frame: Option<u64>,
+    /// When it last refreshed, on the scheduler's frame count ([`crate::exec::Now::step`]).
+    pub last_refresh_step: Option<u64>,
     pub invocations: u64,
     pub completions: u64,
     pub failures: u64,
@@ -290,14 +291,19 @@ impl MemoryBank {
         }
     }
 
-    /// Forget every cached output (a new scene / stream); records and plans stay.
-    pub fn clear_cache(&mut self) {
+    /// Forget every cached output (a new scene / stream); records and plans stay. A tool
+    /// whose `keep_cadence` is set keeps the step of its last refresh, so it refreshes on its
+    /// period and phase as if the stream went on (its consumers run without its outputs until
+    /// then); every other tool refreshes on the scene's first frame its plan runs it on.
+    pub fn clear_cache(&mut self, keep_cadence: &[bool]) {
         for e in &mut self.long.entries {
             e.present = false;
             e.shm = None;
         }
-        for t in &mut self.long.tools {
-            t.last_refresh_frame = None;
+        for (t, keep) in self.long.tools.iter_mut().zip(keep_cadence.iter().chain(std::iter::repeat(&false))) {
+            if !keep {
+                t.last_refresh_step = None;
+            }
             t.in_flight = None;
         }
         self.prev_stream.iter_mut().for_each(|v| *v = 0.0);

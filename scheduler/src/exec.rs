@@ -38,6 +38,9 @@ pub struct Landed {
 pub struct Now {
     pub frame: u64,
     pub event_time_ns: u64,
+    /// The scheduler's count of the frames it ran before this one, across scenes: the clock a
+    /// tool's refresh period and phase run on ([`crate::plan::refresh_due`]).
+    pub step: u64,
 }
 
 /// How tools are executed.

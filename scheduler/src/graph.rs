@@ -63,6 +63,10 @@ pub struct Graph {
     /// Per field: whether its values are needed in the scheduler's process (control outputs,
     /// activation signals); kernel mode copies those few values out of shared memory.
     pub local: Vec<bool>,
+    /// Per tool: outside every control family ([`Graph::externals`]): its outputs reach no
+    /// control output, so a scene start does not make it refresh at once (it keeps its
+    /// cadence, [`crate::bank::MemoryBank::clear_cache`]).
+    pub external: Vec<bool>,
 }
 
 fn dims_of(shape: &drivingagent_schemas::Shape) -> Vec<u64> {
@@ -205,6 +209,7 @@ impl Graph {
             latency_device: table.device.clone(),
             watched: Vec::new(),
             local: Vec::new(),
+            external: Vec::new(),
         };
         g.local = (0..g.fields.len())
             .map(|f| g.control.contains(&f) || g.tools.iter().any(|t| t.gate.is_some_and(|(s, _)| s == f)))
@@ -218,6 +223,7 @@ impl Graph {
             }
         }
         g.families = g.control.iter().map(|&c| g.closure(c)).collect();
+        g.external = (0..g.tools.len()).map(|t| !g.families.iter().any(|f| f.contains(&t))).collect();
         Ok(g)
     }
 

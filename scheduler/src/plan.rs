@@ -6,22 +6,23 @@ use drivingagent_schemas::{Action, SchedulePlan, ToolMode};
 use crate::error::{PlanError, PlanProblem};
 use crate::graph::Graph;
 
-/// Whether a tool refreshed every `period` frames is due on `frame`, given the frame it last
-/// refreshed on (or now, if it never ran). Without a phase: `period` frames after its last
-/// refresh. With a phase φ: on the first frame whose index is φ modulo `period` that is more
+/// Whether a tool refreshed every `period` frames is due on the scheduler's frame count `step`
+/// ([`crate::exec::Now::step`]: frames counted across scenes), given the step it last
+/// refreshed on (or now, if it never ran in this scene). Without a phase: `period` frames after
+/// its last refresh. With a phase φ: on the first step that is φ modulo `period` and more
 /// than half a period after its last refresh — that is `period` frames after it when the last
 /// refresh was on the phase, so a tool moved to a new phase gets there within one refresh,
 /// at most half a period early or late, instead of refreshing at once — and on every frame
 /// after that until it has run (a refresh that could not run then is not dropped).
-pub fn refresh_due(period: u32, phase: Option<u32>, last: Option<u64>, frame: u64) -> bool {
+pub fn refresh_due(period: u32, phase: Option<u32>, last: Option<u64>, step: u64) -> bool {
     let Some(last) = last else { return true };
     let p = u64::from(period.max(1));
     match phase {
-        None => frame.saturating_sub(last) >= p,
+        None => step.saturating_sub(last) >= p,
         Some(phase) => {
             let earliest = last + p / 2 + 1;
             let target = earliest + (u64::from(phase) % p + p - earliest % p) % p;
-            frame >= target
+            step >= target
         }
     }
 }

@@ -392,7 +392,7 @@ impl Scheduler {
     /// words (§3.2.1), each its own method below.
     pub fn step(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, rec: &mut FrameRecord) {
         let t0 = Instant::now();
-        let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns };
+        let now = Now { frame: frame.frame_id, event_time_ns: frame.event_time_ns, step: self.state.frames };
         let mut phase = crate::trace::PhaseClock::start();
         self.begin_frame(frame, rec);
         self.land_refreshes(exec, now, rec);
@@ -434,7 +434,7 @@ impl Scheduler {
         rec.trace.calls.clear();
         self.state.fps_pushed = false;
         if frame.first_of_scene {
-            self.state.bank.clear_cache();
+            self.state.bank.clear_cache(&self.g.external);
         }
     }
 
@@ -579,7 +579,7 @@ impl Scheduler {
             }
             Action::Reuse => false,
             Action::Refresh { period_frames, phase_frames } => {
-                crate::plan::refresh_due(*period_frames, *phase_frames, long.tools[t].last_refresh_frame, now.frame)
+                crate::plan::refresh_due(*period_frames, *phase_frames, long.tools[t].last_refresh_step, now.step)
             }
         };
         // The profile's activation policy: refresh only while the signal says so.
@@ -635,7 +635,7 @@ impl Scheduler {
                     match r {
                         Ok(c) => {
                             rt.invocations += 1;
-                            rt.last_refresh_frame = Some(now.frame);
+                            rt.last_refresh_step = Some(now.step);
                             rt.observe(c.measured_ms, self.settings.observed_latency_gain);
                             rec.theoretical_ms += c.theoretical_ms;
                             rec.measured_ms += c.measured_ms;
@@ -733,7 +733,7 @@ impl Scheduler {
                 Ok(f) => {
                     rt.in_flight = Some(f);
                     rt.invocations += 1;
-                    rt.last_refresh_frame = Some(now.frame);
+                    rt.last_refresh_step = Some(now.step);
                     rec.theoretical_ms += g.tools[t].latency_ms;
                     if exec.mode() == ExecMode::Theoretical {
                         rec.measured_ms += rt.observed_ms.unwrap_or(0.0);

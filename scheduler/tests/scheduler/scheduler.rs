@@ -409,10 +409,21 @@ fn a_stream_field_of_the_wrong_length_is_named() {
 
 /// Per frame, which tools refreshed (ran inline or were dispatched) and the frame's charge.
 fn refreshes(f: &crate::common::Fixture, st: Settings, actions: Vec<Action>, n: usize) -> Vec<(Vec<usize>, f64)> {
+    refreshes_in_scenes(f, st, actions, n, n)
+}
+
+/// As [`refreshes`], over scenes of `per_scene` frames.
+fn refreshes_in_scenes(
+    f: &crate::common::Fixture,
+    st: Settings,
+    actions: Vec<Action>,
+    n: usize,
+    per_scene: usize,
+) -> Vec<(Vec<usize>, f64)> {
     let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
     let mut s = Scheduler::new(f.graph.clone(), st, Box::new(Fixed { actions, label: "fixed" }));
     let mut rec = s.record();
-    frames(n, n)
+    frames(n, per_scene)
         .iter()
         .map(|fr| {
             s.step(&mut exec, fr, &mut rec);
@@ -462,8 +473,8 @@ fn a_plan_s_periodic_refreshes_get_the_phases_that_make_fps_per_frame_most_even(
     assert_eq!((phase(&b[det]), phase(&b[slow])), (Some(0), Some(0)));
     // The phases depend on the plan, not on when it came: the same after tools have run.
     let mut last = never.clone();
-    last.tools[slow].last_refresh_frame = Some(6);
-    last.tools[det].last_refresh_frame = Some(3);
+    last.tools[slow].last_refresh_step = Some(6);
+    last.tools[det].last_refresh_step = Some(3);
     let mut c = periods(&f, Some(2), None, Some(4));
     drivingagent_scheduler::fps::stagger(&f.graph, &mut c, &last);
     assert_eq!(c, b);
@@ -515,4 +526,22 @@ fn a_phase_the_plan_gives_is_kept_and_a_refresh_missed_on_its_frame_runs_on_the_
     let log = refreshes(&f, settings(&f), actions, 12);
     let det_frames: Vec<usize> = (0..12).filter(|&i| log[i].0.contains(&det)).collect();
     assert_eq!(det_frames, [0, 2, 5, 8, 11]);
+}
+
+#[test]
+fn a_scene_start_refreshes_the_control_families_tools_at_once_and_external_tools_keep_their_cadence() {
+    let f = fixture();
+    let (det, slow) = (idx(&f, "det"), idx(&f, "slow"));
+    assert!(f.graph.external[slow] && !f.graph.external[det], "slow feeds no planner, det feeds plan");
+    let actions = periods(&f, Some(3), None, Some(4));
+    // Three scenes of 10 frames: det (plan's family) starts over on each scene's first frame;
+    // slow (external) runs every 4 frames of the stream, scene starts or not.
+    let log = refreshes_in_scenes(&f, settings(&f), actions.clone(), 30, 10);
+    let ran = |t: usize| (0..30).filter(|&i| log[i].0.contains(&t)).collect::<Vec<_>>();
+    assert_eq!(ran(det), [0, 3, 6, 9, 10, 13, 16, 19, 20, 23, 26, 29]);
+    assert_eq!(ran(slow), [0, 4, 8, 12, 16, 20, 24, 28]);
+    // So the stream costs what the FPS calculator predicts for slow: one run per period.
+    let one_scene = refreshes_in_scenes(&f, settings(&f), actions, 30, 30);
+    let slow_runs = |l: &[(Vec<usize>, f64)]| l.iter().filter(|r| r.0.contains(&slow)).count();
+    assert_eq!(slow_runs(&log), slow_runs(&one_scene));
 }
