@@ -73,12 +73,8 @@ pub struct GrpoSettings {
     pub sft_epochs: usize,
     /// λ: weight of the FPS-instruction term (0: the paper's reward exactly).
     pub requirement_weight: f64,
-    /// The FPS the instruction term scores: the rollout's (false, the default), or the whole
-    /// scene's as if its rest ran at the rollout's rate, with the frames the driver ran before
-    /// (true: the requirement is met over a scene, whose first frame refreshes every tool at
-    /// once). On the reference stack, D at require 2 / 5 / 8: −1.3 / +3.0 / −10.8 % with false,
-    /// +1.2 / +5.2 / −6.2 % (seed 11) and +1.2 / +6.2 / −3.0 % (seed 12) with true.
-    pub requirement_over_scene: bool,
+    /// The FPS the instruction term scores ([`RequirementOver`]).
+    pub requirement_over: RequirementOver,
     /// The FPS requirements the trainer cycles through (per scene).
     pub requirements: Vec<f64>,
     /// The zero-shot requirements the calibration points come from.
@@ -116,7 +112,7 @@ impl Default for GrpoSettings {
             epochs: 6,
             sft_epochs: 60,
             requirement_weight: 1.0,
-            requirement_over_scene: false,
+            requirement_over: RequirementOver::Rollout,
             requirements: vec![2.0, 5.0, 8.0],
             calibration: vec![1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0],
             feedback: true,
@@ -127,6 +123,32 @@ impl Default for GrpoSettings {
             checkpoint_every: 20,
         }
     }
+}
+
+/// The FPS the instruction term λ |F − F_req| / F_req of the reward scores. Measured on the
+/// reference stack (D, require 2 / 5 / 8 FPS, val 0..150; FPS error, then σ/μ per 16-frame
+/// window):
+/// - `Rollout`, seed 11: −1.3 / −0.3 / −5.6 %, 0.043 / 0.063 / 0.056; seed 12: −1.3 / +3.0 /
+///   −5.6 %, 0.043 / 0.048 / 0.056;
+/// - `Window`, seed 11: −1.3 / +5.9 / −1.8 %, 0.043 / 0.049 / 0.081; seed 12: −1.3 / +5.9 /
+///   −1.3 %, 0.043 / 0.049 / 0.073;
+/// - before external tools kept their cadence over scene starts: `Rollout` −1.3 / +3.0 /
+///   −10.8 %, `Scene` +1.2 / +5.2 / −6.2 % (seed 11).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum RequirementOver {
+    /// The rollout's own: F*_comp = H / Σ ℓ over its frames. The default.
+    Rollout,
+    /// The whole scene's, as if its rest ran at the rollout's rate, with the frames the driver
+    /// ran in it before the branch point.
+    Scene,
+    /// The FPS calculator's windowed rate (the last
+    /// [`FPS_WINDOW`](drivingagent_scheduler::fps::FPS_WINDOW) frames, the one D's context shows
+    /// and the staleness trigger reads) at each frame of the rollout, the term averaged over
+    /// them: the frames before the branch point count, so a plan that makes up for a slow frame
+    /// just before (a scene's first, which refreshes the control families' tools at once)
+    /// scores better than one that holds the requirement only on its own frames.
+    Window,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -841,9 +863,11 @@ fn reward(
     // The decision that made this plan is charged like every later one of the rollout (those
     // are in `theoretical_ms`, at the same fixed charge).
     let (mut ms, mut q, mut n) = (set.policy_latency_ms, 0.0, 0usize);
+    let mut window_term = 0.0;
     for (k, frame) in stream.frames[start..start + set.horizon].iter().enumerate() {
         f.step(exec, frame, &mut rec);
         ms += rec.theoretical_ms;
+        window_term += (rec.window_fps - req).abs() / req / set.horizon as f64;
         if let Some(m) = (stream.score)(start + k, &rec.control) {
             q += signed_quality(&m);
             n += 1;
@@ -853,17 +877,21 @@ fn reward(
     let fps = set.horizon as f64 * 1000.0 / ms.max(1e-9);
     let r_epi = m_star - anchors.line(anchors.clip(fps));
     let r_dense = m_star; // mean of M_t + β V_ψ(t), no value model (β = 0)
-    let fps_req = if set.requirement_over_scene {
-        // The scene's FPS if the rest of it ran at the rollout's rate.
-        let end = start + set.horizon;
-        let rest =
-            stream.scene[end.min(stream.scene.len())..].iter().take_while(|&&sc| sc == stream.scene[start]).count();
-        let frames = scene_so_far.0 + set.horizon + rest;
-        frames as f64 * 1000.0 / (scene_so_far.1 + ms * (set.horizon + rest) as f64 / set.horizon as f64).max(1e-9)
-    } else {
-        fps
+    let off = match set.requirement_over {
+        RequirementOver::Rollout => (fps - req).abs() / req,
+        RequirementOver::Scene => {
+            // The scene's FPS if the rest of it ran at the rollout's rate.
+            let end = start + set.horizon;
+            let rest =
+                stream.scene[end.min(stream.scene.len())..].iter().take_while(|&&sc| sc == stream.scene[start]).count();
+            let frames = scene_so_far.0 + set.horizon + rest;
+            let scene_fps = frames as f64 * 1000.0
+                / (scene_so_far.1 + ms * (set.horizon + rest) as f64 / set.horizon as f64).max(1e-9);
+            (scene_fps - req).abs() / req
+        }
+        RequirementOver::Window => window_term,
     };
-    r_epi + set.alpha * r_dense - set.requirement_weight * (fps_req - req).abs() / req
+    r_epi + set.alpha * r_dense - set.requirement_weight * off
 }
 
 /// π_ref: maximise the log-probability of the zero-shot policy's plans (mapped to the nearest

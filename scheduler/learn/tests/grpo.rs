@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use drivingagent_learn::{
-    Anchors, GrpoSettings, LearnError, Point, Rng, Stream, policy_model, train, training_log_prob,
+    Anchors, GrpoSettings, LearnError, Point, RequirementOver, Rng, Stream, policy_model, train, training_log_prob,
 };
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::learned::{FEATURES, Learned, PolicySpace, argmax};
@@ -167,22 +167,23 @@ fn run_training(
 }
 
 #[test]
-fn the_instruction_term_can_score_the_scene_instead_of_the_rollout() {
+fn the_instruction_term_can_score_the_rollout_the_scene_or_the_calculators_window() {
     let (_d, stack, g) = fixture();
     let (f, scene) = frames();
     let stream = Stream { frames: &f, scene: &scene, score: &score };
     let base = Settings::from_stack(&stack.stack.value.scheduler);
     let mut rewards = Vec::new();
-    for over_scene in [false, true] {
+    for over in [RequirementOver::Rollout, RequirementOver::Scene, RequirementOver::Window] {
         let out = tempfile::tempdir().unwrap();
         let mut exec = InProcess::new(&stack, &g).unwrap();
-        let set = GrpoSettings { requirement_over_scene: over_scene, ..small() };
+        let set = GrpoSettings { requirement_over: over, ..small() };
         let r = train(&g, &base, &mut exec, &stream, &set, out.path(), false, None).unwrap();
         rewards.push(r.epoch_reward);
     }
     // Same branch points and samples up to the first update; the scene's FPS is not the
-    // rollout's (its earlier frames and its rest count), so the rewards differ.
-    assert_ne!(rewards[0], rewards[1]);
+    // rollout's (its earlier frames and its rest count), nor is the window's (the frames
+    // before the branch point count), so the rewards differ.
+    assert!(rewards[0] != rewards[1] && rewards[0] != rewards[2] && rewards[1] != rewards[2], "{rewards:?}");
 }
 
 #[test]
