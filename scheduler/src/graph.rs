@@ -279,6 +279,6 @@ impl Graph {
 
     /// Tools outside every control family (external components: they feed no planner yet).
     pub fn externals(&self) -> Vec<usize> {
-        self.order.iter().copied().filter(|t| !self.families.iter().any(|f| f.contains(t))).collect()
+        self.order.iter().copied().filter(|&t| self.external[t]).collect()
     }
 }

@@ -125,15 +125,10 @@ impl Default for GrpoSettings {
     }
 }
 
-/// The FPS the instruction term λ |F − F_req| / F_req of the reward scores. Measured on the
-/// reference stack (D, require 2 / 5 / 8 FPS, val 0..150; FPS error, then σ/μ per 16-frame
-/// window):
-/// - `Rollout`, seed 11: −1.3 / −0.3 / −5.6 %, 0.043 / 0.063 / 0.056; seed 12: −1.3 / +3.0 /
-///   −5.6 %, 0.043 / 0.048 / 0.056;
-/// - `Window`, seed 11: −1.3 / +5.9 / −1.8 %, 0.043 / 0.049 / 0.081; seed 12: −1.3 / +5.9 /
-///   −1.3 %, 0.043 / 0.049 / 0.073;
-/// - before external tools kept their cadence over scene starts: `Rollout` −1.3 / +3.0 /
-///   −10.8 %, `Scene` +1.2 / +5.2 / −6.2 % (seed 11).
+/// The FPS the instruction term λ |F − F_req| / F_req of the reward scores. On the reference
+/// stack `Window` brought D closer to 8 FPS than `Rollout` but further from 5 FPS, with a less
+/// even FPS per window at 8 (two seeds each, in issue #16's notes), so the default is
+/// `Rollout`; the scheduler benchmark reports what the default gives.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum RequirementOver {
