@@ -10,7 +10,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Result, anyhow};
-use drivingagent_learn::GrpoSettings;
+use drivingagent_learn::{GrpoSettings, Reference};
 use drivingagent_runner::{RunOpts, RunReport, Source, run};
 use drivingagent_scheduler::policy::PolicyKind;
 use drivingagent_world::scene::Split;
@@ -110,13 +110,19 @@ pub fn section(
     ];
     let latency = stack.with_file_name("latency_a100.ron");
     let mut md = format!(
-        "### The learned policy (the paper's ablation, Figure 4 and Table 3)\n\n**A** is the zero-shot policy; **B**–**D** are the learned policy (`--policy learned`), trained by `drivingagent train-policy --scenes {}..{}` (train split, {} epoch(s), G = {}, H = {}, a branch point every {} frames, the settings below) and served through ONNX Runtime. The reward is the paper's (episodic against the zero-shot calibration line, dense = mean frame quality with β = 0) **plus an FPS-instruction term** λ·|F − F_req| / F_req (λ = {}) that the paper does not define (without it nothing in the reward ties a plan to the requirement); it is the same for B, C and D. ΔL2 / ΔCol: per-frame paired differences against A at the same requirement, 95 % bootstrap over scenes.\n\n",
+        "### The learned policy (the paper's ablation, Figure 4 and Table 3)\n\n**A** is the zero-shot policy; **B**–**D** are the learned policy (`--policy learned`), trained by `drivingagent train-policy --scenes {}..{}` (train split, {} epoch(s), G = {}, H = {}, a branch point every {} frames, the settings below) and served through ONNX Runtime. π_ref is fitted to the {} plans on the train split (`reference`){}. The reward is the paper's (episodic against the zero-shot calibration line, dense = mean frame quality with β = 0) **plus an FPS-instruction term** λ·|F − F_req| / F_req (λ = {}) that the paper does not define (without it nothing in the reward ties a plan to the requirement); it is the same for B, C and D. ΔL2 / ΔCol: per-frame paired differences against A at the same requirement, 95 % bootstrap over scenes.\n\n",
         train_scenes.start,
         train_scenes.end,
         base.epochs,
         base.group,
         base.horizon,
         base.stride,
+        base.reference.label(),
+        if base.reference == Reference::ZeroShot {
+            ""
+        } else {
+            "; the oracle's: per window, its control-family candidate with the best window cost plus instruction term on the ground truth, the budget it leaves spent on the external tools (dearest first, gated ones not, at the shortest period that still meets the requirement)"
+        },
         base.requirement_weight
     );
     let mut runs: Vec<(String, f64, RunReport, std::path::PathBuf)> = Vec::new();
@@ -135,10 +141,11 @@ pub fn section(
         )
         .map_err(|e| anyhow!("training {id}: {e}"))?;
         md += &format!(
-            "- **{id}** ({what}): {} groups in {:.0} s; π_ref from {} zero-shot plans; anchors ({:.2} FPS, {:.3}) – ({:.2} FPS, {:.3}); mean group reward per epoch {}.\n",
+            "- **{id}** ({what}): {} groups in {:.0} s; π_ref from {} {} plans; anchors ({:.2} FPS, {:.3}) – ({:.2} FPS, {:.3}); mean group reward per epoch {}.\n",
             r.groups,
             t0.elapsed().as_secs_f64(),
             r.sft_samples,
+            r.reference.label(),
             r.anchors.a.fps,
             r.anchors.a.quality,
             r.anchors.c.fps,

@@ -1,8 +1,9 @@
 //! Training the learned plan policy (`drivingagent train-policy`): supervised fine-tuning on
-//! the zero-shot policy's plans gives π_ref, then the paper's GRPO (§3.2.2) with its hybrid
-//! speed–accuracy reward. The model is the factored policy of
-//! [`drivingagent_scheduler::learned`] — an MLP from the context vector to the decisions'
-//! logits — trained with candle and exported as ONNX for the scheduler to serve.
+//! reference plans gives π_ref — by default the zero-shot policy's and the oracle's on the
+//! training stream, the oracle made to follow the FPS instruction ([`Reference`],
+//! [`oracle_samples`]) — then the paper's GRPO (§3.2.2) with its hybrid speed–accuracy reward.
+//! The model is the factored policy of [`drivingagent_scheduler::learned`] — an MLP from the
+//! context vector to the decisions' logits — trained with candle and exported as ONNX for the scheduler to serve.
 //!
 //! **GRPO, as the paper defines it.** The trainer drives a scheduler over the training stream
 //! with the policy being trained, decoded greedily as it is served (`on_policy`; zero-shot
@@ -35,7 +36,9 @@ use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use drivingagent_nn::train::Trainable;
 use drivingagent_nn::{ModelDef, NodeDef, Op, Weights};
-use drivingagent_scheduler::learned::{Decoded, FEATURES, INPUT, K, OUTPUT, PolicySpace, features};
+use drivingagent_scheduler::bank::LongTerm;
+use drivingagent_scheduler::fps;
+use drivingagent_scheduler::learned::{Decoded, FEATURES, INPUT, K, OUTPUT, PERIODS, PolicySpace, features};
 use drivingagent_scheduler::log::FrameMetric;
 use drivingagent_scheduler::oracle;
 use drivingagent_scheduler::policy::{PlanPolicy, PolicyContext, PolicyStats, Reply, ZeroShot};
@@ -69,8 +72,12 @@ pub struct GrpoSettings {
     pub inner_steps: usize,
     /// Passes over the training stream.
     pub epochs: usize,
-    /// Supervised epochs on the zero-shot plans (π_ref).
+    /// Supervised epochs on the reference plans (π_ref).
     pub sft_epochs: usize,
+    /// Whose plans π_ref is fitted to ([`Reference`]).
+    pub reference: Reference,
+    /// The oracle's window (frames) when it teaches π_ref.
+    pub oracle_window: usize,
     /// λ: weight of the FPS-instruction term (0: the paper's reward exactly).
     pub requirement_weight: f64,
     /// The FPS the instruction term scores ([`RequirementOver`]).
@@ -111,6 +118,8 @@ impl Default for GrpoSettings {
             inner_steps: 2,
             epochs: 6,
             sft_epochs: 60,
+            reference: Reference::Both,
+            oracle_window: 8,
             requirement_weight: 1.0,
             requirement_over: RequirementOver::Rollout,
             requirements: vec![2.0, 5.0, 8.0],
@@ -144,6 +153,36 @@ pub enum RequirementOver {
     /// just before (a scene's first, which refreshes the control families' tools at once)
     /// scores better than one that holds the requirement only on its own frames.
     Window,
+}
+
+/// Whose plans π_ref is fitted to. The calibration points (R_epi's anchors) are zero-shot
+/// runs whichever it is.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reference {
+    /// The zero-shot policy's plans at every calibration requirement, in the contexts it met.
+    ZeroShot,
+    /// The oracle's at every training requirement ([`oracle_samples`]): per window of
+    /// `oracle_window` frames, the control-family candidate with the best window cost plus
+    /// instruction term on the ground truth, the budget it leaves spent on the tools that feed
+    /// no planner.
+    Oracle,
+    /// Both sets together, the default. From zero-shot's plans alone GRPO did not find, on the
+    /// reference stack, the plans that hold 8 FPS evenly: they skip the external tools
+    /// zero-shot always runs and change two control rates at once, which π_old's samples
+    /// almost never do together. The oracle's plans put them in π_ref's reach.
+    Both,
+}
+
+impl Reference {
+    /// Whose plans, in words.
+    pub fn label(self) -> &'static str {
+        match self {
+            Reference::ZeroShot => "zero-shot",
+            Reference::Oracle => "oracle",
+            Reference::Both => "zero-shot and oracle",
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -331,8 +370,8 @@ fn logits_of(model: &Trainable, x: &[f32]) -> Result<Vec<f32>, LearnError> {
     out.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(ce)
 }
 
-/// One supervised sample: a context and the zero-shot policy's actions there.
-type Sample = ([f32; FEATURES], Vec<Action>);
+/// One supervised example of π_ref: a context's features and the plan (an action per tool).
+pub type Sample = ([f32; FEATURES], Vec<Action>);
 
 /// Records the zero-shot policy's contexts and plans (the supervised data for π_ref).
 #[derive(Clone)]
@@ -473,7 +512,9 @@ pub struct TrainReport {
     pub model: PathBuf,
     pub points: Vec<Point>,
     pub anchors: Anchors,
+    /// π_ref's supervised examples (0 on resume) and whose plans they are.
     pub sft_samples: usize,
+    pub reference: Reference,
     pub groups: usize,
     /// Mean group reward per epoch.
     pub epoch_reward: Vec<f64>,
@@ -506,6 +547,121 @@ fn zero_shot_run(
         }
     }
     Point { fps: stream.frames.len() as f64 * 1000.0 / ms.max(1e-9), quality: q / n.max(1) as f64 }
+}
+
+/// The oracle's plans on `stream` at `fps`, π_ref's supervised data with
+/// [`Reference::Oracle`]: at the start of every window of `window` frames (cut at scene
+/// boundaries) the context the scheduler would give a plan policy there is recorded with the
+/// plan installed for the window: the candidate [`teacher_choice`] takes, with the budget it
+/// leaves spent by [`fill_externals`]. `weight` is the instruction term's λ.
+#[allow(clippy::too_many_arguments)]
+pub fn oracle_samples(
+    g: &Arc<Graph>,
+    base: &Settings,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    fps: f64,
+    feedback: bool,
+    window: usize,
+    weight: f64,
+) -> Vec<Sample> {
+    let mut settings = base.clone();
+    settings.fps_requirement = fps;
+    let mut s = Scheduler::new(g.clone(), settings, Box::new(ZeroShot::default()));
+    let cands = oracle::candidates(&s);
+    let mut rec = s.record();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < stream.frames.len() {
+        let mut end = i + 1;
+        while end < stream.frames.len() && end - i < window.max(1) && stream.scene[end] == stream.scene[i] {
+            end += 1;
+        }
+        let x = features(&s.policy_context(), feedback);
+        let mut actions = teacher_choice(&s, exec, stream, i..end, fps, weight, &cands);
+        fill_externals(g, &mut actions, fps, &s.state.bank.long);
+        oracle::install(&mut s, &actions, stream.frames[i].event_time_ns);
+        out.push((x, actions));
+        for f in &stream.frames[i..end] {
+            s.step(exec, f, &mut rec);
+        }
+        i = end;
+    }
+    out
+}
+
+/// The oracle's candidate (control families only, external tools skipped) with the least
+/// window cost + `weight` × |F − F_req| / F_req, each rolled out with ground truth over the
+/// frames `range` from a fork of `s`: the reward's own quality and instruction terms, where the
+/// oracle proper takes the best cost that meets the requirement and, of equal costs, the
+/// faster (so it runs the control path faster than asked and leaves nothing for the
+/// instruction).
+pub fn teacher_choice(
+    s: &Scheduler,
+    exec: &mut dyn Executor,
+    stream: &Stream,
+    range: std::ops::Range<usize>,
+    fps: f64,
+    weight: f64,
+    cands: &[Vec<Action>],
+) -> Vec<Action> {
+    let now_ns = stream.frames[range.start].event_time_ns;
+    let mut rec = s.record();
+    let mut best = (f64::INFINITY, 0usize);
+    for (ci, a) in cands.iter().enumerate() {
+        let Some(mut f) = s.fork() else { break };
+        oracle::install(&mut f, a, now_ns);
+        let (mut ms, mut cost, mut n) = (0.0, 0.0, 0usize);
+        for k in range.clone() {
+            f.step(exec, &stream.frames[k], &mut rec);
+            ms += rec.theoretical_ms;
+            if let Some(m) = (stream.score)(k, &rec.control) {
+                cost += oracle::cost(&m);
+                n += 1;
+            }
+        }
+        let objective = cost / n.max(1) as f64 + weight * (fps::fps_of(range.len(), ms) - fps).abs() / fps;
+        if objective < best.0 {
+            best = (objective, ci);
+        }
+    }
+    cands[best.1].clone()
+}
+
+/// Spend what the FPS requirement leaves of a frame's budget on the tools that feed no planner
+/// (the oracle's candidates skip them: they cannot improve its quality, and without them it
+/// cannot slow down to a low requirement). The dearest first (of those whose producers are
+/// decided), so what the dear ones leave is filled more finely by cheaper ones: each at the
+/// shortest learned period whose frame time the FPS calculator predicts still meets the
+/// requirement; skipped where none does or where a tool it needs is skipped. A tool with an
+/// activation gate is not used to fill: its cost lands when its signal fires, not on its
+/// period, so it would fill some FPS windows and not others.
+pub fn fill_externals(g: &Graph, actions: &mut [Action], fps: f64, long: &LongTerm) {
+    let budget = 1000.0 / fps;
+    let mut left = g.externals();
+    for &t in &left {
+        actions[t] = Action::Skip;
+    }
+    let needs = |t: usize| -> Vec<usize> {
+        g.tools[t].inputs.iter().filter(|i| !i.optional).filter_map(|i| g.fields[i.field].producer).collect()
+    };
+    while !left.is_empty() {
+        let ready = left.iter().copied().filter(|&t| needs(t).iter().all(|p| !left.contains(p)));
+        let Some(t) = ready.max_by(|&a, &b| g.tools[a].latency_ms.total_cmp(&g.tools[b].latency_ms)) else {
+            break;
+        };
+        left.retain(|&x| x != t);
+        if g.tools[t].gate.is_some() || needs(t).iter().any(|&p| actions[p] == Action::Skip) {
+            continue;
+        }
+        for &p in &PERIODS {
+            actions[t] = Action::refresh(p);
+            if fps::predicted_frame_ms_with_evidence(g, actions, Some(long)) <= budget {
+                break;
+            }
+            actions[t] = Action::Skip;
+        }
+    }
 }
 
 fn weights_vec(w: &Weights) -> Vec<(String, Vec<f32>)> {
@@ -594,7 +750,24 @@ pub fn train(
                 points.push(zero_shot_run(g, base, exec, stream, f, Some(&rec)));
             }
             let anchors = Anchors::fit(&points, set.eps_fps)?;
-            let samples = rec.samples.lock().clone();
+            let mut samples = match set.reference {
+                Reference::ZeroShot | Reference::Both => rec.samples.lock().clone(),
+                Reference::Oracle => Vec::new(),
+            };
+            if set.reference != Reference::ZeroShot {
+                for &f in &set.requirements {
+                    samples.extend(oracle_samples(
+                        g,
+                        base,
+                        exec,
+                        stream,
+                        f,
+                        set.feedback,
+                        set.oracle_window,
+                        set.requirement_weight,
+                    ));
+                }
+            }
             let w = sft(&def, &space, &samples, set)?;
             (points, anchors, w.clone(), w, 0, Rng(set.seed), samples.len())
         }
@@ -775,6 +948,7 @@ pub fn train(
         points,
         anchors,
         sft_samples,
+        reference: set.reference,
         groups: groups_done,
         epoch_reward: epoch_reward.iter().zip(&epoch_n).map(|(r, n)| r / (*n).max(1) as f64).collect(),
         resumed_at,
@@ -889,7 +1063,7 @@ fn reward(
     r_epi + set.alpha * r_dense - set.requirement_weight * off
 }
 
-/// π_ref: maximise the log-probability of the zero-shot policy's plans (mapped to the nearest
+/// π_ref: maximise the log-probability of the reference plans (mapped to the nearest
 /// decisions) given their contexts.
 fn sft(def: &ModelDef, space: &PolicySpace, samples: &[Sample], set: &GrpoSettings) -> Result<Weights, LearnError> {
     let model =

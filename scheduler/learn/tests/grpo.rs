@@ -6,12 +6,13 @@
 use std::sync::Arc;
 
 use drivingagent_learn::{
-    Anchors, GrpoSettings, LearnError, Point, RequirementOver, Rng, Stream, policy_model, train, training_log_prob,
+    Anchors, GrpoSettings, LearnError, Point, Reference, RequirementOver, Rng, Stream, fill_externals, oracle_samples,
+    policy_model, train, training_log_prob,
 };
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::learned::{FEATURES, Learned, PolicySpace, argmax};
 use drivingagent_scheduler::log::FrameMetric;
-use drivingagent_scheduler::policy::PlanPolicy;
+use drivingagent_scheduler::policy::{PlanPolicy, ZeroShot};
 use drivingagent_scheduler::{Graph, InProcess, ResolvedPlan, Scheduler, Settings, StreamFrame};
 use drivingagent_schemas::{Action, LoadedStack, SchedulePlan, ToolPlan, load_stack};
 
@@ -262,4 +263,93 @@ fn a_bad_checkpoint_or_a_model_for_another_stack_is_named() {
     // A model whose I/O does not fit the stack is refused at load.
     let e = Learned::load(&dir.path().join("models/enc.onnx"), &g, true).err().expect("must fail");
     assert!(e.contains("does not fit this stack") && e.contains("context"), "{e}");
+}
+
+#[test]
+fn the_oracle_teacher_spends_the_budget_a_requirement_leaves_on_external_tools() {
+    let (_d, stack, g) = fixture();
+    let (enc, det, plan, lite, slow) = ["enc", "det", "plan", "lite", "slow"].map(|n| g.tool(n).unwrap()).into();
+    let s =
+        Scheduler::new(g.clone(), Settings::from_stack(&stack.stack.value.scheduler), Box::new(ZeroShot::default()));
+    let long = &s.state.bank.long;
+    // The control path of the first family every frame: 10 + 40 + 10 = 60 ms.
+    let control = || {
+        let mut a = vec![Action::Skip; g.tools.len()];
+        for t in [enc, det, plan] {
+            a[t] = Action::refresh(1);
+        }
+        a
+    };
+    let filled = |fps: f64| {
+        let mut a = control();
+        fill_externals(&g, &mut a, fps, long);
+        a
+    };
+    // 2 FPS leaves 440 ms a frame: the 300 ms external tool every frame.
+    assert_eq!(filled(2.0)[slow], Action::refresh(1));
+    // 3 FPS leaves 273 ms: every second frame (150 ms a frame).
+    assert_eq!(filled(3.0)[slow], Action::refresh(2));
+    // 12 FPS leaves 23 ms: the shortest period under it is 16 (18.75 ms).
+    assert_eq!(filled(12.0)[slow], Action::refresh(16));
+    // 16.5 FPS leaves 0.6 ms: nothing fits, so it is skipped; the control tools are untouched.
+    let a = filled(16.5);
+    assert_eq!(a[slow], Action::Skip);
+    assert_eq!(a[..slow], control()[..slow]);
+    assert_eq!(a[lite], Action::Skip);
+    for fps in [2.0, 3.0, 12.0, 16.5] {
+        assert!(drivingagent_scheduler::fps::predicted_frame_ms(&g, &filled(fps)) <= 1000.0 / fps + 1e-9);
+    }
+    // A gated tool is not used to fill: its cost lands when its signal fires.
+    let mut gated = (*g).clone();
+    gated.tools[slow].gate = Some((g.field("speed").unwrap(), 0.5));
+    let mut a = control();
+    fill_externals(&gated, &mut a, 2.0, long);
+    assert_eq!(a[slow], Action::Skip);
+}
+
+#[test]
+fn the_oracle_teaches_pi_ref_a_plan_per_window_that_follows_the_requirement() {
+    let (_d, stack, g) = fixture();
+    let (f, scene) = frames();
+    let stream = Stream { frames: &f, scene: &scene, score: &score };
+    let base = Settings::from_stack(&stack.stack.value.scheduler);
+    let slow = g.tool("slow").unwrap();
+    let mut exec = InProcess::new(&stack, &g).unwrap();
+    // Windows of 8 frames cut at the scenes' starts: 3 scenes of 24 frames, 9 windows.
+    let low = oracle_samples(&g, &base, &mut exec, &stream, 2.0, true, 8, 1.0);
+    let high = oracle_samples(&g, &base, &mut exec, &stream, 40.0, true, 8, 1.0);
+    assert_eq!((low.len(), high.len()), (9, 9));
+    // At 2 FPS the control path leaves room for the external tool in every window; at 40 FPS
+    // (25 ms a frame) it leaves none.
+    assert!(low.iter().all(|(_, a)| matches!(a[slow], Action::Refresh { .. })), "{low:?}");
+    assert!(high.iter().all(|(_, a)| a[slow] == Action::Skip), "{high:?}");
+    for (fps, set) in [(2.0, &low), (40.0, &high)] {
+        for (x, a) in set.iter() {
+            assert_eq!(x[0], (fps / 10.0) as f32, "the context is the requirement's");
+            let ext = drivingagent_scheduler::fps::predicted_frame_ms(&g, a)
+                - drivingagent_scheduler::fps::predicted_frame_ms(&g, &{
+                    let mut c = a.clone();
+                    c[slow] = Action::Skip;
+                    c
+                });
+            // The external tool never takes the frame past the requirement's budget.
+            assert!(ext == 0.0 || drivingagent_scheduler::fps::predicted_frame_ms(&g, a) <= 1000.0 / fps + 1e-9);
+        }
+    }
+    // The trainer fits π_ref to both sets by default, to either on request.
+    let counts: Vec<usize> = [Reference::ZeroShot, Reference::Oracle, Reference::Both]
+        .into_iter()
+        .map(|reference| {
+            let out = tempfile::tempdir().unwrap();
+            let mut exec = InProcess::new(&stack, &g).unwrap();
+            let set = GrpoSettings { reference, epochs: 0, ..small() };
+            let r = train(&g, &base, &mut exec, &stream, &set, out.path(), false, None).unwrap();
+            assert_eq!(r.reference, reference);
+            r.sft_samples
+        })
+        .collect();
+    assert_eq!(counts[1], 9 * small().requirements.len());
+    assert!(counts[0] > 0);
+    assert_eq!(counts[2], counts[0] + counts[1]);
+    assert_eq!(GrpoSettings::default().reference, Reference::Both);
 }

@@ -423,11 +423,12 @@ fn main() -> ExitCode {
             match result {
                 Ok(r) => {
                     println!(
-                        "wrote {} ({} groups{}; π_ref from {} zero-shot plans; calibration anchors ({:.2} FPS, {:.4}) and ({:.2} FPS, {:.4}); mean group reward per epoch {:?})",
+                        "wrote {} ({} groups{}; π_ref from {} {} plans; calibration anchors ({:.2} FPS, {:.4}) and ({:.2} FPS, {:.4}); mean group reward per epoch {:?})",
                         r.model.display(),
                         r.groups,
                         r.resumed_at.map_or(String::new(), |g| format!(", resumed at group {g}")),
                         r.sft_samples,
+                        r.reference.label(),
                         r.anchors.a.fps,
                         r.anchors.a.quality,
                         r.anchors.c.fps,
