@@ -1,5 +1,5 @@
 //! `drivingagent train-policy <stack.ron>`: the learned plan policy trained on the world's
-//! `train` split (crate `drivingagent-learn`: π_ref from the zero-shot policy's plans, then
+//! `train` split (crate `drivingagent-learn`: π_ref from the zero-shot policy's and the oracle's plans, then
 //! GRPO), in theoretical mode — the tools in-process, charged the stack's latency table.
 
 use std::path::{Path, PathBuf};
