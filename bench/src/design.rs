@@ -113,42 +113,72 @@ pub fn bench(opts: &Opts) -> Result<()> {
         r.base_l2,
         r.base_collision * 100.0
     );
-    let mut csv = String::from(
-        "candidate,gap,family,stage,admitted,latency_ms,parameters,l2,dl2,dl2_lo,dl2_hi,col,dcol,dcol_lo,dcol_hi,targeted_frames,targeted_base,targeted_cand,dt,dt_lo,dt_hi,attr,attr_lo,attr_hi,reasons\n",
-    );
+    // Through the `csv` crate: a gap or a reason with a comma or a quote is quoted, not
+    // altered, and a candidate without a verdict has the same columns, empty.
+    let mut csv = csv::Writer::from_path(opts.data.join("design-candidates.csv"))?;
+    csv.write_record([
+        "candidate",
+        "gap",
+        "family",
+        "stage",
+        "admitted",
+        "latency_ms",
+        "parameters",
+        "l2",
+        "dl2",
+        "dl2_lo",
+        "dl2_hi",
+        "col",
+        "dcol",
+        "dcol_lo",
+        "dcol_hi",
+        "targeted_frames",
+        "targeted_base",
+        "targeted_cand",
+        "dt",
+        "dt_lo",
+        "dt_hi",
+        "attr",
+        "attr_lo",
+        "attr_hi",
+        "reasons",
+    ])?;
     let mut admitted = Vec::new();
     for c in &r.candidates {
         let v = c.verdict.as_ref();
-        csv += &format!(
-            "{},{},{},{},{},{}\n",
-            c.candidate,
-            c.gap.replace(',', ";"),
-            c.family,
-            c.stage,
-            c.admitted,
-            v.map_or(",,,,,,,,,,,,,,,,,".to_string(), |v| format!(
-                "{:.4},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
-                v.latency_ms,
-                v.parameters,
-                v.l2_candidate,
-                v.l2_diff.mean,
-                v.l2_diff.lo,
-                v.l2_diff.hi,
-                v.collision_candidate,
-                v.collision_diff.mean,
-                v.collision_diff.lo,
-                v.collision_diff.hi,
-                v.targeted_frames,
-                v.targeted_base,
-                v.targeted_candidate,
-                v.targeted_diff.mean,
-                v.targeted_diff.lo,
-                v.targeted_diff.hi,
-                v.attribution_diff.mean,
-                v.attribution_diff.lo,
-                v.attribution_diff.hi
-            )) + &format!(",\"{}\"", c.reasons.join("; ").replace('"', "'"))
-        );
+        let mut row =
+            vec![c.candidate.clone(), c.gap.clone(), c.family.clone(), c.stage.clone(), c.admitted.to_string()];
+        match v {
+            Some(v) => {
+                row.push(format!("{:.4}", v.latency_ms));
+                row.push(v.parameters.to_string());
+                let d5 = |x: f64| format!("{x:.5}");
+                row.extend(
+                    [v.l2_candidate, v.l2_diff.mean, v.l2_diff.lo, v.l2_diff.hi]
+                        .into_iter()
+                        .chain([v.collision_candidate, v.collision_diff.mean, v.collision_diff.lo, v.collision_diff.hi])
+                        .map(d5),
+                );
+                row.push(v.targeted_frames.to_string());
+                row.extend(
+                    [
+                        v.targeted_base,
+                        v.targeted_candidate,
+                        v.targeted_diff.mean,
+                        v.targeted_diff.lo,
+                        v.targeted_diff.hi,
+                        v.attribution_diff.mean,
+                        v.attribution_diff.lo,
+                        v.attribution_diff.hi,
+                    ]
+                    .into_iter()
+                    .map(d5),
+                );
+            }
+            None => row.extend(std::iter::repeat_n(String::new(), 19)),
+        }
+        row.push(c.reasons.join("; "));
+        csv.write_record(&row)?;
         if let (true, Some(v), Some(stack)) = (c.admitted, v, &c.stack) {
             let metric = r.gaps.iter().find(|g| g.name == c.gap).map_or("?".to_string(), |g| g.recipe.clone());
             md += &format!(
@@ -182,7 +212,7 @@ pub fn bench(opts: &Opts) -> Result<()> {
     if admitted.is_empty() {
         md += "\n**No adapter was admitted in this run.**\n";
     }
-    std::fs::write(opts.data.join("design-candidates.csv"), csv)?;
+    csv.flush()?;
     let rejected: Vec<_> = r.candidates.iter().filter(|c| !c.admitted).collect();
     md += &format!(
         "\n### Rejected candidates: {} of {}\n\n| reason (a candidate may have several) | candidates |\n|---|---|\n",
@@ -309,9 +339,21 @@ fn closed_loop(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Res
         "\n### Closed loop: the base stack and each extended stack\n\nAll-on (every tool every frame), each stack's planner driving the world's routes (Bench2Drive's rules, as in the scheduler's closed-loop table; the stacks' ONNX files imported and run with candle at batch 1 — on the same routes this drives as the runner's all-on does, a test checks it): `val` routes 0..{n} and the long-tail slice's {n} routes (a sudden hazard 2–3.5 s ahead; a hit is a static/layout collision). ΔDS: paired per route against A on the same routes, 95 % bootstrap over routes. *outside lanes*: the share of the distance driven off the route's lanes or in a closed lane (Bench2Drive's factor). Per route: `{}`.\n\n| stack | routes | DS | ΔDS vs A [95 %] | SR % | collisions ped / veh / hazard | red lights | outside lanes % |\n|---|---|---|---|---|---|---|---|\n",
         shown(&opts.data.join("design-closed-loop.csv"))
     );
-    let mut csv = String::from(
-        "stack,routes,route,driving_score,completion,pedestrian,vehicle,layout,red_light,timeout,yield,off_route_pct\n",
-    );
+    let mut csv = csv::Writer::from_path(opts.data.join("design-closed-loop.csv"))?;
+    csv.write_record([
+        "stack",
+        "routes",
+        "route",
+        "driving_score",
+        "completion",
+        "pedestrian",
+        "vehicle",
+        "layout",
+        "red_light",
+        "timeout",
+        "yield",
+        "off_route_pct",
+    ])?;
     for (set, specs) in &sets {
         let mut base: Option<Vec<f64>> = None;
         for (label, stack, _) in stacks {
@@ -319,19 +361,20 @@ fn closed_loop(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Res
             let ds: Vec<f64> = r.iter().map(|x| x.driving_score()).collect();
             for (k, x) in r.iter().enumerate() {
                 let i = &x.infractions;
-                csv += &format!(
-                    "\"{}\",{set},{k},{:.4},{:.3},{},{},{},{},{},{},{:.3}\n",
+                csv.write_record([
                     label.replace('`', ""),
-                    ds[k],
-                    x.completion,
-                    i.pedestrian,
-                    i.vehicle,
-                    i.layout,
-                    i.red_light,
-                    i.timeout,
-                    i.yield_,
-                    i.off_route_pct
-                );
+                    set.to_string(),
+                    k.to_string(),
+                    format!("{:.4}", ds[k]),
+                    format!("{:.3}", x.completion),
+                    i.pedestrian.to_string(),
+                    i.vehicle.to_string(),
+                    i.layout.to_string(),
+                    i.red_light.to_string(),
+                    i.timeout.to_string(),
+                    i.yield_.to_string(),
+                    format!("{:.3}", i.off_route_pct),
+                ])?;
             }
             let (mean, sr) = closed_loop_summary(&r);
             let delta = match &base {
@@ -351,6 +394,6 @@ fn closed_loop(opts: &Opts, stacks: &[(String, PathBuf, Option<String>)]) -> Res
             base.get_or_insert(ds);
         }
     }
-    std::fs::write(opts.data.join("design-closed-loop.csv"), csv)?;
+    csv.flush()?;
     Ok(md)
 }
