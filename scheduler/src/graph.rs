@@ -2,7 +2,7 @@
 //! dependency order. Built once from a loaded stack; the control path only indexes into it.
 
 use drivingagent_schemas::profile::{ExecutionClass, Validity};
-use drivingagent_schemas::{Dim, LatencyTable, LoadedStack, ToolMode};
+use drivingagent_schemas::{Action, Dim, LatencyTable, LoadedStack, ToolMode};
 
 use crate::error::{GraphError, SchedError};
 
@@ -236,6 +236,17 @@ impl Graph {
     /// Whether tool `t` reads at least one stream field.
     pub fn reads_stream(&self, t: usize) -> bool {
         self.tools[t].inputs.iter().any(|i| self.stream.contains(&i.field))
+    }
+
+    /// The tools producing tool `t`'s required (non-optional) inputs.
+    pub fn required_producers(&self, t: usize) -> impl Iterator<Item = usize> + '_ {
+        self.tools[t].inputs.iter().filter(|i| !i.optional).filter_map(|i| self.fields[i.field].producer)
+    }
+
+    /// Whether every tool producing a required input of tool `t` runs under `actions` (a plan
+    /// must not refresh a tool whose required input comes from a skipped one).
+    pub fn fed(&self, t: usize, actions: &[Action]) -> bool {
+        self.required_producers(t).all(|p| actions[p] != Action::Skip)
     }
 
     pub fn tool(&self, name: &str) -> Option<usize> {

@@ -83,11 +83,7 @@ impl PolicySpace {
                 (0..tools).map(|t| e.contains(&t)).collect()
             })
             .collect();
-        let required = g
-            .tools
-            .iter()
-            .map(|t| t.inputs.iter().filter(|i| !i.optional).filter_map(|i| g.fields[i.field].producer).collect())
-            .collect();
+        let required = (0..tools).map(|t| g.required_producers(t).collect()).collect();
         PolicySpace { tools, families: g.control.len(), essential, required, order: g.order.clone() }
     }
 

@@ -77,17 +77,30 @@ pub fn choose(
     let mut rec: FrameRecord = sched.record();
     let now_ns = window.first().map_or(0, |w| w.event_time_ns);
     choose_by(sched, exec, now_ns, fps_requirement, cands, &mut |f, exec| {
-        let (mut total_ms, mut total_cost, mut n) = (0.0, 0.0, 0usize);
-        for (i, frame) in window.iter().enumerate() {
-            f.step(exec, frame, &mut rec);
-            total_ms += rec.theoretical_ms;
-            if let Some(m) = score(i, &rec.control) {
-                total_cost += cost(&m);
-                n += 1;
-            }
-        }
-        Rollout { frames: window.len(), total_ms, cost: if n > 0 { total_cost / n as f64 } else { 0.0 } }
+        window_rollout(f, exec, window, &mut rec, score)
     })
+}
+
+/// Step `f` over the recorded frames of `window` (`rec` takes each frame's record) and score
+/// it: `score(i, control)` scores the control output of frame `i` of the window; the cost is
+/// the mean [`cost`] of the frames it scored (0 if none).
+pub fn window_rollout(
+    f: &mut Scheduler,
+    exec: &mut dyn Executor,
+    window: &[StreamFrame],
+    rec: &mut FrameRecord,
+    score: &mut dyn FnMut(usize, &[f32]) -> Option<FrameMetric>,
+) -> Rollout {
+    let (mut total_ms, mut total_cost, mut n) = (0.0, 0.0, 0usize);
+    for (i, frame) in window.iter().enumerate() {
+        f.step(exec, frame, rec);
+        total_ms += rec.theoretical_ms;
+        if let Some(m) = score(i, &rec.control) {
+            total_cost += cost(&m);
+            n += 1;
+        }
+    }
+    Rollout { frames: window.len(), total_ms, cost: if n > 0 { total_cost / n as f64 } else { 0.0 } }
 }
 
 /// What rolling one candidate out over a window gave.
@@ -98,6 +111,31 @@ pub struct Rollout {
     pub total_ms: f64,
     /// The window's cost (lower is better).
     pub cost: f64,
+}
+
+impl Rollout {
+    /// The window's theoretical compute FPS (infinite for no compute).
+    pub fn fps(&self) -> f64 {
+        crate::fps::fps_of(self.frames, self.total_ms)
+    }
+}
+
+/// Roll every candidate out from the scheduler's current state: each is installed on a fork
+/// of it and `rollout` steps the fork over the window. `None` if the scheduler cannot fork.
+pub fn roll_out_each(
+    sched: &Scheduler,
+    exec: &mut dyn Executor,
+    now_ns: u64,
+    cands: &[Vec<Action>],
+    rollout: &mut dyn FnMut(&mut Scheduler, &mut dyn Executor) -> Rollout,
+) -> Option<Vec<Rollout>> {
+    let mut out = Vec::with_capacity(cands.len());
+    for actions in cands {
+        let mut f = sched.fork()?;
+        install(&mut f, actions, now_ns);
+        out.push(rollout(&mut f, exec));
+    }
+    Some(out)
 }
 
 /// The oracle's choice with the rollout left to the caller (open loop over recorded frames, or
@@ -112,12 +150,10 @@ pub fn choose_by(
     cands: &[Vec<Action>],
     rollout: &mut dyn FnMut(&mut Scheduler, &mut dyn Executor) -> Rollout,
 ) -> usize {
+    let Some(rollouts) = roll_out_each(sched, exec, now_ns, cands, rollout) else { return 0 };
     let mut best: Option<(bool, f64, f64, usize)> = None; // (meets, cost, fps, index)
-    for (ci, actions) in cands.iter().enumerate() {
-        let Some(mut f) = sched.fork() else { return 0 };
-        install(&mut f, actions, now_ns);
-        let r = rollout(&mut f, exec);
-        let fps = if r.total_ms > 0.0 { r.frames as f64 * 1000.0 / r.total_ms } else { f64::INFINITY };
+    for (ci, r) in rollouts.iter().enumerate() {
+        let fps = r.fps();
         let c = r.cost;
         let meets = fps >= fps_requirement;
         let better = match best {

@@ -179,13 +179,8 @@ pub fn fixed_rate_actions(g: &Graph, family: usize, budget_ms: f64, max_period: 
         if !slow.contains(&t) || share <= 0.0 {
             continue;
         }
-        let fed = g.tools[t]
-            .inputs
-            .iter()
-            .filter(|i| !i.optional)
-            .all(|i| g.fields[i.field].producer.is_none_or(|p| actions[p] != Action::Skip));
         let p = (g.tools[t].latency_ms / share).ceil().max(1.0) as u32;
-        if fed && p <= max_period {
+        if g.fed(t, &actions) && p <= max_period {
             actions[t] = Action::refresh(p);
         }
     }
@@ -289,14 +284,8 @@ impl ZeroShot {
             optional.remove(k);
         }
         for &t in &g.externals() {
-            // Only if what it needs runs too (a plan must not refresh a tool whose required
-            // input comes from a skipped one).
-            let fed = g.tools[t]
-                .inputs
-                .iter()
-                .filter(|i| !i.optional)
-                .all(|i| g.fields[i.field].producer.is_none_or(|p| actions[p] != Action::Skip));
-            if !fed {
+            // Only if what it needs runs too.
+            if !g.fed(t, &actions) {
                 continue;
             }
             let spare = budget - crate::fps::predicted_frame_ms_with_evidence(g, &actions, Some(cx.long));

@@ -3,7 +3,8 @@
 //! training stream, the oracle made to follow the FPS instruction ([`Reference`],
 //! [`oracle_samples`]) — then the paper's GRPO (§3.2.2) with its hybrid speed–accuracy reward.
 //! The model is the factored policy of [`drivingagent_scheduler::learned`] — an MLP from the
-//! context vector to the decisions' logits — trained with candle and exported as ONNX for the scheduler to serve.
+//! context vector to the decisions' logits — trained with candle and exported as ONNX for the
+//! scheduler to serve.
 //!
 //! **GRPO, as the paper defines it.** The trainer drives a scheduler over the training stream
 //! with the policy being trained, decoded greedily as it is served (`on_policy`; zero-shot
@@ -605,22 +606,16 @@ pub fn teacher_choice(
     weight: f64,
     cands: &[Vec<Action>],
 ) -> Vec<Action> {
-    let now_ns = stream.frames[range.start].event_time_ns;
+    let window = &stream.frames[range.clone()];
     let mut rec = s.record();
+    let Some(rollouts) = oracle::roll_out_each(s, exec, window[0].event_time_ns, cands, &mut |f, exec| {
+        oracle::window_rollout(f, exec, window, &mut rec, &mut |k, c| (stream.score)(range.start + k, c))
+    }) else {
+        return cands[0].clone();
+    };
     let mut best = (f64::INFINITY, 0usize);
-    for (ci, a) in cands.iter().enumerate() {
-        let Some(mut f) = s.fork() else { break };
-        oracle::install(&mut f, a, now_ns);
-        let (mut ms, mut cost, mut n) = (0.0, 0.0, 0usize);
-        for k in range.clone() {
-            f.step(exec, &stream.frames[k], &mut rec);
-            ms += rec.theoretical_ms;
-            if let Some(m) = (stream.score)(k, &rec.control) {
-                cost += oracle::cost(&m);
-                n += 1;
-            }
-        }
-        let objective = cost / n.max(1) as f64 + weight * (fps::fps_of(range.len(), ms) - fps).abs() / fps;
+    for (ci, r) in rollouts.iter().enumerate() {
+        let objective = r.cost + weight * (r.fps() - fps).abs() / fps;
         if objective < best.0 {
             best = (objective, ci);
         }
@@ -642,16 +637,13 @@ pub fn fill_externals(g: &Graph, actions: &mut [Action], fps: f64, long: &LongTe
     for &t in &left {
         actions[t] = Action::Skip;
     }
-    let needs = |t: usize| -> Vec<usize> {
-        g.tools[t].inputs.iter().filter(|i| !i.optional).filter_map(|i| g.fields[i.field].producer).collect()
-    };
     while !left.is_empty() {
-        let ready = left.iter().copied().filter(|&t| needs(t).iter().all(|p| !left.contains(p)));
+        let ready = left.iter().copied().filter(|&t| g.required_producers(t).all(|p| !left.contains(&p)));
         let Some(t) = ready.max_by(|&a, &b| g.tools[a].latency_ms.total_cmp(&g.tools[b].latency_ms)) else {
             break;
         };
         left.retain(|&x| x != t);
-        if g.tools[t].gate.is_some() || needs(t).iter().any(|&p| actions[p] == Action::Skip) {
+        if g.tools[t].gate.is_some() || !g.fed(t, actions) {
             continue;
         }
         for &p in &PERIODS {

@@ -160,25 +160,32 @@ fn run_training(
     out: &std::path::Path,
     stop: Option<usize>,
 ) -> Result<drivingagent_learn::TrainReport, LearnError> {
+    train_with(g, stack, &small(), out, stop)
+}
+
+/// Train on the fixture's frames with `set` into `out`.
+fn train_with(
+    g: &Arc<Graph>,
+    stack: &LoadedStack,
+    set: &GrpoSettings,
+    out: &std::path::Path,
+    stop: Option<usize>,
+) -> Result<drivingagent_learn::TrainReport, LearnError> {
     let (f, scene) = frames();
     let mut exec = InProcess::new(stack, g).unwrap();
     let base = Settings::from_stack(&stack.stack.value.scheduler);
     let stream = Stream { frames: &f, scene: &scene, score: &score };
-    train(g, &base, &mut exec, &stream, &small(), out, false, stop)
+    train(g, &base, &mut exec, &stream, set, out, false, stop)
 }
 
 #[test]
 fn the_instruction_term_can_score_the_rollout_the_scene_or_the_calculators_window() {
     let (_d, stack, g) = fixture();
-    let (f, scene) = frames();
-    let stream = Stream { frames: &f, scene: &scene, score: &score };
-    let base = Settings::from_stack(&stack.stack.value.scheduler);
     let mut rewards = Vec::new();
     for over in [RequirementOver::Rollout, RequirementOver::Scene, RequirementOver::Window] {
         let out = tempfile::tempdir().unwrap();
-        let mut exec = InProcess::new(&stack, &g).unwrap();
         let set = GrpoSettings { requirement_over: over, ..small() };
-        let r = train(&g, &base, &mut exec, &stream, &set, out.path(), false, None).unwrap();
+        let r = train_with(&g, &stack, &set, out.path(), None).unwrap();
         rewards.push(r.epoch_reward);
     }
     // Same branch points and samples up to the first update; the scene's FPS is not the
@@ -341,9 +348,8 @@ fn the_oracle_teaches_pi_ref_a_plan_per_window_that_follows_the_requirement() {
         .into_iter()
         .map(|reference| {
             let out = tempfile::tempdir().unwrap();
-            let mut exec = InProcess::new(&stack, &g).unwrap();
             let set = GrpoSettings { reference, epochs: 0, ..small() };
-            let r = train(&g, &base, &mut exec, &stream, &set, out.path(), false, None).unwrap();
+            let r = train_with(&g, &stack, &set, out.path(), None).unwrap();
             assert_eq!(r.reference, reference);
             r.sft_samples
         })
