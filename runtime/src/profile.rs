@@ -13,6 +13,9 @@ pub struct Opts {
     pub warmup: usize,
     /// Where to write; default: the stack's own latency table.
     pub out: Option<PathBuf>,
+    /// Write the stack's own latency table even when it was measured on (or copied from)
+    /// another device. Without it, that is refused before anything is measured.
+    pub force: bool,
 }
 
 /// "Intel(R) Xeon(R) …, 2 cores" from /proc/cpuinfo.
@@ -94,6 +97,28 @@ pub fn median_ms(path: &Path, inputs: &[(&str, DType, &Shape)], warmup: usize, r
 /// Measure every tool; returns the table and where it was written.
 pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
     let stack = load_stack(&opts.stack, None).map_err(|d| d.to_string())?;
+    let out = opts.out.clone().unwrap_or_else(|| resolve(&stack.stack.path, &stack.stack.value.latency_table));
+    // The stack's own table may be another device's (the reference stack's is the paper's A100
+    // table): a measurement here must not replace it unasked.
+    if opts.out.is_none() && !opts.force && out.exists() {
+        let device = drivingagent_schemas::load::<LatencyTable>(&out).map(|t| t.value.device);
+        let here = machine();
+        match device {
+            Ok(d) if d == here => {}
+            Ok(d) => {
+                return Err(format!(
+                    "`{}` is the stack's latency table for \"{d}\", not this machine (\"{here}\"): not replaced; write the measurement elsewhere with --out FILE (and charge it with `run --latency FILE`), or replace the table with --force",
+                    out.display()
+                ));
+            }
+            Err(e) => {
+                return Err(format!(
+                    "`{}`, the stack's latency table, does not load ({e}): not replaced; give --out FILE, or --force to replace it",
+                    out.display()
+                ));
+            }
+        }
+    }
     let mut entries = Vec::new();
     for p in &stack.profiles {
         let prof = &p.value;
@@ -115,7 +140,6 @@ pub fn profile(opts: &Opts) -> Result<(LatencyTable, PathBuf), String> {
         ),
         entries,
     };
-    let out = opts.out.clone().unwrap_or_else(|| resolve(&stack.stack.path, &stack.stack.value.latency_table));
     let text = to_ron(&table).map_err(|e| e.to_string())?;
     write_atomic(&out, &format!("// Measured by `drivingagent profile {}`.\n{text}\n", opts.stack.display()))?;
     Ok((table, out))

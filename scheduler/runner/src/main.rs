@@ -52,9 +52,13 @@ enum Command {
         runs: usize,
         #[arg(long, default_value_t = 10)]
         warmup: usize,
-        /// Output file (default: the stack's latency table).
+        /// Output file (default: the stack's latency table, which is only replaced when it
+        /// was measured on this machine, or with --force).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Replace the stack's latency table even if it is another device's.
+        #[arg(long)]
+        force: bool,
     },
     /// Train (or load from the cache) the reference stacks A and B on the world and write the
     /// reference stack: per-tool ONNX models, profiles, blueprint, stack file, latency table.
@@ -301,12 +305,13 @@ fn main() -> ExitCode {
             let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
             drivingagent_runtime::up::exec_bridge(&args, &format!("worker --remote {tool}"))
         }
-        Command::Profile { stack, runs, warmup, out } => {
+        Command::Profile { stack, runs, warmup, out, force } => {
             match drivingagent_runtime::profile::profile(&drivingagent_runtime::profile::Opts {
                 stack,
                 runs: runs.max(1),
                 warmup,
                 out,
+                force,
             }) {
                 Ok((table, path)) => {
                     for e in &table.entries {
