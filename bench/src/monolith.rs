@@ -2,7 +2,9 @@
 //! (kernel mode) against the same ONNX models chained in one process (theoretical mode's
 //! executor, its wall time measured), on the same frames, in the same run, in every waiting
 //! mode. The scheduler thread runs on core 0 in both; the workers on core 1 (where there is
-//! one), so a spinning worker never holds the core the scheduler needs.
+//! one), so a spinning worker never holds the core the scheduler needs. Where the difference
+//! goes is read off each call's trace: the time from the scheduler's submit to the worker's
+//! start, and from the worker's reply to the scheduler having it.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -58,6 +60,10 @@ struct Row {
     inproc: Summary,
     /// Σ of the inline tools' profiled compute: the kernel-mode workers' reported ORT time.
     compute: Summary,
+    /// Per frame, summed over the chain's calls: submit → the worker starts the call, and the
+    /// worker's reply → the scheduler has it.
+    to_workers: Summary,
+    back: Summary,
     /// Frames whose chain failed through the workers (left out of both rows), and the last
     /// failure.
     failed: usize,
@@ -73,11 +79,11 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
         rows.push(measure(stack_path, wait, frames)?);
     }
     let mut md = format!(
-        "### The runtime's cost over a monolith\n\nStack A's inline chain (its four tools, every frame) on the same {frames} val frames: **through the workers** (kernel mode: a worker process per tool, tensors over iceoryx2) against **in one process** (the same ONNX models chained by theoretical mode's executor, its wall time measured). Control path = frame arrival → control output. The scheduler thread on core 0 in both runs; the workers on core 1 (sharing it: *client spins* has the client busy-poll while the workers block, since a worker spinning after its reply would hold the core the next tool needs). *compute* = the workers' own ORT time for the chain.\n\n| waiting | through workers p50 (µs) | p99 | in one process p50 | p99 | ratio p50 | ratio p99 | workers' compute p50 |\n|---|---|---|---|---|---|---|---|\n"
+        "### The runtime's cost over a monolith\n\nStack A's inline chain (its four tools, every frame) on the same {frames} val frames: **through the workers** (kernel mode: a worker process per tool, tensors over iceoryx2) against **in one process** (the same ONNX models chained by theoretical mode's executor, its wall time measured). Control path = frame arrival → control output. The scheduler thread on core 0 in both runs; the workers on core 1 (sharing it: *client spins* has the client busy-poll while the workers block, since a worker spinning after its reply would hold the core the next tool needs). *compute* = the workers' own ORT time for the chain; *to workers* = Σ over the chain of submit → the worker starts the call; *back* = Σ of the worker's reply → the scheduler has it (each a median over frames).\n\n| waiting | through workers p50 (µs) | p99 | in one process p50 | p99 | ratio p50 | ratio p99 | workers' compute p50 | to workers p50 | back p50 |\n|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in &rows {
         md += &format!(
-            "| {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {:.0} |\n",
+            "| {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {:.0} | {:.0} | {:.0} |\n",
             r.wait.name(),
             r.kernel.p50,
             r.kernel.p99,
@@ -85,7 +91,9 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
             r.inproc.p99,
             r.kernel.p50 / r.inproc.p50,
             r.kernel.p99 / r.inproc.p99,
-            r.compute.p50
+            r.compute.p50,
+            r.to_workers.p50,
+            r.back.p50
         );
     }
     for r in rows.iter().filter(|r| r.failed > 0) {
@@ -102,6 +110,13 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
         "\nTarget (default waiting): ≤ 1.25× at p50 — {}; ≤ 1.5× at p99 — {}.\n\n",
         if p50 <= 1.25 { format!("met ({p50:.2}×)") } else { format!("**not met** ({p50:.2}×)") },
         if p99 <= 1.5 { format!("met ({p99:.2}×)") } else { format!("**not met** ({p99:.2}×)") },
+    );
+    md += &format!(
+        "Where the default mode's difference goes (p50s, µs, which do not add up exactly): through the workers − in one process = {:.0}; the workers' own compute runs {:+.0} against the in-process chain, the calls take {:.0} from submit to the worker's start and {:.0} from the reply to the scheduler, and the rest is the frame's one publish into shared memory and the workers' own handling of each call.\n\n",
+        default.kernel.p50 - default.inproc.p50,
+        default.compute.p50 - default.inproc.p50,
+        default.to_workers.p50,
+        default.back.p50
     );
     Ok(md)
 }
@@ -124,17 +139,27 @@ fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
     std::fs::write(&path, to_ron(&stack)?)?;
     let result = measure_on(&path, client, frames);
     let _ = std::fs::remove_file(&path);
-    result.map(|(kernel, inproc, compute, failed, last_failure)| Row {
+    result.map(|m| Row {
         wait,
-        kernel,
-        inproc,
-        compute,
-        failed,
-        last_failure,
+        kernel: m.kernel,
+        inproc: m.inproc,
+        compute: m.compute,
+        to_workers: m.to_workers,
+        back: m.back,
+        failed: m.failed,
+        last_failure: m.last_failure,
     })
 }
 
-type Measured = (Summary, Summary, Summary, usize, Option<String>);
+struct Measured {
+    kernel: Summary,
+    inproc: Summary,
+    compute: Summary,
+    to_workers: Summary,
+    back: Summary,
+    failed: usize,
+    last_failure: Option<String>,
+}
 
 fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Measured> {
     let stack = load_stack(path, Some(&OnnxInspector)).map_err(|d| anyhow!("{d}"))?;
@@ -153,6 +178,7 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
     let mut si = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "a" }));
     let (mut rk, mut ri) = (sk.record(), si.record());
     let (mut k, mut i, mut c) = (Recorder::default(), Recorder::default(), Recorder::default());
+    let (mut to, mut back) = (Recorder::default(), Recorder::default());
     let mut src = WorldSource::new(Split::Val, 0..150);
     let mut sf = StreamFrame::default();
     let (mut failed, mut last_failure) = (0usize, None::<String>);
@@ -183,7 +209,24 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
             k.record_ns(rk.control_path_ns);
             i.record_ns(ri.control_path_ns);
             c.record_ns((rk.measured_ms * 1e6) as u64);
+            let (mut t, mut b) = (0u64, 0u64);
+            for call in &rk.trace.calls {
+                if let Some(w) = call.worker {
+                    t += w.started_ns.saturating_sub(call.start_ns);
+                    b += call.end_ns.saturating_sub(w.started_ns + w.service_ns);
+                }
+            }
+            to.record_ns(t);
+            back.record_ns(b);
         }
     }
-    Ok((k.summary(), i.summary(), c.summary(), failed, last_failure))
+    Ok(Measured {
+        kernel: k.summary(),
+        inproc: i.summary(),
+        compute: c.summary(),
+        to_workers: to.summary(),
+        back: back.summary(),
+        failed,
+        last_failure,
+    })
 }
