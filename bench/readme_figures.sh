@@ -72,6 +72,10 @@ trap 'rm -f "$block"' EXIT
     echo
     line_starting "$report/scheduler.md" "Target (default waiting)"
     echo
+    if grep -q -F "With the chain's workers polling" "$report/scheduler.md"; then
+      line_starting "$report/scheduler.md" "With the chain's workers polling"
+      echo
+    fi
   fi
   if [[ -f "$report/transport.md" ]]; then
     echo "**The transport** (targets judged on this run):"

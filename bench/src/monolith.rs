@@ -27,15 +27,18 @@ enum Wait {
     Spin,
     Blocking,
     Adaptive,
+    /// The default client; the chain's workers keep polling for a second after each reply.
+    Polling,
 }
 
 impl Wait {
-    const ALL: [Wait; 3] = [Wait::Adaptive, Wait::Spin, Wait::Blocking];
+    const ALL: [Wait; 4] = [Wait::Adaptive, Wait::Spin, Wait::Blocking, Wait::Polling];
     fn name(self) -> &'static str {
         match self {
             Wait::Spin => "client spins",
             Wait::Blocking => "blocking",
             Wait::Adaptive => "adaptive (default)",
+            Wait::Polling => "workers poll",
         }
     }
     /// The worker's spin before it blocks (µs), and the client's settings. In `Spin` only the
@@ -50,6 +53,8 @@ impl Wait {
                 (0, ClientSettings { spin: Duration::ZERO, wake_before_reply: false, ..Default::default() })
             }
             Wait::Adaptive => (50, ClientSettings::default()),
+            // Longer than any frame interval: while frames come, the workers' core never sleeps.
+            Wait::Polling => (1_000_000, ClientSettings::default()),
         }
     }
 }
@@ -64,6 +69,8 @@ struct Row {
     /// worker's reply → the scheduler has it.
     to_workers: Summary,
     back: Summary,
+    /// CPU time of the chain's four workers over the timed frames, in % of one core.
+    workers_cpu: f64,
     /// Frames whose chain failed through the workers (left out of both rows), and the last
     /// failure.
     failed: usize,
@@ -79,11 +86,11 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
         rows.push(measure(stack_path, wait, frames)?);
     }
     let mut md = format!(
-        "### The runtime's cost over a monolith\n\nStack A's inline chain (its four tools, every frame) on the same {frames} val frames: **through the workers** (kernel mode: a worker process per tool, tensors over iceoryx2) against **in one process** (the same ONNX models chained by theoretical mode's executor, its wall time measured). Control path = frame arrival → control output. The scheduler thread on core 0 in both runs; the workers on core 1 (sharing it: *client spins* has the client busy-poll while the workers block, since a worker spinning after its reply would hold the core the next tool needs). *compute* = the workers' own ORT time for the chain; *to workers* = Σ over the chain of submit → the worker starts the call; *back* = Σ of the worker's reply → the scheduler has it (each a median over frames).\n\n| waiting | through workers p50 (µs) | p99 | in one process p50 | p99 | ratio p50 | ratio p99 | workers' compute p50 | to workers p50 | back p50 |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        "### The runtime's cost over a monolith\n\nStack A's inline chain (its four tools, every frame) on the same {frames} val frames: **through the workers** (kernel mode: a worker process per tool, tensors over iceoryx2) against **in one process** (the same ONNX models chained by theoretical mode's executor, its wall time measured). Control path = frame arrival → control output. The scheduler thread on core 0 in both runs; the workers on core 1 (sharing it: *client spins* has the client busy-poll while the workers block, since a worker spinning after its reply would hold the core the next tool needs). *compute* = the workers' own ORT time for the chain; *to workers* = Σ over the chain of submit → the worker starts the call; *back* = Σ of the worker's reply → the scheduler has it (each a median over frames); *workers' CPU* = the four workers' CPU time (user + system, `/proc`) over the timed frames, in % of one core. *workers poll*: the default client, and each of the chain's workers keeps polling for its next call (yielding its core between looks) for 1 s after a reply instead of 50 µs, so that its core never sleeps while frames come (the stack's `worker.spin_us`), at the cost of that core's time.\n\n| waiting | through workers p50 (µs) | p99 | in one process p50 | p99 | ratio p50 | ratio p99 | workers' compute p50 | to workers p50 | back p50 | workers' CPU |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in &rows {
         md += &format!(
-            "| {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {:.0} | {:.0} | {:.0} |\n",
+            "| {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {:.0} | {:.0} | {:.0} | {:.0} % |\n",
             r.wait.name(),
             r.kernel.p50,
             r.kernel.p99,
@@ -93,7 +100,8 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
             r.kernel.p99 / r.inproc.p99,
             r.compute.p50,
             r.to_workers.p50,
-            r.back.p50
+            r.back.p50,
+            r.workers_cpu
         );
     }
     for r in rows.iter().filter(|r| r.failed > 0) {
@@ -104,7 +112,7 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
             r.last_failure.as_deref().unwrap_or("?")
         );
     }
-    let default = &rows[0];
+    let Some(default) = rows.iter().find(|r| r.wait == Wait::Adaptive) else { return Ok(md) };
     let (p50, p99) = (default.kernel.p50 / default.inproc.p50, default.kernel.p99 / default.inproc.p99);
     md += &format!(
         "\nTarget (default waiting): ≤ 1.25× at p50 — {}; ≤ 1.5× at p99 — {}.\n\n",
@@ -118,11 +126,34 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
         default.to_workers.p50,
         default.back.p50
     );
+    if let Some(p) = rows.iter().find(|r| r.wait == Wait::Polling) {
+        md += &format!(
+            "With the chain's workers polling between frames (`worker.spin_us` = 1 s in the stack file, the default client): {:.2}× at p50 and {:.2}× at p99 ({}), the calls' submit → start {:.0} µs and reply → scheduler {:.0} µs, the workers' compute {:+.0} µs against the in-process chain — at {:.0} % of a core for the four workers against {:.0} % in the default mode. Through the workers − in one process (p50) is then {:.0} µs against the default mode's {:.0}: what a core that never sleeps between calls saves (no wake-up before a call; the models not slowed on a core that just woke), this run.\n\n",
+            p.kernel.p50 / p.inproc.p50,
+            p.kernel.p99 / p.inproc.p99,
+            if p.kernel.p50 / p.inproc.p50 <= 1.25 && p.kernel.p99 / p.inproc.p99 <= 1.5 {
+                "both targets met"
+            } else {
+                "not both targets"
+            },
+            p.to_workers.p50,
+            p.back.p50,
+            p.compute.p50 - p.inproc.p50,
+            p.workers_cpu,
+            default.workers_cpu,
+            p.kernel.p50 - p.inproc.p50,
+            default.kernel.p50 - default.inproc.p50
+        );
+    }
     Ok(md)
 }
 
 fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // Online CPUs, not `available_parallelism`, which counts only the cores this thread may run
+    // on: after the first row pinned it to core 0 that was 1, and the later rows put their
+    // workers on core 0 beside the scheduler thread.
+    // SAFETY: sysconf has no preconditions.
+    let cores = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
     let (worker_spin, client) = wait.settings();
     let base = load::<Stack>(stack_path).map_err(|d| anyhow!("{d}"))?;
     let mut stack = base.value.clone();
@@ -146,6 +177,7 @@ fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
         compute: m.compute,
         to_workers: m.to_workers,
         back: m.back,
+        workers_cpu: m.workers_cpu,
         failed: m.failed,
         last_failure: m.last_failure,
     })
@@ -157,6 +189,7 @@ struct Measured {
     compute: Summary,
     to_workers: Summary,
     back: Summary,
+    workers_cpu: f64,
     failed: usize,
     last_failure: Option<String>,
 }
@@ -182,6 +215,10 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
     let mut src = WorldSource::new(Split::Val, 0..150);
     let mut sf = StreamFrame::default();
     let (mut failed, mut last_failure) = (0usize, None::<String>);
+    let indices: Vec<usize> = family.iter().filter_map(|&t| kernel.client.tool_index(&g.tools[t].name)).collect();
+    let pids: Vec<u32> = indices.iter().filter_map(|&i| kernel.client.health(i).map(|h| h.pid)).collect();
+    let ticks = || pids.iter().map(|&p| crate::idle::cpu_ticks(p).unwrap_or(0)).sum::<u64>();
+    let mut cpu_from: Option<(u64, std::time::Instant)> = None;
     for n in 0..frames {
         let Some(f) = src.next_frame()? else { break };
         to_stream(&g, &f, &mut sf).map_err(|e| anyhow!(e))?;
@@ -206,6 +243,7 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
             continue;
         }
         if n >= 20 {
+            cpu_from.get_or_insert_with(|| (ticks(), std::time::Instant::now()));
             k.record_ns(rk.control_path_ns);
             i.record_ns(ri.control_path_ns);
             c.record_ns((rk.measured_ms * 1e6) as u64);
@@ -220,7 +258,12 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
             back.record_ns(b);
         }
     }
+    // SAFETY: sysconf reads a constant of the system; no memory is passed.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let workers_cpu = cpu_from
+        .map_or(0.0, |(t0, at)| 100.0 * ticks().saturating_sub(t0) as f64 / hz / at.elapsed().as_secs_f64().max(1e-9));
     Ok(Measured {
+        workers_cpu,
         kernel: k.summary(),
         inproc: i.summary(),
         compute: c.summary(),
