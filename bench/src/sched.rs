@@ -13,6 +13,7 @@ use anyhow::{Result, anyhow};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_scheduler::policy::{Fixed, PolicyKind};
+use drivingagent_scheduler::trace::{FrameTrace, PHASES, SpanKind};
 use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
 use drivingagent_schemas::profile::ExecutionClass;
 use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
@@ -284,6 +285,10 @@ struct ControlPath {
     /// Frames whose control output was the held fallback (a call failed), with why.
     fallbacks: Vec<String>,
     overhead: Vec<u64>,
+    /// Each frame's overhead split by phase ([`PHASES`]): the phase's span minus the inline and
+    /// dispatch calls inside it; `[PHASES.len()]` is the rest of `step` (before the first phase
+    /// and after the last).
+    phase_overhead: Vec<[u64; PHASES.len() + 1]>,
     /// Direct calls of each background tool at its real input size, after the frames: name,
     /// input bytes, output bytes, round trip.
     calls: Vec<(String, usize, usize, Summary)>,
@@ -326,6 +331,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
     let (mut raw_a, mut raw_b) = (Vec::new(), Vec::new());
     let mut landed_bg = 0u64;
     let mut over = Vec::new();
+    let mut phase_over = Vec::with_capacity(frames_total);
     let mut fallbacks: Vec<String> = Vec::new();
     let mut sf = StreamFrame::default();
     for i in 0..frames_total {
@@ -362,6 +368,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         }
         landed_bg += if block % 2 == 1 { rec.landed as u64 } else { 0 };
         over.push(rec.overhead_ns);
+        phase_over.push(phase_split(&rec.trace, rec.overhead_ns));
     }
     // Let the last background refreshes land before calling those tools directly.
     std::thread::sleep(Duration::from_millis(500));
@@ -405,8 +412,57 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         landed_bg,
         fallbacks,
         overhead: over,
+        phase_overhead: phase_over,
         calls,
     })
+}
+
+/// One frame's scheduler overhead by phase: each phase's span minus the inline and dispatch
+/// calls inside it (the same calls `Scheduler::step` leaves out of `overhead_ns`); the last
+/// entry is what `overhead_ns` holds beyond the phases (the clock reads around them).
+fn phase_split(trace: &FrameTrace, overhead_ns: u64) -> [u64; PHASES.len() + 1] {
+    let mut out = [0u64; PHASES.len() + 1];
+    for (i, &(a, b)) in trace.phases.iter().enumerate() {
+        let calls: u64 = trace
+            .calls
+            .iter()
+            .filter(|c| matches!(c.kind, SpanKind::Inline | SpanKind::Dispatch))
+            .map(|c| c.end_ns.min(b).saturating_sub(c.start_ns.max(a)))
+            .sum();
+        out[i] = (b - a).saturating_sub(calls);
+    }
+    let phases: u64 = out[..PHASES.len()].iter().sum();
+    out[PHASES.len()] = overhead_ns.saturating_sub(phases);
+    out
+}
+
+/// The kernel-mode overhead by phase: p50 and p99 of each, and each phase's share of the
+/// overhead in the slowest 1 % of frames (where the p99 comes from).
+fn phase_table(overhead: &[u64], split: &[[u64; PHASES.len() + 1]]) -> String {
+    let mut order: Vec<usize> = (0..overhead.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(overhead[i]));
+    let tail = &order[..(overhead.len() / 100).max(1).min(overhead.len())];
+    let tail_total: u64 = tail.iter().map(|&i| overhead[i]).sum();
+    let mut md = format!(
+        "\nWhere the kernel-mode overhead goes, by phase of `Scheduler::step` (each phase's span minus the tool calls in it; the slowest 1 % = {} frames, whose overhead is {:.1} µs at the median):\n\n| phase | p50 (µs) | p99 (µs) | share of the slowest 1 % |\n|---|---|---|---|\n",
+        tail.len(),
+        {
+            let mut t: Vec<u64> = tail.iter().map(|&i| overhead[i]).collect();
+            pct(&mut t, 0.5)
+        }
+    );
+    for p in 0..=PHASES.len() {
+        let mut v: Vec<u64> = split.iter().map(|s| s[p]).collect();
+        let share: u64 = tail.iter().map(|&i| split[i][p]).sum();
+        md += &format!(
+            "| {} | {:.1} | {:.1} | {:.0} % |\n",
+            PHASES.get(p).map_or("outside the phases", |n| n),
+            pct(&mut v.clone(), 0.5),
+            pct(&mut v, 0.99),
+            100.0 * share as f64 / tail_total.max(1) as f64
+        );
+    }
+    md
 }
 
 /// The report section of the local control-path measurement (with its plot and CSVs).
@@ -442,6 +498,7 @@ fn control_path_md(opts: &Opts, m: &ControlPath) -> Result<String> {
         pct(&mut over.clone(), 0.5),
         pct(&mut over, 0.99)
     );
+    md += &phase_table(&m.overhead, &m.phase_overhead);
     std::fs::write(
         opts.out.join("scheduler-control-path.svg"),
         linear(
