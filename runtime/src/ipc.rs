@@ -246,6 +246,45 @@ impl TensorPublisher {
         })
     }
 
+    /// Fault in every page of the publisher's data segment now, so that no sample's first use
+    /// pays for it on the control path. The segment is a tmpfs file that the kernel fills a
+    /// page at a time on first write: a 128 KiB frame written into a sample not used before
+    /// took 150–170 µs instead of ~12, and each of the pool's samples is new once (the first
+    /// frames, and again when a background reader starts holding more of them). Uses
+    /// `madvise(MADV_POPULATE_WRITE)`, which maps the pages writable without changing what they
+    /// hold and fails (instead of a SIGBUS) when /dev/shm has no room. Returns the bytes
+    /// faulted in; only the segment that holds the current sample size (not ones a later
+    /// growth creates).
+    pub fn prefault(&mut self) -> Result<usize, TransportError> {
+        let sample = self.publisher.loan_slice_uninit(self.grown_to).map_err(|e| TransportError::Exhausted {
+            name: self.name.clone(),
+            bytes: self.grown_to * 8,
+            message: format!("{e:?}"),
+        })?;
+        let at = sample.payload().as_ptr() as usize;
+        drop(sample);
+        let maps = std::fs::read_to_string("/proc/self/maps").map_err(|e| svc_err("prefault", &self.name, e))?;
+        let (start, end) = maps
+            .lines()
+            .find_map(|l| {
+                let (a, b) = l.split_whitespace().next()?.split_once('-')?;
+                let (a, b) = (usize::from_str_radix(a, 16).ok()?, usize::from_str_radix(b, 16).ok()?);
+                (a <= at && at < b).then_some((a, b))
+            })
+            .ok_or_else(|| svc_err("prefault", &self.name, "the sample is in no mapping of /proc/self/maps"))?;
+        // SAFETY: [start, end) is one whole mapping of this process (the publisher's segment,
+        // which it keeps mapped); MADV_POPULATE_WRITE only faults its pages in, contents kept.
+        if unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_POPULATE_WRITE) } != 0 {
+            let e = std::io::Error::last_os_error();
+            return Err(TransportError::Exhausted {
+                name: self.name.clone(),
+                bytes: end - start,
+                message: format!("faulting in the segment: {e}{}", shm_free_hint()),
+            });
+        }
+        Ok(end - start)
+    }
+
     /// Refuse samples over `bytes` (header and tensors) from now on.
     pub fn with_limit(mut self, bytes: usize) -> Self {
         self.limit_bytes = bytes;

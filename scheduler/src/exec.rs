@@ -402,7 +402,13 @@ impl Kernel {
             let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
             let bytes: usize = g.stream.iter().map(|&f| g.fields[f].elements * 4).sum();
             let name = drivingagent_runtime::protocol::Names::new(&g.stack).frames();
-            self.frames = Some(TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?);
+            let mut publisher = TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?;
+            // Each frame is written into a sample; a sample's first write would fault its pages
+            // in on the control path. Not fatal: the frames are still published, slower at first.
+            if let Err(e) = publisher.prefault() {
+                tracing::warn!("frames service: {e}; each sample's first frame pays its page faults");
+            }
+            self.frames = Some(publisher);
             self.frames_node = Some(node);
         }
         let publisher = self.frames.as_mut().expect("opened above");

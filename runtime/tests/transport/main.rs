@@ -5,5 +5,6 @@
 
 mod hold_window;
 mod ort_known_values;
+mod prefault;
 mod sample_bytes;
 mod sample_limit;
