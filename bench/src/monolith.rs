@@ -149,11 +149,8 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
 }
 
 fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
-    // Online CPUs, not `available_parallelism`, which counts only the cores this thread may run
-    // on: after the first row pinned it to core 0 that was 1, and the later rows put their
-    // workers on core 0 beside the scheduler thread.
-    // SAFETY: sysconf has no preconditions.
-    let cores = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    // Online CPUs: after the first row pinned this thread to core 0, its own affinity is 1 core.
+    let cores = drivingagent_runtime::worker::online_cores();
     let (worker_spin, client) = wait.settings();
     let base = load::<Stack>(stack_path).map_err(|d| anyhow!("{d}"))?;
     let mut stack = base.value.clone();

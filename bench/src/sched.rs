@@ -251,9 +251,7 @@ fn pinned_stack(
 /// The machine's online cores (not this thread's affinity: a measurement pins the
 /// benchmark's thread to core 0, and the stacks written after it still pin apart).
 fn machine_cores() -> usize {
-    // SAFETY: sysconf reads a system value.
-    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
-    if n >= 1 { n as usize } else { 1 }
+    drivingagent_runtime::worker::online_cores()
 }
 
 /// What the pinning was, in words.

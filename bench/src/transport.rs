@@ -110,9 +110,8 @@ fn pin_self(core: usize) {
 
 /// Cores for (client, worker): apart when the machine has two or more.
 fn cores() -> (Vec<usize>, Vec<usize>) {
-    // Online CPUs, not `available_parallelism` (which shrinks once this process is pinned).
-    // SAFETY: sysconf has no preconditions.
-    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    // Online CPUs, not this process's affinity (which shrinks once it is pinned).
+    let n = drivingagent_runtime::worker::online_cores();
     if n >= 2 { (vec![0], vec![1]) } else { (vec![], vec![]) }
 }
 

@@ -24,7 +24,7 @@ pub fn machine() -> String {
     let model = info
         .lines()
         .find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim().to_string()));
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = crate::worker::online_cores();
     format!("{}, {cores} cores", model.unwrap_or_else(|| "unknown CPU".into()))
 }
 

@@ -201,6 +201,15 @@ pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
     Ok(())
 }
 
+/// The machine's online cores. Not `std::thread::available_parallelism`, which counts only the
+/// cores this thread may run on: once [`pin_to_cores`] put it on one core, that reads 1, and
+/// anything that spreads workers by it puts them all beside the pinned thread.
+pub fn online_cores() -> usize {
+    // SAFETY: sysconf has no preconditions and reads a system value.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if n >= 1 { n as usize } else { 1 }
+}
+
 fn describe(dtype: DType, dims: &[u64]) -> String {
     format!("{dtype} {}", drivingagent_schemas::Shape::fixed(dims))
 }
@@ -790,5 +799,21 @@ mod tests {
         assert!(!outputs_fixed_by(&outputs, &[("B", 3)], &mut dims), "N is bound by no input");
         assert!(outputs_fixed_by(&[spec(&["1"])], &[], &mut dims));
         assert_eq!(dims[0][0], 1);
+    }
+
+    /// The machine's core count does not shrink when the asking thread is pinned to one core
+    /// (the bench pins its scheduler thread to core 0 and then spreads workers by this count).
+    #[test]
+    fn online_cores_ignores_the_threads_own_pinning() {
+        let unpinned = (online_cores(), crate::profile::machine());
+        let pinned = std::thread::spawn(|| {
+            pin_to_cores(&[0]).expect("core 0 is online");
+            assert_eq!(std::thread::available_parallelism().map_or(1, |n| n.get()), 1, "the pin took");
+            (online_cores(), crate::profile::machine())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(pinned, unpinned);
+        assert!(unpinned.0 >= 1);
     }
 }
