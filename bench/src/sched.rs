@@ -12,6 +12,7 @@ use std::time::Duration;
 use anyhow::{Result, anyhow};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
+use drivingagent_runtime::worker::online_cores;
 use drivingagent_scheduler::policy::{Fixed, PolicyKind};
 use drivingagent_scheduler::trace::{FrameTrace, PHASES, SpanKind};
 use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
@@ -231,7 +232,7 @@ fn pinned_stack(
     name: &str,
     edit: &dyn Fn(&mut Stack, &drivingagent_schemas::LoadedStack),
 ) -> Result<PathBuf> {
-    let cores = machine_cores();
+    let cores = online_cores();
     let base = load::<Stack>(&opts.stack).map_err(|d| anyhow!("{d}"))?;
     let mut stack = base.value.clone();
     stack.name = format!("{name}-{}", std::process::id());
@@ -248,15 +249,9 @@ fn pinned_stack(
     Ok(path)
 }
 
-/// The machine's online cores (not this thread's affinity: a measurement pins the
-/// benchmark's thread to core 0, and the stacks written after it still pin apart).
-fn machine_cores() -> usize {
-    drivingagent_runtime::worker::online_cores()
-}
-
 /// What the pinning was, in words.
 fn pinned_words() -> &'static str {
-    if machine_cores() >= 2 {
+    if online_cores() >= 2 {
         "the background worker pinned to core 1, the scheduler thread and the inline workers to core 0"
     } else {
         "one core only: nothing could be pinned apart"
@@ -440,14 +435,12 @@ fn phase_table(overhead: &[u64], split: &[[u64; PHASES.len() + 1]]) -> String {
     let mut order: Vec<usize> = (0..overhead.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(overhead[i]));
     let tail = &order[..(overhead.len() / 100).max(1).min(overhead.len())];
-    let tail_total: u64 = tail.iter().map(|&i| overhead[i]).sum();
+    let mut tail_overhead: Vec<u64> = tail.iter().map(|&i| overhead[i]).collect();
+    let tail_total: u64 = tail_overhead.iter().sum();
     let mut md = format!(
         "\nWhere the kernel-mode overhead goes, by phase of `Scheduler::step` (each phase's span minus the tool calls in it; the slowest 1 % = {} frames, whose overhead is {:.1} µs at the median):\n\n| phase | p50 (µs) | p99 (µs) | share of the slowest 1 % |\n|---|---|---|---|\n",
         tail.len(),
-        {
-            let mut t: Vec<u64> = tail.iter().map(|&i| overhead[i]).collect();
-            pct(&mut t, 0.5)
-        }
+        pct(&mut tail_overhead, 0.5)
     );
     for p in 0..=PHASES.len() {
         let mut v: Vec<u64> = split.iter().map(|s| s[p]).collect();
@@ -552,7 +545,7 @@ pub fn remote_control_path(opts: &Opts) -> Result<String> {
         let mut cmd = std::process::Command::new(&exe);
         cmd.args(["worker", "--remote", "--tool", TOOL, "--stack"]).arg(&remote_path).args(["--listen", &endpoint]);
         cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
-        let cores = machine_cores();
+        let cores = online_cores();
         // SAFETY: between fork and exec only async-signal-safe calls (sched_setaffinity, prctl).
         unsafe {
             use std::os::unix::process::CommandExt;
