@@ -14,7 +14,7 @@ use drivingagent_nn::OnnxInspector;
 use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_runtime::worker::online_cores;
 use drivingagent_scheduler::policy::{Fixed, PolicyKind};
-use drivingagent_scheduler::trace::{FrameTrace, PHASES, SpanKind};
+use drivingagent_scheduler::trace::{PHASES, PhaseSplit};
 use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
 use drivingagent_schemas::profile::ExecutionClass;
 use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
@@ -201,18 +201,19 @@ pub fn bench(opts: &Opts) -> Result<()> {
 
     // Scheduler overhead (routing, memory bank, FPS calculator; tool calls and the plan
     // policy's decisions excluded, as `FrameRecord::overhead_ns` counts it).
-    let mut over: Vec<u64> = reports
-        .iter()
-        .filter(|r| r.0 != "oracle" && !r.0.starts_with("learned"))
-        .flat_map(|r| r.2.overhead_ns.iter().copied())
-        .collect();
+    let counted = || reports.iter().filter(|r| r.0 != "oracle" && !r.0.starts_with("learned"));
+    let mut over: Vec<u64> = counted().flat_map(|r| r.2.overhead_ns.iter().copied()).collect();
+    let over_split: Vec<PhaseSplit> = counted().flat_map(|r| r.2.phase_overhead_ns.iter().copied()).collect();
+    let over_table = phase_table("theoretical-mode", &over, &over_split);
     md += &format!(
-        "### Scheduler overhead per frame\n\nRouting, memory bank and FPS calculator; tool calls and the plan policy's own decision time excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n\n",
+        "### Scheduler overhead per frame\n\nRouting, memory bank and FPS calculator; tool calls and the plan policy's own decision time excluded (theoretical runs above, all policies but the oracle, {} frames): p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs.\n",
         over.len(),
         pct(&mut over, 0.5),
         pct(&mut over, 0.99),
         pct(&mut over, 0.999)
     );
+    md += &over_table;
+    md += "\n";
 
     md += &control_path(opts)?;
     laps.lap("the control path with a background refresh");
@@ -281,7 +282,7 @@ struct ControlPath {
     /// Each frame's overhead split by phase ([`PHASES`]): the phase's span minus the inline and
     /// dispatch calls inside it; `[PHASES.len()]` is the rest of `step` (before the first phase
     /// and after the last).
-    phase_overhead: Vec<[u64; PHASES.len() + 1]>,
+    phase_overhead: Vec<PhaseSplit>,
     /// Direct calls of each background tool at its real input size, after the frames: name,
     /// input bytes, output bytes, round trip.
     calls: Vec<(String, usize, usize, Summary)>,
@@ -361,7 +362,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         }
         landed_bg += if block % 2 == 1 { rec.landed as u64 } else { 0 };
         over.push(rec.overhead_ns);
-        phase_over.push(phase_split(&rec.trace, rec.overhead_ns));
+        phase_over.push(rec.trace.phase_overhead_ns(rec.overhead_ns));
     }
     // Let the last background refreshes land before calling those tools directly.
     std::thread::sleep(Duration::from_millis(500));
@@ -410,35 +411,16 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
     })
 }
 
-/// One frame's scheduler overhead by phase: each phase's span minus the inline and dispatch
-/// calls inside it (the same calls `Scheduler::step` leaves out of `overhead_ns`); the last
-/// entry is what `overhead_ns` holds beyond the phases (the clock reads around them).
-fn phase_split(trace: &FrameTrace, overhead_ns: u64) -> [u64; PHASES.len() + 1] {
-    let mut out = [0u64; PHASES.len() + 1];
-    for (i, &(a, b)) in trace.phases.iter().enumerate() {
-        let calls: u64 = trace
-            .calls
-            .iter()
-            .filter(|c| matches!(c.kind, SpanKind::Inline | SpanKind::Dispatch))
-            .map(|c| c.end_ns.min(b).saturating_sub(c.start_ns.max(a)))
-            .sum();
-        out[i] = (b - a).saturating_sub(calls);
-    }
-    let phases: u64 = out[..PHASES.len()].iter().sum();
-    out[PHASES.len()] = overhead_ns.saturating_sub(phases);
-    out
-}
-
-/// The kernel-mode overhead by phase: p50 and p99 of each, and each phase's share of the
-/// overhead in the slowest 1 % of frames (where the p99 comes from).
-fn phase_table(overhead: &[u64], split: &[[u64; PHASES.len() + 1]]) -> String {
+/// The overhead by phase (`mode`: whose, in the table's lead line): p50 and p99 of each, and
+/// each phase's share of the overhead in the slowest 1 % of frames (where the p99 comes from).
+fn phase_table(mode: &str, overhead: &[u64], split: &[PhaseSplit]) -> String {
     let mut order: Vec<usize> = (0..overhead.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(overhead[i]));
     let tail = &order[..(overhead.len() / 100).max(1).min(overhead.len())];
     let mut tail_overhead: Vec<u64> = tail.iter().map(|&i| overhead[i]).collect();
     let tail_total: u64 = tail_overhead.iter().sum();
     let mut md = format!(
-        "\nWhere the kernel-mode overhead goes, by phase of `Scheduler::step` (each phase's span minus the tool calls in it; the slowest 1 % = {} frames, whose overhead is {:.1} µs at the median):\n\n| phase | p50 (µs) | p99 (µs) | share of the slowest 1 % |\n|---|---|---|---|\n",
+        "\nWhere the {mode} overhead goes, by phase of `Scheduler::step` (each phase's span minus the tool calls and the policy's decision in it; the slowest 1 % = {} frames, whose overhead is {:.1} µs at the median):\n\n| phase | p50 (µs) | p99 (µs) | share of the slowest 1 % |\n|---|---|---|---|\n",
         tail.len(),
         pct(&mut tail_overhead, 0.5)
     );
@@ -489,7 +471,7 @@ fn control_path_md(opts: &Opts, m: &ControlPath) -> Result<String> {
         pct(&mut over.clone(), 0.5),
         pct(&mut over, 0.99)
     );
-    md += &phase_table(&m.overhead, &m.phase_overhead);
+    md += &phase_table("kernel-mode", &m.overhead, &m.phase_overhead);
     std::fs::write(
         opts.out.join("scheduler-control-path.svg"),
         linear(

@@ -2,7 +2,9 @@
 //!
 //! Two files per run: `frames.csv` holds the decisions and what is charged from the latency
 //! table — deterministic, byte-identical for the same stream at any replay speed in theoretical
-//! mode with a fixed plan-policy charge — and `timing.csv` holds what was measured (wall clock), which is not.
+//! mode with a fixed plan-policy charge — and `timing.csv` holds what was measured (wall clock), which is not:
+//! the control path, the scheduler overhead and that overhead by phase of `Scheduler::step`
+//! (`<phase>_us`, tool calls and the policy's decision left out as the overhead leaves them).
 //!
 //! FPS definitions (all *theoretical compute FPS*, from the fixed latency table, as the paper):
 //! a frame's compute latency ℓ is the sum of the table latencies of every tool invoked for it
@@ -17,6 +19,7 @@ use std::io::Write;
 
 use crate::graph::Graph;
 use crate::sched::FrameRecord;
+use crate::trace::PHASES;
 
 /// Frames per window for the windowed σ/μ: the FPS calculator's window.
 pub const WINDOW: usize = crate::fps::FPS_WINDOW;
@@ -82,14 +85,14 @@ impl FrameLog {
             "control",
         ]);
         frames.write_record(&header)?;
-        timing.write_record([
-            "frame",
-            "control_path_us",
-            "overhead_us",
-            "measured_ms",
-            "measured_window_fps",
-            "policy_us",
-        ])?;
+        let mut timing_header: Vec<String> =
+            ["frame", "control_path_us", "overhead_us", "measured_ms", "measured_window_fps", "policy_us"]
+                .map(String::from)
+                .into();
+        // The overhead by phase (`FrameTrace::phase_overhead_ns`), then the rest of the frame.
+        timing_header.extend(PHASES.iter().map(|p| format!("{p}_us")));
+        timing_header.push("outside_phases_us".into());
+        timing.write_record(&timing_header)?;
         Ok(FrameLog { frames, timing, field: String::with_capacity(512), stopped: [None, None] })
     }
 
@@ -173,6 +176,9 @@ impl FrameLog {
         put(t, b, format_args!("{:.4}", r.measured_ms))?;
         put(t, b, format_args!("{:.4}", r.measured_window_fps))?;
         put(t, b, format_args!("{:.2}", r.policy_wall_us))?;
+        for ns in r.trace.phase_overhead_ns(r.overhead_ns) {
+            put(t, b, format_args!("{:.2}", ns as f64 / 1e3))?;
+        }
         t.write_record(None::<&[u8]>)
     }
 

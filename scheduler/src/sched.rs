@@ -148,8 +148,9 @@ pub struct FrameRecord {
     pub measured_ms: f64,
     /// Wall time from the frame's arrival to its control output (ns).
     pub control_path_ns: u64,
-    /// Scheduler time of the frame excluding tool calls and the plan policy's decisions after
-    /// the control output (routing, memory bank, FPS calculator), ns.
+    /// Scheduler time of the frame excluding tool calls and the plan policy's decisions (the
+    /// first frame's initial plan, a renewal after the control output): routing, memory bank,
+    /// FPS calculator, ns. By phase: `trace.phase_overhead_ns(overhead_ns)`.
     pub overhead_ns: u64,
     /// The FPS calculator's prediction for the active plan.
     pub predicted_fps: f64,
@@ -399,9 +400,9 @@ impl Scheduler {
         phase.close(&mut rec.trace, 0);
         self.store_stream_fields(exec, frame, now);
         phase.close(&mut rec.trace, 1);
-        self.activate_plan(now, rec);
+        let mut call_ns = self.activate_plan(now, rec);
         phase.close(&mut rec.trace, 2);
-        let mut call_ns = self.route_tools(exec, now, rec);
+        call_ns += self.route_tools(exec, now, rec);
         phase.close(&mut rec.trace, 3);
         self.publish_control(rec);
         rec.control_path_ns = t0.elapsed().as_nanos() as u64;
@@ -432,6 +433,7 @@ impl Scheduler {
         rec.failures = 0;
         rec.outcome.iter_mut().for_each(|o| *o = (None, None));
         rec.trace.calls.clear();
+        rec.trace.policy_calls.clear();
         self.state.fps_pushed = false;
         if frame.first_of_scene {
             self.state.bank.clear_cache(&self.g.external);
@@ -512,10 +514,12 @@ impl Scheduler {
 
     /// Schedule plan initialisation (asked just before the first frame), a late policy answer
     /// arriving, and a pending plan taking effect once its time has come.
-    fn activate_plan(&mut self, now: Now, rec: &mut FrameRecord) {
+    /// Returns the time spent in the policy's initial decision (ns).
+    fn activate_plan(&mut self, now: Now, rec: &mut FrameRecord) -> u64 {
         let now_ns = now.event_time_ns;
+        let mut call_ns = 0;
         if self.state.frames == 0 && self.state.last_policy_ns.is_none() {
-            self.call_policy(now_ns.saturating_sub(1), now.frame, rec);
+            call_ns = self.timed_policy_call(now_ns.saturating_sub(1), now.frame, rec);
             // The initial plan is made before the stream's first frame and governs it.
             if let Some(p) = &mut self.state.bank.long.pending {
                 p.effective_from_ns = p.effective_from_ns.min(now_ns);
@@ -537,6 +541,7 @@ impl Scheduler {
             rec.plan_activated = true;
             self.state.bank.short.plan_age_frames = 0;
         }
+        call_ns
     }
 
     /// Per-frame execution: deterministic routing of every tool by the active plan, in
@@ -795,9 +800,17 @@ impl Scheduler {
         if !self.within_call_budget(now.event_time_ns) || !self.plan_is_stale(now.event_time_ns) {
             return 0;
         }
-        let c0 = Instant::now();
-        self.call_policy(now.event_time_ns, now.frame, rec);
-        c0.elapsed().as_nanos() as u64
+        self.timed_policy_call(now.event_time_ns, now.frame, rec)
+    }
+
+    /// [`Scheduler::call_policy`], its span kept in the frame's trace. Returns its time (ns),
+    /// which the scheduler overhead leaves out.
+    fn timed_policy_call(&mut self, now_ns: u64, frame: u64, rec: &mut FrameRecord) -> u64 {
+        let c0 = mono_ns();
+        self.call_policy(now_ns, frame, rec);
+        let c1 = mono_ns();
+        rec.trace.policy_calls.push((c0, c1));
+        c1 - c0
     }
 
     /// No call pending, no plan waiting to take effect, enough event time since the last call,

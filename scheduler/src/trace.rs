@@ -56,12 +56,20 @@ pub struct FrameTrace {
     /// Start and end (ns, `CLOCK_MONOTONIC`) of each of [`PHASES`].
     pub phases: [(u64, u64); PHASES.len()],
     pub calls: Vec<ToolSpan>,
+    /// The plan-policy decisions asked during the frame (start, end): the first frame's
+    /// initial plan in `activate_plan`, a stale plan's renewal in `renew_plan_if_stale`. Their
+    /// time is the policy's, left out of the scheduler overhead as the tool calls are.
+    pub policy_calls: Vec<(u64, u64)>,
 }
 
 impl FrameTrace {
     pub fn with_tools(tools: usize) -> FrameTrace {
         // Each tool at most once inline or dispatched, and once landed, per frame.
-        FrameTrace { phases: Default::default(), calls: Vec::with_capacity(2 * tools + 2) }
+        FrameTrace {
+            phases: Default::default(),
+            calls: Vec::with_capacity(2 * tools + 2),
+            policy_calls: Vec::with_capacity(2),
+        }
     }
 
     pub fn start_ns(&self) -> u64 {
@@ -71,7 +79,32 @@ impl FrameTrace {
     pub fn end_ns(&self) -> u64 {
         self.phases[PHASES.len() - 1].1
     }
+
+    /// The frame's scheduler overhead by phase: each of [`PHASES`]' span minus the inline and
+    /// dispatch calls and the policy decision inside it (what [`crate::Scheduler::step`] leaves
+    /// out of `overhead_ns`); the last entry is what `overhead_ns` holds beyond the phases (the
+    /// clock reads around them, the plan's code).
+    pub fn phase_overhead_ns(&self, overhead_ns: u64) -> PhaseSplit {
+        let mut out = [0u64; PHASES.len() + 1];
+        let excluded = self
+            .calls
+            .iter()
+            .filter(|c| matches!(c.kind, SpanKind::Inline | SpanKind::Dispatch))
+            .map(|c| (c.start_ns, c.end_ns))
+            .chain(self.policy_calls.iter().copied());
+        for (i, &(a, b)) in self.phases.iter().enumerate() {
+            let inside: u64 = excluded.clone().map(|(s, e)| e.min(b).saturating_sub(s.max(a))).sum();
+            out[i] = b.saturating_sub(a).saturating_sub(inside);
+        }
+        let phases: u64 = out[..PHASES.len()].iter().sum();
+        out[PHASES.len()] = overhead_ns.saturating_sub(phases);
+        out
+    }
 }
+
+/// One frame's overhead per phase ([`FrameTrace::phase_overhead_ns`]): one entry per
+/// [`PHASES`], then the rest of the frame outside them.
+pub type PhaseSplit = [u64; PHASES.len() + 1];
 
 /// Marks phase boundaries: `next(i)` closes phase `i` at now and opens the next one there.
 pub(crate) struct PhaseClock {
@@ -87,5 +120,37 @@ impl PhaseClock {
         let now = drivingagent_runtime::protocol::monotonic_ns();
         trace.phases[phase] = (self.at, now);
         self.at = now;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn span(kind: SpanKind, start_ns: u64, end_ns: u64) -> ToolSpan {
+        ToolSpan { tool: 0, kind, for_frame: 0, start_ns, end_ns, worker: None }
+    }
+
+    /// Each phase is its span less the inline calls, dispatches and decisions inside it (a
+    /// landed refresh ran on its worker, earlier: not subtracted); the last entry is the rest
+    /// of the overhead.
+    #[test]
+    fn a_phase_is_its_span_less_the_calls_and_decisions_in_it() {
+        let mut t = FrameTrace::with_tools(2);
+        // Phases of 100 ns each from 1000 on.
+        for (i, p) in t.phases.iter_mut().enumerate() {
+            *p = (1000 + 100 * i as u64, 1100 + 100 * i as u64);
+        }
+        t.calls.push(span(SpanKind::Landed, 0, 1_000_000)); // not the scheduler's time
+        t.calls.push(span(SpanKind::Inline, 1310, 1370)); // route_tools: 60 of its 100
+        t.calls.push(span(SpanKind::Dispatch, 1590, 1620)); // straddles dispatch_refreshes' end
+        t.policy_calls.push((1200, 1290)); // activate_plan: the initial plan
+        t.policy_calls.push((1750, 1800)); // renew_plan_if_stale: to its end
+        let overhead = 800 - 60 - 30 - 90 - 50 + 7;
+        let split = t.phase_overhead_ns(overhead);
+        assert_eq!(split, [100, 100, 10, 40, 100, 90, 80, 50, 7]);
+        assert_eq!(split.iter().sum::<u64>(), overhead);
+        // Never below zero: a clock that stepped back leaves 0, not a wrapped count.
+        assert_eq!(t.phase_overhead_ns(0)[PHASES.len()], 0);
     }
 }

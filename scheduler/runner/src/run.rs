@@ -13,6 +13,7 @@ use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::llm::{Llm, LlmSettings};
 use drivingagent_scheduler::log::{FrameLog, FrameMetric, Summary};
 use drivingagent_scheduler::policy::{AllOn, FixedRate, PlanPolicy, PolicyKind, PolicyStats, ZeroShot};
+use drivingagent_scheduler::trace::PhaseSplit;
 use drivingagent_scheduler::{
     Executor, FrameRecord, Graph, InProcess, Kernel, PolicyCharge, Scheduler, Settings, StreamFrame, oracle,
 };
@@ -160,6 +161,8 @@ pub struct RunReport {
     /// Control-path wall latency (ns) and scheduler overhead (ns) per frame.
     pub control_path_ns: Vec<u64>,
     pub overhead_ns: Vec<u64>,
+    /// Each frame's overhead by phase of `Scheduler::step` (`FrameTrace::phase_overhead_ns`).
+    pub phase_overhead_ns: Vec<PhaseSplit>,
     pub elapsed: Duration,
     /// Input frames rejected (malformed), each reported on stderr.
     pub rejected_frames: u64,
@@ -234,6 +237,7 @@ pub(crate) struct Sinks {
     summary: Summary,
     control_path_ns: Vec<u64>,
     overhead_ns: Vec<u64>,
+    phase_overhead_ns: Vec<PhaseSplit>,
     trace: Option<crate::trace::TraceWriter>,
     pub(crate) diag: Option<crate::diag::Diagnostics>,
     pub(crate) frames_done: usize,
@@ -258,6 +262,7 @@ impl Sinks {
         self.summary.add(rec, m);
         self.control_path_ns.push(rec.control_path_ns);
         self.overhead_ns.push(rec.overhead_ns);
+        self.phase_overhead_ns.push(rec.trace.phase_overhead_ns(rec.overhead_ns));
         if let Some(log) = &mut self.log
             && let Err(why) = log.write(g, rec, m)
         {
@@ -380,6 +385,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         summary: Summary::new(&g),
         control_path_ns: Vec::new(),
         overhead_ns: Vec::new(),
+        phase_overhead_ns: Vec::new(),
         trace: opts
             .trace
             .as_deref()
@@ -463,6 +469,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         mode: opts.mode,
         control_path_ns: sinks.control_path_ns,
         overhead_ns: sinks.overhead_ns,
+        phase_overhead_ns: sinks.phase_overhead_ns,
         elapsed: t_start.elapsed(),
         rejected_frames,
         nonfinite_frames,

@@ -95,6 +95,9 @@ impl TraceWriter {
             let (a, b) = t.phases[i];
             self.span(name, "phase", pid, a, b, json!({"frame": frame}))?;
         }
+        for &(a, b) in &t.policy_calls {
+            self.span("plan policy", "plan policy", pid, a, b, json!({"frame": frame}))?;
+        }
         for c in &t.calls {
             let tool = g.tools[c.tool].name.as_str();
             let (cat, row) = match c.kind {

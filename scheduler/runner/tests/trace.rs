@@ -126,6 +126,11 @@ fn check(kernel: bool) {
         }
         assert_eq!(got_r, want_r, "frame {i}");
         assert_eq!(got_d, want_d, "frame {i}");
+        // A plan-policy span on each frame that asked the policy, inside the phase that asked:
+        // the first frame's initial plan in activate_plan, a renewal in renew_plan_if_stale.
+        let decisions = by_frame("plan policy", i);
+        assert_eq!(!decisions.is_empty(), &row[col("policy_called")] == "1", "frame {i}");
+        assert!(decisions.iter().all(|d| d.inside(phases[2]) || d.inside(phases[7])), "frame {i}: {decisions:?}");
         // Kernel mode: the worker's own account of each inline call lies inside the wait for it.
         let services: Vec<&Span> = spans
             .iter()
@@ -146,6 +151,7 @@ fn check(kernel: bool) {
             assert!(services.is_empty(), "theoretical mode has no worker processes");
         }
     }
+    assert!(spans.iter().any(|s| s.cat == "plan policy"), "the first frame asks for the initial plan");
     let workers: Vec<&Span> = spans.iter().filter(|s| s.cat == "worker service").collect();
     if kernel {
         // Every background refresh's service ended before the frame that landed it collected it

@@ -208,3 +208,76 @@ fn an_installed_plan_is_the_decision_the_policy_is_not_asked_again_at_once() {
         assert_eq!(rec.policy_ms, 0.0);
     }
 }
+
+/// A decision's time is the policy's, not the scheduler's: neither the first frame's initial
+/// plan (asked in `activate_plan`, before the control output) nor a renewal (after it) is in
+/// the frame's overhead, and the overhead by phase leaves each out of its phase; each decision
+/// is a span of the frame's trace.
+#[test]
+fn the_overhead_leaves_every_decision_out_the_first_frames_too() {
+    let f = fixture();
+    let think = Duration::from_millis(3);
+    let mut s = Scheduler::new(f.graph.clone(), settings(&f, PolicyCharge::Measured), Box::new(Slow { think }));
+    let (recs, sum) = run(&mut s, 12, Duration::ZERO);
+    assert!(sum.policy_calls >= 3);
+    assert!(recs[0].policy_called(), "the initial plan is asked on the first frame");
+    let think_ns = think.as_nanos() as u64;
+    for r in &recs {
+        assert_eq!(r.trace.policy_calls.len(), r.policy_calls as usize, "frame {}: a span per decision", r.frame_id);
+        assert!(r.trace.policy_calls.iter().all(|&(a, b)| b - a >= think_ns), "frame {}", r.frame_id);
+        assert!(
+            r.overhead_ns < think_ns,
+            "frame {}: overhead {} µs holds a {} ms decision",
+            r.frame_id,
+            r.overhead_ns / 1000,
+            think.as_millis()
+        );
+        let split = r.trace.phase_overhead_ns(r.overhead_ns);
+        assert!(split.iter().all(|&ns| ns < think_ns), "frame {}: {split:?}", r.frame_id);
+        assert_eq!(split.iter().sum::<u64>(), r.overhead_ns, "frame {}: the phases and the rest add up", r.frame_id);
+    }
+    // The control path still waits for the first frame's plan (it governs that frame).
+    assert!(recs[0].control_path_ns >= think_ns);
+}
+
+/// timing.csv carries the overhead by phase, a column per phase of `Scheduler::step` and the
+/// rest, adding up to `overhead_us` (to its rounding); the decision's 3 ms is in none of them.
+#[test]
+fn timing_csv_has_the_overhead_by_phase() {
+    let f = fixture();
+    let mut s = Scheduler::new(
+        f.graph.clone(),
+        settings(&f, PolicyCharge::Measured),
+        Box::new(Slow { think: Duration::from_millis(3) }),
+    );
+    let mut exec = InProcess::new(&f.stack, &f.graph).unwrap();
+    let timing = crate::common::Shared::default();
+    let mut log =
+        drivingagent_scheduler::log::FrameLog::new(&f.graph, Box::new(std::io::sink()), Box::new(timing.clone()))
+            .unwrap();
+    let mut rec = s.record();
+    for fr in frames(8, 8) {
+        s.step(&mut exec, &fr, &mut rec);
+        log.write(&f.graph, &rec, None).unwrap();
+    }
+    log.flush().unwrap();
+    let text = timing.text();
+    let mut rd = csv::Reader::from_reader(text.as_bytes());
+    let header: Vec<String> = rd.headers().unwrap().iter().map(String::from).collect();
+    let phases: Vec<String> = drivingagent_scheduler::trace::PHASES
+        .iter()
+        .map(|p| format!("{p}_us"))
+        .chain(["outside_phases_us".to_string()])
+        .collect();
+    assert!(header.ends_with(&phases), "{header:?}");
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (over, first) = (col("overhead_us"), col(&phases[0]));
+    let rows: Vec<csv::StringRecord> = rd.records().map(|r| r.unwrap()).collect();
+    assert_eq!(rows.len(), 8);
+    for r in &rows {
+        let v = |i: usize| r[i].parse::<f64>().unwrap();
+        let sum: f64 = (first..first + phases.len()).map(v).sum();
+        assert!((sum - v(over)).abs() <= 0.01 * phases.len() as f64, "{r:?}: the phases add up to {sum}");
+        assert!(v(over) < 3000.0, "{r:?}: the decision is not overhead");
+    }
+}
