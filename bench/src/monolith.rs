@@ -198,6 +198,7 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
     let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
     let mut kernel = Kernel::connect_with(&stack, &g, client).map_err(|e| anyhow!("{e}"))?;
     kernel.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
+    kernel.open_frames(&g).map_err(|e| anyhow!("frames service: {e}"))?;
     let mut inproc = InProcess::new(&stack, &g).map_err(|e| anyhow!("{e}"))?;
     drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
     let family = g.families[0].clone();

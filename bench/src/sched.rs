@@ -298,6 +298,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
     let _workers = Workers::start(&exe, path).map_err(|e| anyhow!(e))?;
     let mut exec = Kernel::connect(&stack, &g, Duration::from_micros(20)).map_err(|e| anyhow!("{e}"))?;
     exec.client.wait_ready(Duration::from_secs(60)).map_err(|e| anyhow!("{e}"))?;
+    exec.open_frames(&g).map_err(|e| anyhow!("frames service: {e}"))?;
     drivingagent_runtime::worker::pin_to_cores(&[0]).map_err(|e| anyhow!(e))?;
     let family: Vec<usize> = g.families[0].clone();
     let proposer = background(&g);

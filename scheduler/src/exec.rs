@@ -395,22 +395,40 @@ impl Kernel {
         })
     }
 
+    /// Open the publishing side of the stack's frames service and fault its segment in (once;
+    /// again a no-op). The first frame that did not arrive on that service opens it otherwise,
+    /// and pays for it on its control path (~37 ms for the reference stack's 189-sample pool on
+    /// the 2-core machine): a runner whose frames come from anywhere else calls this before the
+    /// first frame. A source that publishes on the service itself (`--source iceoryx`) does
+    /// not: its frames are handed on as they arrived, and the service is never opened here.
+    pub fn open_frames(&mut self, g: &Graph) -> Result<(), ipc::TransportError> {
+        if self.frames.is_some() {
+            return Ok(());
+        }
+        let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
+        let bytes: usize = g.stream.iter().map(|&f| g.fields[f].elements * 4).sum();
+        let name = drivingagent_runtime::protocol::Names::new(&g.stack).frames();
+        let mut publisher = TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?;
+        // Each frame is written into a sample; a sample's first write would fault its pages in
+        // on the control path. Not fatal: the frames are still published, slower at first.
+        if let Err(e) = publisher.prefault() {
+            tracing::warn!("frames service: {e}; each sample's first frame pays its page faults");
+        }
+        self.frames = Some(publisher);
+        self.frames_node = Some(node);
+        Ok(())
+    }
+
+    /// Whether the publishing side of the frames service is open (by [`Kernel::open_frames`]
+    /// or by the first frame published).
+    pub fn frames_open(&self) -> bool {
+        self.frames.is_some()
+    }
+
     /// Write the frame's stream fields once into a sample of the stack's frames service.
     fn publish_frame(&mut self, g: &Graph, now: Now, long: &LongTerm) -> Result<u64, ipc::TransportError> {
         const N: usize = drivingagent_schemas::wire::MAX_TENSORS;
-        if self.frames.is_none() {
-            let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
-            let bytes: usize = g.stream.iter().map(|&f| g.fields[f].elements * 4).sum();
-            let name = drivingagent_runtime::protocol::Names::new(&g.stack).frames();
-            let mut publisher = TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?;
-            // Each frame is written into a sample; a sample's first write would fault its pages
-            // in on the control path. Not fatal: the frames are still published, slower at first.
-            if let Err(e) = publisher.prefault() {
-                tracing::warn!("frames service: {e}; each sample's first frame pays its page faults");
-            }
-            self.frames = Some(publisher);
-            self.frames_node = Some(node);
-        }
+        self.open_frames(g)?;
         let publisher = self.frames.as_mut().expect("opened above");
         let mut shapes: [(DType, &[u64]); N] = [(DType::F32, &[]); N];
         for (s, &f) in shapes.iter_mut().zip(&g.stream) {

@@ -284,12 +284,15 @@ impl Sinks {
 }
 
 /// The executor a mode runs tools with; in kernel mode the supervisor (and through it the
-/// workers) is started here and kept alive by the returned [`Workers`].
+/// workers) is started here and kept alive by the returned [`Workers`], and, unless the frames
+/// arrive on it (`live`: an iceoryx source), the stack's frames service is opened before the
+/// first frame (else that frame's control path would pay for it).
 fn executor(
     mode: Mode,
     stack: &LoadedStack,
     stack_path: &Path,
     g: &Arc<Graph>,
+    live: bool,
 ) -> Result<(Box<dyn Executor>, Option<Workers>), String> {
     Ok(match mode {
         Mode::Theoretical => (Box::new(InProcess::new(stack, g).map_err(|e| e.to_string())?), None),
@@ -297,6 +300,11 @@ fn executor(
             let workers = Workers::start(&Workers::drivingagent_exe()?, stack_path)?;
             let mut k = Kernel::connect(stack, g, Duration::from_micros(200)).map_err(|e| e.to_string())?;
             k.client.wait_ready(Duration::from_secs(60)).map_err(|e| e.to_string())?;
+            if !live && let Err(e) = k.open_frames(g) {
+                // Not fatal: each frame tries again, and until one opens it the frame is
+                // written into each reader's own sample.
+                eprintln!("warning: frames service: {e}; the run goes on with frames copied per reader");
+            }
             (Box::new(k), Some(workers))
         }
     })
@@ -374,7 +382,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
     } else {
         None
     };
-    let (mut exec, workers) = executor(opts.mode, &stack, &opts.stack, &g)?;
+    let (mut exec, workers) = executor(opts.mode, &stack, &opts.stack, &g, live)?;
     // The scheduler thread (this one) on its cores, apart from background workers.
     drivingagent_runtime::worker::pin_to_cores(&stack.stack.value.scheduler.cpu_pin)?;
     let mut sched = Scheduler::new(g.clone(), settings.clone(), policy);

@@ -99,3 +99,41 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
     assert_eq!(exec.client.stats.tensors_written, 0, "no input tensor was written: every input came by reference");
     assert!(exec.client.stats.submitted >= 3 * frames as u64, "enc, lite, det and plan ran");
 }
+
+/// The frames service opened ahead of the first frame (what the runner does unless the frames
+/// arrive on it) is the one the frames are then published on: no second publisher, the
+/// service's sequences run 1, 2, 3 … from the first frame, and the readers get every frame.
+#[test]
+fn the_frames_service_opened_before_the_first_frame_publishes_every_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("frames-ahead")).unwrap();
+    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
+    let g = Arc::new(Graph::new(&stack, None).unwrap());
+    let up = up_stack(&path);
+    let mut exec = connect(&stack, &g, &up);
+    let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
+    assert!(!exec.frames_open(), "opened lazily by default");
+    exec.open_frames(&g).unwrap();
+    exec.open_frames(&g).unwrap(); // again: a no-op
+    assert!(exec.frames_open());
+    assert_eq!(exec.frames_published, 0, "opening publishes nothing");
+    let mut actions = vec![Action::refresh(1); g.tools.len()];
+    actions[g.tool("slow").unwrap()] = Action::Skip;
+    let settings = Settings::from_stack(&stack.stack.value.scheduler);
+    let mut k = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
+    let mut t = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "f" }));
+    let (mut rk, mut rt) = (k.record(), t.record());
+    let x = g.field("x").unwrap();
+    for i in 0..5 {
+        k.step(&mut exec, &frame(i), &mut rk);
+        t.step(&mut inproc, &frame(i), &mut rt);
+        assert_eq!(rk.outcome, rt.outcome, "frame {i}");
+        for (a, b) in rk.control.iter().zip(&rt.control) {
+            assert!((a - b).abs() < 1e-5, "frame {i}: {:?} vs {:?}", rk.control, rt.control);
+        }
+        let held = k.state.bank.long.entries[x].shm.expect("the frame is held by reference");
+        assert_eq!(held.sequence, i as u64 + 1, "frame {i} is the service's sample {}", i + 1);
+    }
+    assert_eq!(exec.frames_published, 5);
+    assert_eq!(exec.client.stats.tensors_written, 0);
+}
