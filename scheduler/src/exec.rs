@@ -274,8 +274,8 @@ impl Executor for InProcess {
 /// next call by reference, never copied.
 pub struct Kernel {
     pub client: Client,
-    /// The stack's frames service, publishing side (opened on the first frame that did not
-    /// arrive on it), and the node it lives on.
+    /// The stack's frames service, publishing side (opened by [`Kernel::open_frames`], else
+    /// on the first frame that did not arrive on it), and the node it lives on.
     frames: Option<TensorPublisher>,
     frames_node: Option<iceoryx2::node::Node<ipc::Svc>>,
     frames_sizing: Sizing,
