@@ -279,9 +279,9 @@ struct ControlPath {
     /// Frames whose control output was the held fallback (a call failed), with why.
     fallbacks: Vec<String>,
     overhead: Vec<u64>,
-    /// Each frame's overhead split by phase ([`PHASES`]): the phase's span minus the inline and
-    /// dispatch calls inside it; `[PHASES.len()]` is the rest of `step` (before the first phase
-    /// and after the last).
+    /// Each frame's overhead split by phase ([`PHASES`]; `FrameTrace::phase_overhead_ns`: the
+    /// phase's span minus the tool calls and policy decisions inside it; `[PHASES.len()]` is the
+    /// rest of `step`, before the first phase and after the last).
     phase_overhead: Vec<PhaseSplit>,
     /// Direct calls of each background tool at its real input size, after the frames: name,
     /// input bytes, output bytes, round trip.

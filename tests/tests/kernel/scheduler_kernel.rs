@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 use crate::common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{Graph, Outcome, Scheduler, Settings};
-use drivingagent_schemas::{Action, load_stack};
+use drivingagent_scheduler::{FrameRecord, Graph, InProcess, Kernel, Outcome, Scheduler, Settings};
+use drivingagent_schemas::{Action, LoadedStack, load_stack};
 use drivingagent_tests::{unique_name, up_stack};
 
 #[test]
@@ -65,6 +65,39 @@ fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
     }
 }
 
+/// The fixture stack with `slow` skipped and every other tool refreshed each frame, scheduled
+/// twice: through the workers and in-process, frame for frame.
+struct Paired {
+    kernel: Scheduler,
+    inproc: Scheduler,
+    kernel_rec: FrameRecord,
+    inproc_rec: FrameRecord,
+}
+
+impl Paired {
+    fn new(stack: &LoadedStack, g: &Arc<Graph>) -> Paired {
+        let mut actions = vec![Action::refresh(1); g.tools.len()];
+        actions[g.tool("slow").unwrap()] = Action::Skip;
+        let settings = Settings::from_stack(&stack.stack.value.scheduler);
+        let kernel =
+            Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
+        let inproc = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "f" }));
+        let (kernel_rec, inproc_rec) = (kernel.record(), inproc.record());
+        Paired { kernel, inproc, kernel_rec, inproc_rec }
+    }
+
+    /// Frame `i` through both: the same outcomes and the same control output.
+    fn step(&mut self, i: usize, exec: &mut Kernel, inproc: &mut InProcess) {
+        self.kernel.step(exec, &frame(i), &mut self.kernel_rec);
+        self.inproc.step(inproc, &frame(i), &mut self.inproc_rec);
+        let (rk, rt) = (&self.kernel_rec, &self.inproc_rec);
+        assert_eq!(rk.outcome, rt.outcome, "frame {i}");
+        for (a, b) in rk.control.iter().zip(&rt.control) {
+            assert!((a - b).abs() < 1e-5, "frame {i}: {:?} vs {:?}", rk.control, rt.control);
+        }
+    }
+}
+
 /// The frame crosses no process boundary by copy: each frame is published once on the stack's
 /// frames service and every inline tool that reads a stream field reads that sample in place
 /// (the client writes no tensor at all); an async refresh gets its own copy (its worker may
@@ -78,22 +111,12 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
     let g = Arc::new(Graph::new(&stack, None).unwrap());
     let up = up_stack(&path);
     let mut exec = connect(&stack, &g, &up);
-    let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
+    let mut inproc = InProcess::new(&stack, &g).unwrap();
     // enc and lite (inline) both read the stream field `x`; slow (async) reads it too.
-    let mut actions = vec![Action::refresh(1); g.tools.len()];
-    actions[g.tool("slow").unwrap()] = Action::Skip;
-    let settings = Settings::from_stack(&stack.stack.value.scheduler);
-    let mut k = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
-    let mut t = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "f" }));
-    let (mut rk, mut rt) = (k.record(), t.record());
+    let mut pair = Paired::new(&stack, &g);
     let frames = 40;
     for i in 0..frames {
-        k.step(&mut exec, &frame(i), &mut rk);
-        t.step(&mut inproc, &frame(i), &mut rt);
-        assert_eq!(rk.outcome, rt.outcome, "frame {i}");
-        for (a, b) in rk.control.iter().zip(&rt.control) {
-            assert!((a - b).abs() < 1e-5, "frame {i}: {:?} vs {:?}", rk.control, rt.control);
-        }
+        pair.step(i, &mut exec, &mut inproc);
     }
     assert_eq!(exec.frames_published, frames as u64);
     assert_eq!(exec.client.stats.tensors_written, 0, "no input tensor was written: every input came by reference");
@@ -111,27 +134,17 @@ fn the_frames_service_opened_before_the_first_frame_publishes_every_frame() {
     let g = Arc::new(Graph::new(&stack, None).unwrap());
     let up = up_stack(&path);
     let mut exec = connect(&stack, &g, &up);
-    let mut inproc = drivingagent_scheduler::InProcess::new(&stack, &g).unwrap();
+    let mut inproc = InProcess::new(&stack, &g).unwrap();
     assert!(!exec.frames_open(), "opened lazily by default");
     exec.open_frames(&g).unwrap();
     exec.open_frames(&g).unwrap(); // again: a no-op
     assert!(exec.frames_open());
     assert_eq!(exec.frames_published, 0, "opening publishes nothing");
-    let mut actions = vec![Action::refresh(1); g.tools.len()];
-    actions[g.tool("slow").unwrap()] = Action::Skip;
-    let settings = Settings::from_stack(&stack.stack.value.scheduler);
-    let mut k = Scheduler::new(g.clone(), settings.clone(), Box::new(Fixed { actions: actions.clone(), label: "f" }));
-    let mut t = Scheduler::new(g.clone(), settings, Box::new(Fixed { actions, label: "f" }));
-    let (mut rk, mut rt) = (k.record(), t.record());
+    let mut pair = Paired::new(&stack, &g);
     let x = g.field("x").unwrap();
     for i in 0..5 {
-        k.step(&mut exec, &frame(i), &mut rk);
-        t.step(&mut inproc, &frame(i), &mut rt);
-        assert_eq!(rk.outcome, rt.outcome, "frame {i}");
-        for (a, b) in rk.control.iter().zip(&rt.control) {
-            assert!((a - b).abs() < 1e-5, "frame {i}: {:?} vs {:?}", rk.control, rt.control);
-        }
-        let held = k.state.bank.long.entries[x].shm.expect("the frame is held by reference");
+        pair.step(i, &mut exec, &mut inproc);
+        let held = pair.kernel.state.bank.long.entries[x].shm.expect("the frame is held by reference");
         assert_eq!(held.sequence, i as u64 + 1, "frame {i} is the service's sample {}", i + 1);
     }
     assert_eq!(exec.frames_published, 5);
