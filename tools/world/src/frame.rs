@@ -268,23 +268,53 @@ pub fn event_time_ns(index: usize, i: usize) -> u64 {
 
 /// Every frame of a scene, in order.
 pub fn scene_frames(spec: &SceneSpec) -> Vec<Frame> {
-    let snaps = rollout(spec);
-    (0..snaps.len())
-        .map(|i| {
-            let mut rng = Rng::derive(spec.seed ^ (i as u64) << 32, "sensor");
-            let t = snaps[i].t;
-            let text = spec.instruction_at(t).to_string();
-            Frame {
-                scene: spec.token(),
-                index: i,
-                event_time_ns: event_time_ns(spec.index, i),
-                bev: render_bev(spec, &snaps[i], i.checked_sub(1).map(|p| &snaps[p]), &mut rng),
-                instruction: tokenize(&text),
-                instruction_text: text,
-                ego_speed: snaps[i].ego_v as f32,
-                command: spec.command,
-                gt: ground_truth(&snaps, i),
-            }
+    SceneFrames::new(spec.clone()).collect()
+}
+
+/// A scene's frames one at a time, each rendered when asked for: the same frames as
+/// [`scene_frames`] (the scene is rolled out once, up front; each frame's sensor noise has its
+/// own seed), without the whole scene's rasters in memory at once. A stream source renders
+/// the frame it hands on and no more: rendering a scene's 40 rasters (~5 MiB) at its first
+/// frame would push the reader's working set out of the caches just before that frame.
+pub struct SceneFrames {
+    spec: SceneSpec,
+    snaps: Vec<Snapshot>,
+    next: usize,
+}
+
+impl SceneFrames {
+    pub fn new(spec: SceneSpec) -> SceneFrames {
+        let snaps = rollout(&spec);
+        SceneFrames { spec, snaps, next: 0 }
+    }
+}
+
+impl Iterator for SceneFrames {
+    type Item = Frame;
+    fn next(&mut self) -> Option<Frame> {
+        let (spec, snaps, i) = (&self.spec, &self.snaps, self.next);
+        if i >= snaps.len() {
+            return None;
+        }
+        self.next += 1;
+        let mut rng = Rng::derive(spec.seed ^ (i as u64) << 32, "sensor");
+        let t = snaps[i].t;
+        let text = spec.instruction_at(t).to_string();
+        Some(Frame {
+            scene: spec.token(),
+            index: i,
+            event_time_ns: event_time_ns(spec.index, i),
+            bev: render_bev(spec, &snaps[i], i.checked_sub(1).map(|p| &snaps[p]), &mut rng),
+            instruction: tokenize(&text),
+            instruction_text: text,
+            ego_speed: snaps[i].ego_v as f32,
+            command: spec.command,
+            gt: ground_truth(snaps, i),
         })
-        .collect()
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        let left = self.snaps.len() - self.next;
+        (left, Some(left))
+    }
 }

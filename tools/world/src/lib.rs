@@ -21,7 +21,7 @@ pub mod sim;
 pub mod stream;
 pub mod vad;
 
-pub use frame::{Frame, GroundTruth, scene_frames};
+pub use frame::{Frame, GroundTruth, SceneFrames, scene_frames};
 pub use metrics::{CollisionRule, OpenLoop, OpenLoopAccumulator, Protocol, RouteResult, score_frame};
 pub use scene::{ScenarioKind, SceneSpec, Split, scene};
 pub use stream::{FrameSource, RecordedSource, StreamError, WorldSource, record};

@@ -4,7 +4,7 @@
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-use crate::frame::{Frame, FutureBox, GroundTruth, INSTRUCTION_TOKENS, scene_frames};
+use crate::frame::{Frame, FutureBox, GroundTruth, INSTRUCTION_TOKENS, SceneFrames};
 use crate::geom::{Box2, Pose};
 use crate::scene::{HazardKind, LightState, NavCommand, SceneSpec, Slice, Split, scene};
 use crate::sim::{Class, Object, Snapshot};
@@ -37,24 +37,19 @@ pub struct WorldSource {
     slice: Option<Slice>,
     next_scene: usize,
     end_scene: usize,
-    pending: std::vec::IntoIter<Frame>,
+    /// The scene being streamed, a frame rendered per `next_frame`.
+    pending: Option<SceneFrames>,
 }
 
 impl WorldSource {
     pub fn new(split: Split, scenes: std::ops::Range<usize>) -> WorldSource {
         let end = scenes.end.min(split.scenes());
-        WorldSource { split, slice: None, next_scene: scenes.start, end_scene: end, pending: Vec::new().into_iter() }
+        WorldSource { split, slice: None, next_scene: scenes.start, end_scene: end, pending: None }
     }
 
     /// Scenes `scenes` of a slice of `split` ([`Slice::scene`]).
     pub fn slice(slice: Slice, split: Split, scenes: std::ops::Range<usize>) -> WorldSource {
-        WorldSource {
-            split,
-            slice: Some(slice),
-            next_scene: scenes.start,
-            end_scene: scenes.end,
-            pending: Vec::new().into_iter(),
-        }
+        WorldSource { split, slice: Some(slice), next_scene: scenes.start, end_scene: scenes.end, pending: None }
     }
 
     fn spec(&self, i: usize) -> SceneSpec {
@@ -68,13 +63,13 @@ impl WorldSource {
 impl FrameSource for WorldSource {
     fn next_frame(&mut self) -> Result<Option<Frame>, StreamError> {
         loop {
-            if let Some(f) = self.pending.next() {
+            if let Some(f) = self.pending.as_mut().and_then(|p| p.next()) {
                 return Ok(Some(f));
             }
             if self.next_scene >= self.end_scene {
                 return Ok(None);
             }
-            self.pending = scene_frames(&self.spec(self.next_scene)).into_iter();
+            self.pending = Some(SceneFrames::new(self.spec(self.next_scene)));
             self.next_scene += 1;
         }
     }

@@ -15,6 +15,23 @@ fn drain(src: &mut dyn FrameSource) -> Vec<Frame> {
     v
 }
 
+/// The world source renders a frame per `next_frame` (`SceneFrames`), not a scene's worth at
+/// its first frame: the stream is still every scene's frames in order, scene boundaries and
+/// the end included, value for value what the whole scene rendered at once gives.
+#[test]
+fn the_world_source_renders_frame_by_frame_the_frames_of_its_scenes() {
+    let streamed = drain(&mut WorldSource::new(Split::Val, 2..5));
+    let whole: Vec<Frame> = (2..5).flat_map(|i| scene_frames(&scene(Split::Val, i))).collect();
+    assert_eq!(streamed.len(), 120);
+    assert_eq!(streamed, whole);
+    let mut one = drivingagent_world::SceneFrames::new(scene(Split::Val, 7));
+    assert_eq!(one.size_hint(), (40, Some(40)));
+    let third = one.nth(2).unwrap();
+    assert_eq!(one.size_hint(), (37, Some(37)), "frames are rendered when asked for, one at a time");
+    assert_eq!(third, scene_frames(&scene(Split::Val, 7))[2]);
+    assert!(drain(&mut WorldSource::new(Split::Val, 3..3)).is_empty());
+}
+
 #[test]
 fn a_recording_replays_byte_identically_with_event_times() {
     let dir = tempfile::tempdir().unwrap();
