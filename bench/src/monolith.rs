@@ -68,6 +68,8 @@ struct Row {
     /// Per frame, summed over the chain's calls: submit → the worker starts the call, and the
     /// worker's reply → the scheduler has it.
     to_workers: Summary,
+    /// Submit → start per call of the chain, in chain order.
+    to_each: Vec<Summary>,
     back: Summary,
     /// CPU time of the chain's four workers over the timed frames, in % of one core.
     workers_cpu: f64,
@@ -103,6 +105,23 @@ pub fn section(stack_path: &Path, quick: bool) -> Result<String> {
             r.back.p50,
             r.workers_cpu
         );
+    }
+    let calls = rows.iter().map(|r| r.to_each.len()).max().unwrap_or(0);
+    if calls > 0 {
+        md += "\n*To workers* call by call (submit → the worker starts the call, p50 µs, the chain's tools in order). Every worker of the chain last served the previous frame, so outside *workers poll* each call wakes a sleeping worker; the first call also finds the workers' core idle (nothing ran there since the last frame's chain), a later one in the default mode finds it still busy with the worker before it, which spins 50 µs after its reply (in *client spins* and *blocking* the workers do not spin, and their core goes idle between the calls):\n\n| waiting |";
+        for k in 1..=calls {
+            md += &format!(" call {k} |");
+        }
+        md += "\n|---|";
+        md += &"---|".repeat(calls);
+        md += "\n";
+        for r in &rows {
+            md += &format!("| {} |", r.wait.name());
+            for k in 0..calls {
+                md += &r.to_each.get(k).map_or(" – |".to_string(), |s| format!(" {:.0} |", s.p50));
+            }
+            md += "\n";
+        }
     }
     for r in rows.iter().filter(|r| r.failed > 0) {
         md += &format!(
@@ -173,6 +192,7 @@ fn measure(stack_path: &Path, wait: Wait, frames: usize) -> Result<Row> {
         inproc: m.inproc,
         compute: m.compute,
         to_workers: m.to_workers,
+        to_each: m.to_each,
         back: m.back,
         workers_cpu: m.workers_cpu,
         failed: m.failed,
@@ -185,6 +205,7 @@ struct Measured {
     inproc: Summary,
     compute: Summary,
     to_workers: Summary,
+    to_each: Vec<Summary>,
     back: Summary,
     workers_cpu: f64,
     failed: usize,
@@ -210,6 +231,8 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
     let (mut rk, mut ri) = (sk.record(), si.record());
     let (mut k, mut i, mut c) = (Recorder::default(), Recorder::default(), Recorder::default());
     let (mut to, mut back) = (Recorder::default(), Recorder::default());
+    // Submit → start per call of the chain, in its order.
+    let mut each: Vec<Recorder> = Vec::new();
     let mut src = WorldSource::new(Split::Val, 0..150);
     let mut sf = StreamFrame::default();
     let (mut failed, mut last_failure) = (0usize, None::<String>);
@@ -246,9 +269,14 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
             i.record_ns(ri.control_path_ns);
             c.record_ns((rk.measured_ms * 1e6) as u64);
             let (mut t, mut b) = (0u64, 0u64);
-            for call in &rk.trace.calls {
+            for (pos, call) in rk.trace.calls.iter().enumerate() {
                 if let Some(w) = call.worker {
-                    t += w.started_ns.saturating_sub(call.start_ns);
+                    let to_worker = w.started_ns.saturating_sub(call.start_ns);
+                    if each.len() <= pos {
+                        each.resize_with(pos + 1, Recorder::default);
+                    }
+                    each[pos].record_ns(to_worker);
+                    t += to_worker;
                     b += call.end_ns.saturating_sub(w.started_ns + w.service_ns);
                 }
             }
@@ -266,6 +294,7 @@ fn measure_on(path: &Path, client: ClientSettings, frames: usize) -> Result<Meas
         inproc: i.summary(),
         compute: c.summary(),
         to_workers: to.summary(),
+        to_each: each.iter().map(|r| r.summary()).collect(),
         back: back.summary(),
         failed,
         last_failure,
