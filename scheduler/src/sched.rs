@@ -134,6 +134,8 @@ impl Outcome {
 pub struct FrameRecord {
     pub frame_id: u64,
     pub event_time_ns: u64,
+    /// The frame starts a scene (the bank forgot every cached output for it).
+    pub first_of_scene: bool,
     /// Per tool: what it did, and why it degraded from what the plan asked, if it did.
     pub outcome: Vec<(Option<Outcome>, Option<Degradation>)>,
     pub control: Vec<f32>,
@@ -423,6 +425,7 @@ impl Scheduler {
     fn begin_frame(&mut self, frame: &StreamFrame, rec: &mut FrameRecord) {
         rec.frame_id = frame.frame_id;
         rec.event_time_ns = frame.event_time_ns;
+        rec.first_of_scene = frame.first_of_scene;
         rec.theoretical_ms = 0.0;
         rec.measured_ms = 0.0;
         rec.policy_calls = 0;

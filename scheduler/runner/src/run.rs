@@ -161,6 +161,8 @@ pub struct RunReport {
     /// Control-path wall latency (ns) and scheduler overhead (ns) per frame.
     pub control_path_ns: Vec<u64>,
     pub overhead_ns: Vec<u64>,
+    /// Per frame: whether it started a scene (`FrameRecord::first_of_scene`).
+    pub scene_start: Vec<bool>,
     /// Each frame's overhead by phase of `Scheduler::step` (`FrameTrace::phase_overhead_ns`).
     pub phase_overhead_ns: Vec<PhaseSplit>,
     pub elapsed: Duration,
@@ -237,6 +239,7 @@ pub(crate) struct Sinks {
     summary: Summary,
     control_path_ns: Vec<u64>,
     overhead_ns: Vec<u64>,
+    scene_start: Vec<bool>,
     phase_overhead_ns: Vec<PhaseSplit>,
     trace: Option<crate::trace::TraceWriter>,
     pub(crate) diag: Option<crate::diag::Diagnostics>,
@@ -262,6 +265,7 @@ impl Sinks {
         self.summary.add(rec, m);
         self.control_path_ns.push(rec.control_path_ns);
         self.overhead_ns.push(rec.overhead_ns);
+        self.scene_start.push(rec.first_of_scene);
         self.phase_overhead_ns.push(rec.trace.phase_overhead_ns(rec.overhead_ns));
         if let Some(log) = &mut self.log
             && let Err(why) = log.write(g, rec, m)
@@ -393,6 +397,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         summary: Summary::new(&g),
         control_path_ns: Vec::new(),
         overhead_ns: Vec::new(),
+        scene_start: Vec::new(),
         phase_overhead_ns: Vec::new(),
         trace: opts
             .trace
@@ -477,6 +482,7 @@ pub fn run(opts: &RunOpts) -> Result<RunReport, String> {
         mode: opts.mode,
         control_path_ns: sinks.control_path_ns,
         overhead_ns: sinks.overhead_ns,
+        scene_start: sinks.scene_start,
         phase_overhead_ns: sinks.phase_overhead_ns,
         elapsed: t_start.elapsed(),
         rejected_frames,

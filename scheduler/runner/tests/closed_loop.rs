@@ -41,6 +41,9 @@ fn theoretical_closed_loop_is_deterministic_and_reports_bench2drive() {
     let c = ra.closed.as_ref().expect("a closed-loop report");
     assert_eq!(c.routes.len(), 2);
     assert!(c.routes.iter().all(|r| r.frames == 40));
+    // The report marks each route's first frame, and only it, as a scene start.
+    let starts: Vec<usize> = ra.scene_start.iter().enumerate().filter(|(_, s)| **s).map(|(i, _)| i).collect();
+    assert_eq!((ra.scene_start.len(), ra.overhead_ns.len(), starts), (80, 80, vec![0, 40]));
     assert!(read(a.path(), "summary.md").contains("Closed loop (Bench2Drive), 2 route(s)"));
     assert_eq!(read(a.path(), "routes.csv").lines().count(), 3);
     // Every infraction in the log names its frame and penalty; their product is the score.
