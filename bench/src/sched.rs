@@ -15,7 +15,7 @@ use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_runtime::worker::online_cores;
 use drivingagent_scheduler::policy::{Fixed, PolicyKind};
 use drivingagent_scheduler::trace::{PHASES, PhaseSplit};
-use drivingagent_scheduler::{Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
+use drivingagent_scheduler::{Executor, Graph, Kernel, Scheduler, Settings, StreamFrame, oracle};
 use drivingagent_schemas::profile::ExecutionClass;
 use drivingagent_schemas::{Action, Stack, load, load_stack, to_ron};
 use drivingagent_world::scene::Split;
@@ -213,6 +213,13 @@ pub fn bench(opts: &Opts) -> Result<()> {
         pct(&mut over, 0.999)
     );
     md += &over_table;
+    let (mut first, mut rest) = (Vec::new(), Vec::new());
+    for r in counted() {
+        for (&ns, &start) in r.2.overhead_ns.iter().zip(&r.2.scene_start) {
+            if start { first.push(ns) } else { rest.push(ns) }
+        }
+    }
+    md += &scene_start_line(first, rest);
     md += "\n";
 
     md += &control_path(opts)?;
@@ -365,8 +372,11 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         over.push(rec.overhead_ns);
         phase_over.push(rec.trace.phase_overhead_ns(rec.overhead_ns));
     }
-    // Let the last background refreshes land before calling those tools directly.
+    // Let the last background refreshes land before calling those tools directly, and take
+    // their replies: a reply not taken keeps its call in flight in the client, and a tool has
+    // at most two in flight.
     std::thread::sleep(Duration::from_millis(500));
+    exec.land(&g, u64::MAX, &mut s.state.bank.long, &mut Vec::new());
     let mut calls = Vec::new();
     for &t in &proposer {
         let prof = &stack.profiles[t].value;
@@ -410,6 +420,24 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         phase_overhead: phase_over,
         calls,
     })
+}
+
+/// A scene's first frame does more than any other (every tool of the plan's control families
+/// refreshes) and, when the frame source built the scene just before it, finds the caches cold:
+/// the overhead of those frames beside the others'.
+fn scene_start_line(mut first: Vec<u64>, mut rest: Vec<u64>) -> String {
+    if first.is_empty() || rest.is_empty() {
+        return String::new();
+    }
+    let share = 100.0 * first.len() as f64 / (first.len() + rest.len()) as f64;
+    format!(
+        "\nThe scenes' first frames ({} frames, {share:.1} %: each refreshes every tool of the plan's control families): p50 {:.1} µs, p90 {:.1} µs; the other frames p50 {:.1} µs, p99 {:.1} µs.\n",
+        first.len(),
+        pct(&mut first, 0.5),
+        pct(&mut first, 0.9),
+        pct(&mut rest, 0.5),
+        pct(&mut rest, 0.99)
+    )
 }
 
 /// The overhead by phase (`mode`: whose, in the table's lead line): p50 and p99 of each, and
