@@ -214,6 +214,9 @@ struct ToolHandle {
     /// The supervisor's word on the worker's process (None: no supervisor has spoken).
     status_sub: MsgSubscriber<WorkerStatus>,
     status: Option<WorkerStatus>,
+    /// A report may have come since the last read: set by a report event (and at the start),
+    /// cleared by the read ([`Client::refresh_health`]).
+    reports_unread: bool,
     /// Calls that timed out and whose reply has not come (request id, worker pid): the worker
     /// is still busy with them (or hung), so a new call would only wait out its deadline too.
     overdue: Vec<(u64, u32)>,
@@ -236,6 +239,10 @@ pub struct ClientStats {
     pub timed_out: u64,
     /// Replies for calls that had already timed out or been answered.
     pub dropped_replies: u64,
+    /// Reads of a tool's reports (its worker's health and the supervisor's status, two
+    /// receives): one per tool after each report event (and at each look at a tool not ready),
+    /// not one per readiness check.
+    pub report_reads: u64,
 }
 
 /// The scheduler's connection to the workers of one stack. Not `Send`: it lives on the thread
@@ -245,6 +252,8 @@ pub struct Client {
     _node: iceoryx2::node::Node<ipc::Svc>,
     tools: Vec<ToolHandle>,
     listener: Listener<ipc::Svc>,
+    /// Woken by a worker's state change and by each status the supervisor publishes.
+    reports: Listener<ipc::Svc>,
     pending: Vec<Pending>,
     next_request: u64,
     settings: ClientSettings,
@@ -285,16 +294,19 @@ impl Client {
                 health: None,
                 status_sub: MsgSubscriber::open(&node, &names.status(&prof.name), 4, 1).map_err(terr)?,
                 status: None,
+                reports_unread: true,
                 overdue: Vec::with_capacity(settings.max_in_flight),
                 expected_ns: 0,
             });
         }
         let listener = ipc::listener(&node, &names.client_wake()).map_err(terr)?;
+        let reports = ipc::listener(&node, &names.client_reports()).map_err(terr)?;
         Ok(Client {
             _lock: lock,
             _node: node,
             tools,
             listener,
+            reports,
             pending: Vec::new(),
             next_request: 1,
             settings,
@@ -312,27 +324,53 @@ impl Client {
         &self.tools[index].name
     }
 
-    /// The latest health report of a tool's worker.
+    /// The latest health report of a tool's worker, heartbeats included (read now).
     pub fn health(&mut self, tool: usize) -> Option<Health> {
+        self.tools[tool].reports_unread = true;
         self.refresh_health(tool);
         self.tools[tool].health
     }
 
-    /// The supervisor's latest report on a tool's worker process (None: no supervisor).
+    /// The supervisor's latest report on a tool's worker process (None: no supervisor; read
+    /// now).
     pub fn status(&mut self, tool: usize) -> Option<WorkerStatus> {
+        self.tools[tool].reports_unread = true;
         self.refresh_health(tool);
         self.tools[tool].status
     }
 
-    /// Take the latest worker and supervisor reports (two non-blocking receives; no system
-    /// call on the worker's PID).
-    fn refresh_health(&mut self, tool: usize) {
-        let t = &mut self.tools[tool];
-        while let Ok(Some(h)) = t.health_sub.try_recv() {
-            t.health = Some(h);
+    /// Take the report events (`Names::client_reports`: a worker or the supervisor published
+    /// a report that may change what this client offers): any marks every tool's reports
+    /// unread (an event does not say whose). One non-blocking look (a system call), on a
+    /// service of its own so that the replies' wake-ups do not queue up in front of it.
+    fn take_report_events(&mut self) {
+        let mut any = false;
+        let _ = self.reports.try_wait(|_| any = true);
+        if any {
+            self.tools.iter_mut().for_each(|t| t.reports_unread = true);
         }
-        while let Ok(Some(s)) = t.status_sub.try_recv() {
-            t.status = Some(s);
+    }
+
+    /// Take the latest worker and supervisor reports if a report event came since the last
+    /// read, or while the tool is not ready as reported (two non-blocking receives; no system
+    /// call on the worker's PID). A ready tool's state and its process's status change only
+    /// with such an event: heartbeats in between are left in the queue (the newest read with
+    /// the next report). A tool not ready is read at every look, as an iceoryx2 publisher hands
+    /// a subscriber that connected after its last send that sample only at its next one: a
+    /// worker that became Ready before this client subscribed (or the new process of a
+    /// restarted one) shows as Ready with its next heartbeat, which wakes nobody.
+    fn refresh_health(&mut self, tool: usize) {
+        let ready = self.ready_as_reported(tool);
+        let t = &mut self.tools[tool];
+        if t.reports_unread || !ready {
+            t.reports_unread = false;
+            self.stats.report_reads += 1;
+            while let Ok(Some(h)) = t.health_sub.try_recv() {
+                t.health = Some(h);
+            }
+            while let Ok(Some(s)) = t.status_sub.try_recv() {
+                t.status = Some(s);
+            }
         }
         // A timed-out call to a process that has since ended will never be answered.
         if let Some(s) = t.status {
@@ -347,11 +385,13 @@ impl Client {
         self.tools[tool].overdue.len()
     }
 
-    /// [`Client::is_ready`] and [`Client::overdue`] from one read of the tool's reports (a
-    /// scheduler asks both of every due tool every frame).
+    /// [`Client::is_ready`] and [`Client::overdue`] as of the wake-ups taken by the last
+    /// [`Client::poll`] or wait (a scheduler asks both of every due tool every frame, after
+    /// polling once at the frame's start): the reports are read only if an event said they
+    /// changed, so this costs no receive on most frames.
     pub fn readiness(&mut self, tool: usize) -> (bool, usize) {
-        let ready = self.is_ready(tool);
-        (ready, self.tools[tool].overdue.len())
+        self.refresh_health(tool);
+        (self.ready_as_reported(tool), self.tools[tool].overdue.len())
     }
 
     /// Whether the tool's worker reports Ready and, where a supervisor watches the stack, the
@@ -359,7 +399,12 @@ impl Client {
     /// process whose PID was reused, does not count). Without a supervisor the worker's own
     /// report is all there is: a worker that died then shows as a call that times out.
     pub fn is_ready(&mut self, tool: usize) -> bool {
+        self.take_report_events();
         self.refresh_health(tool);
+        self.ready_as_reported(tool)
+    }
+
+    fn ready_as_reported(&self, tool: usize) -> bool {
         let t = &self.tools[tool];
         t.health.is_some_and(|h| h.state == WorkerState::Ready as u32 && t.status.is_none_or(|s| s.is_running(h.pid)))
     }
@@ -517,13 +562,15 @@ impl Client {
         Ok(())
     }
 
-    /// Collect completions, expire deadlines, notice dead workers. Never blocks. Only the
+    /// Take the report events (one look), collect completions, expire deadlines, notice dead
+    /// workers. Never blocks. Only the
     /// tools something is expected from are read: a call pending, or a timed-out call whose
     /// late reply would clear it (two receives each; reading all of a stack's tools every
     /// frame was ~14 µs of the kernel-mode scheduler's time). Anything else a worker sent
     /// waits in its queue and is read, and dropped as a reply to no call, with the tool's
     /// next call.
     pub fn poll(&mut self) {
+        self.take_report_events();
         for ti in 0..self.tools.len() {
             let expected = !self.tools[ti].overdue.is_empty() || self.pending.iter().any(|p| p.ticket.tool == ti);
             if expected {

@@ -326,6 +326,12 @@ impl Names {
     pub fn client_wake(&self) -> String {
         format!("{}/client/wake", self.prefix)
     }
+
+    /// Event service: a worker's state changed, or the supervisor published a status (the
+    /// client reads a ready tool's reports only then; heartbeats notify nobody).
+    pub fn client_reports(&self) -> String {
+        format!("{}/client/reports", self.prefix)
+    }
 }
 
 #[cfg(test)]

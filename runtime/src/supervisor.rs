@@ -83,6 +83,9 @@ pub struct Supervisor {
     workers: Vec<Worker>,
     /// Woken by workers on every state change.
     wake: Listener<ipc::Svc>,
+    /// Wakes the stack's client after each status published (`Names::client_reports`): the
+    /// client reads a ready tool's reports only then.
+    reports: iceoryx2::port::notifier::Notifier<ipc::Svc>,
     _node: iceoryx2::node::Node<ipc::Svc>,
     report: Report,
 }
@@ -145,12 +148,14 @@ impl Supervisor {
             });
         }
         let wake = ipc::listener(&node, &names.supervisor_wake()).map_err(|e| e.to_string())?;
+        let reports = ipc::notifier(&node, &names.client_reports()).map_err(|e| e.to_string())?;
         let mut s = Supervisor {
             stack_path: stack_path.to_path_buf(),
             stack_name: name,
             exe,
             workers,
             wake,
+            reports,
             _node: node,
             report,
         };
@@ -167,6 +172,7 @@ impl Supervisor {
         if let Err(e) = w.status.send(&msg) {
             (self.report)(&format!("warning: cannot publish the status of {}: {e}", w.tool));
         }
+        let _ = self.reports.notify();
     }
 
     fn spawn(&mut self, i: usize) {

@@ -636,13 +636,16 @@ pub fn serve_with<E: Engine>(
     let names = Names::new(&spec.stack);
     let node = ipc::node(&format!("da-{}-{}", spec.stack, spec.tool))?;
     let health_pub = MsgPublisher::<Health>::open(&node, &names.health(&spec.tool), 4, 1)?;
-    // State changes wake the supervisor; heartbeats do not (it reads them when it checks for
-    // a hang, from their time stamps).
+    // State changes wake the supervisor and the client (which reads a ready tool's reports
+    // only after such a wake-up); heartbeats wake neither (the supervisor reads them when it
+    // checks for a hang, from their time stamps).
     let supervisor = ipc::notifier(&node, &names.supervisor_wake())?;
+    let reports = ipc::notifier(&node, &names.client_reports())?;
     let announce = |health: &mut Health| -> Result<(), WorkerError> {
         health.stamp();
         health_pub.send(health)?;
         let _ = supervisor.notify();
+        let _ = reports.notify();
         Ok(())
     };
     // Commit the segments before the first write to them (see `ipc::ShmCommit`).
@@ -716,6 +719,7 @@ pub fn serve_with<E: Engine>(
                 health.set_message(&message);
                 health.stamp();
                 let _ = health_pub.send(&health);
+                let _ = reports.notify();
                 return Err(WorkerError::EngineGone { tool: spec.tool.clone(), message });
             }
             health.beats += 1;

@@ -163,6 +163,51 @@ fn a_killed_worker_is_restarted_and_in_flight_calls_fail_with_a_typed_error() {
     assert!(up.log().contains("worker demo-encoder exited"), "{}", up.log());
 }
 
+/// The client reads a tool's reports (its worker's health, the supervisor's status) when a
+/// worker or the supervisor wakes it with a report event, not at each readiness check: ten
+/// heartbeats of every worker cost no read, and a killed worker's tool still stops being
+/// offered at once and is offered again once its new process is Ready.
+#[test]
+fn readiness_reads_the_reports_only_after_a_report_event() {
+    let stack = TestStack::new("reports");
+    let up = stack.up();
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let old_pid = client.health(0).unwrap().pid;
+    client.poll();
+    for i in 0..3 {
+        assert_eq!(client.readiness(i), (true, 0));
+    }
+    let before = client.stats.report_reads;
+    // The test stack's workers beat every 100 ms: ten heartbeats each, published and unread.
+    for _ in 0..100 {
+        std::thread::sleep(Duration::from_millis(10));
+        client.poll();
+        for i in 0..3 {
+            assert_eq!(client.readiness(i), (true, 0), "{}", up.log());
+        }
+    }
+    assert_eq!(client.stats.report_reads, before, "heartbeats alone made the client read the reports");
+
+    // SAFETY: killing the worker process under test.
+    unsafe { libc::kill(old_pid as i32, libc::SIGKILL) };
+    let t0 = Instant::now();
+    while client.readiness(0).0 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "the killed worker's tool is still offered\n{}", up.log());
+        std::thread::sleep(Duration::from_millis(1));
+        client.poll();
+    }
+    assert!(client.stats.report_reads > before, "the tool went unready without a read of its reports");
+    while !client.readiness(0).0 {
+        assert!(t0.elapsed() < Duration::from_secs(40), "the restarted worker's tool is not offered\n{}", up.log());
+        std::thread::sleep(Duration::from_millis(5));
+        client.poll();
+    }
+    assert_ne!(client.health(0).unwrap().pid, old_pid, "offered again only with a new process");
+    let r = client.call(0, 1, 0, &[Input::f32(&[1, 4, 8, 8], &bev(0))], T).unwrap();
+    assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+}
+
 #[test]
 fn shutdown_leaves_no_worker_and_no_shared_memory_of_the_stack() {
     let stack = TestStack::new("down");
