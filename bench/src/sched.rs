@@ -286,6 +286,8 @@ struct ControlPath {
     /// Frames whose control output was the held fallback (a call failed), with why.
     fallbacks: Vec<String>,
     overhead: Vec<u64>,
+    /// Reads of the workers' reports (`ClientStats::report_reads`) over the frames.
+    report_reads: u64,
     /// Each frame's overhead split by phase ([`PHASES`]; `FrameTrace::phase_overhead_ns`: the
     /// phase's span minus the tool calls and policy decisions inside it; `[PHASES.len()]` is the
     /// rest of `step`, before the first phase and after the last).
@@ -336,6 +338,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
     let mut phase_over = Vec::with_capacity(frames_total);
     let mut fallbacks: Vec<String> = Vec::new();
     let mut sf = StreamFrame::default();
+    let reads_before = exec.client.stats.report_reads;
     for i in 0..frames_total {
         let Some(f) = src.next_frame()? else { break };
         to_stream(&g, &f, &mut sf).map_err(|e| anyhow!(e))?;
@@ -372,6 +375,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         over.push(rec.overhead_ns);
         phase_over.push(rec.trace.phase_overhead_ns(rec.overhead_ns));
     }
+    let report_reads = exec.client.stats.report_reads - reads_before;
     // Let the last background refreshes land before calling those tools directly, and take
     // their replies: a reply not taken keeps its call in flight in the client, and a tool has
     // at most two in flight.
@@ -417,6 +421,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         landed_bg,
         fallbacks,
         overhead: over,
+        report_reads,
         phase_overhead: phase_over,
         calls,
     })
@@ -499,6 +504,12 @@ fn control_path_md(opts: &Opts, m: &ControlPath) -> Result<String> {
         if qb.p99 / qa.p99 <= 1.2 { "met" } else { "**not met**" },
         pct(&mut over.clone(), 0.5),
         pct(&mut over, 0.99)
+    );
+    md += &format!(
+        "\nThe workers' reports (a worker's health and the supervisor's status, two iceoryx2 receives) were read {} times over these {} frames ({:.3} a frame): the client reads a ready tool's reports only after a report event (a worker's state change, a status the supervisor publishes), not at each frame's readiness check.\n",
+        m.report_reads,
+        m.overhead.len(),
+        m.report_reads as f64 / m.overhead.len().max(1) as f64
     );
     md += &phase_table("kernel-mode", &m.overhead, &m.phase_overhead);
     std::fs::write(
