@@ -870,13 +870,19 @@ impl<T: Pod> MsgSubscriber<T> {
     }
 }
 
+/// Notifiers an event service admits: `supervisor/wake` has one per worker, `client/wake`
+/// one per worker, `client/reports` one per worker and the supervisor (a tool's wake-up, the
+/// client alone). A stack of more than 63 tools fails its start with a transport error
+/// naming the service.
+pub const MAX_NOTIFIERS: usize = 64;
+
 fn event_service(
     node: &Node<Svc>,
     name: &str,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, TransportError> {
     node.service_builder(&service_name(name)?)
         .event()
-        .max_notifiers(16)
+        .max_notifiers(MAX_NOTIFIERS)
         .max_listeners(4)
         .open_or_create()
         .map_err(|e| svc_err("event service", name, e))
