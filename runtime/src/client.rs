@@ -326,17 +326,21 @@ impl Client {
 
     /// The latest health report of a tool's worker, heartbeats included (read now).
     pub fn health(&mut self, tool: usize) -> Option<Health> {
-        self.tools[tool].reports_unread = true;
-        self.refresh_health(tool);
+        self.read_reports_now(tool);
         self.tools[tool].health
     }
 
     /// The supervisor's latest report on a tool's worker process (None: no supervisor; read
     /// now).
     pub fn status(&mut self, tool: usize) -> Option<WorkerStatus> {
+        self.read_reports_now(tool);
+        self.tools[tool].status
+    }
+
+    /// Read the tool's reports whether or not an event said they changed (heartbeats too).
+    fn read_reports_now(&mut self, tool: usize) {
         self.tools[tool].reports_unread = true;
         self.refresh_health(tool);
-        self.tools[tool].status
     }
 
     /// Take the report events (`Names::client_reports`: a worker or the supervisor published
@@ -563,12 +567,11 @@ impl Client {
     }
 
     /// Take the report events (one look), collect completions, expire deadlines, notice dead
-    /// workers. Never blocks. Only the
-    /// tools something is expected from are read: a call pending, or a timed-out call whose
-    /// late reply would clear it (two receives each; reading all of a stack's tools every
-    /// frame was ~14 µs of the kernel-mode scheduler's time). Anything else a worker sent
-    /// waits in its queue and is read, and dropped as a reply to no call, with the tool's
-    /// next call.
+    /// workers. Never blocks. Only the tools something is expected from are read: a call
+    /// pending, or a timed-out call whose late reply would clear it (two receives each; reading
+    /// all of a stack's tools every frame was ~14 µs of the kernel-mode scheduler's time).
+    /// Anything else a worker sent waits in its queue and is read, and dropped as a reply to no
+    /// call, with the tool's next call.
     pub fn poll(&mut self) {
         self.take_report_events();
         for ti in 0..self.tools.len() {
