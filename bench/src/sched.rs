@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Result, anyhow};
+use anyhow::{Result, anyhow, bail};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_runner::{RunOpts, RunReport, Source, Workers, run, to_stream};
 use drivingagent_runtime::worker::online_cores;
@@ -286,6 +286,12 @@ struct ControlPath {
     /// Frames whose control output was the held fallback (a call failed), with why.
     fallbacks: Vec<String>,
     overhead: Vec<u64>,
+    /// Each frame's write into a sample of the frames service by its source
+    /// (`Executor::publish_as_source`, before `step`), ns.
+    source_write: Vec<u64>,
+    /// The stack's stream fields, and their bytes per frame.
+    stream_fields: usize,
+    frame_bytes: usize,
     /// Reads of the workers' reports (`ClientStats::report_reads`) over the frames.
     report_reads: u64,
     /// Each frame's overhead split by phase ([`PHASES`]; `FrameTrace::phase_overhead_ns`: the
@@ -338,6 +344,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
     let mut phase_over = Vec::with_capacity(frames_total);
     let mut fallbacks: Vec<String> = Vec::new();
     let mut sf = StreamFrame::default();
+    let mut source_write = Vec::with_capacity(frames_total);
     let reads_before = exec.client.stats.report_reads;
     for i in 0..frames_total {
         let Some(f) = src.next_frame()? else { break };
@@ -346,6 +353,13 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         if i % 50 == 0 {
             oracle::install(&mut s, if block % 2 == 0 { &quiet } else { &busy }, sf.event_time_ns);
         }
+        // The frame arrives as a simulator's would, in a sample of the frames service: its write
+        // there is the source's (timed here, reported beside the overhead), not `step`'s.
+        let t_write = std::time::Instant::now();
+        if !exec.publish_as_source(&g, &sf) {
+            bail!("frame {i}: the frames service did not take the frame (see the log)");
+        }
+        source_write.push(t_write.elapsed().as_nanos() as u64);
         s.step(&mut exec, &sf, &mut rec);
         if rec.control_field.is_none() {
             let why: Vec<String> = s
@@ -421,6 +435,9 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         landed_bg,
         fallbacks,
         overhead: over,
+        source_write,
+        stream_fields: g.stream.len(),
+        frame_bytes: g.stream.iter().map(|&f| g.fields[f].elements * 4).sum(),
         report_reads,
         phase_overhead: phase_over,
         calls,
@@ -504,6 +521,14 @@ fn control_path_md(opts: &Opts, m: &ControlPath) -> Result<String> {
         if qb.p99 / qa.p99 <= 1.2 { "met" } else { "**not met**" },
         pct(&mut over.clone(), 0.5),
         pct(&mut over, 0.99)
+    );
+    let mut write = m.source_write.clone();
+    md += &format!(
+        "\nThe frame's write into a sample of the stack's frames service (its {} stream fields, {} KiB) is its source's, before `step`, as a simulator publishing there does (`--source iceoryx`): not in the overhead above nor in the control path. It took p50 {:.1} µs, p99 {:.1} µs a frame; `step` then hands that sample to the tools by reference.\n",
+        m.stream_fields,
+        m.frame_bytes / 1024,
+        pct(&mut write.clone(), 0.5),
+        pct(&mut write, 0.99)
     );
     md += &format!(
         "\nThe workers' reports (a worker's health and the supervisor's status, two iceoryx2 receives) were read {} times over these {} frames ({:.3} a frame): the client reads a ready tool's reports only after a report event (a worker's state change, a status the supervisor publishes), not at each frame's readiness check.\n",

@@ -12,6 +12,7 @@ use drivingagent_schemas::{DType, LoadedStack};
 use crate::bank::{InFlight, LongTerm, ShmRef};
 use crate::error::{Availability, ExecError, GraphError, SchedError};
 use crate::graph::Graph;
+use crate::sched::StreamFrame;
 
 /// What one call cost.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -94,13 +95,25 @@ pub trait Executor {
     /// Land finished refreshes into the bank (appending to `out`), judged at event time `now_ns`.
     fn land(&mut self, g: &Graph, now_ns: u64, long: &mut LongTerm, out: &mut Vec<Landed>);
     /// Make this frame's stream fields (the bank's stream entries, just stored) readable by
-    /// the tools where they run (kernel mode: publish the frame once on the stack's frames
-    /// service, or adopt the sample it arrived in, and point the bank's stream entries at it).
+    /// the tools where they run (kernel mode: adopt the sample of the stack's frames service
+    /// the frame arrived in or its source published it in, else publish it there once, and
+    /// point the bank's stream entries at that sample).
     /// In-process: nothing to do.
     fn publish_stream(&mut self, _g: &Graph, _now: Now, _long: &mut LongTerm) {}
     /// The next frame arrived as sample `sequence` of the stack's frames service (from an
     /// external process): it is handed on by reference, not published again.
     fn frame_arrived_as(&mut self, _sequence: u64) {}
+    /// Kernel mode: publish `frame` on the stack's frames service now, as its source (what a
+    /// simulator publishing there does), so that the next [`Scheduler::step`] with this frame
+    /// hands that sample on by reference: the frame's one write into shared memory is then
+    /// the source's work, not the scheduler's, as it is with `--source iceoryx`. A frame not
+    /// published here (in-process mode, a failed publish, a runner that does not call this)
+    /// is published by `step` itself. Returns whether the frame was published.
+    ///
+    /// [`Scheduler::step`]: crate::sched::Scheduler::step
+    fn publish_as_source(&mut self, _g: &Graph, _frame: &StreamFrame) -> bool {
+        false
+    }
     /// Kernel mode: the tool's worker process as its heartbeats and the supervisor last
     /// reported it (for the diagnostics service; never consulted on the control path).
     /// In-process: None.
@@ -281,8 +294,12 @@ pub struct Kernel {
     frames_sizing: Sizing,
     /// The next frame's sample on the frames service, when it arrived there.
     arrived: Option<u64>,
-    /// Frames published on the frames service, and frames handed on as they arrived.
+    /// The frame (id, event time) published by [`Executor::publish_as_source`] and its sample.
+    sourced: Option<(u64, u64, u64)>,
+    /// Frames published on the frames service (by the source's call or by `step`), of them
+    /// those published by the source's call, and frames handed on as they arrived.
     pub frames_published: u64,
+    pub frames_sourced: u64,
     pub frames_adopted: u64,
     /// Per graph tool: whether its background refreshes name their frame on the frames
     /// service (true until one found its frame gone from the worker's window; then it gets
@@ -383,7 +400,9 @@ impl Kernel {
             frames_node: None,
             frames_sizing: frames_sizing(stream_readers(stack)),
             arrived: None,
+            sourced: None,
             frames_published: 0,
+            frames_sourced: 0,
             frames_adopted: 0,
             frames_by_reference: vec![true; g.tools.len()],
             frame_copy_fallbacks: 0,
@@ -425,8 +444,15 @@ impl Kernel {
         self.frames.is_some()
     }
 
-    /// Write the frame's stream fields once into a sample of the stack's frames service.
-    fn publish_frame(&mut self, g: &Graph, now: Now, long: &LongTerm) -> Result<u64, ipc::TransportError> {
+    /// Write the frame's stream fields (`field(k)`: stream field `k`'s values) once into a
+    /// sample of the stack's frames service.
+    fn publish_frame<'a>(
+        &mut self,
+        g: &Graph,
+        frame: u64,
+        event_time_ns: u64,
+        field: impl Fn(usize) -> &'a [f32],
+    ) -> Result<u64, ipc::TransportError> {
         const N: usize = drivingagent_schemas::wire::MAX_TENSORS;
         self.open_frames(g)?;
         let publisher = self.frames.as_mut().expect("opened above");
@@ -434,9 +460,9 @@ impl Kernel {
         for (s, &f) in shapes.iter_mut().zip(&g.stream) {
             *s = (DType::F32, &self.dims[f]);
         }
-        let meta = ipc::SampleMeta::request(0, now.frame, now.event_time_ns);
+        let meta = ipc::SampleMeta::request(0, frame, event_time_ns);
         let seq = publisher.publish(meta, &shapes[..g.stream.len().min(N)], |k, dst| {
-            dst.copy_from_slice(bytemuck::cast_slice(long.entries[g.stream[k]].values()))
+            dst.copy_from_slice(bytemuck::cast_slice(field(k)))
         })?;
         self.frames_published += 1;
         Ok(seq)
@@ -555,22 +581,57 @@ impl Executor for Kernel {
     }
 
     fn publish_stream(&mut self, g: &Graph, now: Now, long: &mut LongTerm) {
-        let sequence = match self.arrived.take() {
-            Some(seq) => {
+        let sourced = self.sourced.take();
+        let sequence = match (self.arrived.take(), sourced) {
+            (Some(seq), _) => {
                 self.frames_adopted += 1;
                 seq
             }
-            None => match self.publish_frame(g, now, long) {
-                Ok(seq) => seq,
-                Err(e) => {
-                    // The frame still reaches the tools: each call writes it (the copy path).
-                    tracing::warn!("frames service: {e}; this frame is written into each reader's sample");
-                    return;
+            (None, Some((frame, event_time_ns, seq))) if (frame, event_time_ns) == (now.frame, now.event_time_ns) => seq,
+            (None, other) => {
+                if let Some((frame, event_time_ns, _)) = other {
+                    // A runner's mistake, not the frame's: the sample holds another frame.
+                    tracing::warn!(
+                        "frames service: the source published frame {frame} ({event_time_ns} ns) but the scheduler \
+                         runs frame {} ({} ns); this frame is published again",
+                        now.frame,
+                        now.event_time_ns
+                    );
                 }
-            },
+                let values = |k: usize| long.entries[g.stream[k]].values();
+                match self.publish_frame(g, now.frame, now.event_time_ns, values) {
+                    Ok(seq) => seq,
+                    Err(e) => {
+                        // The frame still reaches the tools: each call writes it (the copy path).
+                        tracing::warn!("frames service: {e}; this frame is written into each reader's sample");
+                        return;
+                    }
+                }
+            }
         };
         for (k, &f) in g.stream.iter().enumerate() {
             long.entries[f].shm = Some(ShmRef { tool: ShmRef::FRAMES, sequence, tensor: k as u32 });
+        }
+    }
+
+    fn publish_as_source(&mut self, g: &Graph, frame: &StreamFrame) -> bool {
+        if frame.fields.len() != g.stream.len()
+            || frame.fields.iter().zip(&g.stream).any(|(v, &f)| v.len() != g.fields[f].elements)
+        {
+            // `step` names the field and its sizes when it stores the frame.
+            return false;
+        }
+        let values = |k: usize| frame.fields[k].as_slice();
+        match self.publish_frame(g, frame.frame_id, frame.event_time_ns, values) {
+            Ok(seq) => {
+                self.frames_sourced += 1;
+                self.sourced = Some((frame.frame_id, frame.event_time_ns, seq));
+                true
+            }
+            Err(e) => {
+                tracing::warn!("frames service: {e}; the scheduler publishes this frame itself");
+                false
+            }
         }
     }
 

@@ -479,9 +479,11 @@ impl Scheduler {
         self.state.landed = landed;
     }
 
-    /// The frame's stream fields into the memory bank (kernel mode: published once on the
-    /// stack's frames service, the bank keeping references to that sample), and short-term
-    /// memory's ego motion and scene change from them.
+    /// The frame's stream fields into the memory bank (kernel mode: in one sample of the
+    /// stack's frames service — the one the frame arrived in, or that its source published it
+    /// in ([`Executor::publish_as_source`]), else published here — the bank keeping
+    /// references to that sample), and short-term memory's ego motion and scene change from
+    /// them.
     fn store_stream_fields(&mut self, exec: &mut dyn Executor, frame: &StreamFrame, now: Now) {
         let g = &*self.g;
         let long = &mut self.state.bank.long;

@@ -217,6 +217,8 @@ pub(crate) fn closed_loop(
             if opts.realtime {
                 pace_to_event_time(&mut pace, &sf);
             }
+            // The frame arrives as a simulator's would: in a sample of the frames service.
+            exec.publish_as_source(g, &sf);
             sched.step(exec, &sf, &mut rec);
             let plan = held.plan(&rec, cl.ego_pose(), frame.index);
             cl.step(&plan);

@@ -611,6 +611,8 @@ fn replay_loop(
             } else if opts.realtime {
                 pace_to_event_time(&mut pace, s);
             }
+            // The frame arrives as a simulator's would: in a sample of the frames service.
+            exec.publish_as_source(g, s);
             sched.step(exec, s, &mut rec);
             let m = metric(f, &rec.control);
             sinks.frame(g, &rec, m.as_ref(), sched, exec)?;

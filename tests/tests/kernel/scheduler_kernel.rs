@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use crate::common::{connect, frame};
 use drivingagent_nn::OnnxInspector;
 use drivingagent_scheduler::policy::Fixed;
-use drivingagent_scheduler::{FrameRecord, Graph, InProcess, Kernel, Outcome, Scheduler, Settings};
+use drivingagent_scheduler::{Executor, FrameRecord, Graph, InProcess, Kernel, Outcome, Scheduler, Settings};
 use drivingagent_schemas::{Action, LoadedStack, load_stack};
 use drivingagent_tests::{unique_name, up_stack};
 
@@ -88,6 +88,15 @@ impl Paired {
 
     /// Frame `i` through both: the same outcomes and the same control output.
     fn step(&mut self, i: usize, exec: &mut Kernel, inproc: &mut InProcess) {
+        self.step_after(None, i, exec, inproc);
+    }
+
+    /// As [`Paired::step`], frame `published` first published on the frames service by its
+    /// source (`Executor::publish_as_source`), if given.
+    fn step_after(&mut self, published: Option<(&Graph, usize)>, i: usize, exec: &mut Kernel, inproc: &mut InProcess) {
+        if let Some((g, p)) = published {
+            assert!(exec.publish_as_source(g, &frame(p)), "frame {p} published by its source");
+        }
         self.kernel.step(exec, &frame(i), &mut self.kernel_rec);
         self.inproc.step(inproc, &frame(i), &mut self.inproc_rec);
         let (rk, rt) = (&self.kernel_rec, &self.inproc_rec);
@@ -121,6 +130,41 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
     assert_eq!(exec.frames_published, frames as u64);
     assert_eq!(exec.client.stats.tensors_written, 0, "no input tensor was written: every input came by reference");
     assert!(exec.client.stats.submitted >= 3 * frames as u64, "enc, lite, det and plan ran");
+}
+
+/// A frame its source published on the frames service (as a simulator would) is the sample
+/// `step` hands to the tools: not published again, the outputs the in-process run's. A source
+/// that published another frame than the one `step` then runs (a runner's mistake) does not
+/// feed the tools the wrong frame: `step` publishes its own frame, and the outputs still match.
+#[test]
+fn a_frame_its_source_published_is_handed_on_and_a_mismatched_one_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("sourced")).unwrap();
+    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
+    let g = Arc::new(Graph::new(&stack, None).unwrap());
+    let up = up_stack(&path);
+    let mut exec = connect(&stack, &g, &up);
+    let mut inproc = InProcess::new(&stack, &g).unwrap();
+    let mut pair = Paired::new(&stack, &g);
+    let x = g.field("x").unwrap();
+    for i in 0..10 {
+        pair.step_after(Some((&g, i)), i, &mut exec, &mut inproc);
+        let held = pair.kernel.state.bank.long.entries[x].shm.expect("the frame is held by reference");
+        assert_eq!(held.sequence, i as u64 + 1, "frame {i} is the sample its source published");
+    }
+    assert_eq!((exec.frames_published, exec.frames_sourced), (10, 10), "step published nothing itself");
+    // The source publishes frame 20, the scheduler runs frame 10: published again, as frame 10.
+    pair.step_after(Some((&g, 20)), 10, &mut exec, &mut inproc);
+    assert_eq!((exec.frames_published, exec.frames_sourced), (12, 11));
+    let held = pair.kernel.state.bank.long.entries[x].shm.unwrap();
+    assert_eq!(held.sequence, 12, "the tools read step's own sample, not the source's");
+    // A frame whose fields do not fit the stack is not published by the source's call.
+    let mut bad = frame(11);
+    bad.fields.pop();
+    assert!(!exec.publish_as_source(&g, &bad));
+    assert_eq!(exec.frames_published, 12);
+    pair.step_after(None, 11, &mut exec, &mut inproc);
+    assert_eq!(exec.client.stats.tensors_written, 0);
 }
 
 /// The frames service opened ahead of the first frame (what the runner does unless the frames
