@@ -54,12 +54,24 @@ pub fn init_logging() {
 pub fn node(name: &str) -> Result<Node<Svc>, TransportError> {
     init_logging();
     let node_name: NodeName = name.try_into().map_err(|e| svc_err("node name", name, e))?;
+    let mut config = Config::global_config().clone();
+    config.defaults.publish_subscribe.subscriber_expired_connection_buffer = EXPIRED_CONNECTIONS;
     NodeBuilder::new()
         .name(&node_name)
+        .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
         .map_err(|e| svc_err("node", name, e))
 }
+
+/// How many connections to publishers that went away a subscriber keeps while it still holds
+/// their samples (iceoryx2's `subscriber_expired_connection_buffer`, 128 by default). Every
+/// receive scans the subscriber's connection slots, the expired ones' included, whether or not
+/// anything came: at 128 that scan was about half of what the scheduler spent taking the
+/// background refreshes' replies each frame. A publisher here goes away when its worker
+/// restarts, a few at a time. At least every service's `subscriber_max_borrowed_samples` here
+/// (the frames service's 9 is the largest): below that iceoryx2 warns and raises it.
+pub const EXPIRED_CONNECTIONS: usize = 16;
 
 fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     name.try_into().map_err(|e| svc_err("service name", name, e))
@@ -772,6 +784,11 @@ impl TensorSubscriber {
 
     pub fn held_sequences(&self) -> impl Iterator<Item = u64> + '_ {
         self.held.iter().map(HeldSample::sequence)
+    }
+
+    /// The held samples, oldest first.
+    pub fn held(&self) -> impl Iterator<Item = &HeldSample> + '_ {
+        self.held.iter()
     }
 
     pub fn hold(&self) -> usize {

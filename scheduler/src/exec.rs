@@ -587,7 +587,9 @@ impl Executor for Kernel {
                 self.frames_adopted += 1;
                 seq
             }
-            (None, Some((frame, event_time_ns, seq))) if (frame, event_time_ns) == (now.frame, now.event_time_ns) => seq,
+            (None, Some((frame, event_time_ns, seq))) if (frame, event_time_ns) == (now.frame, now.event_time_ns) => {
+                seq
+            }
             (None, other) => {
                 if let Some((frame, event_time_ns, _)) = other {
                     // A runner's mistake, not the frame's: the sample holds another frame.

@@ -3,6 +3,7 @@
 //! `worker_alloc.rs` (a counting global allocator) and `shm_commit.rs` (it watches the
 //! process's address space, which other tests' threads change).
 
+mod expired_connections;
 mod hold_window;
 mod ort_known_values;
 mod prefault;
