@@ -243,6 +243,9 @@ pub struct ClientStats {
     /// receives): one per tool after each report event (and at each look at a tool not ready),
     /// not one per readiness check.
     pub report_reads: u64,
+    /// Looks for report events (`Client::poll`'s one system call): none while a waited-for
+    /// reply is due, one per poll otherwise.
+    pub report_looks: u64,
 }
 
 /// The scheduler's connection to the workers of one stack. Not `Send`: it lives on the thread
@@ -349,6 +352,7 @@ impl Client {
     /// service of its own so that the replies' wake-ups do not queue up in front of it.
     fn take_report_events(&mut self) {
         let mut any = false;
+        self.stats.report_looks += 1;
         let _ = self.reports.try_wait(|_| any = true);
         if any {
             self.tools.iter_mut().for_each(|t| t.reports_unread = true);
@@ -574,6 +578,15 @@ impl Client {
     /// call, with the tool's next call.
     pub fn poll(&mut self) {
         self.take_report_events();
+        self.poll_replies();
+    }
+
+    /// [`Client::poll`] without the report look: replies, deadlines, and the workers' reports
+    /// as of the last look. What [`Client::wait`] does while the reply is due (a look is a
+    /// system call, ~3 µs on the 2-core machine, and a wait polls at least twice); a worker
+    /// that died in the call is noticed at the wait's first blocking slice or by the
+    /// deadline.
+    fn poll_replies(&mut self) {
         for ti in 0..self.tools.len() {
             let expected = !self.tools[ti].overdue.is_empty() || self.pending.iter().any(|p| p.ticket.tool == ti);
             if expected {
@@ -644,7 +657,12 @@ impl Client {
         // (the scheduler's timer slack and the CPU's idle-state exit: ~50 µs to ~200 µs).
         let early = expected.saturating_sub(spin + 2 * Duration::from_nanos(self.wake_late_ns));
         loop {
-            self.poll();
+            // The report look only once the reply is overdue (the blocking slices below).
+            if submitted.elapsed() >= expected + spin {
+                self.poll();
+            } else {
+                self.poll_replies();
+            }
             if let Some(r) = self.try_take(ticket) {
                 return r;
             }
