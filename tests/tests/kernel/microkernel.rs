@@ -208,30 +208,27 @@ fn readiness_reads_the_reports_only_after_a_report_event() {
     assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
 }
 
-/// A wait takes no report look (a system call) while its reply is due: a call answered
-/// within its expected time plus the spin costs none, where each wait took one per poll (at
-/// least two) before. A worker that dies in a call is still noticed (the kill test above).
+/// A wait takes no report look (a system call) while its reply is due, only once it is
+/// overdue (its blocking slices), where each wait took one per poll (at least two) before. With
+/// a spin window of 30 s no call here is overdue, however loaded the machine: the 100 calls
+/// take no look at all. A poll still looks. A worker that dies in a call is still noticed (the
+/// kill test above).
 #[test]
 fn a_wait_takes_no_report_look_while_the_reply_is_due() {
     let stack = TestStack::new("looks");
     let up = stack.up();
-    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    let settings = ClientSettings { spin: Duration::from_secs(30), ..ClientSettings::default() };
+    let mut client = Client::connect(&stack.load(), settings).unwrap();
     client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
     let x = bev(0);
-    for i in 0..20 {
-        client.call(0, i, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap(); // warm-up: the expected time
-    }
     let (looks, calls) = (client.stats.report_looks, 100);
     for i in 0..calls {
-        let r = client.call(0, 100 + i, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
+        let r = client.call(0, i, 0, &[Input::f32(&[1, 4, 8, 8], &x)], T).unwrap();
         assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
     }
-    let taken = client.stats.report_looks - looks;
-    // A call late past its spin window (a busy machine) takes looks in its blocking slices.
-    assert!(taken <= calls / 2, "{taken} report looks over {calls} calls");
-    // A poll looks, as before.
+    assert_eq!(client.stats.report_looks - looks, 0, "report looks over {calls} calls, none overdue");
     client.poll();
-    assert_eq!(client.stats.report_looks - looks, taken + 1);
+    assert_eq!(client.stats.report_looks - looks, 1, "a poll looks");
 }
 
 #[test]
