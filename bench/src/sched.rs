@@ -437,7 +437,7 @@ fn measure_control_path(opts: &Opts, path: &Path, background: &dyn Fn(&Graph) ->
         overhead: over,
         source_write,
         stream_fields: g.stream.len(),
-        frame_bytes: g.stream.iter().map(|&f| g.fields[f].elements * 4).sum(),
+        frame_bytes: g.stream_bytes(),
         report_reads,
         phase_overhead: phase_over,
         calls,

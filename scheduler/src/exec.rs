@@ -425,7 +425,7 @@ impl Kernel {
             return Ok(());
         }
         let node = ipc::node(&format!("da-{}-frames-pub-{}", g.stack, std::process::id()))?;
-        let bytes: usize = g.stream.iter().map(|&f| g.fields[f].elements * 4).sum();
+        let bytes = g.stream_bytes();
         let name = drivingagent_runtime::protocol::Names::new(&g.stack).frames();
         let mut publisher = TensorPublisher::open(&node, &name, self.frames_sizing, bytes + 4096)?;
         // Each frame is written into a sample; a sample's first write would fault its pages in
@@ -582,32 +582,28 @@ impl Executor for Kernel {
 
     fn publish_stream(&mut self, g: &Graph, now: Now, long: &mut LongTerm) {
         let sourced = self.sourced.take();
-        let sequence = match (self.arrived.take(), sourced) {
-            (Some(seq), _) => {
-                self.frames_adopted += 1;
-                seq
+        let sequence = if let Some(seq) = self.arrived.take() {
+            self.frames_adopted += 1;
+            seq
+        } else if let Some((_, _, seq)) = sourced.filter(|&(f, t, _)| (f, t) == (now.frame, now.event_time_ns)) {
+            seq
+        } else {
+            if let Some((frame, event_time_ns, _)) = sourced {
+                // A runner's mistake, not the frame's: the sample holds another frame.
+                tracing::warn!(
+                    "frames service: the source published frame {frame} ({event_time_ns} ns) but the scheduler \
+                     runs frame {} ({} ns); this frame is published again",
+                    now.frame,
+                    now.event_time_ns
+                );
             }
-            (None, Some((frame, event_time_ns, seq))) if (frame, event_time_ns) == (now.frame, now.event_time_ns) => {
-                seq
-            }
-            (None, other) => {
-                if let Some((frame, event_time_ns, _)) = other {
-                    // A runner's mistake, not the frame's: the sample holds another frame.
-                    tracing::warn!(
-                        "frames service: the source published frame {frame} ({event_time_ns} ns) but the scheduler \
-                         runs frame {} ({} ns); this frame is published again",
-                        now.frame,
-                        now.event_time_ns
-                    );
-                }
-                let values = |k: usize| long.entries[g.stream[k]].values();
-                match self.publish_frame(g, now.frame, now.event_time_ns, values) {
-                    Ok(seq) => seq,
-                    Err(e) => {
-                        // The frame still reaches the tools: each call writes it (the copy path).
-                        tracing::warn!("frames service: {e}; this frame is written into each reader's sample");
-                        return;
-                    }
+            let values = |k: usize| long.entries[g.stream[k]].values();
+            match self.publish_frame(g, now.frame, now.event_time_ns, values) {
+                Ok(seq) => seq,
+                Err(e) => {
+                    // The frame still reaches the tools: each call writes it (the copy path).
+                    tracing::warn!("frames service: {e}; this frame is written into each reader's sample");
+                    return;
                 }
             }
         };

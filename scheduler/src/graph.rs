@@ -233,6 +233,11 @@ impl Graph {
         (0..self.tools.len()).filter(|&t| self.reads_stream(t)).count()
     }
 
+    /// The bytes of one frame's stream fields (all f32).
+    pub fn stream_bytes(&self) -> usize {
+        self.stream.iter().map(|&f| self.fields[f].elements * 4).sum()
+    }
+
     /// Whether tool `t` reads at least one stream field.
     pub fn reads_stream(&self, t: usize) -> bool {
         self.tools[t].inputs.iter().any(|i| self.stream.contains(&i.field))
