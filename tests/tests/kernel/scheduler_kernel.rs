@@ -5,21 +5,16 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::common::{connect, frame};
-use drivingagent_nn::OnnxInspector;
+use crate::common::{SchedStack, frame};
 use drivingagent_scheduler::policy::Fixed;
 use drivingagent_scheduler::{Executor, FrameRecord, Graph, InProcess, Kernel, Outcome, Scheduler, Settings};
-use drivingagent_schemas::{Action, LoadedStack, load_stack};
-use drivingagent_tests::{unique_name, up_stack};
+use drivingagent_schemas::{Action, LoadedStack};
 
 #[test]
 fn a_killed_worker_degrades_is_restarted_and_is_used_again() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("sched-kill")).unwrap();
-    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
-    let g = Arc::new(Graph::new(&stack, None).unwrap());
-    let up = up_stack(&path);
-    let mut exec = connect(&stack, &g, &up);
+    let fixture = SchedStack::up("sched-kill");
+    let (stack, g, up) = (&fixture.stack, &fixture.g, &fixture.up);
+    let mut exec = fixture.connect();
     let mut actions = vec![Action::refresh(1); g.tools.len()];
     actions[g.tool("lite").unwrap()] = Action::Skip;
     let mut s = Scheduler::new(
@@ -114,15 +109,12 @@ impl Paired {
 /// the in-process run's, frame by frame.
 #[test]
 fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("fanout")).unwrap();
-    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
-    let g = Arc::new(Graph::new(&stack, None).unwrap());
-    let up = up_stack(&path);
-    let mut exec = connect(&stack, &g, &up);
-    let mut inproc = InProcess::new(&stack, &g).unwrap();
+    let fixture = SchedStack::up("fanout");
+    let (stack, g) = (&fixture.stack, &fixture.g);
+    let mut exec = fixture.connect();
+    let mut inproc = InProcess::new(stack, g).unwrap();
     // enc and lite (inline) both read the stream field `x`; slow (async) reads it too.
-    let mut pair = Paired::new(&stack, &g);
+    let mut pair = Paired::new(stack, g);
     let frames = 40;
     for i in 0..frames {
         pair.step(i, &mut exec, &mut inproc);
@@ -138,30 +130,27 @@ fn a_frame_is_published_once_and_inline_readers_take_it_by_reference() {
 /// feed the tools the wrong frame: `step` publishes its own frame, and the outputs still match.
 #[test]
 fn a_frame_its_source_published_is_handed_on_and_a_mismatched_one_is_not() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("sourced")).unwrap();
-    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
-    let g = Arc::new(Graph::new(&stack, None).unwrap());
-    let up = up_stack(&path);
-    let mut exec = connect(&stack, &g, &up);
-    let mut inproc = InProcess::new(&stack, &g).unwrap();
-    let mut pair = Paired::new(&stack, &g);
+    let fixture = SchedStack::up("sourced");
+    let (stack, g) = (&fixture.stack, &fixture.g);
+    let mut exec = fixture.connect();
+    let mut inproc = InProcess::new(stack, g).unwrap();
+    let mut pair = Paired::new(stack, g);
     let x = g.field("x").unwrap();
     for i in 0..10 {
-        pair.step_after(Some((&g, i)), i, &mut exec, &mut inproc);
+        pair.step_after(Some((g, i)), i, &mut exec, &mut inproc);
         let held = pair.kernel.state.bank.long.entries[x].shm.expect("the frame is held by reference");
         assert_eq!(held.sequence, i as u64 + 1, "frame {i} is the sample its source published");
     }
     assert_eq!((exec.frames_published, exec.frames_sourced), (10, 10), "step published nothing itself");
     // The source publishes frame 20, the scheduler runs frame 10: published again, as frame 10.
-    pair.step_after(Some((&g, 20)), 10, &mut exec, &mut inproc);
+    pair.step_after(Some((g, 20)), 10, &mut exec, &mut inproc);
     assert_eq!((exec.frames_published, exec.frames_sourced), (12, 11));
     let held = pair.kernel.state.bank.long.entries[x].shm.unwrap();
     assert_eq!(held.sequence, 12, "the tools read step's own sample, not the source's");
     // A frame whose fields do not fit the stack is not published by the source's call.
     let mut bad = frame(11);
     bad.fields.pop();
-    assert!(!exec.publish_as_source(&g, &bad));
+    assert!(!exec.publish_as_source(g, &bad));
     assert_eq!(exec.frames_published, 12);
     pair.step_after(None, 11, &mut exec, &mut inproc);
     assert_eq!(exec.client.stats.tensors_written, 0);
@@ -172,19 +161,16 @@ fn a_frame_its_source_published_is_handed_on_and_a_mismatched_one_is_not() {
 /// service's sequences run 1, 2, 3 … from the first frame, and the readers get every frame.
 #[test]
 fn the_frames_service_opened_before_the_first_frame_publishes_every_frame() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = drivingagent_nn::fixtures::write_sched_stack(dir.path(), &unique_name("frames-ahead")).unwrap();
-    let stack = load_stack(&path, Some(&OnnxInspector)).unwrap();
-    let g = Arc::new(Graph::new(&stack, None).unwrap());
-    let up = up_stack(&path);
-    let mut exec = connect(&stack, &g, &up);
-    let mut inproc = InProcess::new(&stack, &g).unwrap();
+    let fixture = SchedStack::up("frames-ahead");
+    let (stack, g) = (&fixture.stack, &fixture.g);
+    let mut exec = fixture.connect();
+    let mut inproc = InProcess::new(stack, g).unwrap();
     assert!(!exec.frames_open(), "opened lazily by default");
-    exec.open_frames(&g).unwrap();
-    exec.open_frames(&g).unwrap(); // again: a no-op
+    exec.open_frames(g).unwrap();
+    exec.open_frames(g).unwrap(); // again: a no-op
     assert!(exec.frames_open());
     assert_eq!(exec.frames_published, 0, "opening publishes nothing");
-    let mut pair = Paired::new(&stack, &g);
+    let mut pair = Paired::new(stack, g);
     let x = g.field("x").unwrap();
     for i in 0..5 {
         pair.step(i, &mut exec, &mut inproc);
