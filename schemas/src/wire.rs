@@ -69,6 +69,8 @@ pub struct WireHeader {
 }
 
 pub const HEADER_SIZE: usize = std::mem::size_of::<WireHeader>();
+/// The header's fields before its tensor descriptors.
+const FIXED_SIZE: usize = std::mem::offset_of!(WireHeader, tensors);
 // The header keeps every u64 field aligned when the sample is.
 const _: () = assert!(HEADER_SIZE.is_multiple_of(8));
 
@@ -186,7 +188,12 @@ impl WireHeader {
         if sample.len() < HEADER_SIZE {
             return Err(WireError::TooShort(sample.len()));
         }
-        let h: WireHeader = bytemuck::pod_read_unaligned(&sample[..HEADER_SIZE]);
+        // The fixed fields, then only the descriptors in use: a reader in another process
+        // than the writer takes each cache line it touches from the writer's core, and a
+        // one-tensor reply uses 3 of the header's 11 lines. The unused descriptors read as
+        // zero (what `WireHeader::new` writes there).
+        let mut h = WireHeader::zeroed();
+        bytemuck::bytes_of_mut(&mut h)[..FIXED_SIZE].copy_from_slice(&sample[..FIXED_SIZE]);
         if h.magic != WIRE_MAGIC {
             return Err(WireError::BadMagic(h.magic));
         }
@@ -196,6 +203,8 @@ impl WireHeader {
         if h.tensor_count as usize > MAX_TENSORS {
             return Err(WireError::TooManyTensors(h.tensor_count));
         }
+        let used = FIXED_SIZE + h.tensor_count as usize * std::mem::size_of::<TensorDesc>();
+        bytemuck::bytes_of_mut(&mut h)[FIXED_SIZE..used].copy_from_slice(&sample[FIXED_SIZE..used]);
         for i in 0..h.tensor_count as usize {
             h.tensor(i, sample.len())?;
         }
@@ -256,6 +265,22 @@ mod tests {
         assert_eq!(h.tensor_count, 3);
         let t = h.tensor(0, buf.len()).unwrap();
         assert_eq!((t.dtype, t.dims, t.byte_len), (DType::F32, &[2u64, 3][..], 24));
+    }
+
+    /// A reader copies the descriptors in use and no more: whatever the unused ones hold in
+    /// the sample (a sample's memory is reused, and a writer need not clear it), the header read
+    /// back is the one written, with zeros there.
+    #[test]
+    fn the_unused_descriptors_are_not_read() {
+        let (descs, total) = layout(&[(DType::F32, &[2, 3]), (DType::U8, &[5])]);
+        let mut buf = sample_with(&descs, total);
+        let used = FIXED_SIZE + 2 * std::mem::size_of::<TensorDesc>();
+        buf[used..HEADER_SIZE].fill(0xA5);
+        let h = WireHeader::read(&buf).unwrap();
+        let mut want = WireHeader::new(WireKind::Request, 7, 3, 1_000);
+        want.set_tensors(&descs);
+        assert_eq!(h, want);
+        assert!(h.tensors[2..].iter().all(|d| *d == TensorDesc::zeroed()));
     }
 
     #[test]
