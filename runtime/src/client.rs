@@ -246,6 +246,9 @@ pub struct ClientStats {
     /// Looks for report events (`Client::poll`'s one system call): none while a waited-for
     /// reply is due, one per poll otherwise.
     pub report_looks: u64,
+    /// Receives made for replies (a tool's outputs and its failure messages, found or not):
+    /// one for a reply that is waiting, none while nothing is owed (see `collect`).
+    pub reply_receives: u64,
 }
 
 /// The scheduler's connection to the workers of one stack. Not `Send`: it lives on the thread
@@ -729,19 +732,21 @@ impl Client {
 /// Take what one tool's worker has sent: output samples (successes, announced by their wire
 /// header) and failure messages, matched to pending calls by request id. A reply for a call
 /// that already ended (timed out, or answered) is dropped and counted.
+///
+/// Each receive scans the subscriber's connections, found or not (about a microsecond here),
+/// so this reads no more than it is owed: the calls still unanswered and the overdue ones. The
+/// outputs are read first and only until every such call is answered; the failure messages
+/// only if some call is still unanswered after that (a call fails or succeeds, never both).
+/// A call answered leaves two receives that would find nothing unmade. What is not read now
+/// (a forged or stray message) is read by a later look that is owed something.
 fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut ClientStats, next_request: u64) {
-    while let Ok(Some(done)) = t.done.try_recv() {
-        match pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
-            Some(p) if p.result.is_none() => p.result = Some(Err(failure(&t.name, &done))),
-            _ => {
-                t.overdue.retain(|&(id, _)| id != done.request_id);
-                stats.dropped_replies += 1
-            }
-        }
+    let mut owed = pending.iter().filter(|p| p.ticket.tool == ti && p.result.is_none()).count() + t.overdue.len();
+    if owed == 0 {
+        return;
     }
-    let drained = t.out.drain_with(|h| {
+    let drained = t.out.drain_until(|h| {
         if h.kind != WireKind::Response as u16 || h.request_id == 0 || h.request_id >= next_request {
-            return; // not a reply to this client (e.g. history from before it connected)
+            return true; // not a reply to this client (e.g. history from before it connected)
         }
         match pending.iter_mut().find(|p| p.ticket.request_id == h.request_id && p.ticket.tool == ti) {
             Some(p) if p.result.is_none() => {
@@ -757,16 +762,36 @@ fn collect(t: &mut ToolHandle, ti: usize, pending: &mut [Pending], stats: &mut C
                     started_ns: h.started_ns,
                     pid: p.pid,
                     padded: h.flags & FLAG_PADDED != 0,
-                }))
+                }));
+                owed -= 1;
             }
             _ => {
+                let before = t.overdue.len();
                 t.overdue.retain(|&(id, _)| id != h.request_id);
+                owed -= before - t.overdue.len();
                 stats.dropped_replies += 1
             }
         }
+        owed > 0
     });
-    if let Err(e) = drained {
-        tracing::warn!(tool = %t.name, "client: reading replies: {e}");
+    match drained {
+        // The receives made: those that found a sample, and the one that found none.
+        Ok(n) => stats.reply_receives += n as u64 + u64::from(owed > 0),
+        Err(e) => tracing::warn!(tool = %t.name, "client: reading replies: {e}"),
+    }
+    if owed == 0 {
+        return;
+    }
+    loop {
+        stats.reply_receives += 1;
+        let Ok(Some(done)) = t.done.try_recv() else { break };
+        match pending.iter_mut().find(|p| p.ticket.request_id == done.request_id && p.ticket.tool == ti) {
+            Some(p) if p.result.is_none() => p.result = Some(Err(failure(&t.name, &done))),
+            _ => {
+                t.overdue.retain(|&(id, _)| id != done.request_id);
+                stats.dropped_replies += 1
+            }
+        }
     }
 }
 

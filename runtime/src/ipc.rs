@@ -744,6 +744,17 @@ impl TensorSubscriber {
 
     /// As [`drain`](Self::drain), calling `seen` with the header of each sample that arrived.
     pub fn drain_with(&mut self, mut seen: impl FnMut(&WireHeader)) -> Result<usize, TransportError> {
+        self.drain_until(|h| {
+            seen(h);
+            true
+        })
+    }
+
+    /// As [`drain_with`](Self::drain_with), but stop as soon as `seen` returns false: a
+    /// reader that knows how many samples it is owed spares itself the receive that finds the
+    /// queue empty (each receive scans the subscriber's connections). Samples left in the queue
+    /// are received by the next drain.
+    pub fn drain_until(&mut self, mut seen: impl FnMut(&WireHeader) -> bool) -> Result<usize, TransportError> {
         let mut n = 0;
         let mut bad = None;
         loop {
@@ -755,10 +766,13 @@ impl TensorSubscriber {
                     let bytes: &[u8] = bytemuck::cast_slice(sample.payload());
                     match WireHeader::read(bytes) {
                         Ok(header) => {
-                            seen(&header);
+                            let more = seen(&header);
                             self.held.push_back(HeldSample { sample, header });
                             if self.held.len() > self.hold {
                                 self.held.pop_front();
+                            }
+                            if !more {
+                                break;
                             }
                         }
                         Err(source) => bad = Some(source),

@@ -231,6 +231,46 @@ fn a_wait_takes_no_report_look_while_the_reply_is_due() {
     assert_eq!(client.stats.report_looks - looks, 1, "a poll looks");
 }
 
+/// A poll receives what it is owed and no more: a reply that is waiting costs the poll that
+/// takes it one receive (before: that one, the empty one that ended the outputs' drain, and
+/// one of the failure messages), and a poll owed nothing makes none (before: two per tool with
+/// a call not yet taken). A second reader of the tool's outputs says when the reply is there.
+#[test]
+fn a_poll_receives_only_the_replies_it_is_owed() {
+    use drivingagent_runtime::ipc::{self, TensorSubscriber};
+    use drivingagent_runtime::protocol::Names;
+    use drivingagent_runtime::worker::stack_sizing;
+    let stack = TestStack::new("owed");
+    let up = stack.up();
+    let loaded = stack.load();
+    let mut client = Client::connect(&loaded, ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let node = ipc::node(&format!("{}-watch", stack.name)).unwrap();
+    let tool = client.tool_name(0).to_string();
+    let mut watch =
+        TensorSubscriber::open(&node, &Names::new(&stack.name).output(&tool), stack_sizing(&loaded)).unwrap();
+    for i in 0..20 {
+        let ticket = client.submit(0, i, 0, &[Input::f32(&[1, 4, 8, 8], &bev(i))], T).unwrap();
+        let t0 = Instant::now();
+        while watch.drain().unwrap() == 0 {
+            assert!(t0.elapsed() < T, "call {i} not answered\n{}", up.log());
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        // The worker's send puts the sample in each reader's queue in turn: let it finish.
+        std::thread::sleep(Duration::from_millis(2));
+        let before = client.stats.reply_receives;
+        client.poll();
+        assert_eq!(client.stats.reply_receives - before, 1, "call {i}: the waiting reply, and no receive after it");
+        client.poll();
+        assert_eq!(client.stats.reply_receives - before, 1, "call {i}: a poll owed nothing receives nothing");
+        let r = client.try_take(&ticket).expect("answered").unwrap();
+        assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+    }
+    // A call that fails is still taken: its failure message is read once no output answered it.
+    let e = client.call(0, 99, 0, &[Input::f32(&[1, 4, 8, 9], &[0.0; 288])], T).unwrap_err();
+    assert!(matches!(e, CallError::ShapeRejected { .. }), "{e}");
+}
+
 #[test]
 fn shutdown_leaves_no_worker_and_no_shared_memory_of_the_stack() {
     let stack = TestStack::new("down");
