@@ -17,6 +17,7 @@ use iceoryx2::port::notifier::Notifier;
 
 use crate::ipc::{self, HeldSample, MsgPublisher, MsgSubscriber, SampleMeta, TensorPublisher, TensorSubscriber};
 use crate::protocol::*;
+use crate::reports::ReportGeneration;
 use crate::worker::{input_sizing, stack_sizing};
 
 /// How often the client looks for shared memory to commit ([`Client::commit_shared_memory`]).
@@ -243,8 +244,9 @@ pub struct ClientStats {
     /// receives): one per tool after each report event (and at each look at a tool not ready),
     /// not one per readiness check.
     pub report_reads: u64,
-    /// Looks for report events (`Client::poll`'s one system call): none while a waited-for
-    /// reply is due, one per poll otherwise.
+    /// Looks for report events on the event service (`Client::poll`'s one system call): none
+    /// under a supervisor (its report generation is read instead, an atomic load), none while
+    /// a waited-for reply is due, else one per poll.
     pub report_looks: u64,
     /// Receives made for replies (a tool's outputs and its failure messages, found or not):
     /// one for a reply that is waiting, none while nothing is owed (see `collect`).
@@ -260,6 +262,13 @@ pub struct Client {
     listener: Listener<ipc::Svc>,
     /// Woken by a worker's state change and by each status the supervisor publishes.
     reports: Listener<ipc::Svc>,
+    /// The stack supervisor's report generation, when there is one: a look is then an atomic
+    /// load, not a system call on `reports` (see [`ReportGeneration`]).
+    generation: Option<ReportGeneration>,
+    /// The generation as of the last look; when the client last tried to open one.
+    generation_seen: u64,
+    generation_tried: Instant,
+    stack: String,
     pending: Vec<Pending>,
     next_request: u64,
     settings: ClientSettings,
@@ -307,12 +316,18 @@ impl Client {
         }
         let listener = ipc::listener(&node, &names.client_wake()).map_err(terr)?;
         let reports = ipc::listener(&node, &names.client_reports()).map_err(terr)?;
+        // Every tool's reports start unread, so the generation as it is now is the one seen.
+        let generation = open_generation(&stack.stack.value.name);
         Ok(Client {
             _lock: lock,
             _node: node,
             tools,
             listener,
             reports,
+            generation_seen: generation.as_ref().map_or(0, ReportGeneration::load),
+            generation,
+            generation_tried: Instant::now(),
+            stack: stack.stack.value.name.clone(),
             pending: Vec::new(),
             next_request: 1,
             settings,
@@ -351,9 +366,33 @@ impl Client {
 
     /// Take the report events (`Names::client_reports`: a worker or the supervisor published
     /// a report that may change what this client offers): any marks every tool's reports
-    /// unread (an event does not say whose). One non-blocking look (a system call), on a
-    /// service of its own so that the replies' wake-ups do not queue up in front of it.
+    /// unread (an event does not say whose). Under a supervisor, one atomic load of its
+    /// report generation; else one non-blocking look on the event (a system call), a service
+    /// of its own so that the replies' wake-ups do not queue up in front of it.
     fn take_report_events(&mut self) {
+        if let Some(g) = &self.generation {
+            let now = g.load();
+            let retired = g.retired();
+            if now != self.generation_seen || retired {
+                self.generation_seen = now;
+                self.tools.iter_mut().for_each(|t| t.reports_unread = true);
+            }
+            if !retired {
+                return;
+            }
+            // Its supervisor stopped: the next one makes a new one, looked for below.
+            self.generation = None;
+            self.generation_tried = Instant::now() - REOPEN_GENERATION;
+        }
+        if self.generation_tried.elapsed() >= REOPEN_GENERATION {
+            self.generation_tried = Instant::now();
+            if let Some(g) = open_generation(&self.stack) {
+                self.generation_seen = g.load();
+                self.generation = Some(g);
+                self.tools.iter_mut().for_each(|t| t.reports_unread = true);
+                return;
+            }
+        }
         let mut any = false;
         self.stats.report_looks += 1;
         let _ = self.reports.try_wait(|_| any = true);
@@ -727,6 +766,17 @@ impl Client {
             let _ = t.wake.notify();
         }
     }
+}
+
+/// How often a client without a report generation tries to open one (a system call; a
+/// supervisor started after the client, or one that replaced a stopped one, makes it).
+const REOPEN_GENERATION: Duration = Duration::from_secs(1);
+
+fn open_generation(stack: &str) -> Option<ReportGeneration> {
+    ReportGeneration::open(stack).unwrap_or_else(|e| {
+        tracing::warn!(stack, "client: the stack's report generation: {e}; looking on the event instead");
+        None
+    })
 }
 
 /// Take what one tool's worker has sent: output samples (successes, announced by their wire

@@ -12,6 +12,7 @@ pub mod ipc;
 pub mod onnx;
 pub mod profile;
 pub mod protocol;
+pub mod reports;
 pub mod supervisor;
 pub mod up;
 pub mod worker;

@@ -19,6 +19,7 @@ use iceoryx2::prelude::FileDescriptorBased;
 
 use crate::ipc::{self, MsgPublisher, MsgSubscriber};
 use crate::protocol::{Health, Names, ProcessState, WorkerState, WorkerStatus, monotonic_ns};
+use crate::reports::ReportGeneration;
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -86,6 +87,9 @@ pub struct Supervisor {
     /// Wakes the stack's client after each status published (`Names::client_reports`): the
     /// client reads a ready tool's reports only then.
     reports: iceoryx2::port::notifier::Notifier<ipc::Svc>,
+    /// Bumped with each status published, so that a client's look is an atomic load (see
+    /// [`ReportGeneration`]); retired at shutdown.
+    generation: ReportGeneration,
     _node: iceoryx2::node::Node<ipc::Svc>,
     report: Report,
 }
@@ -149,6 +153,9 @@ impl Supervisor {
         }
         let wake = ipc::listener(&node, &names.supervisor_wake()).map_err(|e| e.to_string())?;
         let reports = ipc::notifier(&node, &names.client_reports()).map_err(|e| e.to_string())?;
+        // Before any worker is spawned: each opens it as it starts.
+        let generation = ReportGeneration::create(&name)
+            .map_err(|e| format!("the stack's report generation `{}`: {e}", ReportGeneration::name(&name)))?;
         let mut s = Supervisor {
             stack_path: stack_path.to_path_buf(),
             stack_name: name,
@@ -156,6 +163,7 @@ impl Supervisor {
             workers,
             wake,
             reports,
+            generation,
             _node: node,
             report,
         };
@@ -172,6 +180,7 @@ impl Supervisor {
         if let Err(e) = w.status.send(&msg) {
             (self.report)(&format!("warning: cannot publish the status of {}: {e}", w.tool));
         }
+        self.generation.bump();
         let _ = self.reports.notify();
     }
 
@@ -421,11 +430,20 @@ impl Supervisor {
             self.announce(i, 0, ProcessState::Stopped);
             close_fd(&mut self.workers[i].pidfd);
         }
+        self.generation.retire();
         let cleaned = ipc::clean_dead_nodes();
         (self.report)(&format!("stopped {} worker(s); cleaned {cleaned} dead node(s)", self.workers.len()));
     }
 
     pub fn stack_name(&self) -> &str {
         &self.stack_name
+    }
+}
+
+impl Drop for Supervisor {
+    /// A supervisor let go of without [`Supervisor::shutdown`] still retires its report
+    /// generation (a client then takes its looks on the event, which stays correct).
+    fn drop(&mut self) {
+        self.generation.retire();
     }
 }

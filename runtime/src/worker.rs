@@ -28,6 +28,7 @@ use smallvec::SmallVec;
 use crate::ipc::{self, MsgPublisher, MsgSubscriber, SampleMeta, Sizing, TensorPublisher, TensorSubscriber};
 use crate::onnx::OrtModel;
 use crate::protocol::*;
+use crate::reports::ReportGeneration;
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -641,11 +642,23 @@ pub fn serve_with<E: Engine>(
     // checks for a hang, from their time stamps).
     let supervisor = ipc::notifier(&node, &names.supervisor_wake())?;
     let reports = ipc::notifier(&node, &names.client_reports())?;
+    // The supervisor's report generation (made before it spawned this worker; none without a
+    // supervisor): bumped with each state change, so that the client's look is an atomic load.
+    let generation = ReportGeneration::open(&spec.stack).unwrap_or_else(|e| {
+        tracing::warn!(tool = %spec.tool, "worker: the stack's report generation: {e}; clients look on the event");
+        None
+    });
+    let changed = || {
+        if let Some(g) = &generation {
+            g.bump();
+        }
+        let _ = reports.notify();
+    };
     let announce = |health: &mut Health| -> Result<(), WorkerError> {
         health.stamp();
         health_pub.send(health)?;
         let _ = supervisor.notify();
-        let _ = reports.notify();
+        changed();
         Ok(())
     };
     // Commit the segments before the first write to them (see `ipc::ShmCommit`).
@@ -719,7 +732,7 @@ pub fn serve_with<E: Engine>(
                 health.set_message(&message);
                 health.stamp();
                 let _ = health_pub.send(&health);
-                let _ = reports.notify();
+                changed();
                 return Err(WorkerError::EngineGone { tool: spec.tool.clone(), message });
             }
             health.beats += 1;

@@ -206,20 +206,37 @@ fn readiness_reads_the_reports_only_after_a_report_event() {
     assert_ne!(client.health(0).unwrap().pid, old_pid, "offered again only with a new process");
     let r = client.call(0, 1, 0, &[Input::f32(&[1, 4, 8, 8], &bev(0))], T).unwrap();
     assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+    // All of it seen through the supervisor's report generation, without a system call.
+    assert_eq!(client.stats.report_looks, 0, "looks on the event under a supervisor");
 }
 
-/// A wait takes no report look (a system call) while its reply is due, only once it is
-/// overdue (its blocking slices), where each wait took one per poll (at least two) before. With
-/// a spin window of 30 s no call here is overdue, however loaded the machine: the 100 calls
-/// take no look at all. A poll still looks. A worker that dies in a call is still noticed (the
-/// kill test above).
+/// Without a supervisor (a worker started by hand) there is no report generation, and the
+/// client looks for report events on the event service (a system call). A wait takes that look
+/// only once its reply is overdue (its blocking slices), where each wait took one per poll (at
+/// least two) before. With a spin window of 30 s no call here is overdue, however loaded the
+/// machine: the 100 calls take no look at all. A poll still looks. A worker that dies in a call
+/// is still noticed (the kill test above).
 #[test]
-fn a_wait_takes_no_report_look_while_the_reply_is_due() {
+fn without_a_supervisor_a_wait_takes_no_report_look_while_the_reply_is_due() {
     let stack = TestStack::new("looks");
-    let up = stack.up();
+    let loaded = stack.load();
+    let mut workers: Vec<_> = loaded
+        .profiles
+        .iter()
+        .map(|p| {
+            std::process::Command::new(drivingagent_tests::drivingagent_bin())
+                .arg("worker")
+                .arg("--stack")
+                .arg(stack.path("stack.ron"))
+                .args(["--tool", &p.value.name])
+                .stdout(std::process::Stdio::null())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
     let settings = ClientSettings { spin: Duration::from_secs(30), ..ClientSettings::default() };
-    let mut client = Client::connect(&stack.load(), settings).unwrap();
-    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    let mut client = Client::connect(&loaded, settings).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap();
     let x = bev(0);
     let (looks, calls) = (client.stats.report_looks, 100);
     for i in 0..calls {
@@ -229,6 +246,56 @@ fn a_wait_takes_no_report_look_while_the_reply_is_due() {
     assert_eq!(client.stats.report_looks - looks, 0, "report looks over {calls} calls, none overdue");
     client.poll();
     assert_eq!(client.stats.report_looks - looks, 1, "a poll looks");
+    client.stop_workers();
+    for w in &mut workers {
+        let _ = w.wait();
+    }
+}
+
+/// Under a supervisor a client's look for report events is an atomic load of the
+/// supervisor's report generation: 100 calls and 100 polls take no look on the event. When
+/// that supervisor stops, it retires its generation: the client, which outlives it, sees its
+/// tools stop being offered, looks on the event meanwhile, and takes up the generation of the
+/// next supervisor of the stack, whose workers it then calls, again without a look.
+#[test]
+fn a_client_follows_its_stack_from_one_supervisor_to_the_next() {
+    let stack = TestStack::new("gens");
+    let mut up = stack.up();
+    let mut client = Client::connect(&stack.load(), ClientSettings::default()).unwrap();
+    client.wait_ready(Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}\n{}", up.log()));
+    for i in 0..100 {
+        let r = client.call(0, i, 0, &[Input::f32(&[1, 4, 8, 8], &bev(i))], T).unwrap();
+        assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+        client.poll();
+    }
+    assert_eq!(client.stats.report_looks, 0, "looks on the event under a supervisor");
+    let old_pid = client.health(0).unwrap().pid;
+    up.stop();
+    let t0 = Instant::now();
+    while client.readiness(0).0 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "a stopped supervisor's tool is still offered");
+        std::thread::sleep(Duration::from_millis(1));
+        client.poll();
+    }
+    let up = stack.up();
+    let t0 = Instant::now();
+    while !client.readiness(0).0 {
+        assert!(t0.elapsed() < Duration::from_secs(40), "the next supervisor's tool is not offered\n{}", up.log());
+        std::thread::sleep(Duration::from_millis(5));
+        client.poll();
+    }
+    assert_ne!(client.health(0).unwrap().pid, old_pid);
+    // The next supervisor made its generation before it spawned the workers now ready; a
+    // client without one tries to open one once a second, so the poll after a second does.
+    std::thread::sleep(Duration::from_millis(1100));
+    client.poll();
+    let looks = client.stats.report_looks;
+    for i in 0..100 {
+        let r = client.call(0, i, 0, &[Input::f32(&[1, 4, 8, 8], &bev(i))], T).unwrap();
+        assert_eq!(client.output(0, r.out_sequence).unwrap().f32s(0).unwrap().len(), 16);
+        client.poll();
+    }
+    assert_eq!(client.stats.report_looks, looks, "looks on the event under the next supervisor");
 }
 
 /// A poll receives what it is owed and no more: a reply that is waiting costs the poll that
@@ -291,6 +358,8 @@ fn shutdown_leaves_no_worker_and_no_shared_memory_of_the_stack() {
     }
     let left = services_under(&prefix);
     assert!(left.is_empty(), "services left behind: {left:?}\n{}", up.log());
+    let generation = drivingagent_runtime::reports::ReportGeneration::open(&stack.name).unwrap();
+    assert!(generation.is_none(), "the supervisor left its report generation behind");
 }
 
 #[test]
